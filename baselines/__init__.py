@@ -1,0 +1,10 @@
+"""Model-based controllers for the chained-form tracking env, as SB3-style policies.
+
+Every controller has ``predict(obs, state, episode_start, deterministic)`` and
+``for_env(env, **overrides)``; see :mod:`baselines.policy`.
+"""
+
+from .fixed_time import FixedTimeExpert, settling_times
+from .policy import ChainedPolicy, EnvFacts, env_facts, sig
+
+__all__ = ["ChainedPolicy", "EnvFacts", "env_facts", "sig", "FixedTimeExpert", "settling_times"]

@@ -1,0 +1,165 @@
+"""The paper's fixed-time sliding-mode tracking controller (Theorem 1), corrected or literal.
+
+Symbols (paper equation numbers): tracking errors ``e = x - x_ref`` (10); subsystems
+``Sigma1 = (e1, e2)``, ``Sigma2 = (e3, zeta4)`` with ``zeta4 = e4 * x2_ref`` (11), (19)-(20);
+control law ``u1``, ``u2`` (12); ``phi1``, ``phi2`` (13); sliding surfaces ``s1``, ``s2`` (14);
+switching time ``Ts`` and settling time ``T = 2 Ts`` (15). ``sig(z)^p = sign(z)|z|^p``.
+
+    s(a, b)      = b + sig( sig(b)^2 + alpha1 a + beta1 sig(a)^3 )^(1/2)
+    phi(a, b; k) = -((alpha1 + 3 beta1 g^2)/2 + k) sign(s) - sig(alpha2 s + beta2 sig(s)^3)^(1/2)
+    u1 = u1_ref + phi(e1, e2; k1),                 g = e1, k1 = d1max
+    u2 = u2_first                                                           for t <  Ts
+    u2 = u2_ref - e4 u1_ref / x2_ref + phi(e3, zeta4; k2) / x2_ref          for t >= Ts
+    Ts = 2/sqrt(alpha2) + 2/sqrt(beta2) + 2 sqrt(2)/sqrt(alpha1) + 2 sqrt(2)/sqrt(beta1)
+
+Corrections (SPEC section 4), each with its own switch, all off under ``paper_literal=True``:
+
+1. ``phi2_uses_e3``: the state-dependent gain of phi2 is ``3 beta1 e3^2`` (printed: ``e2^2``).
+2. ``k2_scales_with_speed``: ``k2 = d2max |x2_ref|`` (printed: ``d2max``); the disturbance enters
+   ``zeta4' = phi2 + d2 x2_ref`` (21), so robustness needs the scaled gain.
+3. ``signed_s2``: ``s2`` uses ``sig(zeta4)^2`` and ``sig(e3)^3`` (printed: ``|zeta4|^2``, ``|e3|^3``).
+4. ``u2_first``: ``u2`` before ``Ts``; ``None`` means ``u2_ref`` (printed: the constant 1).
+5. ``exact_zeta4`` (off by default, also in the corrected law): the proof drops a term,
+   ``e3' = zeta4 + x4 e2``. With this switch ``zeta4 := x4 x2 - x4_ref x2_ref`` (the exact
+   ``e3'``) and ``u2 = (u2_ref x2_ref + x4_ref u1_ref - x4 u1 + phi2) / x2``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .policy import ChainedPolicy, EnvFacts, sig, unpack_obs
+
+__all__ = ["FixedTimeExpert", "surface", "phi", "settling_times"]
+
+PAPER_GAINS = {"alpha1": 20.0, "alpha2": 10.0, "beta1": 20.0, "beta2": 10.0}
+
+
+def settling_times(alpha1: float, alpha2: float, beta1: float, beta2: float) -> tuple[float, float]:
+    """``(Ts, T)`` of eq. (15): ``Ts = 2/sqrt(a2) + 2/sqrt(b2) + 2 sqrt2/sqrt(a1) + 2 sqrt2/sqrt(b1)``, ``T = 2 Ts``."""
+    ts = 2 / math.sqrt(alpha2) + 2 / math.sqrt(beta2) + 2 * math.sqrt(2) / math.sqrt(alpha1) + 2 * math.sqrt(2) / math.sqrt(beta1)
+    return ts, 2 * ts
+
+
+def surface(a, b, alpha1: float, beta1: float, signed: bool = True) -> np.ndarray:
+    """Sliding variable ``s(a, b)`` of eq. (14); ``signed=False`` is the printed s2 (defect 3)."""
+    if signed:
+        inner = sig(b, 2) + alpha1 * a + beta1 * sig(a, 3)
+    else:
+        inner = b * b + alpha1 * a + beta1 * np.abs(a) ** 3
+    return b + sig(inner, 0.5)
+
+
+def phi(s, g, k, alpha1: float, alpha2: float, beta1: float, beta2: float) -> np.ndarray:
+    """``phi`` of eq. (13): ``-((alpha1 + 3 beta1 g^2)/2 + k) sign(s) - sig(alpha2 s + beta2 sig(s)^3)^(1/2)``."""
+    return -((alpha1 + 3.0 * beta1 * g * g) / 2.0 + k) * np.sign(s) - sig(alpha2 * s + beta2 * sig(s, 3), 0.5)
+
+
+class FixedTimeExpert(ChainedPolicy):
+    """Theorem 1's controller as a policy (explicit: evaluated at the sample, held over ``dt``).
+
+    :param alpha1: gain > 0 (paper: 20).
+    :param alpha2: gain > 0 (paper: 10).
+    :param beta1: gain > 0 (paper: 20).
+    :param beta2: gain > 0 (paper: 10).
+    :param d1max: declared bound of ``|d1|``, >= 0.
+    :param d2max: declared bound of ``|d2|``, >= 0.
+    :param u_max: the env's action scaling (physical units per action unit).
+    :param paper_literal: start from the printed law with all its defects (each switch below
+        left at ``None`` follows it).
+    :param phi2_uses_e3: defect 1 corrected (default ``not paper_literal``).
+    :param k2_scales_with_speed: defect 2 corrected (default ``not paper_literal``).
+    :param signed_s2: defect 3 corrected (default ``not paper_literal``).
+    :param u2_first: ``u2`` for ``t < Ts``; ``None`` = ``u2_ref`` (default; literal: 1.0).
+    :param exact_zeta4: defect 5 compensated (default False).
+    :param Ts: switching time in s; ``None`` = eq. (15) (2.530 s with the paper's gains).
+    """
+
+    def __init__(
+        self,
+        *,
+        alpha1: float = PAPER_GAINS["alpha1"],
+        alpha2: float = PAPER_GAINS["alpha2"],
+        beta1: float = PAPER_GAINS["beta1"],
+        beta2: float = PAPER_GAINS["beta2"],
+        d1max: float = 1.0,
+        d2max: float = 10.0,
+        u_max: float | tuple[float, float] = (1e4, 1e4),
+        paper_literal: bool = False,
+        phi2_uses_e3: bool | None = None,
+        k2_scales_with_speed: bool | None = None,
+        signed_s2: bool | None = None,
+        u2_first: float | None | str = "default",
+        exact_zeta4: bool = False,
+        Ts: float | None = None,
+    ):
+        super().__init__(u_max)
+        for name, v in (("alpha1", alpha1), ("alpha2", alpha2), ("beta1", beta1), ("beta2", beta2)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"`{name}` must be finite and > 0, got {v!r}")
+        for name, v in (("d1max", d1max), ("d2max", d2max)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
+        self.gains = {"alpha1": float(alpha1), "alpha2": float(alpha2), "beta1": float(beta1), "beta2": float(beta2)}
+        self.d1max, self.d2max = float(d1max), float(d2max)
+        self.paper_literal = bool(paper_literal)
+        fix = not self.paper_literal
+        self.phi2_uses_e3 = fix if phi2_uses_e3 is None else bool(phi2_uses_e3)
+        self.k2_scales_with_speed = fix if k2_scales_with_speed is None else bool(k2_scales_with_speed)
+        self.signed_s2 = fix if signed_s2 is None else bool(signed_s2)
+        if isinstance(u2_first, str):
+            if u2_first != "default":
+                raise ValueError(f"`u2_first` must be a number, None (u2_ref) or 'default', got {u2_first!r}")
+            u2_first = 1.0 if self.paper_literal else None
+        if u2_first is not None and not math.isfinite(u2_first):
+            raise ValueError(f"`u2_first` must be finite or None, got {u2_first!r}")
+        self.u2_first = None if u2_first is None else float(u2_first)
+        self.exact_zeta4 = bool(exact_zeta4)
+        ts, _ = settling_times(**self.gains)
+        if Ts is not None and not (math.isfinite(Ts) and Ts >= 0):
+            raise ValueError(f"`Ts` must be finite and >= 0, got {Ts!r}")
+        self._Ts = ts if Ts is None else float(Ts)
+
+    @property
+    def Ts(self) -> float:
+        """Switching time in s: Sigma1 has settled by then (eq. 15)."""
+        return self._Ts
+
+    @property
+    def T(self) -> float:
+        """Settling time bound ``2 Ts`` in s (eq. 15): the paper's 'T = 4.5 s' does not follow from it."""
+        return 2.0 * self._Ts
+
+    @classmethod
+    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
+        d1, d2 = facts.disturbance_bounds
+        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
+
+    def control(self, obs, state=None, episode_start=None):
+        o = unpack_obs(obs)
+        g = self.gains
+        a1, a2, b1, b2 = g["alpha1"], g["alpha2"], g["beta1"], g["beta2"]
+        e1, e2, e3, e4 = o["e1"], o["e2"], o["e3"], o["e4"]
+        x2r, x4r, u1r, u2r, t = o["x2_ref"], o["x4_ref"], o["u1_ref"], o["u2_ref"], o["t"]
+
+        s1 = surface(e1, e2, a1, b1)
+        u1 = u1r + phi(s1, e1, self.d1max, a1, a2, b1, b2)
+
+        k2 = self.d2max * np.abs(x2r) if self.k2_scales_with_speed else self.d2max
+        g2 = e3 if self.phi2_uses_e3 else e2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if self.exact_zeta4:
+                x2, x4 = e2 + x2r, e4 + x4r
+                zeta4 = x4 * x2 - x4r * x2r
+                s2 = surface(e3, zeta4, a1, b1, self.signed_s2)
+                u2_late = (u2r * x2r + x4r * u1r - x4 * u1 + phi(s2, g2, k2, a1, a2, b1, b2)) / x2
+            else:
+                zeta4 = e4 * x2r
+                s2 = surface(e3, zeta4, a1, b1, self.signed_s2)
+                u2_late = u2r - e4 * u1r / x2r + phi(s2, g2, k2, a1, a2, b1, b2) / x2r
+        u2_early = u2r if self.u2_first is None else np.full_like(u2r, self.u2_first)
+        u2 = np.where(t < self._Ts, u2_early, u2_late)
+        return np.stack([u1, u2], axis=-1), None

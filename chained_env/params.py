@@ -1,0 +1,167 @@
+"""Environment parameters: one frozen dataclass, the only place a default is written.
+
+``EnvParams()`` is the RL default (``ChainedTracking-v0``); :meth:`EnvParams.paper` is the
+paper's Section V (``ChainedTrackingPaper-v0``). Both accept any field as a keyword override, and
+so does ``gym.make(id, **kwargs)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .disturbances import DISTURBANCES, Disturbance
+from .dynamics import INTEGRATORS
+from .references import REFERENCES, Reference
+
+__all__ = ["EnvParams", "PRESETS"]
+
+
+def _vector(name: str, value, n: int, positive: bool) -> tuple[float, ...]:
+    """Validate a number or ``n`` numbers; return ``n`` floats."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim > 1 or arr.size not in (1, n):
+            raise ValueError
+        arr = np.broadcast_to(arr.reshape(-1), (n,))
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a number or {n} numbers, got {value!r}") from None
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0) or (positive and np.any(arr == 0)):
+        raise ValueError(f"`{name}` must be finite and in {'(0' if positive else '[0'}, inf), got {value!r}")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True)
+class EnvParams:
+    """Parameters of :class:`chained_env.ChainedTrackingEnv`. Units: s, and the plant's own.
+
+    :param dt: control period in s, in (0, 1]; the action is held over it (zero-order hold).
+    :param horizon: episode length in s (truncation), >= dt. Holds for any ``dt``.
+    :param u_max: physical bound per input, a number or a pair ``(u1_max, u2_max)``, > 0. The
+        action ``a`` in [-1, 1]^2 maps to ``u = u_max * a``.
+    :param e_max: termination when any ``|e_i| > e_max``, > 0; also the observation bound on ``e``.
+    :param reference: a name in ``chained_env.references.REFERENCES`` or a ``Reference``.
+    :param disturbance: a name in ``chained_env.disturbances.DISTURBANCES`` or a ``Disturbance``.
+    :param x0: fixed initial plant state (4 numbers), or ``None`` to draw the initial *error*.
+    :param e0_scale: per-component scale of the random initial error (4 numbers > 0).
+    :param e0_norm: ``(lo, hi)``: the random initial error is ``r * (v * e0_scale)`` with ``v``
+        uniform on the unit sphere of R^4 and ``r`` log-uniform in ``[lo, hi]``, 0 < lo <= hi.
+    :param integrator: ``"exact"`` (closed forms plus Gauss quadrature) or ``"rk4"``.
+    :param substeps: integrator sub-periods per control period, an int >= 1.
+    :param obs_noise: std of Gaussian noise added to the observed errors (number or 4), >= 0.
+        The plant, ``info`` and the reward use the true errors.
+    :param error_scales: the reward's error scales ``s``; each ``|e_i|/(|e_i| + s)`` is averaged.
+    :param error_weights: the reward's per-component weights on ``e1..e4``, >= 0, not all 0.
+    :param w_error: weight of the error cost, >= 0.
+    :param w_control: weight of the control cost ``mean((u/u_max)^2)``, >= 0.
+    :param w_rate: weight of the action-rate cost ``mean(((a - a_prev)/2)^2)``, >= 0.
+    :param x2_ref_min: Assumption 2 tolerance: the reference must keep ``|x2_ref| >= x2_ref_min``
+        over the horizon, > 0.
+    """
+
+    dt: float = 1e-2
+    horizon: float = 10.0
+    u_max: float | tuple[float, float] = (50.0, 50.0)
+    e_max: float = 100.0
+    reference: str | Reference = "paper"
+    disturbance: str | Disturbance = "random_phase"
+    x0: tuple[float, float, float, float] | None = None
+    e0_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    e0_norm: tuple[float, float] = (0.01, 0.5)
+    integrator: str = "exact"
+    substeps: int = 1
+    obs_noise: float | tuple[float, float, float, float] = 0.0
+    error_scales: tuple[float, ...] = (0.01, 0.1, 1.0, 10.0)
+    error_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    w_error: float = 1.0
+    w_control: float = 0.1
+    w_rate: float = 0.0
+    x2_ref_min: float = 0.1
+
+    def __post_init__(self):
+        set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and 0 < self.dt <= 1):
+            raise ValueError(f"`dt` must be a number in (0, 1] s, got {self.dt!r}")
+        if not (isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon >= self.dt):
+            raise ValueError(f"`horizon` must be finite and >= dt = {self.dt} s, got {self.horizon!r}")
+        set_("u_max", _vector("u_max", self.u_max, 2, positive=True))
+        if not (isinstance(self.e_max, (int, float)) and math.isfinite(self.e_max) and self.e_max > 0):
+            raise ValueError(f"`e_max` must be a finite number > 0, got {self.e_max!r}")
+        if not isinstance(self.reference, Reference) and self.reference not in REFERENCES:
+            raise ValueError(
+                f"`reference` must be a Reference or one of {sorted(REFERENCES)}, got {self.reference!r}"
+            )
+        if not isinstance(self.disturbance, Disturbance) and self.disturbance not in DISTURBANCES:
+            raise ValueError(
+                f"`disturbance` must be a Disturbance or one of {sorted(DISTURBANCES)}, got {self.disturbance!r}"
+            )
+        if self.x0 is not None:
+            x0 = np.asarray(self.x0, dtype=np.float64)
+            if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+                raise ValueError(f"`x0` must be None or 4 finite numbers, got {self.x0!r}")
+            set_("x0", tuple(float(v) for v in x0))
+        set_("e0_scale", _vector("e0_scale", self.e0_scale, 4, positive=True))
+        lo_hi = np.asarray(self.e0_norm, dtype=np.float64)
+        if lo_hi.shape != (2,) or not np.all(np.isfinite(lo_hi)) or not (0 < lo_hi[0] <= lo_hi[1]):
+            raise ValueError(f"`e0_norm` must be (lo, hi) with 0 < lo <= hi, got {self.e0_norm!r}")
+        set_("e0_norm", (float(lo_hi[0]), float(lo_hi[1])))
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"`integrator` must be one of {INTEGRATORS}, got {self.integrator!r}")
+        if not (isinstance(self.substeps, (int, np.integer)) and not isinstance(self.substeps, bool) and self.substeps >= 1):
+            raise ValueError(f"`substeps` must be an int >= 1, got {self.substeps!r}")
+        set_("obs_noise", _vector("obs_noise", self.obs_noise, 4, positive=False))
+        scales = np.atleast_1d(np.asarray(self.error_scales, dtype=np.float64))
+        if scales.ndim != 1 or scales.size == 0 or not np.all(np.isfinite(scales)) or np.any(scales <= 0):
+            raise ValueError(f"`error_scales` must be one or more finite numbers > 0, got {self.error_scales!r}")
+        set_("error_scales", tuple(float(v) for v in scales))
+        set_("error_weights", _vector("error_weights", self.error_weights, 4, positive=False))
+        if sum(self.error_weights) == 0:
+            raise ValueError("`error_weights` must not all be 0")
+        for name in ("w_error", "w_control", "w_rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be a finite number >= 0, got {v!r}")
+        if self.w_error + self.w_control + self.w_rate == 0:
+            raise ValueError("`w_error`, `w_control` and `w_rate` must not all be 0")
+        if not (isinstance(self.x2_ref_min, (int, float)) and math.isfinite(self.x2_ref_min) and self.x2_ref_min > 0):
+            raise ValueError(f"`x2_ref_min` must be a finite number > 0, got {self.x2_ref_min!r}")
+
+    @property
+    def n_steps(self) -> int:
+        """Control periods per episode: ``ceil(horizon / dt)`` (to a relative 1e-9)."""
+        return int(math.ceil(self.horizon / self.dt * (1 - 1e-9)))
+
+    @classmethod
+    def paper(cls, **overrides) -> "EnvParams":
+        """Section V of the paper: ``x(0) = [10, 1, 3, 1]``, ``d = (sin 20t, 10 cos 10t)``, dt = 1e-3 s.
+
+        ``u_max`` is wide enough for the explicit expert's peak (|u1| about 8.3e3 at t = 0).
+        """
+        return cls.from_kwargs(**{**PRESETS["paper"], **overrides})
+
+    @classmethod
+    def from_kwargs(cls, **kwargs) -> "EnvParams":
+        """Like the constructor, but an unknown keyword's ``TypeError`` lists the valid ones."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(kwargs) - names)
+        if unknown:
+            raise TypeError(
+                f"unknown keyword argument(s) {', '.join(map(repr, unknown))} for the chained-form env; "
+                f"valid: {', '.join(sorted(names))}"
+            )
+        return cls(**kwargs)
+
+
+PRESETS: dict[str, dict] = {
+    # The RL default is the dataclass default itself.
+    "default": {},
+    "paper": {
+        "dt": 1e-3,
+        "u_max": (1e4, 1e4),
+        "disturbance": "paper",
+        "x0": (10.0, 1.0, 3.0, 1.0),
+    },
+}
