@@ -214,10 +214,10 @@ class SumOfSines(Disturbance):
         wt = tau[..., None, None] * w
         s0, c0 = np.sin(th0), np.cos(th0)
         sw, cw = np.sin(wt), np.cos(wt)
-        # int_0^tau sin(th0 + w s) ds = (cos th0 - cos(th0 + w tau)) / w, written with
+        # int_0^tau sin(th0 + w s) ds = (cos th0 - cos(th0 + w tau)) / w = (s0 sin w tau + c0 (1 - cos w tau)) / w, with
         # 1 - cos(w tau) = 2 sin^2(w tau / 2) to avoid cancellation at small w tau.
         one_m_cw = 2.0 * np.sin(0.5 * wt) ** 2
-        i = (c0 * sw + s0 * one_m_cw) / w
+        i = (s0 * sw + c0 * one_m_cw) / w
         # int_0^tau (tau - s) sin(th0 + w s) ds = (tau cos th0 - (sin(th0 + w tau) - sin th0)/w) / w
         #   = (c0 (w tau - sin w tau) + s0 (1 - cos w tau)) / w^2
         j = (c0 * _x_minus_sin(wt) + s0 * one_m_cw) / w**2

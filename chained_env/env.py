@@ -43,10 +43,10 @@ def observe(e, x_ref, u_ref, t, low, high, noise=None) -> np.ndarray:
     A non-finite error (a diverged plant) is observed as the bound of its sign.
     """
     e_obs = e if noise is None else e + noise
-    t = np.asarray(t, dtype=np.float64)
-    obs = np.concatenate(
-        [e_obs, x_ref[..., 1:2], x_ref[..., 3:4], u_ref, t[..., None] * np.ones(e.shape[:-1] + (1,))], axis=-1
-    )
+    batch = np.broadcast_shapes(e.shape[:-1], x_ref.shape[:-1], np.shape(t))
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    parts = (e_obs, x_ref[..., 1:2], x_ref[..., 3:4], u_ref, t)
+    obs = np.concatenate([np.broadcast_to(q, batch + q.shape[-1:]) for q in parts], axis=-1)
     obs = np.nan_to_num(obs, nan=high[0], posinf=high[0], neginf=-high[0])
     return np.clip(obs, low, high).astype(np.float32)
 

@@ -64,7 +64,7 @@ class EnvParams:
 
     dt: float = 1e-2
     horizon: float = 10.0
-    u_max: float | tuple[float, float] = (50.0, 50.0)
+    u_max: float | tuple[float, float] = (50.0, 2500.0)
     e_max: float = 100.0
     reference: str | Reference = "paper"
     disturbance: str | Disturbance = "random_phase"
