@@ -21,7 +21,9 @@ from .disturbances import (
     make_disturbance,
 )
 from .dynamics import rhs, zoh_step
-from .env import OBS_INDEX, OBS_NAMES, ChainedTrackingEnv
+from .core import OBS_INDEX, OBS_NAMES, TrackingCore
+from .env import ChainedTrackingEnv
+from .vector_env import ChainedTrackingVectorEnv
 from .params import PRESETS, EnvParams
 from .references import (
     REFERENCES,
@@ -36,6 +38,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "ChainedTrackingEnv",
+    "ChainedTrackingVectorEnv",
+    "TrackingCore",
     "EnvParams",
     "PRESETS",
     "OBS_NAMES",
@@ -64,4 +68,9 @@ _IDS = {
 }
 for _id, _kwargs in _IDS.items():
     if _id not in registry:
-        register(id=_id, entry_point="chained_env.env:ChainedTrackingEnv", kwargs=_kwargs)
+        register(
+            id=_id,
+            entry_point="chained_env.env:ChainedTrackingEnv",
+            vector_entry_point="chained_env.vector_env:ChainedTrackingVectorEnv",
+            kwargs=_kwargs,
+        )

@@ -100,6 +100,13 @@ class Disturbance(Signal):
         """Draw the random parts of this family; deterministic families return themselves."""
         return self
 
+    def stack_rows(self, current, rows, realized: list, batch_shape: tuple[int, ...]) -> "Disturbance":
+        """Batch of realised disturbances: ``current`` (or ``None``) with ``rows`` replaced by ``realized``.
+
+        Deterministic families have nothing per env and return themselves.
+        """
+        return self
+
 
 @dataclass(frozen=True)
 class ZeroDisturbance(Disturbance):
@@ -190,6 +197,17 @@ class SumOfSines(Disturbance):
         if self.phase is not None:
             return self
         phase = rng.uniform(0.0, 2.0 * np.pi, size=tuple(batch_shape) + self._a.shape)
+        return SumOfSines(self.amplitude, self.omega, phase, tuple(batch_shape))
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        if self.phase is not None:
+            return self
+        if current is None or current.batch_shape != tuple(batch_shape):
+            phase = np.zeros(tuple(batch_shape) + self._a.shape)
+        else:
+            phase = current._p.copy()
+        if len(rows):
+            phase[np.asarray(rows)] = np.stack([r._p for r in realized])
         return SumOfSines(self.amplitude, self.omega, phase, tuple(batch_shape))
 
     def _check_realized(self):

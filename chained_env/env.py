@@ -14,57 +14,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .disturbances import make_disturbance
-from .dynamics import zoh_step
+from .core import OBS_INDEX, OBS_NAMES, RESET_OPTIONS, TrackingCore, observation_bounds, observe, step_cost
 from .params import PRESETS, EnvParams
-from .references import make_reference
 
-__all__ = ["ChainedTrackingEnv", "OBS_NAMES", "OBS_INDEX", "observation_bounds", "observe", "step_cost"]
-
-#: Observation layout; experts read it by name, so it is part of the public contract.
-OBS_NAMES = ("e1", "e2", "e3", "e4", "x2_ref", "x4_ref", "u1_ref", "u2_ref", "t")
-OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
-RESET_OPTIONS = ("x0", "e0")
-
-
-def observation_bounds(params: EnvParams, reference) -> np.ndarray:
-    """Upper bounds of the observation (float32); the lower bounds are ``-high`` except ``t >= 0``.
-
-    The reference entries get 25% (plus 1) of headroom over their envelope on ``[0, horizon]``.
-    """
-    x_env, u_env = reference.envelope(params.horizon + params.dt)
-    ref = np.array([x_env[1], x_env[3], u_env[0], u_env[1]]) * 1.25 + 1.0
-    return np.concatenate([np.full(4, params.e_max), ref, [params.horizon + params.dt]]).astype(np.float32)
-
-
-def observe(e, x_ref, u_ref, t, low, high, noise=None) -> np.ndarray:
-    """Batched observation ``(..., 9)`` as float32, clipped into ``[low, high]``, never NaN.
-
-    A non-finite error (a diverged plant) is observed as the bound of its sign.
-    """
-    e_obs = e if noise is None else e + noise
-    batch = np.broadcast_shapes(e.shape[:-1], x_ref.shape[:-1], np.shape(t))
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    parts = (e_obs, x_ref[..., 1:2], x_ref[..., 3:4], u_ref, t)
-    obs = np.concatenate([np.broadcast_to(q, batch + q.shape[-1:]) for q in parts], axis=-1)
-    obs = np.nan_to_num(obs, nan=high[0], posinf=high[0], neginf=-high[0])
-    return np.clip(obs, low, high).astype(np.float32)
-
-
-def step_cost(params: EnvParams, e, u, a, a_prev, scales, weights) -> np.ndarray:
-    """Batched per-step cost in [0, 1]; the reward is its negative.
-
-    ``cost = (w_error c_e + w_control c_u + w_rate c_du) / (w_error + w_control + w_rate)`` with
-    ``c_e = sum_i weights_i mean_s |e_i|/(|e_i| + s) / sum_i weights_i`` (multi-scale, bounded,
-    informative from 1e-3 to 1e2), ``c_u = mean_j (u_j/u_max_j)^2`` and
-    ``c_du = mean_j ((a_j - a_prev_j)/2)^2``, every term in [0, 1].
-    """
-    ae = np.abs(e)[..., None]
-    c_e = np.sum(weights * np.mean(ae / (ae + scales), axis=-1), axis=-1) / np.sum(weights)
-    c_u = np.mean((u / np.asarray(params.u_max)) ** 2, axis=-1)
-    c_du = np.mean((0.5 * (a - a_prev)) ** 2, axis=-1)
-    total = params.w_error + params.w_control + params.w_rate
-    return (params.w_error * c_e + params.w_control * c_u + params.w_rate * c_du) / total
+__all__ = ["ChainedTrackingEnv", "OBS_NAMES", "OBS_INDEX", "RESET_OPTIONS", "observation_bounds", "observe", "step_cost"]
 
 
 class ChainedTrackingEnv(gym.Env):
@@ -169,73 +122,36 @@ class ChainedTrackingEnv(gym.Env):
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": int(round(min(1.0 / p.dt, 50.0)))}
 
-        self.reference = make_reference(p.reference)
-        self.reference.check_feasible(p.horizon + p.dt, p.x2_ref_min)
-        self._disturbance_spec = make_disturbance(p.disturbance)
-        self.disturbance_bounds = self._disturbance_spec.bounds
+        self._core = core = TrackingCore(p)
+        self.reference = core.reference
+        self.disturbance_bounds = core.disturbance_bounds
         self.dt = p.dt
-        self.u_max = np.asarray(p.u_max)
-        self.n_steps = p.n_steps
-
-        high = observation_bounds(p, self.reference)
-        low = -high
-        low[-1] = 0.0
-        self.observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.u_max = core.u_max
+        self.n_steps = core.n_steps
+        self.observation_space = spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
-        self._low, self._high = low.astype(np.float64), high.astype(np.float64)
-        self._scales = np.asarray(p.error_scales)
-        self._weights = np.asarray(p.error_weights)
-        self._noise = np.asarray(p.obs_noise) if any(p.obs_noise) else None
-        self._x0_ref = self.reference.state(0.0)
-
-        self._disturbance = None
-        self._x = None
-        self._k = 0
-        self._a_prev = np.zeros(2)
+        self._started = False
         self._renderer = None
 
     # -- Gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        x0 = self._initial_state(options)
-        self._disturbance = self._disturbance_spec.realize(self.np_random)
-        self._x = x0
-        self._k = 0
-        self._a_prev = np.zeros(2)
+        self._core.reset_rows(None, self.np_random, options)
+        self._started = True
+        obs, info = self._core.observe(self.np_random)
+        info.update(u=np.zeros(2), d=self._core.disturbance.value(0.0), termination_reason=None)
         self._trail_reset()
-        return self._obs_info(np.zeros(2), self._disturbance.value(0.0), None)
+        return obs, info
 
     def step(self, action):
-        if self._x is None:
+        if not self._started:
             raise gym.error.ResetNeeded("Call reset() before step().")
-        a = self._check_action(action)
-        u = self.u_max * a
-        p = self.params
-        t0 = self._k * p.dt
-        d0 = self._disturbance.value(t0)
-        with np.errstate(all="ignore"):
-            x = zoh_step(self._x, u, t0, p.dt, self._disturbance, p.substeps, p.integrator)
-        self._k += 1
-        self._x = x
-        obs, info = self._obs_info(u, d0, None)
-        e = info["e"]
-        reason = None
-        if not np.all(np.isfinite(x)):
-            reason = "non_finite"
-        elif np.any(np.abs(e) > p.e_max):
-            reason = "error_bound"
-        terminated = reason is not None
-        if terminated:
-            info["termination_reason"] = reason
-            reward = -float(1 + self.n_steps - self._k)
-        else:
-            reward = -float(step_cost(p, e, u, a, self._a_prev, self._scales, self._weights))
-        truncated = (not terminated) and self._k >= self.n_steps
-        self._a_prev = a
+        obs, reward, terminated, truncated, info = self._core.step(action, self.np_random)
+        info["termination_reason"] = info["termination_reason"].item()
         self._trail_append(info)
         if self.render_mode == "human":
             self.render()
-        return obs, reward, terminated, truncated, info
+        return obs, float(reward), bool(terminated), bool(truncated), info
 
     def render(self):
         if self.render_mode is None:
@@ -259,65 +175,12 @@ class ChainedTrackingEnv(gym.Env):
     @property
     def t(self) -> float:
         """Current time in s."""
-        return self._k * self.params.dt
+        return float(self._core.k * self.params.dt)
 
-    def _obs_info(self, u, d, reason):
-        t = self._k * self.params.dt
-        x_ref = self.reference.state(t)
-        u_ref = self.reference.control(t)
-        with np.errstate(all="ignore"):
-            e = self._x - x_ref
-        noise = None if self._noise is None else self._noise * self.np_random.standard_normal(4)
-        obs = observe(e, x_ref, u_ref, t, self._low, self._high, noise)
-        info = {
-            "t": t,
-            "x": self._x.copy(),
-            "x_ref": x_ref,
-            "e": e,
-            "u": np.array(u, dtype=np.float64),
-            "d": np.asarray(d, dtype=np.float64).copy(),
-            "termination_reason": reason,
-        }
-        return obs, info
-
-    def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action)
-        if a.shape != (2,):
-            raise ValueError(f"action must have shape (2,) (normalised u1, u2 in [-1, 1]), got shape {a.shape}")
-        if not np.issubdtype(a.dtype, np.number):
-            raise ValueError(f"action must be numeric, got dtype {a.dtype}")
-        a = a.astype(np.float64)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        return np.clip(a, -1.0, 1.0)
-
-    def _initial_state(self, options) -> np.ndarray:
-        options = {} if options is None else dict(options)
-        unknown = sorted(set(options) - set(RESET_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; valid: {list(RESET_OPTIONS)}")
-        if "x0" in options and "e0" in options:
-            raise ValueError("reset options `x0` and `e0` are exclusive: give one of them")
-        p = self.params
-        for name in RESET_OPTIONS:
-            if name in options:
-                v = np.asarray(options[name], dtype=np.float64) if _numeric(options[name]) else None
-                if v is None or v.shape != (4,) or not np.all(np.isfinite(v)):
-                    raise ValueError(f"reset option `{name}` must be 4 finite numbers, got {options[name]!r}")
-                e0 = v - self._x0_ref if name == "x0" else v
-                if np.any(np.abs(e0) > p.e_max):
-                    raise ValueError(
-                        f"reset option `{name}` gives an initial error {e0.tolist()} outside the box "
-                        f"|e_i| <= e_max = {p.e_max:g}; raise `e_max` or reduce it"
-                    )
-                return self._x0_ref + e0
-        if p.x0 is not None:
-            return np.array(p.x0, dtype=np.float64)
-        v = self.np_random.standard_normal(4)
-        v /= np.linalg.norm(v)
-        lo, hi = p.e0_norm
-        r = np.exp(self.np_random.uniform(np.log(lo), np.log(hi)))
-        return self._x0_ref + r * v * np.asarray(p.e0_scale)
+    @property
+    def state(self) -> np.ndarray:
+        """A copy of the plant state ``x`` (float64); for rendering and diagnostics, not for policies."""
+        return self._core.x.copy()
 
     # Trails for rendering live with the renderer; these are no-ops until it exists.
     def _trail_reset(self):
@@ -328,10 +191,3 @@ class ChainedTrackingEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.append(info)
 
-
-def _numeric(v) -> bool:
-    try:
-        np.asarray(v, dtype=np.float64)
-        return True
-    except (TypeError, ValueError):
-        return False

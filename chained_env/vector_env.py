@@ -1,0 +1,177 @@
+"""``ChainedTrackingVectorEnv``: n chained-form tracking envs stepped as one batch.
+
+The same :class:`chained_env.core.TrackingCore` as the scalar env, with batch shape ``(n,)``: no
+second copy of the equations. Registered as the ``vector_entry_point`` of both ids::
+
+    envs = gym.make_vec("ChainedTracking-v0", num_envs=256, vectorization_mode="vector_entry_point")
+
+Seeding follows :class:`gymnasium.vector.SyncVectorEnv`: ``reset(seed=s)`` seeds env ``i`` with
+``s + i`` (or ``seed`` may be a list), and each env draws from its own generator, so the vector env
+equals ``n`` scalar envs seeded alike, step for step (observation noise included).
+
+Autoreset (``autoreset_mode``): ``"NextStep"`` (Gymnasium's default; the step after an episode ends
+resets that env and returns reward 0, ``terminated = truncated = False``), ``"SameStep"`` (the
+reset observation is returned in the ending step itself, with ``info["final_obs"]`` and
+``info["final_info"]``), or ``"Disabled"`` (reset through ``reset(options={"reset_mask": mask})``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from .core import TrackingCore
+from .params import PRESETS, EnvParams
+
+__all__ = ["ChainedTrackingVectorEnv"]
+
+_INFO_KEYS = ("t", "x", "x_ref", "e", "u", "d", "termination_reason")
+
+
+class ChainedTrackingVectorEnv(VectorEnv):
+    """``num_envs`` copies of :class:`chained_env.ChainedTrackingEnv` in one numpy batch.
+
+    :param num_envs: number of envs, >= 1.
+    :param preset: ``"default"`` (``ChainedTracking-v0``) or ``"paper"``.
+    :param autoreset_mode: ``"NextStep"``, ``"SameStep"``, ``"Disabled"`` or an ``AutoresetMode``.
+    :param render_mode: only ``None`` (render a scalar env instead).
+    :param kwargs: any :class:`chained_env.EnvParams` field.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        preset: str = "default",
+        autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+        render_mode: str | None = None,
+        **kwargs: Any,
+    ):
+        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
+            raise ValueError(f"`num_envs` must be an int >= 1, got {num_envs!r}")
+        if preset not in PRESETS:
+            raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}")
+        if render_mode is not None:
+            raise ValueError("the vector env does not render; use a scalar env with render_mode")
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ValueError(
+                f"`autoreset_mode` must be one of {[m.value for m in AutoresetMode]}, got {autoreset_mode!r}"
+            ) from None
+        self.params = EnvParams.from_kwargs(**{**PRESETS[preset], **kwargs})
+        self.num_envs = int(num_envs)
+        self.render_mode = None
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self._mode = mode
+        self._core = core = TrackingCore(self.params, (self.num_envs,))
+        self.reference = core.reference
+        self.disturbance_bounds = core.disturbance_bounds
+        self.dt = self.params.dt
+        self.u_max = core.u_max
+        self.n_steps = core.n_steps
+        self.single_observation_space = spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._rngs: list[np.random.Generator] | None = None
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    def _seed(self, seed) -> None:
+        if seed is None:
+            if self._rngs is None:
+                ss = np.random.SeedSequence()
+                self._rngs = [np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(self.num_envs)]
+            return
+        if isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"`seed` list must have num_envs = {self.num_envs} entries, got {len(seeds)}")
+        from gymnasium.utils import seeding
+
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+
+    @property
+    def np_random_generators(self) -> list[np.random.Generator]:
+        """The per-env generators (env ``i`` draws only from ``[i]``)."""
+        if self._rngs is None:
+            self._seed(None)
+        return self._rngs
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        """Reset all envs (or those in ``options["reset_mask"]``); ``options`` as the scalar env's.
+
+        ``x0``/``e0`` may be given per env as arrays of shape ``(num_envs, 4)``.
+        """
+        self._seed(seed)
+        options = {} if options is None else dict(options)
+        mask = options.pop("reset_mask", None)
+        rows = np.arange(self.num_envs) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
+        per_env = {k: np.asarray(v, dtype=np.float64) for k, v in options.items() if np.ndim(v) == 2}
+        if per_env:
+            for i in rows:
+                opts = {**options, **{k: v[i] for k, v in per_env.items()}}
+                self._core.reset_rows([i], self.np_random_generators, opts)
+        else:
+            self._core.reset_rows(rows, self.np_random_generators, options or None)
+        self._autoreset[rows] = False
+        obs, info = self._core.observe(self.np_random_generators)
+        info.update(
+            u=np.zeros((self.num_envs, 2)),
+            d=self._core.disturbance.value(self._core.k * self.dt),
+            termination_reason=np.full(self.num_envs, None, dtype=object),
+        )
+        return obs, self._with_masks(info)
+
+    def step(self, actions):
+        core, rngs = self._core, self.np_random_generators
+        if self._mode == AutoresetMode.NEXT_STEP and self._autoreset.any():
+            # Envs that ended last step are reset by this step instead of advanced (as SyncVectorEnv).
+            rows = np.flatnonzero(self._autoreset)
+            obs, reward, terminated, truncated, info = core.step(actions, rngs, active=~self._autoreset)
+            core.reset_rows(rows, rngs)
+            r_obs, r_info = core.observe(rngs, rows)
+            obs[rows] = r_obs[rows]
+            for k in ("t", "x", "x_ref", "e"):
+                info[k][rows] = r_info[k][rows]
+            info["u"][rows] = 0.0
+            info["d"][rows] = core.disturbance.value(np.zeros(self.num_envs))[rows]
+            info["termination_reason"][rows] = None
+            reward[rows] = 0.0
+            terminated[rows] = False
+            truncated[rows] = False
+        else:
+            obs, reward, terminated, truncated, info = core.step(actions, rngs)
+        done = terminated | truncated
+        if self._mode == AutoresetMode.NEXT_STEP:
+            self._autoreset = done
+        elif self._mode == AutoresetMode.SAME_STEP and done.any():
+            ended = np.flatnonzero(done)
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for i in ended:
+                final_obs[i] = obs[i].copy()
+            final_info = self._with_masks({k: v.copy() for k, v in info.items()}, done)
+            core.reset_rows(ended, rngs)
+            r_obs, r_info = core.observe(rngs, ended)
+            obs[ended] = r_obs[ended]
+            for k in ("t", "x", "x_ref", "e"):
+                info[k][ended] = r_info[k][ended]
+            info.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info, _final_info=done.copy())
+        return obs, reward.astype(np.float64), terminated, truncated, self._with_masks(info)
+
+    def _with_masks(self, info: dict[str, Any], present: np.ndarray | None = None) -> dict[str, Any]:
+        mask = np.ones(self.num_envs, dtype=bool) if present is None else present
+        for k in _INFO_KEYS:
+            if k in info:
+                info[f"_{k}"] = mask.copy()
+        return info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        pass
