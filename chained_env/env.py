@@ -160,7 +160,9 @@ class ChainedTrackingEnv(gym.Env):
                 'You can specify the render_mode at initialization, e.g. gym.make("ChainedTracking-v0", render_mode="rgb_array")'
             )
             return None
-        from .rendering import Renderer  # lazy: pygame is an optional extra
+        if not self._started:
+            raise gym.error.ResetNeeded("Call reset() before render().")
+        from .rendering import Renderer  # lazy: pygame is imported on the renderer's first draw
 
         if self._renderer is None:
             self._renderer = Renderer(self.render_mode, self.metadata["render_fps"])
@@ -182,10 +184,18 @@ class ChainedTrackingEnv(gym.Env):
         """A copy of the plant state ``x`` (float64); for rendering and diagnostics, not for policies."""
         return self._core.x.copy()
 
-    # Trails for rendering live with the renderer; these are no-ops until it exists.
+    # Trails for rendering live with the renderer. It is created at reset whenever a render mode is
+    # set (that needs no pygame), so the trails start at x(0) even if render() is first called later.
     def _trail_reset(self):
-        if self._renderer is not None:
-            self._renderer.reset_trails()
+        if self.render_mode is None:
+            return
+        if self._renderer is None:
+            from .rendering import Renderer
+
+            self._renderer = Renderer(self.render_mode, self.metadata["render_fps"])
+        self._renderer.reset_trails(self.t, self.state, self.reference.state(self.t))
+        if self.render_mode == "human":
+            self.render()  # as in classic control: the window shows the initial state
 
     def _trail_append(self, info):
         if self._renderer is not None:
