@@ -138,7 +138,8 @@ class EnvParams:
     def paper(cls, **overrides) -> "EnvParams":
         """Section V of the paper: ``x(0) = [10, 1, 3, 1]``, ``d = (sin 20t, 10 cos 10t)``, dt = 1e-3 s.
 
-        ``u_max`` is wide enough for the explicit expert's peak (|u1| about 8.3e3 at t = 0).
+        ``u_max`` is wide enough for the explicit expert's peak (|u1| about 8.3e3 at t = 0), and
+        ``e_max = 1e3`` for its first sampled overshoot.
         """
         return cls.from_kwargs(**{**PRESETS["paper"], **overrides})
 
@@ -161,6 +162,9 @@ PRESETS: dict[str, dict] = {
     "paper": {
         "dt": 1e-3,
         "u_max": (1e4, 1e4),
+        # The explicit law's first sampled step moves e2 by about 8.3e3 * dt (83 at dt = 1e-2):
+        # a box of 100 would call that divergence.
+        "e_max": 1e3,
         "disturbance": "paper",
         "x0": (10.0, 1.0, 3.0, 1.0),
     },
