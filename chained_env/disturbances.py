@@ -316,3 +316,346 @@ def make_disturbance(spec: str | Disturbance) -> Disturbance:
         f"`disturbance` must be a Disturbance or one of {sorted(DISTURBANCES)}, got {spec!r}"
     )
 
+
+
+# -- Families for the scenario suite (shapes and sizes never seen in training) ------------------------
+def _stack_param(current: np.ndarray | None, rows, new: list[np.ndarray], batch_shape, tail) -> np.ndarray:
+    """A per-env parameter array ``batch_shape + tail``: ``current`` with ``rows`` replaced by ``new``."""
+    batch_shape = tuple(batch_shape)
+    out = np.zeros(batch_shape + tuple(tail)) if current is None or current.shape[: len(batch_shape)] != batch_shape else current.copy()
+    if len(rows):
+        out[np.asarray(rows)] = np.stack(new)
+    return out
+
+
+@dataclass(frozen=True)
+class ScaledDisturbance(Disturbance):
+    """``factor * base``, with the *declared* bounds kept at the base's: beyond the design bound.
+
+    A controller tuned on the declared ``(d1max, d2max)`` meets a disturbance ``factor`` times larger
+    (``factor = 2, 5`` in the suite). ``base`` may be randomised; it is realised as usual.
+
+    :param base: the disturbance to scale (a ``Disturbance`` or a registered name).
+    :param factor: the amplitude factor, finite and >= 0.
+    """
+
+    base: Disturbance | str = "random_phase"
+    factor: float = 2.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "base", make_disturbance(self.base))
+        if not (isinstance(self.factor, (int, float)) and np.isfinite(self.factor) and self.factor >= 0):
+            raise ValueError(f"ScaledDisturbance `factor` must be a finite number >= 0, got {self.factor!r}")
+
+    @property
+    def batch_shape(self):  # type: ignore[override]
+        return self.base.batch_shape
+
+    @property
+    def bounds(self):
+        return self.base.bounds
+
+    def realize(self, rng, batch_shape=()):
+        realized = self.base.realize(rng, batch_shape)
+        return self if realized is self.base else ScaledDisturbance(realized, self.factor)
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        base_current = None if current is None else current.base
+        stacked = self.base.stack_rows(base_current, rows, [r.base for r in realized], batch_shape)
+        return self if stacked is self.base else ScaledDisturbance(stacked, self.factor)
+
+    def value(self, t):
+        return self.factor * self.base.value(t)
+
+    def integrals(self, t0, tau):
+        i, j = self.base.integrals(t0, tau)
+        return self.factor * i, self.factor * j
+
+
+def _tri(f):
+    """``int_0^f sq``, ``f`` in [0, 1), for the unit square wave ``sq = +1`` on [0, 1/2), -1 on [1/2, 1)."""
+    return np.where(f < 0.5, f, 1.0 - f)
+
+
+def _tri_int(f):
+    """``int_0^f _tri``, ``f`` in [0, 1); ``1/4`` over a whole period."""
+    return np.where(f < 0.5, 0.5 * f * f, 0.125 + (f - 0.5) - 0.5 * (f * f - 0.25))
+
+
+@dataclass(frozen=True)
+class SquareWave(Disturbance):
+    """``d_i(t) = A_i sq((t + offset_i) / P_i)``, ``sq = +1`` on the first half-period, -1 on the second.
+
+    Bounds ``|A_i|``. Exact integrals (a triangle wave and its integral, in closed form), so the
+    zero-order-hold step is exact for x1, x2, x4; the x3 coupling is a quadrature of a function with a
+    kink at each switch: raise the env's ``substeps`` for more accuracy there.
+
+    :param amplitude: ``(A1, A2)``.
+    :param period: ``(P1, P2)`` in s, > 0. Default: the paper's sines' periods (2 pi/20, 2 pi/10).
+    :param offset: time offsets in s, shape ``batch + (2,)``, or ``None`` to draw each uniformly in
+        ``[0, P_i)`` from the env's RNG at every reset.
+    """
+
+    amplitude: tuple[float, float] = (1.0, 10.0)
+    period: tuple[float, float] = (2 * np.pi / 20.0, 2 * np.pi / 10.0)
+    offset: tuple | np.ndarray | None = None
+    batch_shape: tuple[int, ...] = field(default=(), compare=False)
+
+    def __post_init__(self):
+        a = np.broadcast_to(np.asarray(self.amplitude, dtype=float), (2,))
+        p = np.broadcast_to(np.asarray(self.period, dtype=float), (2,))
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(p)) and np.all(p > 0)):
+            raise ValueError(f"SquareWave needs finite amplitudes and periods > 0, got {self.amplitude!r}, {self.period!r}")
+        object.__setattr__(self, "_a", a.copy())
+        object.__setattr__(self, "_P", p.copy())
+        if self.offset is not None:
+            off = np.asarray(self.offset, dtype=float)
+            if off.shape != tuple(self.batch_shape) + (2,) or not np.all(np.isfinite(off)):
+                raise ValueError(f"SquareWave `offset` must be finite with shape {tuple(self.batch_shape) + (2,)}, got {off.shape}")
+            object.__setattr__(self, "_off", off)
+
+    @property
+    def bounds(self):
+        return (float(abs(self._a[0])), float(abs(self._a[1])))
+
+    def realize(self, rng, batch_shape=()):
+        if self.offset is not None:
+            return self
+        off = rng.uniform(0.0, 1.0, size=tuple(batch_shape) + (2,)) * self._P
+        return SquareWave(tuple(self._a), tuple(self._P), off, tuple(batch_shape))
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        if self.offset is not None:
+            return self
+        off = _stack_param(None if current is None else current._off, rows, [r._off for r in realized], batch_shape, (2,))
+        return SquareWave(tuple(self._a), tuple(self._P), off, tuple(batch_shape))
+
+    def _phase(self, t):
+        if self.offset is None:
+            raise RuntimeError("SquareWave with a random offset must be realised with `realize(rng)` first")
+        t = np.asarray(t, dtype=float)
+        return (t[..., None] + self._batched(self._off, t, 1)) / self._P
+
+    def value(self, t):
+        f = np.mod(self._phase(t), 1.0)
+        return self._a * np.where(f < 0.5, 1.0, -1.0)
+
+    def integrals(self, t0, tau):
+        t0, tau = np.broadcast_arrays(np.asarray(t0, dtype=float), np.asarray(tau, dtype=float))
+        x0 = self._phase(t0)
+        x1 = x0 + tau[..., None] / self._P
+        n0, n1 = np.floor(x0), np.floor(x1)
+        f0, f1 = x0 - n0, x1 - n1
+        a, p = self._a, self._P
+        # With F(t) = int_0^t d: I = F(t0 + tau) - F(t0), J = int_0^tau (F(t0 + s) - F(t0)) ds.
+        i = a * p * (_tri(f1) - _tri(f0))
+        j = a * p * p * (0.25 * (n1 - n0) + _tri_int(f1) - _tri_int(f0)) - a * p * tau[..., None] * _tri(f0)
+        return i, j
+
+
+@dataclass(frozen=True)
+class Chirp(Disturbance):
+    """Linear chirps: ``d_i(t) = A_i sin(phi_i + psi_i(t))``, frequency swept from ``f0_i`` to ``f1_i`` Hz.
+
+    ``psi_i(t) = 2 pi (f0_i t + (f1_i - f0_i) t^2 / (2 t_sweep))`` up to ``t_sweep``, then the
+    frequency stays at ``f1_i`` (phase continuous). Bounds ``|A_i|``. Integrals by composite
+    Gauss-Legendre quadrature, one 8-node rule per radian of the fastest phase (round-off accuracy).
+
+    :param amplitude: ``(A1, A2)``.
+    :param f0: start frequencies in Hz, >= 0.
+    :param f1: end frequencies in Hz, >= 0.
+    :param t_sweep: sweep duration in s, > 0.
+    :param phase: ``batch + (2,)`` phases in rad, or ``None`` to draw them in ``[0, 2 pi)`` at every reset.
+    """
+
+    amplitude: tuple[float, float] = (1.0, 10.0)
+    f0: tuple[float, float] = (0.1, 0.1)
+    f1: tuple[float, float] = (8.0, 4.0)
+    t_sweep: float = 10.0
+    phase: tuple | np.ndarray | None = None
+    batch_shape: tuple[int, ...] = field(default=(), compare=False)
+
+    def __post_init__(self):
+        arrs = {k: np.broadcast_to(np.asarray(getattr(self, k), dtype=float), (2,)).copy() for k in ("amplitude", "f0", "f1")}
+        if not all(np.all(np.isfinite(v)) for v in arrs.values()) or np.any(arrs["f0"] < 0) or np.any(arrs["f1"] < 0):
+            raise ValueError(f"Chirp needs finite amplitudes and frequencies >= 0, got {self!r}")
+        if not (np.isfinite(self.t_sweep) and self.t_sweep > 0):
+            raise ValueError(f"Chirp `t_sweep` must be finite and > 0, got {self.t_sweep!r}")
+        object.__setattr__(self, "_a", arrs["amplitude"])
+        object.__setattr__(self, "_f0", arrs["f0"])
+        object.__setattr__(self, "_f1", arrs["f1"])
+        if self.phase is not None:
+            p = np.asarray(self.phase, dtype=float)
+            if p.shape != tuple(self.batch_shape) + (2,):
+                raise ValueError(f"Chirp `phase` must have shape {tuple(self.batch_shape) + (2,)}, got {p.shape}")
+            object.__setattr__(self, "_p", p)
+
+    @property
+    def bounds(self):
+        return (float(abs(self._a[0])), float(abs(self._a[1])))
+
+    def _rebuild(self, phase, batch_shape):
+        return Chirp(tuple(self._a), tuple(self._f0), tuple(self._f1), self.t_sweep, phase, tuple(batch_shape))
+
+    def realize(self, rng, batch_shape=()):
+        if self.phase is not None:
+            return self
+        return self._rebuild(rng.uniform(0.0, 2 * np.pi, size=tuple(batch_shape) + (2,)), batch_shape)
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        if self.phase is not None:
+            return self
+        return self._rebuild(_stack_param(None if current is None else current._p, rows, [r._p for r in realized], batch_shape, (2,)), batch_shape)
+
+    def value(self, t):
+        if self.phase is None:
+            raise RuntimeError("Chirp with random phases must be realised with `realize(rng)` first")
+        t = np.asarray(t, dtype=float)[..., None]
+        ts = np.minimum(t, self.t_sweep)
+        k = (self._f1 - self._f0) / self.t_sweep
+        psi = 2 * np.pi * (self._f0 * ts + 0.5 * k * ts * ts + self._f1 * (t - ts))
+        return self._a * np.sin(psi + self._batched(self._p, t[..., 0], 1))
+
+    def integrals(self, t0, tau):
+        t0, tau = np.broadcast_arrays(np.asarray(t0, dtype=float), np.asarray(tau, dtype=float))
+        w_max = 2 * np.pi * float(max(np.max(self._f0), np.max(self._f1)))
+        m = max(1, int(np.ceil(w_max * float(np.max(np.abs(tau), initial=0.0)))))
+        h = tau / m
+        i = j = 0.0
+        for k in range(m):
+            # Piece [a, a + h], a = k h: contributes I_k and J_k + (tau - a - h) I_k to J(tau).
+            ik, jk = super().integrals(t0 + k * h, h)
+            i = i + ik
+            j = j + jk + ((m - k - 1) * h)[..., None] * ik
+        return i, j
+
+
+@dataclass(frozen=True)
+class OrnsteinUhlenbeck(Disturbance):
+    """Coloured noise: an Ornstein-Uhlenbeck process per channel, realised at every reset.
+
+    At reset, the process is sampled exactly on the grid ``t_k = k grid`` over ``[0, t_max]``
+    (stationary start, ``d_{k+1} = rho d_k + std sqrt(1 - rho^2) xi_k``, ``rho = exp(-grid/tau)``),
+    clipped to ``+-clip`` and joined linearly between grid points. The integrals of a piecewise
+    linear signal are exact (cumulative tables). Bounds = ``clip`` (so Assumption 1 holds; the
+    shape is what is new).
+
+    :param std: stationary standard deviation per channel, >= 0.
+    :param tau: correlation time per channel in s, > 0.
+    :param clip: the declared bound and clipping level per channel, > 0 (default: 2 std, the paper's bounds).
+    :param grid: sampling grid in s, > 0.
+    :param t_max: the realisation covers ``[0, t_max]`` s; beyond it ``ValueError``.
+    """
+
+    std: tuple[float, float] = (0.5, 5.0)
+    tau: tuple[float, float] = (0.1, 0.1)
+    clip: tuple[float, float] = (1.0, 10.0)
+    grid: float = 1e-2
+    t_max: float = 30.0
+    table: np.ndarray | None = field(default=None, repr=False, compare=False)
+    batch_shape: tuple[int, ...] = field(default=(), compare=False)
+
+    def __post_init__(self):
+        std, tau, clip = (np.broadcast_to(np.asarray(getattr(self, k), dtype=float), (2,)).copy() for k in ("std", "tau", "clip"))
+        if not (np.all(np.isfinite(std)) and np.all(std >= 0) and np.all(tau > 0) and np.all(np.isfinite(tau))
+                and np.all(clip > 0) and np.all(np.isfinite(clip))):
+            raise ValueError(f"OrnsteinUhlenbeck needs std >= 0, tau > 0 and clip > 0 (finite), got {std}, {tau}, {clip}")
+        if not (np.isfinite(self.grid) and self.grid > 0 and np.isfinite(self.t_max) and self.t_max >= self.grid):
+            raise ValueError(f"OrnsteinUhlenbeck needs 0 < grid <= t_max, got grid={self.grid!r}, t_max={self.t_max!r}")
+        object.__setattr__(self, "_std", std)
+        object.__setattr__(self, "_tau", tau)
+        object.__setattr__(self, "_clip", clip)
+        object.__setattr__(self, "_n", int(np.ceil(self.t_max / self.grid)))
+
+    @property
+    def bounds(self):
+        return (float(self._clip[0]), float(self._clip[1]))
+
+    def _tables(self, v: np.ndarray) -> np.ndarray:
+        """``(..., K+1, 3, 2)``: value, ``F = int d`` and ``G = int F`` at the grid points."""
+        g = self.grid
+        f = np.concatenate([np.zeros_like(v[..., :1, :]), np.cumsum(0.5 * g * (v[..., 1:, :] + v[..., :-1, :]), axis=-2)], axis=-2)
+        dg = g * f[..., :-1, :] + g * g * (v[..., :-1, :] / 3.0 + v[..., 1:, :] / 6.0)
+        gg = np.concatenate([np.zeros_like(v[..., :1, :]), np.cumsum(dg, axis=-2)], axis=-2)
+        return np.stack([v, f, gg], axis=-2)
+
+    def realize(self, rng, batch_shape=()):
+        if self.table is not None:
+            return self
+        shape = tuple(batch_shape)
+        rho = np.exp(-self.grid / self._tau)
+        xi = rng.standard_normal(size=shape + (self._n + 1, 2))
+        v = np.empty_like(xi)
+        v[..., 0, :] = self._std * xi[..., 0, :]
+        kick = self._std * np.sqrt(1.0 - rho * rho)
+        for k in range(self._n):
+            v[..., k + 1, :] = rho * v[..., k, :] + kick * xi[..., k + 1, :]
+        v = np.clip(v, -self._clip, self._clip)
+        return self._rebuild(self._tables(v), shape)
+
+    def _rebuild(self, table, batch_shape):
+        return OrnsteinUhlenbeck(tuple(self._std), tuple(self._tau), tuple(self._clip), self.grid, self.t_max, table, tuple(batch_shape))
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        if self.table is not None:
+            return self
+        cur = None if current is None else current.table
+        return self._rebuild(_stack_param(cur, rows, [r.table for r in realized], batch_shape, (self._n + 1, 3, 2)), batch_shape)
+
+    def _at(self, t):
+        """``(v, F, G)`` at times ``t``, each ``shape(t) + (2,)``."""
+        if self.table is None:
+            raise RuntimeError("OrnsteinUhlenbeck must be realised with `realize(rng)` first")
+        t = np.asarray(t, dtype=float)
+        if np.any(t < 0) or np.any(t > self.t_max * (1 + 1e-12)) or not np.all(np.isfinite(t)):
+            raise ValueError(f"OrnsteinUhlenbeck is realised on [0, {self.t_max}] s (its `t_max`); asked for t outside it")
+        x = t / self.grid
+        k = np.minimum(np.floor(x).astype(np.int64), self._n - 1)
+        s = (x - k)[..., None]
+        nb = len(self.batch_shape)
+        if nb == 0:
+            rows = self.table[k]  # shape(t) + (3, 2)
+            nxt = self.table[k + 1]
+        else:
+            b = int(np.prod(self.batch_shape))
+            flat = self.table.reshape((b,) + self.table.shape[nb:])
+            kk = k.reshape(b, -1)
+            idx = np.arange(b)[:, None]
+            rows = flat[idx, kk].reshape(k.shape + (3, 2))
+            nxt = flat[idx, kk + 1].reshape(k.shape + (3, 2))
+        v0, f0, g0 = rows[..., 0, :], rows[..., 1, :], rows[..., 2, :]
+        dv = nxt[..., 0, :] - v0
+        g = self.grid
+        v = v0 + dv * s
+        f = f0 + g * (v0 * s + 0.5 * dv * s * s)
+        gg = g0 + g * f0 * s + g * g * (0.5 * v0 * s * s + dv * s**3 / 6.0)
+        return v, f, gg
+
+    def value(self, t):
+        return self._at(t)[0]
+
+    def integrals(self, t0, tau):
+        t0, tau = np.broadcast_arrays(np.asarray(t0, dtype=float), np.asarray(tau, dtype=float))
+        _, f0, g0 = self._at(t0)
+        _, f1, g1 = self._at(t0 + tau)
+        return f1 - f0, g1 - g0 - tau[..., None] * f0
+
+
+def other_sines_disturbance() -> SumOfSines:
+    """Sums of sines at frequencies other than the paper's (7 and 31 rad/s; 3 and 17 rad/s), same bounds."""
+    return SumOfSines(((0.5, 0.5), (5.0, 5.0)), ((7.0, 31.0), (3.0, 17.0)), None)
+
+
+DISTURBANCES.update(
+    {
+        "random_phase_x2": lambda: ScaledDisturbance("random_phase", 2.0),
+        "random_phase_x5": lambda: ScaledDisturbance("random_phase", 5.0),
+        "paper_x2": lambda: ScaledDisturbance("paper", 2.0),
+        "paper_x5": lambda: ScaledDisturbance("paper", 5.0),
+        "square": SquareWave,
+        "chirp": Chirp,
+        "ou": OrnsteinUhlenbeck,
+        "sines_other": other_sines_disturbance,
+    }
+)
+__all__ += ["ScaledDisturbance", "SquareWave", "Chirp", "OrnsteinUhlenbeck", "other_sines_disturbance"]

@@ -199,3 +199,105 @@ def make_reference(spec: str | Reference) -> Reference:
     if isinstance(spec, str) and spec in REFERENCES:
         return REFERENCES[spec]()
     raise ValueError(f"`reference` must be a Reference or one of {sorted(REFERENCES)}, got {spec!r}")
+
+
+# -- Plane paths for the scenario suite ----------------------------------------------------------------
+# A closed loop in the (x1, x3) plane cannot be written in these coordinates: x1 would have to turn
+# back (x2_ref = 0, violating Assumption 2) and x4_ref = dx3/dx1 would be infinite where the tangent
+# is vertical. So the loops are drawn in a frame that moves along x1 at a constant speed v fast
+# enough to keep x1 increasing: relative to that frame the path *is* the circle (figure-eight); in the
+# plane it is the corresponding curtate trochoid (a looping-free "cycloid of the loop").
+
+
+def _moving_frame_state(t, v, a, w, x3, dx3, ddx3) -> np.ndarray:
+    """``x_ref`` and ``u_ref`` for ``x1 = v t + a sin(w t)`` and ``x3(t)`` with its two derivatives.
+
+    ``x2 = v + a w cos(w t)``, ``x4 = x3' / x2``, ``u1 = x2'``, ``u2 = x4' = (x3'' x2 - x3' u1) / x2^2``.
+    """
+    s, c = np.sin(w * t), np.cos(w * t)
+    x2 = v + a * w * c
+    u1 = -a * w * w * s
+    x4 = dx3 / x2
+    u2 = (ddx3 * x2 - dx3 * u1) / (x2 * x2)
+    return np.stack([v * t + a * s, x2, x3, x4], axis=-1), np.stack([u1, u2], axis=-1)
+
+
+def _check_moving_frame(name: str, speed: float, amp: float, omega: float) -> None:
+    if not all(np.isfinite(v) for v in (speed, amp, omega)) or amp < 0 or omega <= 0:
+        raise ValueError(f"{name} needs finite size >= 0 and omega > 0, got size={amp!r}, omega={omega!r}")
+    if not speed > amp * omega:
+        raise ValueError(
+            f"{name} needs speed > size * omega so that x2_ref = speed + size*omega*cos(omega t) stays > 0 "
+            f"(Assumption 2); got speed={speed:g}, size*omega={amp * omega:g}"
+        )
+
+
+@dataclass(frozen=True)
+class CircleReference(Reference):
+    """A circle of radius ``R`` traced at ``omega`` rad/s in a frame moving along x1 at ``speed``.
+
+        x1_ref = speed t + R sin(omega t),   x3_ref = R (1 - cos(omega t))
+
+    so ``(x1_ref - speed t, x3_ref - R)`` runs on the circle of radius R, and
+    ``x2_ref = speed + R omega cos(omega t)`` lies in ``[speed - R omega, speed + R omega]``,
+    ``x4_ref = R omega sin / x2_ref``, ``u1_ref = -R omega^2 sin(omega t)``,
+    ``u2_ref = R omega^2 (speed cos(omega t) + R omega) / x2_ref^2``. From ``x_ref(0) = [0, speed + R omega, 0, 0]``.
+    Needs ``speed > R omega`` (Assumption 2).
+    """
+
+    radius: float = 2.0
+    omega: float = 1.0
+    speed: float = 3.0
+
+    def __post_init__(self):
+        _check_moving_frame("CircleReference", self.speed, self.radius, self.omega)
+
+    def _both(self, t):
+        t = np.asarray(t, dtype=np.float64)
+        r, w = self.radius, self.omega
+        s, c = np.sin(w * t), np.cos(w * t)
+        return _moving_frame_state(t, self.speed, r, w, r * (1.0 - c), r * w * s, r * w * w * c)
+
+    def state(self, t):
+        return self._both(t)[0]
+
+    def control(self, t):
+        return self._both(t)[1]
+
+
+@dataclass(frozen=True)
+class FigureEightReference(Reference):
+    """A figure-eight (Lissajous 1:2) in a frame moving along x1 at ``speed``.
+
+        x1_ref = speed t + a sin(omega t),   x3_ref = b sin(2 omega t)
+
+    so ``(x1_ref - speed t, x3_ref)`` runs on the figure-eight ``(a sin th, b sin 2 th)``;
+    ``x2_ref = speed + a omega cos(omega t)``, ``x4_ref = 2 b omega cos(2 omega t) / x2_ref``.
+    From ``x_ref(0) = [0, speed + a omega, 0, 2 b omega / (speed + a omega)]``. Needs ``speed > a omega``.
+    """
+
+    a: float = 2.0
+    b: float = 1.0
+    omega: float = 1.0
+    speed: float = 3.0
+
+    def __post_init__(self):
+        _check_moving_frame("FigureEightReference", self.speed, self.a, self.omega)
+        if not (np.isfinite(self.b) and self.b >= 0):
+            raise ValueError(f"FigureEightReference needs a finite `b` >= 0, got {self.b!r}")
+
+    def _both(self, t):
+        t = np.asarray(t, dtype=np.float64)
+        b, w = self.b, self.omega
+        s2, c2 = np.sin(2 * w * t), np.cos(2 * w * t)
+        return _moving_frame_state(t, self.speed, self.a, w, b * s2, 2 * b * w * c2, -4 * b * w * w * s2)
+
+    def state(self, t):
+        return self._both(t)[0]
+
+    def control(self, t):
+        return self._both(t)[1]
+
+
+REFERENCES.update({"circle": CircleReference, "figure_eight": FigureEightReference})
+__all__ += ["CircleReference", "FigureEightReference"]
