@@ -120,7 +120,8 @@ class ChainedTrackingEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"`render_mode` must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
-        self.metadata = {**self.metadata, "render_fps": int(round(min(1.0 / p.dt, 50.0)))}
+        fps = min(1.0 / p.dt, 50.0)
+        self.metadata = {**self.metadata, "render_fps": int(round(fps)) if abs(fps - round(fps)) < 1e-9 else fps}
 
         self._core = core = TrackingCore(p)
         self.reference = core.reference

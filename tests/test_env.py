@@ -18,11 +18,11 @@ INFO_KEYS = {"t", "x", "x_ref", "e", "u", "d", "termination_reason"}
 
 @pytest.mark.parametrize("env_id", IDS)
 def test_gymnasium_check_env_no_warnings(env_id):
-    env = gym.make(env_id)
+    # check_env wants the unwrapped env (it warns on purpose for a gym.make-wrapped one).
+    env = gym.make(env_id).unwrapped
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(env.unwrapped)
-        check_env(env)
+        check_env(env)  # render checks included: both render modes, headless (conftest)
 
 
 @pytest.mark.parametrize("env_id", IDS)
