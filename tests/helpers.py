@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from chained_env.metrics import in_band, settling_time
 from chained_env.vector_env import ChainedTrackingVectorEnv
 
 
@@ -43,9 +44,5 @@ def batched_rollout(policy, n: int, seed: int = 0, options: dict | None = None, 
 
 
 def settle_time(t: np.ndarray, e: np.ndarray, eps) -> np.ndarray:
-    """Last exit time from the band ``|e_i| <= eps_i`` (all i), per run; ``inf`` if outside at the end."""
-    inside = np.all(np.abs(e) <= np.asarray(eps), axis=-1)  # (n, steps+1)
-    out = ~inside
-    last_out = np.where(out.any(axis=-1), out.shape[-1] - 1 - np.argmax(out[..., ::-1], axis=-1), -1)
-    ts = np.where(last_out < 0, 0.0, t[np.minimum(last_out + 1, len(t) - 1)])
-    return np.where(out[..., -1], np.inf, ts)
+    """Per run ``e[i] (steps+1, k)``: :func:`chained_env.metrics.settling_time` in the band ``eps``."""
+    return np.array([settling_time(t, in_band(ei, eps)) for ei in e])
