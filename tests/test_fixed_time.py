@@ -148,3 +148,15 @@ def test_evaluate_policy_scores_the_expert():
 def test_bad_expert_parameters(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FixedTimeExpert(**kwargs)
+
+
+def test_exact_zeta4_option_uses_the_exact_e3_rate_and_settles():
+    """Defect 5: with ``exact_zeta4`` the Σ2 loop is closed on e3' = x4 x2 - x4_ref x2_ref itself."""
+    obs = np.array([0.0, 0.5, 0.2, 0.1, 3.0, 1.0, 2.0, 1.0, 4.0])  # e2 != 0, t > Ts
+    ex, ex5 = FixedTimeExpert(u_max=1), FixedTimeExpert(u_max=1, exact_zeta4=True)
+    u, u5 = ex.control(obs[None])[0][0], ex5.control(obs[None])[0][0]
+    assert u[0] == u5[0] and u[1] != u5[1]
+    obs[1] = 0.0  # with e2 = 0 and x2 = x2_ref the two coincide
+    np.testing.assert_allclose(ex.control(obs[None])[0], ex5.control(obs[None])[0], rtol=1e-12)
+    out, ex = _paper_run(exact_zeta4=True)
+    assert not out["terminated"][0] and settle_time(out["t"], out["e"], BAND)[0] < ex.T
