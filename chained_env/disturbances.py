@@ -458,7 +458,9 @@ class Chirp(Disturbance):
     """Linear chirps: ``d_i(t) = A_i sin(phi_i + psi_i(t))``, frequency swept from ``f0_i`` to ``f1_i`` Hz.
 
     ``psi_i(t) = 2 pi (f0_i t + (f1_i - f0_i) t^2 / (2 t_sweep))`` up to ``t_sweep``, then the
-    frequency stays at ``f1_i`` (phase continuous). Bounds ``|A_i|``. Integrals by composite
+    frequency stays at ``f1_i`` (phase continuous). The default sweeps 1 Hz to 10 Hz (d1) and 5 Hz
+    (d2), around the paper's 3.2 Hz and 1.6 Hz; much slower components at the bound defeat any
+    controller whose Sigma2 is open-loop until Ts, as the paper's is. Bounds ``|A_i|``. Integrals by composite
     Gauss-Legendre quadrature, one 8-node rule per radian of the fastest phase (round-off accuracy).
 
     :param amplitude: ``(A1, A2)``.
@@ -469,8 +471,8 @@ class Chirp(Disturbance):
     """
 
     amplitude: tuple[float, float] = (1.0, 10.0)
-    f0: tuple[float, float] = (0.1, 0.1)
-    f1: tuple[float, float] = (8.0, 4.0)
+    f0: tuple[float, float] = (1.0, 1.0)
+    f1: tuple[float, float] = (10.0, 5.0)
     t_sweep: float = 10.0
     phase: tuple | np.ndarray | None = None
     batch_shape: tuple[int, ...] = field(default=(), compare=False)
