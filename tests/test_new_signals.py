@@ -31,10 +31,11 @@ def quad_integrals(d, t0, tau, breaks=()):
     """Reference I, J of channel 0 and 1 by adaptive quadrature (``breaks``: known discontinuities)."""
     out_i, out_j = np.zeros(2), np.zeros(2)
     pts = [b for b in breaks if t0 < b < t0 + tau] or None
+    points = None if pts is None else [p - t0 for p in pts]
+    opts = {"points": points, "limit": 200, "epsabs": 1e-13, "epsrel": 1e-12}
     for c in range(2):
-        f = lambda s: float(d.value(t0 + s)[c])  # noqa: E731
-        out_i[c] = quad(f, 0, tau, points=None if pts is None else [p - t0 for p in pts], limit=200, epsabs=1e-13, epsrel=1e-12)[0]
-        out_j[c] = quad(lambda s: (tau - s) * f(s), 0, tau, points=None if pts is None else [p - t0 for p in pts], limit=200, epsabs=1e-13, epsrel=1e-12)[0]
+        out_i[c] = quad(lambda s, c=c: float(d.value(t0 + s)[c]), 0, tau, **opts)[0]
+        out_j[c] = quad(lambda s, c=c: (tau - s) * float(d.value(t0 + s)[c]), 0, tau, **opts)[0]
     return out_i, out_j
 
 

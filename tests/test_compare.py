@@ -1,0 +1,114 @@
+"""The comparison CLI end to end on a tiny suite: outputs, determinism, refusal of unknown names."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from train import compare
+
+TINY = ["--scenarios", "dt_5e-2", "paper_rl", "--seeds", "2"]
+
+
+@pytest.fixture(scope="module")
+def tiny_zip(tmp_path_factory):
+    """An untrained PPO saved as a bare zip (a direct policy on the raw observation)."""
+    import gymnasium as gym
+    from stable_baselines3 import PPO
+
+    import chained_env  # noqa: F401
+
+    path = tmp_path_factory.mktemp("model") / "tiny_ppo.zip"
+    model = PPO("MlpPolicy", gym.make("ChainedTracking-v0"), n_steps=16, batch_size=16, seed=0,
+                policy_kwargs={"net_arch": [8]}, device="cpu")
+    model.save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory, tiny_zip):
+    out = tmp_path_factory.mktemp("cmp")
+    rc = compare.main(TINY + ["--policies", "fixed_time", "zero", "random", str(tiny_zip), "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_end_to_end_writes_every_output(full_run, capsys):
+    out = full_run
+    for name in ("episodes.csv", "summary.csv", "results.json", "table.md"):
+        assert (out / name).is_file(), name
+    for s in ("dt_5e-2", "paper_rl"):
+        for kind in ("errors", "controls", "paths"):
+            assert (out / f"{kind}_{s}.png").stat().st_size > 1000
+    for m in compare.BAR_METRICS:
+        assert (out / f"bars_{m}.png").is_file()
+    with open(out / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    # 4 policies x (2 seeds of dt_5e-2 + 1 of the deterministic paper_rl)
+    assert len(rows) == 4 * 3
+    assert {r["policy"] for r in rows} == {"fixed_time", "zero", "random", "tiny_ppo"}
+    res = json.loads((out / "results.json").read_text())
+    assert res["suite"]["version"] == "v0" and len(res["suite"]["scenarios"]) == 2
+    assert res["metrics"]["T"] == pytest.approx(5.06, abs=5e-3)
+    assert {p["name"] for p in res["policies"]} == {"fixed_time", "zero", "random", "tiny_ppo"}
+    md = (out / "table.md").read_text()
+    assert "| dt_5e-2 | fixed_time | 2 |" in md
+
+
+def test_identical_seeds_give_identical_results(full_run, tmp_path, tiny_zip):
+    again = tmp_path / "again"
+    rc = compare.main(TINY + ["--policies", "fixed_time", "zero", "random", str(tiny_zip), "--out", str(again), "--no-figures"])
+    assert rc == 0
+    for name in ("episodes.csv", "summary.csv"):
+        assert (again / name).read_bytes() == (full_run / name).read_bytes(), name
+
+
+@pytest.mark.parametrize(
+    "argv, needle, valid",
+    [
+        (["--scenarios", "atlantis"], "atlantis", "nominal"),
+        (["--policies", "oracle"], "oracle", "fixed_time"),
+    ],
+)
+def test_unknown_names_are_refused_with_the_valid_ones(argv, needle, valid, capsys, tmp_path):
+    rc = compare.main(argv + ["--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert needle in err and valid in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_list_prints_scenarios_and_policies(capsys):
+    assert compare.main(["--list"]) == 0
+    out = capsys.readouterr().out
+    assert "paper" in out and "implicit" in out and "zero" in out
+
+
+def test_update_docs_writes_the_fragment_and_figures(tmp_path, monkeypatch):
+    monkeypatch.setattr(compare, "REPO", tmp_path)
+    monkeypatch.setattr(compare, "DOCS_FIGURES", ("errors_dt_5e-2", "bars_success"))
+    rc = compare.main(["--scenarios", "dt_5e-2", "--seeds", "1", "--policies", "zero", "--out", str(tmp_path / "o"),
+                       "--update-docs"])
+    assert rc == 0
+    frag = (tmp_path / "docs/results/compare_quick.md").read_text()
+    assert "python -m train.compare" in frag and "--update-docs" not in frag and "| dt_5e-2 | zero |" in frag
+    assert (tmp_path / "docs/figures/compare_errors_dt_5e-2.png").is_file()
+    assert (tmp_path / "docs/figures/compare_bars_success.png").is_file()
+
+
+def test_args_parse_lists_and_flags():
+    a = compare.parse_args(["--quick", "--policies", "pd", "zero", "--no-figures", "--seeds", "4"])
+    assert a.quick and a.policies == ("pd", "zero") and not a.figures and a.seeds == 4
+    assert compare.parse_args([]).scenarios == ()
+
+
+def test_zero_and_random_policies_are_batched_and_seeded():
+    obs = np.zeros((5, 9), np.float32)
+    assert compare.ZeroPolicy().predict(obs)[0].shape == (5, 2)
+    a1 = compare.RandomPolicy(0).predict(obs)[0]
+    a2 = compare.RandomPolicy(0).predict(obs)[0]
+    np.testing.assert_array_equal(a1, a2)
+    assert np.all(np.abs(a1) <= 1)

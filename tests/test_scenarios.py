@@ -1,0 +1,131 @@
+"""The versioned scenario suite: definitions, fingerprint, seeding, and batched rollouts."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import chained_env  # noqa: F401
+from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, Scenario, get_scenarios, suite_fingerprint
+from train.evaluate import aggregate, benchmark_T, bootstrap_ci, iqm, rollout
+
+#: Pinned per suite version: if this fails, a scenario changed; bump SUITE_VERSION and re-pin.
+FINGERPRINTS = {"v0": "db3a281bc13b61fd"}
+
+
+def test_fingerprint_is_pinned_for_this_version():
+    assert suite_fingerprint() == FINGERPRINTS[SUITE_VERSION]
+
+
+def test_every_scenario_builds_and_is_json_able():
+    for s in SUITE.values():
+        env = s.make_env()
+        assert env.unwrapped.params.horizon == 10.0
+        env.close()
+        json.dumps(s.to_dict())
+        assert len(set(s.seeds)) == len(s.seeds) >= 1
+    assert set(QUICK) <= set(SUITE)
+
+
+def test_families_cover_the_spec():
+    families = {s.family for s in SUITE.values()}
+    assert families >= {"nominal", "initial error", "disturbance size", "disturbance shape", "measurement noise",
+                        "reference", "saturation", "control period"}
+
+
+def test_unknown_scenario_is_refused_with_the_valid_names():
+    with pytest.raises(ValueError) as err:
+        get_scenarios(["nominal", "no_such_scenario"])
+    assert "no_such_scenario" in str(err.value)
+    for name in SUITE:
+        assert name in str(err.value)
+    assert [s.name for s in get_scenarios(["nominal", "paper", "nominal"])] == ["nominal", "paper"]
+
+
+def test_seeds_for():
+    s = Scenario("x", "test", seeds=(3, 4, 5))
+    assert s.seeds_for(2) == (3, 4)
+    assert s.seeds_for(5) == (3, 4, 5, 6, 7)
+    assert s.seeds_for(None) == (3, 4, 5)
+    assert SUITE["paper"].seeds_for(7) == (0,)  # deterministic: one episode
+    with pytest.raises(ValueError, match=">= 1"):
+        s.seeds_for(0)
+
+
+def test_kwargs_are_read_only():
+    with pytest.raises(TypeError):
+        SUITE["nominal"].kwargs["dt"] = 1.0  # type: ignore[index]
+
+
+class _Expert:
+    """The explicit expert, built for whichever env it is given."""
+
+    def __call__(self, env):
+        from baselines import FixedTimeExpert
+
+        return FixedTimeExpert.for_env(env)
+
+
+def test_batched_rollout_equals_scalar_envs_seeded_alike():
+    scen = SUITE["obs_noise"]  # noise draws per env: the strictest seeding test
+    seeds = scen.seeds_for(3)
+    eps = rollout(_Expert(), scen, seeds, "fixed_time")
+    for ep, seed in zip(eps, seeds):
+        env = scen.make_env()
+        pol = _Expert()(env)
+        obs, info = env.reset(seed=seed)
+        np.testing.assert_array_equal(ep.e[0], info["e"])
+        for k in range(50):
+            obs, r, term, trunc, info = env.step(pol.predict(obs)[0])
+            np.testing.assert_array_equal(ep.e[k + 1], info["e"])
+            np.testing.assert_array_equal(ep.u[k], info["u"])
+            assert ep.rewards[k] == r
+
+
+def test_rollout_masks_terminated_episodes():
+    class Wild:
+        def __init__(self, env):
+            self.expert = _Expert()(env)
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            a, _ = self.expert.predict(obs)
+            a[0] = 1.0  # only the first env is pushed out of the error box
+            return a, state
+
+    eps = rollout(Wild, SUITE["nominal"], (0, 1), "wild")
+    assert eps[0].terminated and eps[0].termination_reason == "error_bound"
+    assert eps[0].t.size < eps[1].t.size == 1001
+    assert eps[0].u.shape == (eps[0].t.size - 1, 2)
+    assert not eps[1].terminated
+    assert eps[0].metrics.settling_time == math.inf and not eps[0].metrics.success
+
+
+def test_aggregate_censors_never_settled_times_at_the_horizon():
+    eps = rollout(lambda env: _Zero(), SUITE["dt_5e-2"], (0, 1, 2), "zero")
+    rows = {r["metric"]: r for r in aggregate(eps)}
+    assert rows["settling_time"]["mean"] == 10.0 and rows["settling_time"]["n_censored"] == 3
+    assert rows["success"]["mean"] == 0.0
+    assert rows["episode_return"]["n"] == 3
+
+
+class _Zero:
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.zeros((obs.shape[0], 2)), state
+
+
+def test_bootstrap_and_iqm():
+    x = np.arange(10.0)
+    lo, hi = bootstrap_ci(x)
+    assert lo < 4.5 < hi and (lo, hi) == bootstrap_ci(x)  # fixed generator
+    assert bootstrap_ci(np.array([2.0])) == (2.0, 2.0)
+    assert iqm(np.array([0.0, 1.0, 2.0, 3.0, 100.0, -100.0, 1.5, 2.5])) == pytest.approx(np.mean([1.0, 1.5, 2.0, 2.5]))
+    assert benchmark_T() == pytest.approx(5.06, abs=5e-3)
+
+
+def test_registered_ids_match_scenarios():
+    for s in SUITE.values():
+        assert s.env_id in gym.registry

@@ -1,0 +1,660 @@
+"""Compare policies on the versioned scenario suite: metrics with bootstrap CIs, tables and figures.
+
+    python -m train.compare --quick                       # the README's main command (chained-compare --quick)
+    python -m train.compare --scenarios paper nominal --policies fixed_time implicit pd zero --seeds 5
+    python -m train.compare --policies implicit models/sac_residual_s0 path/to/model.zip
+    python -m train.compare --list                        # scenarios and policy names
+    python -m train.compare --help
+
+Policies: the controllers of :mod:`baselines` by name (``fixed_time`` = the paper's law corrected,
+``fixed_time_literal``, ``implicit``, ``implicit_no_estimate``, ``pd``, ``backstepping``, ``smc``,
+``terminal_smc``), ``zero`` and ``random``, and trained SB3 models: a model folder
+(``models/<name>/`` with ``config.json``, direct or residual, loaded by
+:func:`train.policies.load_policy`) or a bare ``.zip`` (a direct policy on the raw observation,
+with a ``vecnormalize.pkl`` beside it if there is one). Default: the experts (``fixed_time``,
+``implicit``) and every model folder under ``models/`` (the shipped policies).
+
+Every (policy, scenario) pair is one batch over the scenario's seeds on the native vector env
+(:func:`train.evaluate.rollout`). The output folder (``--out``, default ``runs/compare/<time>``)
+receives ``episodes.csv`` (one row per episode), ``summary.csv`` (mean, 95% bootstrap CI, IQM per
+policy, scenario and metric), ``results.json`` (all of it plus the suite, the arguments, versions
+and timings), ``table.md`` and PNG figures: ``errors_<scenario>.png`` (|e_i| over time, policies
+overlaid, first seed), ``controls_<scenario>.png``, ``paths_<scenario>.png`` (the (x1, x3) plane
+against the reference) and ``bars_<metric>.png`` (per-scenario means with CIs).
+``--update-docs`` also refreshes ``docs/results/compare_quick.md`` and ``docs/figures/compare_*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import csv
+import dataclasses
+import datetime as _dt
+import functools
+import importlib
+import inspect
+import itertools
+import json
+import math
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chained_env.metrics import DT_BASE, EPS_BASE, METRICS
+from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, suite_fingerprint
+
+from .evaluate import Episode, aggregate, benchmark_T, rollout
+
+REPO = Path(__file__).resolve().parent.parent
+DOCS_FIGURES = ("errors_paper", "controls_paper", "paths_ref_circle", "bars_success", "bars_settling_time", "bars_rms_after_T")
+
+#: Columns of the terminal and markdown tables: (metric, header).
+HEADLINE = (
+    ("success", "success"),
+    ("settling_time", "settle [s]"),
+    ("iae", "IAE"),
+    ("rms_after_T", "RMS e, t>=T"),
+    ("peak_u1", "peak u1"),
+    ("chatter_u2", "chatter u2"),
+    ("saturation_ratio", "saturated"),
+    ("episode_return", "return"),
+)
+BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
+
+
+@dataclass(frozen=True)
+class Args:
+    quick: bool = False
+    """The quick subset of the suite (chained_env.scenarios.QUICK) with 3 seeds: a few minutes on 2 cores."""
+    scenarios: tuple[str, ...] = ()
+    """Scenario names (default: all of the suite, or the quick subset with --quick)."""
+    policies: tuple[str, ...] = ()
+    """Policy names or model paths (default: the experts and every model folder under models/)."""
+    seeds: int = 0
+    """Episodes per scenario: its first N seeds (0: 3 with --quick, else all 10; deterministic scenarios run 1)."""
+    out: str = ""
+    """Output folder (default: runs/compare/<date-time>)."""
+    figures: bool = True
+    """Write the PNG figures (--no-figures to skip them)."""
+    update_docs: bool = False
+    """Also write docs/results/compare_quick.md and docs/figures/compare_*.png."""
+    bootstrap: int = 2000
+    """Bootstrap resamples for the 95% CIs (fixed generator: same episodes, same intervals)."""
+    device: str = "cpu"
+    """Torch device of SB3 models."""
+    list: bool = False
+    """Print the scenarios and policy names, then exit."""
+
+
+# -- command line from the dataclass (field docstrings are the help) ---------------------------------
+def _field_docs(cls) -> dict[str, str]:
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    return {
+        node.target.id: str(nxt.value.value)
+        for node, nxt in itertools.pairwise(body)
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+    }
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    """``Args`` from the command line: ``--field-name value``, lists as ``--field a b``, ``--flag``/``--no-flag``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m train.compare", description=__doc__.split("\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    docs = _field_docs(Args)
+    for f in dataclasses.fields(Args):
+        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, ""), "dest": f.name}
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        elif f.type in ("tuple[str, ...]",):
+            parser.add_argument(flag, nargs="+", metavar="NAME", **kw)
+        else:
+            parser.add_argument(flag, type={"int": int, "str": str}[f.type], **kw)
+    ns = vars(parser.parse_args(argv))
+    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ns.items()})
+
+
+# -- policies ----------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy to evaluate: ``make(env)`` builds it for a (vector) env; ``source`` says where from."""
+
+    name: str
+    description: str
+    make: Callable[[Any], Any]
+    source: str
+
+
+#: Built-in controllers: name -> (module, class, keyword overrides, description).
+CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
+    "fixed_time": ("baselines.fixed_time", "FixedTimeExpert", {}, "the paper's law, corrected, explicit (sampled)"),
+    "fixed_time_literal": ("baselines.fixed_time", "FixedTimeExpert", {"paper_literal": True}, "the law as printed, defects included"),
+    "implicit": ("baselines.implicit", "ImplicitFixedTimeExpert", {}, "the law discretised implicitly, with the one-step d estimate"),
+    "implicit_no_estimate": ("baselines.implicit", "ImplicitFixedTimeExpert", {"estimate": False}, "implicit, without the d estimate"),
+    "pd": ("baselines.classical", "PDController", {}, "two-stage PD"),
+    "backstepping": ("baselines.classical", "BacksteppingController", {}, "smooth backstepping"),
+    "smc": ("baselines.classical", "SlidingModeController", {}, "first-order sliding mode"),
+    "terminal_smc": ("baselines.classical", "TerminalSlidingModeController", {}, "nonsingular terminal sliding mode"),
+}
+EXPERTS = ("fixed_time", "implicit")
+
+
+class ZeroPolicy:
+    """``u = 0``: the open-loop floor."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation)
+        return np.zeros(obs.shape[:-1] + (2,)), state
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1]^2 from its own generator (seeded: reruns are identical)."""
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation)
+        return self.rng.uniform(-1.0, 1.0, size=obs.shape[:-1] + (2,)), state
+
+
+def _controller_class(name: str):
+    module, cls, _, _ = CONTROLLERS[name]
+    try:
+        return getattr(importlib.import_module(module), cls)
+    except (ImportError, AttributeError):
+        return None
+
+
+def available_policies() -> dict[str, str]:
+    """Names usable in ``--policies`` (besides model paths) with their descriptions."""
+    out = {name: desc for name, (_, _, _, desc) in CONTROLLERS.items() if _controller_class(name) is not None}
+    out["zero"] = "u = 0 (the open-loop floor)"
+    out["random"] = "uniform actions in [-1, 1]^2 (seeded)"
+    return out
+
+
+def _model_dirs(root: Path) -> list[Path]:
+    """Model folders under ``root``: those with a ``config.json`` and the model file it names."""
+    found = []
+    for cfg in sorted(root.glob("*/config.json")):
+        try:
+            model_file = json.loads(cfg.read_text()).get("model_file", "model.zip")
+        except (OSError, json.JSONDecodeError):
+            continue
+        if (cfg.parent / model_file).is_file():
+            found.append(cfg.parent)
+    return found
+
+
+def shipped_models() -> list[Path]:
+    """Every model folder under ``./models`` and the repository's ``models/``."""
+    roots = dict.fromkeys(p.resolve() for p in (Path.cwd() / "models", REPO / "models") if p.is_dir())
+    return [d for root in roots for d in _model_dirs(root)]
+
+
+def default_policies() -> list[str]:
+    names = [n for n in EXPERTS if n in available_policies()]
+    return names + [str(p) for p in shipped_models()]
+
+
+class _DirectZipPolicy:
+    """A bare SB3 zip as a direct policy on the raw observation (VecNormalize stats if beside it).
+
+    Its actions are taken in units of ``u_max_train`` (the RL default's) and re-expressed in the
+    evaluated env's, so a scenario with other bounds saturates the same physical control.
+    """
+
+    def __init__(self, model, vecnormalize, u_max_train, u_max_env):
+        self.model, self.vecnormalize = model, vecnormalize
+        self.ratio = np.asarray(u_max_train, dtype=np.float64) / np.asarray(u_max_env, dtype=np.float64)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation, dtype=np.float32)
+        if self.vecnormalize is not None:
+            obs = self.vecnormalize.normalize_obs(obs)
+        a, _ = self.model.predict(obs, deterministic=deterministic)
+        a = np.asarray(a, dtype=np.float64).reshape(np.shape(observation)[:-1] + (2,))
+        return np.clip(np.clip(a, -1.0, 1.0) * self.ratio, -1.0, 1.0), state
+
+
+#: Saved attributes that only one algorithm has, in the order they are tested.
+_ALGO_KEYS = (("top_quantiles_to_drop_per_net", "tqc"), ("target_entropy", "sac"), ("policy_delay", "td3"),
+              ("clip_range", "ppo"), ("normalize_advantage", "a2c"))
+
+
+def _zip_algo(path: Path) -> str:
+    """The SB3 algorithm of a saved zip: its policy class's module (``stable_baselines3.<algo>.policies``)
+    or, for the shared ``common`` policies (PPO, A2C), an attribute only that algorithm saves."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        data = json.loads(z.read("data"))
+    parts = data.get("policy_class", {}).get("__module__", "").split(".")
+    if len(parts) >= 2 and parts[0] in ("stable_baselines3", "sb3_contrib") and parts[1] != "common":
+        return parts[1]
+    for key, algo in _ALGO_KEYS:
+        if key in data:
+            return algo
+    raise ValueError(f"{path}: cannot tell which SB3 algorithm saved it")
+
+
+def _load_zip(path: Path, env, device: str):
+    import pickle
+
+    import stable_baselines3 as sb3
+
+    from chained_env import EnvParams
+
+    algo = _zip_algo(path)
+    if algo == "tqc":
+        from sb3_contrib import TQC as cls
+    else:
+        classes = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO, "a2c": sb3.A2C, "ddpg": sb3.DDPG}
+        if algo not in classes:
+            raise ValueError(f"{path}: unsupported SB3 algorithm {algo!r}")
+        cls = classes[algo]
+    model = cls.load(path, device=device)
+    vecnorm = None
+    stats = path.parent / "vecnormalize.pkl"
+    if stats.is_file():
+        with open(stats, "rb") as f:
+            vecnorm = pickle.load(f)
+        vecnorm.training = False
+    return _DirectZipPolicy(model, vecnorm, EnvParams().u_max, env.unwrapped.params.u_max)
+
+
+def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
+    folder = path if path.is_dir() else path.parent
+    cfg_file = folder / "config.json"
+    name = folder.name if path.is_dir() or (path.suffix == ".zip" and cfg_file.is_file()) else path.stem
+    base, k = name, 2
+    while name in taken:
+        name, k = f"{base}_{k}", k + 1
+    if cfg_file.is_file():
+        cfg = json.loads(cfg_file.read_text())
+        desc = f"{cfg.get('algo', '?')} {cfg.get('mode', '?')} model ({folder})"
+        try:
+            from train.policies import load_policy
+        except ImportError:
+            load_policy = None
+        if load_policy is not None:
+            return PolicySpec(name, desc, lambda env: load_policy(folder, env, device=device), str(folder))
+        if cfg.get("mode", "direct") != "direct":
+            raise ValueError(f"{folder}: a {cfg.get('mode')!r} model needs train.policies.load_policy, which is missing")
+        zip_path = folder / cfg.get("model_file", "model.zip")
+        return PolicySpec(name, desc, lambda env: _load_zip(zip_path, env, device), str(zip_path))
+    if path.suffix != ".zip" or not path.is_file():
+        raise ValueError(f"{path}: not a model folder (no config.json) nor a .zip file")
+    return PolicySpec(name, f"SB3 zip, direct ({path})", lambda env: _load_zip(path, env, device), str(path))
+
+
+def _ignore_env(cls):
+    return lambda env: cls()
+
+
+def resolve_policies(names, device: str = "cpu") -> list[PolicySpec]:
+    """Policies by name or path; an unknown one raises ``ValueError`` listing the valid names."""
+    avail = available_policies()
+    specs: list[PolicySpec] = []
+    taken: set[str] = set()
+    for raw in dict.fromkeys(names):
+        if raw in avail:
+            if raw == "zero":
+                make = _ignore_env(ZeroPolicy)
+            elif raw == "random":
+                make = _ignore_env(RandomPolicy)
+            else:
+                make = functools.partial(_controller_class(raw).for_env, **CONTROLLERS[raw][2])
+            specs.append(PolicySpec(raw, avail[raw], make, "builtin"))
+        elif raw in CONTROLLERS:
+            raise ValueError(f"policy {raw!r} needs {CONTROLLERS[raw][0]}, which is not available here")
+        elif Path(raw).exists():
+            specs.append(_model_spec(Path(raw), device, taken))
+        else:
+            raise ValueError(
+                f"unknown policy {raw!r}; valid names: {', '.join(avail)}, or the path of a model folder "
+                f"(with config.json) or an SB3 .zip"
+            )
+        taken.add(specs[-1].name)
+    return specs
+
+
+# -- formatting --------------------------------------------------------------------------------------
+def fmt(x: float) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    if x == 0 or 1e-3 <= abs(x) < 1e4:
+        return f"{x:.3g}"
+    return f"{x:.2e}"
+
+
+def cell(row: dict[str, Any], sep: str = " ") -> str:
+    """``mean [lo, hi]`` (just the mean when the interval is a point); ``sep`` between the two."""
+    m, lo, hi = row["mean"], row["ci_lo"], row["ci_hi"]
+    if row["n_censored"] and row["n_censored"] == row["n"]:
+        return "never"
+    f = (lambda v: f"{v:.0%}") if row["metric"] in ("success", "saturation_ratio") else fmt
+    if lo == hi or any(isinstance(v, float) and math.isnan(v) for v in (lo, hi)):
+        return f(m)
+    return f"{f(m)}{sep}[{f(lo)}, {f(hi)}]"
+
+
+def _index(summary: list[dict[str, Any]]) -> dict[tuple[str, str, str], dict[str, Any]]:
+    return {(r["policy"], r["scenario"], r["metric"]): r for r in summary}
+
+
+def table_rows(summary, policies: list[str], scenarios: list[str], sep: str = " ") -> list[list[str]]:
+    idx = _index(summary)
+    rows = []
+    for s in scenarios:
+        for p in policies:
+            n = idx[(p, s, "success")]["n"]
+            rows.append([s, p, str(n)] + [cell(idx[(p, s, m)], sep) for m, _ in HEADLINE])
+    return rows
+
+
+def markdown_table(summary, policies: list[str], scenarios: list[str]) -> str:
+    head = ["scenario", "policy", "n"] + [h for _, h in HEADLINE]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in table_rows(summary, policies, scenarios)]
+    return "\n".join(lines)
+
+
+def print_table(summary, policies: list[str], scenarios: list[str], title: str) -> None:
+    try:
+        from rich.console import Console
+        from rich.table import Table
+    except ImportError:
+        print(title)
+        print(markdown_table(summary, policies, scenarios))
+        return
+    table = Table(title=title, show_lines=False)
+    for h in ["scenario", "policy", "n"] + [h for _, h in HEADLINE]:
+        table.add_column(h, justify="left" if h in ("scenario", "policy") else "right", no_wrap=h in ("scenario", "policy"))
+    rows = table_rows(summary, policies, scenarios, sep="\n")
+    for i, r in enumerate(rows):
+        last_of_scenario = i + 1 == len(rows) or rows[i + 1][0] != r[0]
+        table.add_row(*([r[0] if i == 0 or rows[i - 1][0] != r[0] else ""] + r[1:]), end_section=last_of_scenario)
+    Console(width=max(160, shutil.get_terminal_size().columns)).print(table)
+
+
+# -- figures -----------------------------------------------------------------------------------------
+def _colors(policies: list[str]) -> dict[str, Any]:
+    import matplotlib.pyplot as plt
+
+    cmap = plt.get_cmap("tab10")
+    return {p: cmap(i % 10) for i, p in enumerate(policies)}
+
+
+def _first_episodes(episodes: list[Episode], scenario: str, policies: list[str]) -> list[Episode]:
+    first: dict[str, Episode] = {}
+    for ep in episodes:
+        if ep.scenario == scenario and ep.policy not in first:
+            first[ep.policy] = ep
+    return [first[p] for p in policies if p in first]
+
+
+def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -> list[Path]:
+    """The PNG figures (see the module docstring); returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from chained_env.metrics import default_band
+
+    colors = _colors(policies)
+    written = []
+
+    def save(fig, name):
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+
+    for s in scenarios:
+        eps = _first_episodes(episodes, s, policies)
+        if not eps:
+            continue
+        scen = SUITE[s]
+        dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
+        band = default_band(float(dt))
+        fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+        for i, ax in enumerate(axes):
+            for ep in eps:
+                ax.semilogy(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9), color=colors[ep.policy], lw=0.8, label=ep.policy)
+            ax.axhline(band[i], color="k", ls="--", lw=0.7)
+            ax.axvline(T, color="gray", ls=":", lw=0.8)
+            ax.set_ylabel(f"|e{i + 1}|")
+        axes[0].set_title(f"{s}: {scen.description}\n(seed {eps[0].seed}; dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
+        axes[0].legend(fontsize=7, ncol=min(4, len(eps)), loc="upper right")
+        axes[-1].set_xlabel("t [s]")
+        fig.tight_layout()
+        save(fig, f"errors_{s}")
+
+        fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+        for j, ax in enumerate(axes):
+            for ep in eps:
+                ax.step(ep.t[:-1], ep.u[:, j], where="post", color=colors[ep.policy], lw=0.7, label=ep.policy)
+            ax.set_yscale("symlog", linthresh=1.0)
+            ax.set_ylabel(f"u{j + 1}")
+        axes[0].set_title(f"{s}: controls (seed {eps[0].seed})", fontsize=9)
+        axes[0].legend(fontsize=7, ncol=min(4, len(eps)), loc="upper right")
+        axes[-1].set_xlabel("t [s]")
+        fig.tight_layout()
+        save(fig, f"controls_{s}")
+
+        fig, ax = plt.subplots(figsize=(7, 5))
+        ref = eps[0].x_ref
+        ax.plot(ref[:, 0], ref[:, 2], "k--", lw=1.2, label="reference")
+        for ep in eps:
+            ax.plot(ep.x[:, 0], ep.x[:, 2], color=colors[ep.policy], lw=0.9, label=ep.policy)
+            ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=colors[ep.policy], ms=3)
+        lim = np.abs(ref[:, [0, 2]]).max() * 1.5 + 1.0
+        ax.set_xlim(min(ref[:, 0].min(), 0) - 0.1 * lim, ref[:, 0].max() + 0.1 * lim)
+        ax.set_ylim(ref[:, 2].min() - 0.3 * lim / 1.5, ref[:, 2].max() + 0.3 * lim / 1.5)
+        ax.set_xlabel("x1")
+        ax.set_ylabel("x3")
+        ax.set_title(f"{s}: plane path (x1, x3) (seed {eps[0].seed})", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        save(fig, f"paths_{s}")
+
+    idx = _index(summary)
+    width = 0.8 / max(1, len(policies))
+    x = np.arange(len(scenarios))
+    for metric in BAR_METRICS:
+        fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(scenarios) + 2), 4))
+        means_all = []
+        for k, p in enumerate(policies):
+            rows = [idx.get((p, s, metric)) for s in scenarios]
+            m = np.array([r["mean"] if r else np.nan for r in rows])
+            lo = np.array([r["ci_lo"] if r else np.nan for r in rows])
+            hi = np.array([r["ci_hi"] if r else np.nan for r in rows])
+            err = np.vstack([np.maximum(m - lo, 0), np.maximum(hi - m, 0)])
+            ax.bar(x + (k - (len(policies) - 1) / 2) * width, m, width, yerr=err, capsize=2, color=colors[p], label=p)
+            means_all.append(m)
+        vals = np.concatenate(means_all)
+        vals = vals[np.isfinite(vals)]
+        if vals.size and np.all(vals > 0) and vals.max() / vals.min() > 100:
+            ax.set_yscale("log")
+        ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
+        desc, better = METRICS[metric]
+        ax.set_title(f"{metric}: {desc} ({better} is better); mean and 95% bootstrap CI", fontsize=9)
+        ax.legend(fontsize=7, ncol=min(4, len(policies)))
+        fig.tight_layout()
+        save(fig, f"bars_{metric}")
+    return written
+
+
+# -- output files ------------------------------------------------------------------------------------
+def _jsonable(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else ("inf" if v > 0 else "-inf") if math.isinf(v) else None
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        return _jsonable(v.item())
+    return v
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("numpy", "gymnasium", "stable-baselines3", "torch", "chained-env"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def command_line(argv: list[str] | None) -> str:
+    return "python -m train.compare " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+
+
+def docs_fragment(table_md: str, command: str, args: Args, n_seeds_note: str, timing: float) -> str:
+    return (
+        f"Suite {SUITE_VERSION} (fingerprint `{suite_fingerprint()}`), {n_seeds_note}; "
+        f"mean [95% bootstrap CI] per metric; wall time {timing:.0f} s on this machine.\n"
+        f"Regenerate with:\n\n```bash\n{command}\n```\n\n{table_md}\n"
+    )
+
+
+# -- main --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Plan:
+    """What a run evaluates, resolved and validated from :class:`Args`."""
+
+    scenarios: list
+    policies: list[PolicySpec]
+    n_seeds: int | None
+
+
+def plan(args: Args) -> Plan:
+    """Resolve the scenario and policy names; ``ValueError`` (listing the valid ones) for unknown names."""
+    if args.seeds < 0:
+        raise ValueError(f"`seeds` must be >= 0, got {args.seeds}")
+    if args.bootstrap < 1:
+        raise ValueError(f"`bootstrap` must be >= 1, got {args.bootstrap}")
+    scenarios = get_scenarios(args.scenarios or (QUICK if args.quick else None))
+    policies = resolve_policies(args.policies or default_policies(), args.device)
+    if not policies:
+        raise ValueError("no policies to compare")
+    return Plan(scenarios, policies, args.seeds or (3 if args.quick else None))
+
+
+def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None) -> Path:
+    """Evaluate, print the table and write every output; returns the output folder."""
+    the_plan = plan(args) if the_plan is None else the_plan
+    scenarios, policies, n_seeds = the_plan.scenarios, the_plan.policies, the_plan.n_seeds
+    out = Path(args.out) if args.out else Path("runs/compare") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    T = benchmark_T()
+
+    from tqdm.auto import tqdm
+
+    episodes: list[Episode] = []
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    pairs = [(p, s) for p in policies for s in scenarios]
+    with tqdm(total=len(pairs), desc="compare", unit="run", file=sys.stderr, dynamic_ncols=True) as bar:
+        for pol, scen in pairs:
+            bar.set_postfix_str(f"{pol.name} / {scen.name}")
+            t0 = time.perf_counter()
+            episodes += rollout(pol.make, scen, scen.seeds_for(n_seeds), pol.name, T)
+            timings[f"{pol.name}/{scen.name}"] = time.perf_counter() - t0
+            bar.update()
+    eval_time = time.perf_counter() - start
+
+    pnames, snames = [p.name for p in policies], [s.name for s in scenarios]
+    summary = aggregate(episodes, args.bootstrap)
+    rows = [ep.row() for ep in episodes]
+    _write_csv(out / "episodes.csv", rows)
+    _write_csv(out / "summary.csv", summary)
+    counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
+    seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
+    title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
+             f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
+    print_table(summary, pnames, snames, title)
+    table_md = markdown_table(summary, pnames, snames)
+    (out / "table.md").write_text(f"# {title}\n\n{table_md}\n")
+
+    figures = write_figures(episodes, summary, pnames, snames, out, T) if args.figures else []
+    total = time.perf_counter() - start
+    timings.update(evaluation=eval_time, total=total)
+    results = {
+        "command": command_line(argv),
+        "args": dataclasses.asdict(args),
+        "suite": {"version": SUITE_VERSION, "fingerprint": suite_fingerprint(),
+                  "scenarios": [s.to_dict() for s in scenarios]},
+        "policies": [{"name": p.name, "description": p.description, "source": p.source} for p in policies],
+        "metrics": {"T": T, "band_at_dt_base": list(EPS_BASE), "dt_base": DT_BASE,
+                    "definitions": {k: {"description": d, "better": b} for k, (d, b) in METRICS.items()}},
+        "episodes": rows,
+        "summary": summary,
+        "figures": [f.name for f in figures],
+        "timings_s": timings,
+        "versions": versions(),
+    }
+    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
+    if args.update_docs:
+        (REPO / "docs/results").mkdir(parents=True, exist_ok=True)
+        (REPO / "docs/figures").mkdir(parents=True, exist_ok=True)
+        frag = docs_fragment(table_md, command_line(argv).replace(" --update-docs", ""), args, seeds_note, total)
+        (REPO / "docs/results/compare_quick.md").write_text(f"# {title}\n\n{frag}")
+        for f in figures:
+            if f.stem in DOCS_FIGURES:
+                shutil.copyfile(f, REPO / "docs/figures" / f"compare_{f.name}")
+    print(f"wrote {out}/ (episodes.csv, summary.csv, results.json, table.md, {len(figures)} figures) "
+          f"in {total:.1f} s", file=sys.stderr)
+    return out
+
+
+def list_all() -> None:
+    print(f"Scenarios (suite {SUITE_VERSION}, fingerprint {suite_fingerprint()}; * = in --quick):")
+    for s in SUITE.values():
+        print(f"  {'*' if s.name in QUICK else ' '} {s.name:18s} [{s.family}] {s.description}")
+    print("Policies:")
+    for name, desc in available_policies().items():
+        print(f"    {name:20s} {desc}")
+    models = shipped_models()
+    print("Shipped models: " + (", ".join(str(m) for m in models) if models else "none under models/"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.list:
+        list_all()
+        return 0
+    try:
+        the_plan = plan(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    run(args, argv, the_plan)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
