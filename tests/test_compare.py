@@ -84,7 +84,7 @@ def test_unknown_names_are_refused_with_the_valid_ones(argv, needle, valid, caps
 def test_list_prints_scenarios_and_policies(capsys):
     assert compare.main(["--list"]) == 0
     out = capsys.readouterr().out
-    assert "paper" in out and "implicit" in out and "zero" in out
+    assert "paper" in out and "fixed_time" in out and "zero" in out
 
 
 def test_update_docs_writes_the_fragment_and_figures(tmp_path, monkeypatch):
