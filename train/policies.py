@@ -1,0 +1,336 @@
+"""Base controllers by name, trained models as policies, and batched control-metric evaluation.
+
+Three things live here, shared by :mod:`train.train`, :mod:`train.export_expert`, rl-zoo3's YAML
+and the comparison CLI:
+
+- :func:`make_base_policy` (``"implicit"``, ``"fixed_time"``): the controllers of :mod:`baselines`
+  built for an env; :func:`residual_wrapper` puts one under :class:`chained_env.wrappers.ResidualAction`
+  from a name, so rl-zoo3's ``env_wrapper`` YAML can use it.
+- :func:`load_policy`: a model folder (``models/<name>/``) as a policy with SB3's
+  ``predict(obs, state, episode_start, deterministic)`` on the *raw* env observation, returning
+  *normalised env actions*: the observation wrappers, VecNormalize and the residual composition
+  are applied inside, so a comparison treats it exactly like an expert.
+- :func:`evaluate_control`: roll any such policy on the native vector env and score every episode
+  with :func:`chained_env.metrics.summarize`.
+
+``config.json`` schema (``"schema": "chained-env/model/v1"``), written by :mod:`train.train`::
+
+    name            str    folder name (run name)
+    env_id          str    e.g. "ChainedTracking-v0"
+    env_kwargs      dict   EnvParams overrides used in training (JSON-able), usually {}
+    algo            str    "sac" | "td3" | "ppo" | "tqc"
+    mode            str    "direct" | "residual"
+    model_file      str    "model.zip"
+    u_max           [2]    the training env's physical bound (the policy's action unit)
+    obs_high        [9]    the training env's observation bounds (fixed feature scaling)
+    observation     dict   {"wrapper": "raw" | "multiscale", "scales": [..]}
+    action          dict   {"power": p}: direct mode's env action is sig(a)^p (1: linear)
+    normalize       dict   {"obs": bool, "file": "vecnormalize.pkl" | null}
+    residual        dict | null   {"base_policy": "implicit" | "fixed_time", "base_kwargs": {},
+                                   "scale": [s1, s2], "t_off": float | null, "t_fade": float,
+                                   "append_base_action": bool}
+    args            dict   the full training dataclass (train.train.Args)
+    command         str    the command line that trained it
+    seed, total_timesteps, wall_time_s, versions {python, numpy, torch, stable_baselines3,
+                    sb3_contrib, gymnasium, chained_env}, created (ISO time)
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chained_env import OBS_INDEX
+from chained_env.wrappers import (
+    ResidualAction,
+    base_control,
+    multiscale_features,
+    power_action,
+    residual_control,
+    residual_gate,
+)
+
+__all__ = [
+    "BASE_POLICIES",
+    "SCHEMA",
+    "LoadedPolicy",
+    "aggregate",
+    "default_base_policy",
+    "evaluate_control",
+    "expert_times",
+    "load_policy",
+    "make_base_policy",
+    "residual_wrapper",
+]
+
+SCHEMA = "chained-env/model/v1"
+
+
+def _fixed_time(env, **kwargs):
+    from baselines import FixedTimeExpert
+
+    return FixedTimeExpert.for_env(env, **kwargs)
+
+
+def _implicit(env, **kwargs):
+    from baselines.implicit import ImplicitFixedTimeExpert
+
+    return ImplicitFixedTimeExpert.for_env(env, **kwargs)
+
+
+#: Base controllers by name: ``name -> f(env, **kwargs) -> policy``.
+BASE_POLICIES = {"implicit": _implicit, "fixed_time": _fixed_time}
+
+
+def default_base_policy() -> str:
+    """``"implicit"`` (the sampling-consistent expert) when :mod:`baselines.implicit` exists, else ``"fixed_time"``."""
+    try:
+        import baselines.implicit  # noqa: F401
+    except ImportError:
+        return "fixed_time"
+    return "implicit"
+
+
+def make_base_policy(name: str, env: Any, **kwargs: Any):
+    """The controller ``name`` (a key of :data:`BASE_POLICIES`, or ``"auto"``: :func:`default_base_policy`)
+    built from ``env``'s declared facts."""
+    if name == "auto":
+        name = default_base_policy()
+    if name not in BASE_POLICIES:
+        raise ValueError(f"base policy must be one of {sorted(BASE_POLICIES)}, got {name!r}")
+    return BASE_POLICIES[name](env, **kwargs)
+
+
+def expert_times(policy: Any) -> tuple[float, float]:
+    """``(Ts, T)`` of a fixed-time expert (paper gains: 2.530 s, 5.060 s if it declares none)."""
+    from baselines import settling_times
+
+    if hasattr(policy, "Ts") and hasattr(policy, "T"):
+        return float(policy.Ts), float(policy.T)
+    return settling_times(20.0, 10.0, 20.0, 10.0)
+
+
+def residual_wrapper(
+    env,
+    base: str = "implicit",
+    scale: float | tuple[float, float] = 20.0,
+    t_off: float | str | None = None,
+    t_fade: float = 0.0,
+    append_base_action: bool = False,
+    base_kwargs: dict | None = None,
+):
+    """:class:`ResidualAction` over the base controller ``base`` (by name); for rl-zoo3's ``env_wrapper``.
+
+    ``t_off="Ts"`` or ``"T"`` reads the time from the base expert (residual only while t < Ts).
+    """
+    policy = make_base_policy(base, env, **(base_kwargs or {}))
+    if isinstance(t_off, str):
+        ts, T = expert_times(policy)
+        if t_off not in ("Ts", "T"):
+            raise ValueError(f"`t_off` must be a time in s, None, 'Ts' or 'T', got {t_off!r}")
+        t_off = ts if t_off == "Ts" else T
+    return ResidualAction(env, policy, scale=scale, append_base_action=append_base_action, t_off=t_off, t_fade=t_fade)
+
+
+# -- trained models as policies ----------------------------------------------------------------------
+def _algo_class(algo: str):
+    import stable_baselines3 as sb3
+
+    classes = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO, "ddpg": sb3.DDPG, "a2c": sb3.A2C}
+    if algo == "tqc":
+        from sb3_contrib import TQC
+
+        return TQC
+    if algo not in classes:
+        raise ValueError(f"`algo` must be one of {sorted([*classes, 'tqc'])}, got {algo!r}")
+    return classes[algo]
+
+
+class LoadedPolicy:
+    """A trained model with its observation transform, normalisation and residual composition.
+
+    ``predict`` takes the env's raw observations ``(9,)`` or ``(N, 9)`` and returns normalised env
+    actions (float64) for the env it was built for, like :meth:`baselines.ChainedPolicy.predict`.
+    ``state`` is the base controller's memory (residual mode) and ``episode_start`` resets it.
+    """
+
+    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None):
+        self.model = model
+        self.config = config
+        self.base_policy = base_policy
+        self.vecnormalize = vecnormalize
+        self.name = config["name"]
+        self.mode = config["mode"]
+        self.u_max_train = np.asarray(config["u_max"], dtype=np.float64)
+        self.u_max = self.u_max_train if u_max_env is None else np.asarray(u_max_env, dtype=np.float64)
+        self.obs_high = np.asarray(config["obs_high"], dtype=np.float64)
+        obs_cfg = config["observation"]
+        self.multiscale = obs_cfg["wrapper"] == "multiscale"
+        self.scales = tuple(obs_cfg.get("scales") or ())
+        self.power = float(config.get("action", {}).get("power", 1.0))
+        self.residual = config.get("residual")
+        if self.mode == "residual" and base_policy is None:
+            raise ValueError("a residual model needs its base policy")
+
+    def _features(self, obs: np.ndarray, u_base) -> np.ndarray:
+        x = obs.astype(np.float32)
+        if self.residual is not None and self.residual["append_base_action"]:
+            a_base = np.clip(u_base / self.u_max_train, -1.0, 1.0).astype(np.float32)
+            x = np.concatenate([x, a_base], axis=-1)
+        if self.multiscale:
+            x = multiscale_features(x, self.obs_high, self.scales)
+        if self.vecnormalize is not None:
+            x = self.vecnormalize.normalize_obs(x)
+        return x
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        obs = np.asarray(observation)
+        single = obs.ndim == 1
+        if single:
+            obs = obs[None]
+        n = obs.shape[0]
+        starts = np.ones(n, bool) if episode_start is None else np.atleast_1d(np.asarray(episode_start, bool))
+        u_base = None
+        if self.mode == "residual":
+            u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
+        a, _ = self.model.predict(self._features(obs, u_base), deterministic=deterministic)
+        a = np.asarray(a, dtype=np.float64).reshape(n, 2)
+        if self.mode == "residual":
+            r = self.residual
+            gate = residual_gate(obs[:, OBS_INDEX["t"]].astype(np.float64), r["t_off"], r["t_fade"])
+            act = residual_control(u_base, a, np.asarray(r["scale"]), self.u_max, gate)
+        else:
+            act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
+        return (act[0] if single else act), state
+
+
+def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> LoadedPolicy:
+    """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
+
+    :param path: the model folder.
+    :param env: the env (or vector env) it will act in, to build the base controller from *its*
+        declared facts and to map actions to *its* ``u_max``; ``None``: the training env
+        (``gym.make(config["env_id"], **config["env_kwargs"])``).
+    :param device: torch device for the model.
+    """
+    import gymnasium as gym
+
+    import chained_env  # noqa: F401  (registers the ids)
+
+    path = Path(path)
+    config = json.loads((path / "config.json").read_text())
+    if config.get("schema") != SCHEMA:
+        raise ValueError(f"{path / 'config.json'}: expected schema {SCHEMA!r}, got {config.get('schema')!r}")
+    model = _algo_class(config["algo"]).load(path / config["model_file"], device=device)
+    vecnorm = None
+    if config["normalize"]["obs"]:
+        with open(path / config["normalize"]["file"], "rb") as f:
+            vecnorm = pickle.load(f)
+        vecnorm.training = False
+    own_env = env is None
+    if own_env:
+        env = gym.make(config["env_id"], **config.get("env_kwargs", {}))
+    base = None
+    res = config.get("residual")
+    if config["mode"] == "residual":
+        base = make_base_policy(res["base_policy"], env, **res.get("base_kwargs", {}))
+    from baselines.policy import env_facts
+
+    u_max_env = env_facts(env).u_max
+    if own_env:
+        env.close()
+    return LoadedPolicy(model, config, base, vecnorm, u_max_env)
+
+
+# -- evaluation --------------------------------------------------------------------------------------
+def evaluate_control(
+    policy: Any,
+    seeds,
+    env_id: str = "ChainedTracking-v0",
+    env_kwargs: dict | None = None,
+    T: float | None = None,
+    deterministic: bool = True,
+) -> list[dict[str, Any]]:
+    """Roll ``policy`` once per seed (one batch on the native vector env); metrics per episode.
+
+    Episodes are seeded exactly as ``gym.make(env_id, **env_kwargs).reset(seed=s)`` would be.
+
+    :param policy: anything with SB3's ``predict`` returning normalised env actions.
+    :param seeds: the reset seeds (one episode each).
+    :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
+    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field.
+    """
+    import gymnasium as gym
+
+    from chained_env import PRESETS, ChainedTrackingVectorEnv
+    from chained_env.metrics import summarize
+
+    seeds = [int(s) for s in seeds]
+    preset = gym.spec(env_id).kwargs.get("preset", "default") if env_id in gym.registry else "default"
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r} of {env_id!r}")
+    venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
+    if T is None:
+        T = expert_times(None)[1]
+    obs, info = venv.reset(seed=seeds)
+    n = len(seeds)
+    ts, es, us, rs = [info["t"].copy()], [info["e"].copy()], [], []
+    done = np.zeros(n, bool)
+    length = np.full(n, venv.n_steps)
+    terminated = np.zeros(n, bool)
+    state, starts = None, np.ones(n, bool)
+    for k in range(venv.n_steps):
+        a, state = policy.predict(obs, state, starts, deterministic)
+        starts = np.zeros(n, bool)
+        obs, r, term, trunc, info = venv.step(np.asarray(a, dtype=np.float64))
+        ts.append(info["t"].copy()), es.append(info["e"].copy()), us.append(info["u"].copy()), rs.append(r.copy())
+        new_term = term & ~done
+        terminated |= new_term
+        length[new_term] = k + 1
+        done |= term | trunc
+        if done.all():
+            break
+    ts, es, us, rs = np.array(ts), np.array(es), np.array(us), np.array(rs)
+    p = venv.params
+    out = []
+    for i, s in enumerate(seeds):
+        m = length[i]
+        res = summarize(
+            ts[: m + 1, i],
+            es[: m + 1, i],
+            us[:m, i],
+            u_max=p.u_max,
+            dt=p.dt,
+            T=T,
+            rewards=rs[:m, i],
+            disturbance_bounds=venv.disturbance_bounds,
+            terminated=bool(terminated[i]),
+            horizon=p.horizon,
+            e_max=p.e_max,
+        )
+        out.append({"seed": s, **res.as_dict()})
+    venv.close()
+    return out
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Mean over episodes of every numeric metric (``success`` becomes the rate); medians for times."""
+    keys = [k for k in rows[0] if k != "seed"]
+    out = {}
+    for k in keys:
+        v = np.array([float(r[k]) for r in rows])
+        if k in ("settling_time", "settling_time_sigma1", "first_entry_time"):
+            out[k] = float(np.median(v))
+        else:
+            with np.errstate(invalid="ignore"):
+                out[k] = (
+                    float(np.mean(v))
+                    if np.all(np.isfinite(v)) or k in ("success", "terminated")
+                    else float(np.nanmean(np.where(np.isfinite(v), v, np.nan)))
+                )
+    out["n_episodes"] = len(rows)
+    return out

@@ -1,0 +1,586 @@
+"""Train an SB3 agent on the chained-form tracking env, directly or as a residual on an expert.
+
+    python -m train.train --algo sac --mode residual --seed 0
+    python -m train.train --algo sac --mode direct --seed 0 --total-timesteps 100000
+    python -m train.train --algo ppo --mode direct --bc-dataset data/expert.npz   # BC warm start
+    python -m train.train --help
+
+Reads top to bottom, CleanRL style: one dataclass :class:`Args` (every field documented and
+settable as ``--field-name``), the whole wrapper stack in :func:`make_env`, algorithm
+hyperparameters from the rl-zoo3 YAML in ``train/hyperparams/`` (the same file
+``python -m rl_zoo3.train -conf`` reads, so both paths train the same agent), and a run folder
+``runs/<run_name>/`` with TensorBoard logs and checkpoints. The trained policy goes to
+``--save-dir`` (default ``models/<run_name>``): ``model.zip`` (the best evaluation checkpoint),
+``vecnormalize.pkl`` (with ``--normalize``), ``config.json`` (schema in :mod:`train.policies`),
+``eval.json`` and ``evaluations.csv`` (the learning curve with the control metrics, and the
+expert's on the same seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import datetime as _dt
+import inspect
+import itertools
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
+
+
+@dataclass(frozen=True)
+class Args:
+    algo: str = "sac"
+    """SB3 algorithm: sac, td3, ppo, or tqc (sb3-contrib)."""
+    mode: str = "residual"
+    """direct (the agent's action is the normalised control) or residual (u = u_base + scale * a)."""
+    seed: int = 0
+    """Seed of torch, numpy and the training envs (env i gets seed + i)."""
+    total_timesteps: int = 0
+    """Env steps to train; 0: the YAML's n_timesteps."""
+    env_id: str = "ChainedTracking-v0"
+    """Gymnasium id (registered by chained_env)."""
+    dt: float = 0.01
+    """Control period in s (the env's default is 0.01)."""
+    w_rate: float = 0.0
+    """Weight of the action-rate penalty in the reward (EnvParams.w_rate); > 0 asks for less chattering."""
+    n_envs: int = 0
+    """Parallel training envs (DummyVecEnv); 0: the YAML's n_envs (default 1)."""
+    action_power: float = 1.0
+    """Direct mode: env action = sig(a)^action_power (PowerAction); 3 gives fine control near 0."""
+    obs_wrapper: str = "multiscale"
+    """Agent observation: raw (the env's 9 numbers) or multiscale (tanh(e/s) features, MultiScaleObservation)."""
+    normalize: str = "auto"
+    """VecNormalize the observations: on, off, or auto (as the YAML's normalize entry); statistics saved as vecnormalize.pkl."""
+    base_policy: str = "auto"
+    """Residual base controller: implicit, fixed_time, or auto (implicit when available)."""
+    residual_scale: tuple[float, float] = (20.0, 20.0)
+    """Residual authority in physical units per input (u1, u2)."""
+    residual_t_off: str = "Ts"
+    """Residual active only while t < t_off: a time in s, Ts or T of the base expert, or none (always on)."""
+    residual_t_fade: float = 0.0
+    """Linear fade-out of the residual after t_off, in s."""
+    append_base_action: bool = True
+    """Append the base's normalised action to the agent's observation (residual mode)."""
+    residual_init_scale: float = 0.01
+    """Residual mode: multiply the actor's last layer by this at start, so the residual starts near 0."""
+    hyperparams: str = ""
+    """rl-zoo3 YAML with the algorithm's hyperparameters; empty: train/hyperparams/<algo>[_residual].yml."""
+    bc_dataset: str = ""
+    """Expert dataset (.npz from train.export_expert) for a behaviour-cloning warm start of the actor; empty: none."""
+    bc_epochs: int = 20
+    """Behaviour-cloning epochs over the dataset."""
+    eval_freq: int = 10_000
+    """Evaluate the control metrics every this many env steps (and at the end)."""
+    eval_seeds: tuple[int, ...] = (100, 101, 102, 103, 104)
+    """Reset seeds of the evaluation episodes (disjoint from the final test seeds)."""
+    checkpoint_freq: int = 50_000
+    """Save a checkpoint every this many env steps under runs/<run_name>/checkpoints."""
+    max_wall_minutes: float = 0.0
+    """Stop training after this wall time (0: no limit); the steps actually done are recorded."""
+    save_dir: str = ""
+    """Where the policy is saved; empty: models/<run_name>."""
+    run_dir: str = "runs"
+    """Parent folder of TensorBoard logs and checkpoints."""
+    progress_bar: bool = True
+    """SB3's progress bar (tqdm + rich)."""
+    torch_threads: int = 1
+    """torch.set_num_threads (the machine is shared)."""
+    device: str = "cpu"
+    """torch device."""
+    verbose: int = 1
+    """SB3 verbosity."""
+
+
+# -- command line from the dataclass (field docstrings are the help) ---------------------------------
+def _field_docs(cls) -> dict[str, str]:
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in itertools.pairwise(body):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = str(nxt.value.value)
+    return docs
+
+
+def parse_args(argv: list[str] | None = None, cls=Args) -> Args:
+    """``Args`` from the command line: ``--field-name value``; booleans as ``--flag`` / ``--no-flag``."""
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
+    docs = _field_docs(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, ""), "dest": f.name}
+        ftype = f.type if not isinstance(f.type, str) else eval(f.type, {"tuple": tuple})
+        if ftype is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
+        elif getattr(ftype, "__origin__", None) is tuple:
+            inner = ftype.__args__[0]
+            nargs = "+" if ftype.__args__[-1] is Ellipsis else len(ftype.__args__)
+            parser.add_argument(flag, type=inner, nargs=nargs, **kw)
+        else:
+            parser.add_argument(flag, type=ftype, **kw)
+    ns = vars(parser.parse_args(argv))
+    ns = {k: tuple(v) if isinstance(v, list) else v for k, v in ns.items()}
+    return cls(**ns)
+
+
+def check_args(args: Args) -> None:
+    """Reject inconsistent settings with the rule and the values."""
+    if args.algo not in ("sac", "td3", "ppo", "tqc"):
+        raise ValueError(f"`algo` must be sac, td3, ppo or tqc, got {args.algo!r}")
+    if args.mode not in ("direct", "residual"):
+        raise ValueError(f"`mode` must be direct or residual, got {args.mode!r}")
+    if args.obs_wrapper not in ("raw", "multiscale"):
+        raise ValueError(f"`obs_wrapper` must be raw or multiscale, got {args.obs_wrapper!r}")
+    if args.base_policy not in ("auto", "implicit", "fixed_time"):
+        raise ValueError(f"`base_policy` must be auto, implicit or fixed_time, got {args.base_policy!r}")
+    if args.normalize not in ("auto", "on", "off"):
+        raise ValueError(f"`normalize` must be auto, on or off, got {args.normalize!r}")
+    if args.bc_dataset and args.mode != "direct":
+        raise ValueError(
+            f"the BC warm start is for direct mode (a residual starts at the expert already), got mode={args.mode!r}"
+        )
+    if args.action_power != 1.0 and args.mode != "direct":
+        raise ValueError(
+            f"`action_power` is for direct mode, got mode={args.mode!r} and action_power={args.action_power}"
+        )
+    if args.total_timesteps < 0 or args.n_envs < 0:
+        raise ValueError(f"`total_timesteps` and `n_envs` must be >= 0, got {args.total_timesteps} and {args.n_envs}")
+
+
+# -- hyperparameters (rl-zoo3 YAML) ------------------------------------------------------------------
+#: Keys of an rl-zoo3 entry that configure the env or the run, not the algorithm.
+ZOO_ONLY_KEYS = (
+    "n_timesteps",
+    "n_envs",
+    "policy",
+    "env_wrapper",
+    "normalize",
+    "env_kwargs",
+    "callback",
+    "vec_env_wrapper",
+    "frame_stack",
+    "normalize_kwargs",
+    "noise_type",
+    "noise_std",
+)
+
+
+def load_hyperparams(args: Args) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(algo_kwargs, zoo_entry)`` from the YAML (the entry of ``args.env_id``)."""
+    import yaml
+
+    path = (
+        Path(args.hyperparams)
+        if args.hyperparams
+        else HYPERPARAMS_DIR / (f"{args.algo}_residual.yml" if args.mode == "residual" else f"{args.algo}.yml")
+    )
+    entries = yaml.safe_load(path.read_text())
+    if args.env_id not in entries:
+        raise ValueError(f"{path}: no entry for env {args.env_id!r}; entries: {sorted(entries)}")
+    entry = dict(entries[args.env_id])
+    kwargs = {k: v for k, v in entry.items() if k not in ZOO_ONLY_KEYS}
+    if isinstance(kwargs.get("policy_kwargs"), str):
+        from torch import nn
+
+        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict, "nn": nn})
+    for k in ("train_freq",):
+        if isinstance(kwargs.get(k), list):
+            kwargs[k] = tuple(kwargs[k])
+    if entry.get("noise_type") is not None:  # as rl-zoo3 builds it
+        from stable_baselines3.common.noise import NormalActionNoise, OrnsteinUhlenbeckActionNoise
+
+        if entry["noise_type"] not in ("normal", "ornstein-uhlenbeck"):
+            raise ValueError(f"{path}: noise_type must be normal or ornstein-uhlenbeck, got {entry['noise_type']!r}")
+        cls = NormalActionNoise if entry["noise_type"] == "normal" else OrnsteinUhlenbeckActionNoise
+        kwargs["action_noise"] = cls(np.zeros(2), float(entry["noise_std"]) * np.ones(2))
+    return kwargs, {**entry, "_path": str(path)}
+
+
+def use_normalize(args: Args, zoo_entry: dict[str, Any]) -> bool:
+    """``--normalize on|off``, or with ``auto`` whether the YAML asks for VecNormalize."""
+    if args.normalize != "auto":
+        return args.normalize == "on"
+    return bool(zoo_entry.get("normalize", False))
+
+
+# -- the env ----------------------------------------------------------------------------------------
+def env_kwargs(args: Args) -> dict[str, Any]:
+    """The EnvParams overrides of this run (recorded in config.json)."""
+    kw: dict[str, Any] = {}
+    if args.dt != 0.01:
+        kw["dt"] = args.dt
+    if args.w_rate:
+        kw["w_rate"] = args.w_rate
+    return kw
+
+
+def t_off_value(args: Args, base) -> float | None:
+    """``residual_t_off`` as a time in s (``None``: always on)."""
+    from train.policies import expert_times
+
+    if args.residual_t_off.lower() == "none":
+        return None
+    if args.residual_t_off in ("Ts", "T"):
+        ts, T = expert_times(base)
+        return ts if args.residual_t_off == "Ts" else T
+    return float(args.residual_t_off)
+
+
+def base_name(args: Args) -> str:
+    from train.policies import default_base_policy
+
+    return default_base_policy() if args.base_policy == "auto" else args.base_policy
+
+
+def make_env(args: Args, seed: int):
+    """One training env, the whole wrapper stack in view (SB3's Monitor outermost)."""
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+
+    import chained_env  # noqa: F401  (registers the ids)
+    from chained_env.wrappers import MultiScaleObservation, PowerAction, ResidualAction
+    from train.policies import make_base_policy
+
+    def thunk():
+        env = gym.make(args.env_id, **env_kwargs(args))
+        if args.mode == "residual":
+            base = make_base_policy(base_name(args), env)
+            env = ResidualAction(
+                env,
+                base,
+                scale=args.residual_scale,
+                append_base_action=args.append_base_action,
+                t_off=t_off_value(args, base),
+                t_fade=args.residual_t_fade,
+            )
+        if args.action_power != 1.0:
+            env = PowerAction(env, args.action_power)
+        if args.obs_wrapper == "multiscale":
+            env = MultiScaleObservation(env)
+        env = Monitor(env)
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+        return env
+
+    return thunk
+
+
+def model_config(args: Args, run_name: str, u_max, obs_high, normalize: bool) -> dict[str, Any]:
+    """The ``config.json`` of :mod:`train.policies` (without the timing fields)."""
+    from chained_env.wrappers import MULTISCALE_SCALES
+    from train.policies import SCHEMA
+
+    residual = None
+    if args.mode == "residual":
+        import gymnasium as gym
+
+        from train.policies import make_base_policy
+
+        env = gym.make(args.env_id, **env_kwargs(args))
+        residual = {
+            "base_policy": base_name(args),
+            "base_kwargs": {},
+            "scale": list(args.residual_scale),
+            "t_off": t_off_value(args, make_base_policy(base_name(args), env)),
+            "t_fade": args.residual_t_fade,
+            "append_base_action": args.append_base_action,
+        }
+    return {
+        "schema": SCHEMA,
+        "name": run_name,
+        "env_id": args.env_id,
+        "env_kwargs": env_kwargs(args),
+        "algo": args.algo,
+        "mode": args.mode,
+        "model_file": "model.zip",
+        "u_max": [float(v) for v in u_max],
+        "obs_high": [float(v) for v in obs_high],
+        "observation": {
+            "wrapper": args.obs_wrapper,
+            "scales": list(MULTISCALE_SCALES) if args.obs_wrapper == "multiscale" else [],
+        },
+        "action": {"power": args.action_power},
+        "normalize": {"obs": normalize, "file": "vecnormalize.pkl" if normalize else None},
+        "residual": residual,
+        "args": dataclasses.asdict(args),
+    }
+
+
+def versions() -> dict[str, str]:
+    import gymnasium
+    import stable_baselines3
+    import torch
+
+    import chained_env
+
+    out = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "gymnasium": gymnasium.__version__,
+        "chained_env": chained_env.__version__,
+    }
+    try:
+        import sb3_contrib
+
+        out["sb3_contrib"] = sb3_contrib.__version__
+    except ImportError:
+        pass
+    return out
+
+
+# -- near-zero residual at start, behaviour cloning --------------------------------------------------
+def shrink_last_layer(model, factor: float) -> None:
+    """Scale the actor's output layer by ``factor`` (biases to 0): the policy starts near a = 0."""
+    import torch
+
+    with torch.no_grad():
+        if hasattr(model, "actor") and hasattr(model.actor, "mu"):  # SAC, TQC, TD3
+            mu = model.actor.mu
+            layers = [
+                m for m in (mu if isinstance(mu, torch.nn.Sequential) else [mu]) if isinstance(m, torch.nn.Linear)
+            ]
+            layers[-1].weight.mul_(factor)
+            layers[-1].bias.zero_()
+            if hasattr(model, "actor_target"):
+                model.actor_target.load_state_dict(model.actor.state_dict())
+        elif hasattr(model.policy, "action_net"):  # PPO
+            model.policy.action_net.weight.mul_(factor)
+            model.policy.action_net.bias.zero_()
+
+
+def agent_features(args: Args, obs_high, venv=None):
+    """``raw observations (N, 9) -> agent observations`` for direct mode (BC data), as make_env's wrappers
+    and VecNormalize compute them. With VecNormalize, its statistics are first fitted on the data."""
+    from chained_env.wrappers import multiscale_features
+
+    def features(obs):
+        x = (
+            multiscale_features(obs, np.asarray(obs_high))
+            if args.obs_wrapper == "multiscale"
+            else obs.astype(np.float32)
+        )
+        if venv is not None and hasattr(venv, "obs_rms"):
+            venv.obs_rms.update(x)
+            x = venv.normalize_obs(x)
+        return x
+
+    return features
+
+
+# -- evaluation callback -----------------------------------------------------------------------------
+def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary: dict, start_time: float):
+    import gymnasium as gym
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from train.policies import LoadedPolicy, aggregate, evaluate_control, make_base_policy
+
+    class ControlEvalCallback(BaseCallback):
+        """Every ``eval_freq`` steps: control metrics on the eval seeds, next to the expert's.
+
+        Logs ``eval/*`` and ``expert/*`` to TensorBoard, appends a row to ``evaluations.csv`` and keeps
+        the best model (highest success rate, then lowest ISE) as ``model.zip``.
+        """
+
+        KEYS = (
+            "success",
+            "ise",
+            "settling_time",
+            "chatter_u1",
+            "chatter_u2",
+            "effort_l2_u1",
+            "effort_l2_u2",
+            "peak_u2",
+            "rms_after_T",
+            "episode_return",
+        )
+
+        def __init__(self):
+            super().__init__()
+            self.best: tuple[float, float] | None = None
+            self.last_eval = -1
+            self.rows: list[dict] = []
+            env = gym.make(args.env_id, **env_kwargs(args))
+            self.base = make_base_policy(config["residual"]["base_policy"], env) if config["residual"] else None
+            self.wall_stop = args.max_wall_minutes * 60.0 if args.max_wall_minutes > 0 else None
+
+        def evaluate(self):
+            vn = self.model.get_vec_normalize_env()
+            pol = LoadedPolicy(self.model, config, self.base, vn)
+            summary = aggregate(evaluate_control(pol, args.eval_seeds, args.env_id, env_kwargs(args)))
+            row = {
+                "timesteps": self.num_timesteps,
+                "wall_s": time.time() - start_time,
+                **{k: summary[k] for k in self.KEYS},
+            }
+            self.rows.append(row)
+            for k in self.KEYS:
+                self.logger.record(f"eval/{k}", summary[k])
+                self.logger.record(f"expert/{k}", expert_summary[k])
+            header = not (save_dir / "evaluations.csv").exists()
+            with open(save_dir / "evaluations.csv", "a") as f:
+                if header:
+                    f.write(",".join(row) + "\n")
+                f.write(",".join(f"{v:.6g}" for v in row.values()) + "\n")
+            score = (summary["success"], -summary["ise"])
+            if self.best is None or score > self.best:
+                self.best = score
+                self.model.save(save_dir / "model.zip")
+                if vn is not None:
+                    vn.save(str(save_dir / "vecnormalize.pkl"))
+            if self.verbose or args.verbose:
+                print(
+                    f"[eval] t={self.num_timesteps} success={summary['success']:.2f} ise={summary['ise']:.4g} "
+                    f"chatter_u2={summary['chatter_u2']:.4g} | expert success={expert_summary['success']:.2f} "
+                    f"ise={expert_summary['ise']:.4g} chatter_u2={expert_summary['chatter_u2']:.4g}",
+                    flush=True,
+                )
+            self.last_eval = self.num_timesteps
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps - max(self.last_eval, 0) >= args.eval_freq:
+                self.evaluate()
+            if self.wall_stop is not None and time.time() - start_time > self.wall_stop:
+                print(f"[train] wall-time budget of {args.max_wall_minutes} min reached at {self.num_timesteps} steps")
+                return False
+            return True
+
+        def _on_training_end(self) -> None:
+            if self.last_eval != self.num_timesteps:
+                self.evaluate()
+
+    return ControlEvalCallback()
+
+
+# -- main ---------------------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> Path:
+    args = parse_args(argv)
+    check_args(args)
+    import gymnasium as gym
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    import chained_env  # noqa: F401
+    from train.policies import _algo_class, aggregate, evaluate_control, make_base_policy
+
+    torch.set_num_threads(args.torch_threads)
+    set_random_seed(args.seed)
+    algo_kwargs, zoo_entry = load_hyperparams(args)
+    total = args.total_timesteps or int(float(zoo_entry["n_timesteps"]))
+    n_envs = args.n_envs or int(zoo_entry.get("n_envs", 1))
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_name = f"{args.env_id}__{args.algo}__{args.mode}__s{args.seed}__{stamp}"
+    save_dir = Path(args.save_dir or Path("models") / run_name)
+    save_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("evaluations.csv", "vecnormalize.pkl"):
+        (save_dir / stale).unlink(missing_ok=True)
+    run_dir = Path(args.run_dir) / run_name
+
+    venv = DummyVecEnv([make_env(args, args.seed + i) for i in range(n_envs)])
+    normalize = use_normalize(args, zoo_entry)
+    if normalize:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=False, gamma=algo_kwargs.get("gamma", 0.99))
+    probe = gym.make(args.env_id, **env_kwargs(args))
+    u_max, obs_high = probe.unwrapped.u_max, probe.unwrapped.observation_space.high
+    config = model_config(args, save_dir.name, u_max, obs_high, normalize)
+    command = " ".join(["python -m train.train", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
+    print(f"[train] {run_name}: {total} steps, {n_envs} env(s), hyperparams {zoo_entry['_path']}", flush=True)
+
+    # The expert's metrics on the eval seeds, for the learning curves' reference line.
+    expert_name = base_name(args)
+    expert = make_base_policy(expert_name, probe)
+    expert_summary = aggregate(evaluate_control(expert, args.eval_seeds, args.env_id, env_kwargs(args)))
+
+    model = _algo_class(args.algo)(
+        zoo_entry.get("policy", "MlpPolicy"),
+        venv,
+        seed=args.seed,
+        device=args.device,
+        tensorboard_log=str(run_dir / "tb"),
+        verbose=args.verbose,
+        **algo_kwargs,
+    )
+    bc_info = {}
+    if args.mode == "residual" and args.residual_init_scale != 1.0:
+        shrink_last_layer(model, args.residual_init_scale)
+    if args.bc_dataset:
+        from train.export_expert import behaviour_clone
+
+        bc_info = behaviour_clone(
+            model,
+            args.bc_dataset,
+            agent_features(args, obs_high, venv if normalize else None),
+            epochs=args.bc_epochs,
+            seed=args.seed,
+            action_power=args.action_power,
+        )
+        print(f"[train] behaviour cloning: {bc_info}", flush=True)
+
+    start = time.time()
+    eval_cb = make_eval_callback(args, config, save_dir, expert_summary, start)
+    ckpt = CheckpointCallback(
+        max(args.checkpoint_freq // n_envs, 1),
+        str(run_dir / "checkpoints"),
+        name_prefix="model",
+        save_vecnormalize=normalize,
+    )
+    model.learn(total, callback=CallbackList([eval_cb, ckpt]), tb_log_name="tb", progress_bar=args.progress_bar)
+    wall = time.time() - start
+
+    config.update(
+        command=command,
+        seed=args.seed,
+        total_timesteps=int(model.num_timesteps),
+        requested_timesteps=total,
+        n_envs=n_envs,
+        wall_time_s=round(wall, 1),
+        versions=versions(),
+        hyperparams=algo_kwargs_jsonable(algo_kwargs),
+        hyperparams_file=os.path.relpath(zoo_entry["_path"]),
+        run_dir=str(run_dir),
+        bc=bc_info or None,
+        selected="best evaluation checkpoint (success rate, then ISE) on eval_seeds",
+        created=_dt.datetime.now().isoformat(timespec="seconds"),
+    )
+    (save_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    (save_dir / "eval.json").write_text(
+        json.dumps(
+            {
+                "eval_seeds": list(args.eval_seeds),
+                "expert": {"name": expert_name, **expert_summary},
+                "best": max(eval_cb.rows, key=lambda r: (r["success"], -r["ise"])) if eval_cb.rows else None,
+                "curve": eval_cb.rows,
+            },
+            indent=2,
+            default=float,
+        )
+        + "\n"
+    )
+    print(f"[train] done in {wall:.0f} s; saved to {save_dir}", flush=True)
+    venv.close()
+    return save_dir
+
+
+def algo_kwargs_jsonable(kwargs: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(json.dumps(kwargs, default=str))
+
+
+if __name__ == "__main__":
+    main()
