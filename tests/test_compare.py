@@ -90,11 +90,19 @@ def test_list_prints_scenarios_and_policies(capsys):
 def test_update_docs_writes_the_fragment_and_figures(tmp_path, monkeypatch):
     monkeypatch.setattr(compare, "REPO", tmp_path)
     monkeypatch.setattr(compare, "DOCS_FIGURES", ("errors_dt_5e-2", "bars_success"))
+    doc = tmp_path / "docs/comparison.md"
+    doc.parent.mkdir()
+    doc.write_text("intro\n<!-- compare-table:begin -->\nold\n<!-- compare-table:end -->\noutro\n"
+                   "<!-- compare-scenarios:begin --><!-- compare-scenarios:end -->\n")
     rc = compare.main(["--scenarios", "dt_5e-2", "--seeds", "1", "--policies", "zero", "--out", str(tmp_path / "o"),
                        "--update-docs"])
     assert rc == 0
     frag = (tmp_path / "docs/results/compare_quick.md").read_text()
-    assert "python -m train.compare" in frag and "--update-docs" not in frag and "| dt_5e-2 | zero |" in frag
+    assert "python -m train.compare --scenarios dt_5e-2" in frag and "--update-docs" in frag and "| dt_5e-2 | zero |" in frag
+    assert str(tmp_path / "o") not in frag
+    text = doc.read_text()
+    assert text.startswith("intro\n") and text.count("outro") == 1 and "old" not in text and "| dt_5e-2 | zero |" in text
+    assert "| ref_circle | reference |" in text
     assert (tmp_path / "docs/figures/compare_errors_dt_5e-2.png").is_file()
     assert (tmp_path / "docs/figures/compare_bars_success.png").is_file()
 

@@ -86,7 +86,7 @@ class Args:
     figures: bool = True
     """Write the PNG figures (--no-figures to skip them)."""
     update_docs: bool = False
-    """Also write docs/results/compare_quick.md and docs/figures/compare_*.png."""
+    """Also write docs/results/compare_quick.md, docs/figures/compare_*.png and the marked blocks of docs/comparison.md."""
     bootstrap: int = 2000
     """Bootstrap resamples for the 95% CIs (fixed generator: same episodes, same intervals)."""
     device: str = "cpu"
@@ -533,12 +533,56 @@ def command_line(argv: list[str] | None) -> str:
     return "python -m train.compare " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
 
 
-def docs_fragment(table_md: str, command: str, args: Args, n_seeds_note: str, timing: float) -> str:
-    return (
-        f"Suite {SUITE_VERSION} (fingerprint `{suite_fingerprint()}`), {n_seeds_note}; "
-        f"mean [95% bootstrap CI] per metric; wall time {timing:.0f} s on this machine.\n"
-        f"Regenerate with:\n\n```bash\n{command}\n```\n\n{table_md}\n"
+def docs_command(argv: list[str] | None) -> str:
+    """The command as run, without ``--out DIR`` (where a rerun writes does not matter)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--out" in args:
+        i = args.index("--out")
+        del args[i : i + 2]
+    return command_line(args)
+
+
+def scenarios_markdown() -> str:
+    """The suite as a markdown table (name, family, env, keyword arguments, seeds, in --quick)."""
+    lines = [f"Suite {SUITE_VERSION}, fingerprint `{suite_fingerprint()}`; every scenario runs 10 s.", "",
+             "| scenario | family | description | env | kwargs | seeds | quick |", "|---|---|---|---|---|---|---|"]
+    for s in SUITE.values():
+        kw = ", ".join(f"{k}={v!r}" for k, v in s.kwargs.items()) or "-"
+        seeds = f"{s.seeds[0]}" if s.deterministic else f"{s.seeds[0]}..{s.seeds[-1]}"
+        lines.append(f"| {s.name} | {s.family} | {s.description} | {s.env_id} | `{kw}` | {seeds} | {'yes' if s.name in QUICK else ''} |")
+    return "\n".join(lines)
+
+
+def replace_between(path: Path, tag: str, body: str) -> bool:
+    """Replace the text between ``<!-- tag:begin -->`` and ``<!-- tag:end -->`` in ``path``; False if absent."""
+    if not path.is_file():
+        return False
+    text = path.read_text()
+    begin, end = f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
+    if begin not in text or end not in text:
+        return False
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{begin}\n{body}\n{end}{tail}")
+    return True
+
+
+def update_docs(title: str, table_md: str, command: str, seeds_note: str, seconds: float, figures: list[Path]) -> None:
+    """``docs/results/compare_quick.md``, ``docs/figures/compare_*.png``, and the marked blocks of
+    ``docs/comparison.md`` and ``README.md`` (``compare-table``, ``compare-scenarios``), where present."""
+    (REPO / "docs/results").mkdir(parents=True, exist_ok=True)
+    (REPO / "docs/figures").mkdir(parents=True, exist_ok=True)
+    block = (
+        f"{title}. Wall time {seconds:.0f} s on this machine. Regenerate (tables, figures and this block) with:\n\n"
+        f"```bash\n{command}\n```\n\n{table_md}"
     )
+    (REPO / "docs/results/compare_quick.md").write_text(f"# Comparison ({seeds_note})\n\n{block}\n")
+    for f in figures:
+        if f.stem in DOCS_FIGURES:
+            shutil.copyfile(f, REPO / "docs/figures" / f"compare_{f.name}")
+    for doc in (REPO / "docs/comparison.md", REPO / "README.md"):
+        replace_between(doc, "compare-table", block)
+        replace_between(doc, "compare-scenarios", scenarios_markdown())
 
 
 # -- main --------------------------------------------------------------------------------------------
@@ -619,13 +663,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
     }
     (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
     if args.update_docs:
-        (REPO / "docs/results").mkdir(parents=True, exist_ok=True)
-        (REPO / "docs/figures").mkdir(parents=True, exist_ok=True)
-        frag = docs_fragment(table_md, command_line(argv).replace(" --update-docs", ""), args, seeds_note, total)
-        (REPO / "docs/results/compare_quick.md").write_text(f"# {title}\n\n{frag}")
-        for f in figures:
-            if f.stem in DOCS_FIGURES:
-                shutil.copyfile(f, REPO / "docs/figures" / f"compare_{f.name}")
+        update_docs(title, table_md, docs_command(argv), seeds_note, total, figures)
     print(f"wrote {out}/ (episodes.csv, summary.csv, results.json, table.md, {len(figures)} figures) "
           f"in {total:.1f} s", file=sys.stderr)
     return out
