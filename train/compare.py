@@ -441,7 +441,7 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         axes[0].set_title(f"{s}: {scen.description}\n(seed {eps[0].seed}; dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
         axes[0].legend(fontsize=7, ncol=min(4, len(eps)), loc="upper right")
         axes[-1].set_xlabel("t [s]")
-        fig.tight_layout()
+        fig.subplots_adjust(left=0.1, right=0.98, top=0.93, bottom=0.07, hspace=0.12)
         save(fig, f"errors_{s}")
 
         fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
@@ -453,7 +453,7 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         axes[0].set_title(f"{s}: controls (seed {eps[0].seed})", fontsize=9)
         axes[0].legend(fontsize=7, ncol=min(4, len(eps)), loc="upper right")
         axes[-1].set_xlabel("t [s]")
-        fig.tight_layout()
+        fig.subplots_adjust(left=0.1, right=0.98, top=0.92, bottom=0.11, hspace=0.12)
         save(fig, f"controls_{s}")
 
         fig, ax = plt.subplots(figsize=(7, 5))
@@ -469,7 +469,7 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         ax.set_ylabel("x3")
         ax.set_title(f"{s}: plane path (x1, x3) (seed {eps[0].seed})", fontsize=9)
         ax.legend(fontsize=7)
-        fig.tight_layout()
+        fig.subplots_adjust(left=0.1, right=0.97, top=0.93, bottom=0.1)
         save(fig, f"paths_{s}")
 
     idx = _index(summary)
@@ -492,9 +492,9 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
             ax.set_yscale("log")
         ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
         desc, better = METRICS[metric]
-        ax.set_title(f"{metric}: {desc} ({better} is better); mean and 95% bootstrap CI", fontsize=9)
+        ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds)", fontsize=9)
         ax.legend(fontsize=7, ncol=min(4, len(policies)))
-        fig.tight_layout()
+        fig.subplots_adjust(left=0.08, right=0.99, top=0.86, bottom=0.25)
         save(fig, f"bars_{metric}")
     return written
 
