@@ -1,0 +1,326 @@
+"""Measure the targets of the implicit expert (issue 3) and write them as a Markdown table.
+
+``python -m baselines.bench_implicit [--quick] [--out docs/results/implicit_targets.md]``
+
+Prints each target, the measured value and pass/fail, and writes the same table. Runs use the
+paper's gains, reference and disturbance amplitudes; controls are unsaturated (``u_max`` = 1e300)
+except in the last section, which runs ``ChainedTracking-v0`` itself (``u_max = (50, 2500)``).
+Bands: ``|e1| < 1e-2``, ``|e2| < 5e-2`` (Sigma1), ``|e3| < 5e-2``, ``|e4| < 0.1`` (Sigma2); "settled
+before Ts" means inside from some sample ``<= Ts`` to the end of the 10 s horizon. The random runs
+draw ``|e0|`` log-uniformly in [1e-2, 1e3] (direction uniform on the sphere) and the disturbance
+phases uniformly. Divergence: a non-finite state, or a final error above ``10 max(1, |e0|_inf)``.
+The full run takes a few minutes on one core (``--quick``: under a minute, fewer random runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from chained_env.disturbances import paper_disturbance, random_phase_disturbance
+from chained_env.dynamics import zoh_step
+from chained_env.env import observe
+from chained_env.references import PaperReference
+
+from .dt_map import UNSATURATED, random_initial_errors, rollout
+from .fixed_time import FixedTimeExpert
+from .implicit import ImplicitFixedTimeExpert
+
+__all__ = ["Target", "main", "measure_targets"]
+
+PAPER_X0 = np.array([10.0, 1.0, 3.0, 1.0])
+HORIZON = 10.0
+
+
+@dataclass
+class Target:
+    """One line of the table: what is required, what was measured, whether it holds."""
+
+    name: str
+    required: str
+    measured: str
+    passed: bool | None  # None: reported, no pass/fail
+
+
+def _paper_e0(ref) -> np.ndarray:
+    return (PAPER_X0 - ref.state(0.0))[None]
+
+
+def _implicit(dt, ref, **kw):
+    return ImplicitFixedTimeExpert(dt=dt, u_max=UNSATURATED, reference=ref, **kw)
+
+
+def _fmt(v) -> str:
+    return np.array2string(np.asarray(v), precision=3, separator=", ", floatmode="maxprec")
+
+
+def _cost_per_env_step(n: int, steps: int, seed: int = 0) -> dict[str, float]:
+    """Cost (µs per env-step) of ``control`` in a closed loop of ``n`` envs at ``dt = 1e-2``.
+
+    Both the process CPU time (the cost itself: numpy's element-wise loops are single-threaded)
+    and the wall-clock time (inflated when other processes share the cores) are returned, as the
+    mean over the episode and the median over the steps after ``Ts`` (both solves active).
+    """
+    ref = PaperReference()
+    dt = 1e-2
+    rng = np.random.default_rng(seed)
+    e0 = random_initial_errors(rng, n, 1e-2, 1e3)
+    dist = random_phase_disturbance().realize(rng, (n,))
+    pol = _implicit(dt, ref)
+    lo, hi = np.full(9, -np.inf), np.full(9, np.inf)
+    x = ref.state(0.0) + e0
+    state = None
+    wall, cpu = [], []
+    for k in range(steps):
+        t = k * dt
+        xr = ref.state(t)
+        obs = observe(x - xr, xr[None], ref.control(t)[None], np.full(n, t), lo, hi).astype(np.float64)
+        w0, c0 = time.perf_counter(), time.process_time()
+        u, state = pol.control(obs, state, None)
+        cpu.append(time.process_time() - c0)
+        wall.append(time.perf_counter() - w0)
+        x = zoh_step(x, u, np.full(n, t), dt, dist)
+    k_late = int(np.ceil(pol.Ts / dt)) + 1
+    out = {}
+    for name, v in (("cpu", cpu), ("wall", wall)):
+        v = np.array(v) * 1e6 / n
+        out[f"{name}_mean"] = float(v.mean())
+        out[f"{name}_late"] = float(np.median(v[k_late:])) if v.size > k_late else float("nan")
+    return out
+
+
+def _rl_default_report(n: int, seed: int = 0) -> list[Target]:
+    """``ChainedTracking-v0`` itself (vector env, u_max = (50, 2500)): peak |u| and saturation."""
+    from chained_env.vector_env import ChainedTrackingVectorEnv
+
+    out = []
+    variants = {
+        "explicit (FixedTimeExpert)": lambda env: FixedTimeExpert.for_env(env),
+        "implicit (default)": lambda env: ImplicitFixedTimeExpert.for_env(env),
+        "implicit, cancel_first_stage=True": lambda env: ImplicitFixedTimeExpert.for_env(env, cancel_first_stage=True),
+    }
+    for name, make in variants.items():
+        env = ChainedTrackingVectorEnv(n, autoreset_mode="Disabled")
+        pol = make(env)
+        obs, info = env.reset(seed=seed)
+        umax = np.asarray(env.u_max, dtype=np.float64)
+        peak = np.zeros((n, 2))
+        e_hist = [info["e"]]
+        alive = np.ones(n, dtype=bool)
+        terminated = np.zeros(n, dtype=bool)
+        state, start = None, np.ones(n, dtype=bool)
+        for _ in range(env.n_steps):
+            action, state = pol.predict(obs, state=state, episode_start=start)
+            start = np.zeros(n, dtype=bool)
+            obs, _, term, trunc, info = env.step(action)
+            peak = np.where(alive[:, None], np.maximum(peak, np.abs(info["u"])), peak)
+            e_hist.append(np.where(alive[:, None], info["e"], np.inf))
+            terminated |= alive & term
+            alive &= ~(term | trunc)
+            if not alive.any():
+                break
+        env.close()
+        e_hist = np.stack(e_hist)
+        t = np.arange(len(e_hist)) * env.dt
+        inside = np.all(np.abs(e_hist) < np.array([1e-2, 5e-2, 5e-2, 0.1]), axis=-1)
+        out_idx = np.where(~inside, np.arange(len(t))[:, None], -1).max(axis=0)
+        settled = (~terminated) & inside[-1] & (t[np.minimum(out_idx + 1, len(t) - 1)] <= 2.0 * pol.Ts)
+        sat = peak >= umax * (1 - 1e-9)
+        pct = np.percentile(peak[:, 1], [50, 90, 99, 100])
+        out.append(
+            Target(
+                f"ChainedTracking-v0, {n} episodes, {name}",
+                "report peak |u2| and saturation",
+                f"peak |u2| p50/p90/p99/max = {_fmt(pct.round(0))}; episodes saturating u2 (2500): "
+                f"{sat[:, 1].mean():.1%}, u1 (50): {sat[:, 0].mean():.1%}; terminated: {terminated.sum()}; "
+                f"settled within T: {settled.mean():.1%}",
+                None,
+            )
+        )
+    return out
+
+
+def measure_targets(quick: bool = False, seed: int = 0, progress: bool = True) -> list[Target]:
+    """Run every measurement of the issue's target list and return the table rows."""
+    ref = PaperReference()
+    e0p = _paper_e0(ref)
+    pol0 = _implicit(1e-2, ref)
+    Ts, T = pol0.Ts, pol0.T
+    n_random = 64 if quick else 500
+    rows: list[Target] = []
+
+    def log(msg):
+        if progress:
+            print(f"  .. {msg}", flush=True)
+
+    # 1. Paper scenario at RL periods.
+    log("paper scenario at dt = 1e-2 .. 1e-1")
+    paper = {}
+    for dt in (1e-2, 2e-2, 5e-2, 1e-1):
+        paper[dt] = rollout(_implicit(dt, ref), e0p, dt, HORIZON, paper_disturbance(), ref, t_res=T)
+    bad = {dt: (bool(r.diverged[0]), bool(r.any_nan[0])) for dt, r in paper.items()}
+    rows.append(
+        Target(
+            "paper scenario, dt in {1e-2, 2e-2, 5e-2, 1e-1}: divergence / NaN",
+            "0 / 0",
+            ", ".join(f"dt={dt:g}: {int(d)}/{int(n)}" for dt, (d, n) in bad.items()),
+            not any(d or n for d, n in bad.values()),
+        )
+    )
+
+    # 2. Random initial errors.
+    rng = np.random.default_rng(seed)
+    e0r = random_initial_errors(rng, n_random, 1e-2, 1e3)
+    dist_r = random_phase_disturbance().realize(rng, (n_random,))
+    rand = {}
+    for dt in (1e-2, 5e-2):
+        log(f"{n_random} random initial errors at dt = {dt:g}")
+        rand[dt] = rollout(_implicit(dt, ref), e0r, dt, HORIZON, dist_r, ref, t_res=T)
+    for dt, r in rand.items():
+        rows.append(
+            Target(
+                f"{n_random} random |e0| in [1e-2, 1e3], dt={dt:g}: divergence / NaN",
+                "0 / 0" + ("" if n_random >= 500 else " over >= 500 runs (--quick: not checked)"),
+                f"{int(r.diverged.sum())} / {int(r.any_nan.sum())}",
+                bool(not r.diverged.any() and not r.any_nan.any()) if n_random >= 500 else None,
+            )
+        )
+
+    # 3. Sigma1 before Ts, up to dt = 5e-2.
+    ts1 = [paper[dt].t_settle1[0] for dt in (1e-2, 2e-2, 5e-2)] + [rand[dt].t_settle1.max() for dt in rand]
+    worst = max(ts1)
+    rows.append(
+        Target(
+            "Sigma1 settled before Ts in all runs above with dt <= 5e-2",
+            f"latest settling <= Ts = {Ts:.3f} s",
+            f"latest Sigma1 settling {worst:.3f} s (paper: "
+            + ", ".join(f"{paper[dt].t_settle1[0]:.2f}" for dt in (1e-2, 2e-2, 5e-2))
+            + f"; random: {rand[1e-2].t_settle1.max():.2f}, {rand[5e-2].t_settle1.max():.2f})",
+            bool(worst <= Ts),
+        )
+    )
+
+    # 4. Sigma2 before T at dt = 1e-2.
+    p2 = paper[1e-2].t_settle2[0]
+    frac = float(np.mean(rand[1e-2].t_settle2 <= T))
+    rows.append(
+        Target(
+            "dt=1e-2: Sigma2 settled before T (paper scenario; random runs)",
+            f"paper <= T = {T:.3f} s; >= 99% of random runs",
+            f"paper {p2:.3f} s; random {frac:.1%} (latest {rand[1e-2].t_settle2.max():.3f} s)",
+            bool(p2 <= T and frac >= 0.99),
+        )
+    )
+
+    # 5. Chattering at dt = 1e-3.
+    log("chattering at dt = 1e-3 (paper scenario, explicit and implicit)")
+    dt = 1e-3
+    ex3 = rollout(FixedTimeExpert(u_max=UNSATURATED), e0p, dt, HORIZON, paper_disturbance(), ref, t_res=T)
+    im3 = rollout(_implicit(dt, ref), e0p, dt, HORIZON, paper_disturbance(), ref, t_res=T)
+    ratio = im3.chatter[0] / ex3.chatter[0]
+    rows.append(
+        Target(
+            "dt=1e-3: chattering index (mean |du| per step after T), implicit / explicit, per input",
+            "<= 1% for u1 and u2",
+            f"u1: {im3.chatter[0, 0]:.3g} / {ex3.chatter[0, 0]:.3g} = {ratio[0]:.2%}; "
+            f"u2: {im3.chatter[0, 1]:.3g} / {ex3.chatter[0, 1]:.3g} = {ratio[1]:.2%}",
+            bool(np.all(ratio <= 0.01)),
+        )
+    )
+
+    # 6. Residual at dt = 1e-2.
+    ex2 = rollout(FixedTimeExpert(u_max=UNSATURATED), e0p, 1e-2, HORIZON, paper_disturbance(), ref, t_res=T)
+    gain = ex2.residual[0] / paper[1e-2].residual[0]
+    rows.append(
+        Target(
+            "dt=1e-2: residual max |e_i| over [T, 10 s], explicit / implicit (paper scenario)",
+            ">= 30x for e1..e4",
+            f"explicit {_fmt(ex2.residual[0])}, implicit {_fmt(paper[1e-2].residual[0])}: ratio {_fmt(gain.round(1))}",
+            bool(np.all(gain >= 30)),
+        )
+    )
+    noest = rollout(_implicit(1e-2, ref, estimate=False), e0p, 1e-2, HORIZON, paper_disturbance(), ref, t_res=T)
+    rows.append(
+        Target(
+            "dt=1e-2, estimate=False: residual ratio explicit / implicit",
+            "report",
+            f"implicit {_fmt(noest.residual[0])}: ratio {_fmt((ex2.residual[0] / noest.residual[0]).round(1))}",
+            None,
+        )
+    )
+
+    # 7. Sigma2 residual at dt = 5e-2 against the physical floor.
+    floor = 10.0 * 5e-2
+    rows.append(
+        Target(
+            "dt=5e-2: Sigma2 residual max(|e3|, |e4|) over [T, 10 s] vs the floor d2max dt",
+            f"report (floor {floor:g})",
+            f"paper: |e3| {paper[5e-2].residual[0, 2]:.3g}, |e4| {paper[5e-2].residual[0, 3]:.3g}; random (worst): "
+            f"|e3| {rand[5e-2].residual[:, 2].max():.3g}, |e4| {rand[5e-2].residual[:, 3].max():.3g}",
+            None,
+        )
+    )
+
+    # 8. Cost.
+    log("batched cost at N = 4096")
+    c = _cost_per_env_step(4096, 300 if quick else 1000, seed)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    rows.append(
+        Target(
+            "batched cost of control(), N = 4096, dt = 1e-2 closed loop (CPU time)",
+            "<= 1 µs per env-step",
+            f"CPU {c['cpu_mean']:.2f} µs mean over the episode, {c['cpu_late']:.2f} µs median after Ts; "
+            f"wall clock {c['wall_mean']:.2f} / {c['wall_late']:.2f} µs (numpy {np.__version__}, "
+            f"{platform.machine()}, load average {load:.1f} on {os.cpu_count()} cores)",
+            bool(c["cpu_mean"] <= 1.0 and c["cpu_late"] <= 1.0),
+        )
+    )
+
+    # 9. The RL default env.
+    log("ChainedTracking-v0 (u_max = (50, 2500))")
+    rows += _rl_default_report(100 if quick else 1000, seed)
+    return rows
+
+
+def to_markdown(rows: list[Target], command: str) -> str:
+    """The table as Markdown, with the command that produced it."""
+    lines = [
+        "# Implicit expert: measured targets",
+        "",
+        f"Produced by `{command}` (see `baselines/bench_implicit.py` for the definitions).",
+        "",
+        "| Target | Required | Measured | Pass |",
+        "|---|---|---|---|",
+    ]
+    for r in rows:
+        mark = "-" if r.passed is None else ("yes" if r.passed else "**no**")
+        lines.append(f"| {r.name} | {r.required} | {r.measured} | {mark} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m baselines.bench_implicit", description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer random runs and shorter timing (not a full check)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random initial errors and phases")
+    parser.add_argument("--out", default=os.path.join("docs", "results", "implicit_targets.md"), help="Markdown output")
+    args = parser.parse_args(argv)
+    t0 = time.time()
+    rows = measure_targets(quick=args.quick, seed=args.seed)
+    for r in rows:
+        mark = "  -  " if r.passed is None else ("PASS " if r.passed else "FAIL ")
+        print(f"{mark} {r.name}\n        required: {r.required}\n        measured: {r.measured}")
+    command = "python -m baselines.bench_implicit" + (" --quick" if args.quick else "")
+    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
+    with open(args.out, "w", encoding="utf-8") as f:
+        f.write(to_markdown(rows, command))
+    print(f"wrote {args.out} ({time.time() - t0:.0f} s)")
+    return 0 if all(r.passed is not False for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,430 @@
+"""The paper's fixed-time law, discretised implicitly: an expert that survives sampling.
+
+Same continuous-time law as :class:`baselines.fixed_time.FixedTimeExpert` (Theorem 1, corrected;
+symbols and equation numbers as there: errors ``e = x - x_ref`` (10), ``Sigma1 = (e1, e2)``,
+``Sigma2 = (e3, zeta4)`` with ``zeta4 = e4 x2_ref`` (19)-(20), surfaces (14), ``Ts``, ``T`` (15)),
+
+    s(a, b) = b + sig( sig(b)^2 + alpha1 a + beta1 sig(a)^3 )^(1/2)
+    s' = -sig(alpha2 s + beta2 sig(s)^3)^(1/2) - 2 K Sign(s),   K = (alpha1 + 3 beta1 a^2)/2 + k
+
+(``k1 = d1max`` for Sigma1, ``k2 = d2max |x2_ref|`` for Sigma2; the factor 2 is ``ds/db = 2`` on
+the surface), but the set-valued ``Sign`` and the high-degree terms are evaluated at the *end*
+of the control period instead of its start (implicit Euler, Acary & Brogliato 2010; Polyakov,
+Efimov & Brogliato 2019). Scheme "I3" of ``IMPLICIT.md``, per control period ``[t, t + dt]``:
+
+1. Exact one-step prediction of the errors with the input held, ``w = u + d_hat``, in error form
+   (``R`` are the reference's increments over the period, from the known reference object)::
+
+       e1+ = e1 + e2 dt + w1 dt^2/2 - J1                 J1 = R1 - x2_ref dt
+       e2+ = e2 + w1 dt - R2
+       e3+ = e3 + (e4 x2 + x4_ref e2) dt + (x4 w1 + x2 w2) dt^2/2 + w1 w2 dt^3/3 - J3
+                                                         J3 = R3 - x4_ref x2_ref dt
+       e4+ = e4 + w2 dt - R4
+
+2. Both subsystems are then affine in their input: ``a = A + rho b`` with
+   Sigma1: ``(a, b) = (e1+, e2+)``, ``rho = dt/2``;
+   Sigma2: ``(a, b) = (e3+, e4+ x2_ref+)``, ``rho = max(0, (x2 dt/2 + w1 dt^2/3) / x2_ref+)``.
+3. Target ``sigma = s+`` by one implicit-Euler step of the s-dynamics above
+   (:func:`implicit_sign_target`): ``sigma = 0`` if ``|s| <= 2 K dt``, else ``sign(s) y`` with
+   ``y + dt sqrt(alpha2 y + beta2 y^3) = |s| - 2 K dt``.
+4. ``b`` solves ``s(A + rho b, b) = sigma`` (:func:`solve_surface`), i.e. the strictly increasing
+   ``G(b) = b|b| + (b - sigma)|b - sigma| + alpha1 a + beta1 a^3 = 0``; then
+   ``u1 = (b1 - e2 + R2)/dt - d1_hat`` and ``u2 = (b2/x2_ref+ - e4 + R4)/dt - d2_hat``.
+   Sigma1 is solved first; Sigma2's prediction uses the (clipped) u1. Before ``Ts``,
+   ``u2 = u2_first`` (``u2_ref`` by default), as in the explicit law.
+5. Optional one-step disturbance estimate (``estimate=True``): the previous period's mean
+   disturbance read from the measured velocities,
+   ``m1 = (x2_k - x2_{k-1} - u1_{k-1} dt)/dt``, ``m2`` likewise from x4 and u2, each clipped to its
+   declared bound. Sigma1 uses ``d1_hat = m1``; Sigma2 uses ``d2_hat = 2 m2_k - m2_{k-1}``
+   (``extrapolate_d2=True``: the disturbance in zeta4 coordinates, ``d2 x2_ref``, grows with the
+   reference speed, and the plain mean lags it), clipped to ``d2max``.
+
+The saturation ``|u_i| <= u_max_i`` is part of the solve (``saturation_aware=True``): ``G`` is
+monotone, so clipping ``u1`` gives the reachable ``s1+`` closest to its target, and Sigma2 and the
+estimate use the control actually applied. The memory (for the estimate) travels through
+``predict``'s ``state`` and ``episode_start`` as in SB3's recurrent policies: one float64 row per
+env, laid out as :data:`MEMORY_FIELDS`; ``None`` or ``episode_start[i]`` resets it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from chained_env.references import Reference
+
+from .fixed_time import PAPER_GAINS, settling_times
+from .policy import ChainedPolicy, EnvFacts, unpack_obs
+
+__all__ = ["MEMORY_FIELDS", "ImplicitFixedTimeExpert", "implicit_sign_target", "solve_surface"]
+
+#: Columns of the memory row: samples seen (0, 1, 2 = capped), previous plant x2 and x4, the
+#: control applied over the previous period, and the previous (clipped) mean of d2.
+MEMORY_FIELDS = ("n_seen", "x2", "x4", "u1", "u2", "m2")
+
+#: Newton iterations of the two scalar solves (fixed: same cost and result for every row).
+TARGET_ITERS = 5
+SURFACE_ITERS = 6
+
+
+def _sig_half(z: np.ndarray) -> np.ndarray:
+    """``sig(z)^(1/2)`` with ``sqrt`` (correctly rounded: batched and single results agree)."""
+    return np.sign(z) * np.sqrt(np.abs(z))
+
+
+def surface_exact(a: np.ndarray, b: np.ndarray, alpha1: float, beta1: float) -> np.ndarray:
+    """``s(a, b)`` of eq. (14), signed, with only ``+ - * sqrt`` (bit-identical across batch sizes)."""
+    return b + _sig_half(b * np.abs(b) + a * (alpha1 + beta1 * a * a))
+
+
+def implicit_sign_target(
+    s: np.ndarray, K: np.ndarray, dt: float, alpha2: float, beta2: float, iters: int = TARGET_ITERS
+) -> np.ndarray:
+    """One implicit-Euler step of ``s' = -sig(alpha2 s + beta2 sig(s)^3)^(1/2) - 2 K Sign(s)``.
+
+    Returns ``sigma`` with ``sigma = s - dt (sig(alpha2 sigma + beta2 sig(sigma)^3)^(1/2) + 2 K v)``,
+    ``v`` in ``Sign(sigma)``: ``0`` when ``|s| <= 2 K dt``, else ``sign(s) y`` with ``y > 0`` solving
+    ``y + dt sqrt(alpha2 y + beta2 y^3) = r = |s| - 2 K dt``. Newton in ``z = sqrt(y)`` on
+    ``F(z) = z^2 + dt z sqrt(alpha2 + beta2 z^4) - r`` (convex, increasing), from the smallest of
+    three upper bounds, so the iterates decrease monotonically onto the root.
+
+    :param s: surface values, any shape.
+    :param K: gains ``K >= 0``, broadcastable to ``s``.
+    :param dt: step in s, > 0.
+    :param alpha2: gain > 0.
+    :param beta2: gain > 0.
+    :param iters: Newton iterations, >= 1.
+    """
+    r = np.abs(s) - 2.0 * K * dt
+    pos = r > 0.0
+    r = np.where(pos, r, 0.0)
+    sa, sb = math.sqrt(alpha2), math.sqrt(beta2)
+    z = np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), np.cbrt(r / (dt * sb)))
+    done = ~pos
+    for _ in range(iters):
+        z2 = z * z
+        z4b = beta2 * (z2 * z2)
+        q = np.sqrt(alpha2 + z4b)
+        # F'(z) >= dt sqrt(alpha2) > 0: no guard needed; the max keeps z >= 0 under round-off.
+        z_next = np.maximum(z - (z2 + dt * z * q - r) / (2.0 * z + dt * (q + 2.0 * z4b / q)), 0.0)
+        done = _converged(z_next, z, done)  # rows at round-off keep their value (see solve_surface)
+        z = np.where(done, z, z_next)
+        if done.all():
+            break
+    return np.where(pos, np.sign(s) * (z * z), 0.0)
+
+
+def _converged(new: np.ndarray, old: np.ndarray, done: np.ndarray) -> np.ndarray:
+    """Rows already done, or whose iterate moved by at most 4 ulps (Newton at round-off)."""
+    return done | (np.abs(new - old) <= 8.9e-16 * np.abs(old))
+
+
+def _closed_form_b(c: np.ndarray, k: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Root of the piecewise quadratic ``b|b| + (b - sigma)|b - sigma| + k b + c = 0``, ``k >= 0``.
+
+    With ``c = h(A)`` and ``k = rho h'(A)`` it is ``G`` with ``h`` linearised at ``A``: exact for
+    ``rho = 0`` and accurate near the surface, where Newton then needs a step or two. Quadratic
+    roots are taken in their cancellation-free form.
+    """
+    sg = np.where(sigma < 0.0, -1.0, 1.0)
+    m, cc = sigma * sg, c * sg  # the odd symmetry (b, sigma, c) -> -(b, sigma, c) reduces to sigma >= 0
+    m2 = m * m
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # b >= sigma: 2 b^2 + B b + C = 0, larger root (C <= -k sigma <= 0 there).
+        B, C = k - 2.0 * m, m2 + cc
+        q = np.sqrt(np.maximum(B * B - 8.0 * C, 0.0))
+        above = np.where(B >= 0.0, -2.0 * C / (B + q), 0.25 * (q - B))
+        # b <= 0: 2 b^2 - B' b + C' = 0, smaller root (C' <= 0 there).
+        Bp, Cp = 2.0 * m + k, m2 - cc
+        below = 2.0 * Cp / (Bp + np.sqrt(np.maximum(Bp * Bp - 8.0 * Cp, 0.0)))
+        # 0 <= b <= sigma: linear.
+        middle = (m2 - cc) / (2.0 * m + k)
+    b = np.where(m2 + k * m + cc <= 0.0, above, np.where(cc >= m2, below, middle))
+    return sg * np.where(np.isfinite(b), b, 0.0)
+
+
+def solve_surface(
+    A: np.ndarray, rho: np.ndarray, sigma: np.ndarray, alpha1: float, beta1: float, iters: int = SURFACE_ITERS
+) -> np.ndarray:
+    """``b`` with ``s(A + rho b, b) = sigma``, ``rho >= 0``: the input that puts the surface on target.
+
+    Equivalent to ``G(b) = b|b| + (b - sigma)|b - sigma| + h(A + rho b) = 0`` with
+    ``h(a) = alpha1 a + beta1 a^3``; ``G`` is C^1 and strictly increasing,
+    ``G'(b) = 2|b| + 2|b - sigma| + rho (alpha1 + 3 beta1 a^2)``. Safeguarded Newton: the bracket
+    ``[min(sigma, 0) - sqrt(max(0, h(A + rho min(sigma, 0)))), max(sigma, 0) + sqrt(max(0, -h(A + rho max(sigma, 0))))]``
+    holds the root, the start is the closed-form root for ``rho = 0`` (clipped into it), each
+    iterate shrinks the bracket, and a Newton step that leaves it is replaced by bisection.
+
+    :param A: input-free part of the predicted ``a``, any shape.
+    :param rho: ``da/db >= 0``, broadcastable.
+    :param sigma: target surface value, broadcastable.
+    :param alpha1: gain > 0.
+    :param beta1: gain > 0.
+    :param iters: Newton iterations, >= 1.
+    """
+    A, rho, sigma = (np.asarray(v, dtype=np.float64) for v in (A, rho, sigma))
+    shape = np.broadcast_shapes(A.shape, rho.shape, sigma.shape)
+    if A.shape != shape:  # the iterates take the shape of A by broadcasting
+        A = A + np.zeros(shape)
+
+    def h(a):
+        return a * (alpha1 + beta1 * a * a)
+
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        m_lo, m_hi = np.minimum(sigma, 0.0), np.maximum(sigma, 0.0)
+        lo = m_lo - np.sqrt(np.maximum(h(A + rho * m_lo), 0.0))
+        hi = m_hi + np.sqrt(np.maximum(-h(A + rho * m_hi), 0.0))
+        # Two starts: the root with h linearised at A (exact for rho = 0) and the one where the cubic dominates
+        # (a = A + rho b small: a = -cbrt(P(b)/beta1) at b = -A/rho). Both evaluations shrink the
+        # bracket; Newton starts from the one with the smaller |G|.
+        c1 = np.clip(_closed_form_b(h(A), rho * (alpha1 + 3.0 * beta1 * A * A), sigma), lo, hi)
+        b0 = np.where(rho > 0.0, -A / rho, 0.0)
+        d0 = b0 - sigma
+        c2 = np.where(rho > 0.0, (-np.cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1) - A) / rho, c1)
+        c2 = np.clip(np.where(np.isfinite(c2), c2, c1), lo, hi)
+        best = None
+        for c in (c1, c2):
+            d = c - sigma
+            g = c * np.abs(c) + d * np.abs(d) + h(A + rho * c)
+            lo = np.where(g < 0.0, np.maximum(lo, c), lo)
+            hi = np.where(g > 0.0, np.minimum(hi, c), hi)
+            best = (
+                (c, np.abs(g))
+                if best is None
+                else (np.where(np.abs(g) < best[1], c, best[0]), np.minimum(np.abs(g), best[1]))
+            )
+        b = best[0]
+        done = np.zeros(b.shape, dtype=bool)
+        for _ in range(iters):
+            a = rho * b + A
+            d = b - sigma
+            ab, ad = np.abs(b), np.abs(d)
+            a2 = a * a
+            g = b * ab + d * ad + a * (alpha1 + beta1 * a2)
+            dg = 2.0 * (ab + ad) + rho * (alpha1 + 3.0 * beta1 * a2)
+            neg = g < 0.0
+            lo = np.where(neg, b, lo)
+            hi = np.where(neg, hi, b)
+            # A Newton step that leaves the bracket (or is NaN: dg = 0 at a double root at 0)
+            # falls back to bisection; at a root, g = 0 and the step stays put.
+            step = b - g / dg
+            b_next = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+            # A row whose Newton step has reached round-off is frozen; the loop stops when all are.
+            # Each row's result depends on its own iterates only, so batched and single solves agree.
+            done = _converged(b_next, b, done)
+            b = np.where(done, b, b_next)
+            if done.all():
+                break
+    return b
+
+
+class ImplicitFixedTimeExpert(ChainedPolicy):
+    """Theorem 1's law (corrected), discretised implicitly; see the module docstring for the scheme.
+
+    No divergence and no chattering when sampled at RL control periods: the sign terms act at the
+    end of the period, on an exact one-step prediction, so the sampled loop reaches the surface
+    without crossing it. Same ``predict``/``for_env`` as :class:`FixedTimeExpert`; ``for_env``
+    hands it ``dt``, ``u_max``, the disturbance bounds and the reference.
+
+    :param alpha1: gain > 0 (paper: 20).
+    :param alpha2: gain > 0 (paper: 10).
+    :param beta1: gain > 0 (paper: 20).
+    :param beta2: gain > 0 (paper: 10).
+    :param d1max: declared bound of ``|d1|``, >= 0: the Sigma1 gain ``k1`` and the estimate's clip.
+    :param d2max: declared bound of ``|d2|``, >= 0: ``k2 = d2max |x2_ref|`` and the estimate's clip.
+    :param dt: the env's control period in s, in (0, 1]; the scheme predicts over it.
+    :param u_max: the env's physical bound per input, > 0 (action scaling, and the clip of the
+        saturation-aware solve).
+    :param reference: the env's :class:`~chained_env.references.Reference`, for the reference's
+        exact increments over the period. ``None``: predict the reference with ``u_ref`` held
+        over the period (exact for piecewise-constant ``u_ref``, O(dt^2) otherwise).
+    :param estimate: use the one-step disturbance estimate (memory through ``state``). Off: the
+        prediction assumes ``d = 0`` and the policy is memoryless (``state`` stays ``None``).
+    :param extrapolate_d2: Sigma2 uses the linear extrapolation ``2 m2_k - m2_{k-1}`` of the mean
+        disturbance instead of ``m2_k`` (keeps e3 in band on long horizons; Sigma1 keeps the plain
+        mean, which is more robust at large ``dt``).
+    :param saturation_aware: clip each input to ``u_max`` inside the solve (so Sigma2's prediction
+        and the memory use the control actually applied). Off: return the unclipped solution (the
+        memory still records ``clip(u, -u_max, u_max)``, which is what the env applies).
+    :param cancel_first_stage: before ``Ts``, apply ``u2 = u2_first - d2_hat`` (open loop, but
+        without the estimated disturbance) instead of ``u2_first``. Off by default: the paper's first
+        stage is open loop on ``u2``.
+    :param u2_first: ``u2`` for ``t < Ts``; ``None`` = ``u2_ref`` (the natural general choice).
+    :param Ts: switching time in s, >= 0; ``None`` = eq. (15) (2.530 s with the paper's gains).
+    :param snap_time: the observed ``t`` is float32; snap it to the nearest multiple of ``dt`` when
+        within ``0.1 dt`` (the env's clock is ``k dt``), recovering the float64 time for the
+        reference.
+    """
+
+    def __init__(
+        self,
+        *,
+        alpha1: float = PAPER_GAINS["alpha1"],
+        alpha2: float = PAPER_GAINS["alpha2"],
+        beta1: float = PAPER_GAINS["beta1"],
+        beta2: float = PAPER_GAINS["beta2"],
+        d1max: float = 1.0,
+        d2max: float = 10.0,
+        dt: float = 1e-2,
+        u_max: float | tuple[float, float] = (1e4, 1e4),
+        reference: Reference | None = None,
+        estimate: bool = True,
+        extrapolate_d2: bool = True,
+        saturation_aware: bool = True,
+        cancel_first_stage: bool = False,
+        u2_first: float | None = None,
+        Ts: float | None = None,
+        snap_time: bool = True,
+    ):
+        super().__init__(u_max)
+        for name, v in (("alpha1", alpha1), ("alpha2", alpha2), ("beta1", beta1), ("beta2", beta2)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"`{name}` must be finite and > 0, got {v!r}")
+        for name, v in (("d1max", d1max), ("d2max", d2max)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0 < dt <= 1):
+            raise ValueError(f"`dt` must be a number in (0, 1] s, got {dt!r}")
+        if reference is not None and not isinstance(reference, Reference):
+            raise ValueError(f"`reference` must be a chained_env Reference or None, got {reference!r}")
+        if u2_first is not None and not (isinstance(u2_first, (int, float)) and math.isfinite(u2_first)):
+            raise ValueError(f"`u2_first` must be finite or None (u2_ref), got {u2_first!r}")
+        if Ts is not None and not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts >= 0):
+            raise ValueError(f"`Ts` must be finite and >= 0, got {Ts!r}")
+        self.gains = {"alpha1": float(alpha1), "alpha2": float(alpha2), "beta1": float(beta1), "beta2": float(beta2)}
+        self.d1max, self.d2max = float(d1max), float(d2max)
+        self.dt = float(dt)
+        self.reference = reference
+        self.estimate = bool(estimate)
+        self.extrapolate_d2 = bool(extrapolate_d2)
+        self.saturation_aware = bool(saturation_aware)
+        self.cancel_first_stage = bool(cancel_first_stage)
+        self.u2_first = None if u2_first is None else float(u2_first)
+        self.snap_time = bool(snap_time)
+        self._Ts = settling_times(**self.gains)[0] if Ts is None else float(Ts)
+
+    @property
+    def Ts(self) -> float:
+        """Switching time in s (eq. 15)."""
+        return self._Ts
+
+    @property
+    def T(self) -> float:
+        """Settling-time bound ``2 Ts`` in s (eq. 15)."""
+        return 2.0 * self._Ts
+
+    @classmethod
+    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
+        d1, d2 = facts.disturbance_bounds
+        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2, "dt": facts.dt, "reference": facts.reference}
+
+    # -- memory ----------------------------------------------------------------------------------
+    def initial_state(self, n: int) -> np.ndarray:
+        """A fresh memory for ``n`` envs (what ``state=None`` means)."""
+        return np.zeros((n, len(MEMORY_FIELDS)))
+
+    def _memory(self, state, episode_start, n: int) -> np.ndarray:
+        if state is None:
+            return self.initial_state(n)
+        mem = np.asarray(state, dtype=np.float64)
+        if mem.shape != (n, len(MEMORY_FIELDS)):
+            raise ValueError(
+                f"`state` must be None or the array this policy returned, shape ({n}, {len(MEMORY_FIELDS)}) "
+                f"for {n} observation(s), got shape {mem.shape}"
+            )
+        if episode_start is not None:
+            start = np.broadcast_to(episode_start, (n,))
+            mem = np.where(start[:, None], 0.0, mem)
+        return mem
+
+    # -- the law ---------------------------------------------------------------------------------
+    def _reference_increments(self, o):
+        """Reference at ``t`` and its increments ``R`` over ``[t, t + dt]``, all float64 ``(N,)``."""
+        dt = self.dt
+        t = o["t"]
+        if self.snap_time:
+            k = np.rint(t / dt)
+            t = np.where(np.abs(t / dt - k) < 0.1, k * dt, t)
+        if self.reference is not None:
+            # Vector envs step in lockstep: evaluate the reference once when every row shares t.
+            tt = t[:1] if t.size > 1 and np.all(t == t[0]) else t
+            xr = np.broadcast_to(self.reference.state(np.stack([tt, tt + dt], axis=-1)), t.shape + (2, 4))
+            x2r, x4r = xr[:, 0, 1], xr[:, 0, 3]
+            R = xr[:, 1] - xr[:, 0]
+            R1, R2, R3, R4 = R[:, 0], R[:, 1], R[:, 2], R[:, 3]
+            J1 = R1 - x2r * dt
+            J3 = R3 - x4r * x2r * dt
+        else:
+            x2r, x4r, u1r, u2r = o["x2_ref"], o["x4_ref"], o["u1_ref"], o["u2_ref"]
+            R2, R4 = u1r * dt, u2r * dt
+            J1 = 0.5 * u1r * dt * dt
+            J3 = 0.5 * (x4r * u1r + x2r * u2r) * dt * dt + u1r * u2r * dt**3 / 3.0
+        return t, x2r, x4r, R2, R4, J1, J3
+
+    def control(self, obs, state=None, episode_start=None):
+        n = obs.shape[0]
+        o = unpack_obs(obs)
+        g = self.gains
+        a1, a2, b1, b2 = g["alpha1"], g["alpha2"], g["beta1"], g["beta2"]
+        dt = self.dt
+        e1, e2, e3, e4 = o["e1"], o["e2"], o["e3"], o["e4"]
+        t, x2r, x4r, R2, R4, J1, J3 = self._reference_increments(o)
+        x2, x4 = e2 + x2r, e4 + x4r
+
+        mem = self._memory(state, episode_start, n) if self.estimate else None
+        if self.estimate:
+            seen = mem[:, 0]
+            m1 = np.clip((x2 - mem[:, 1] - mem[:, 3] * dt) / dt, -self.d1max, self.d1max)
+            m2 = np.clip((x4 - mem[:, 2] - mem[:, 4] * dt) / dt, -self.d2max, self.d2max)
+            m1 = np.where(seen >= 1, m1, 0.0)
+            m2 = np.where(seen >= 1, m2, 0.0)
+            d1_hat = m1
+            if self.extrapolate_d2:
+                d2_hat = np.where(seen >= 2, np.clip(2.0 * m2 - mem[:, 5], -self.d2max, self.d2max), m2)
+            else:
+                d2_hat = m2
+        else:
+            d1_hat = d2_hat = np.zeros(n)
+
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            # Sigma1: (a, b) = (e1+, e2+), a = A1 + (dt/2) b.
+            s1 = surface_exact(e1, e2, a1, b1)
+            K1 = 0.5 * (a1 + 3.0 * b1 * e1 * e1) + self.d1max
+            sigma1 = implicit_sign_target(s1, K1, dt, a2, b2)
+            A1 = e1 + 0.5 * (e2 + R2) * dt - J1
+            b1_ = solve_surface(A1, 0.5 * dt, sigma1, a1, b1)
+            u1 = (b1_ - e2 + R2) / dt - d1_hat
+            if self.saturation_aware:
+                u1 = np.clip(u1, -self.u_max[0], self.u_max[0])
+
+        late = t >= self._Ts
+        if np.any(late):  # before Ts (all rows), Sigma2 is open loop: skip its solve
+            # Sigma2: (a, b) = (e3+, zeta4+), a = A2 + rho2 b, with the applied u1.
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                w1 = u1 + d1_hat
+                x2r_next = x2r + R2
+                q = 0.5 * x2 * dt + w1 * (dt * dt / 3.0)
+                rho2 = np.maximum(q / x2r_next, 0.0)
+                A2 = e3 + (e4 * x2 + x4r * e2) * dt + (0.5 * dt * dt) * x4 * w1 - J3 + (R4 - e4) * q
+                s2 = surface_exact(e3, e4 * x2r, a1, b1)
+                K2 = 0.5 * (a1 + 3.0 * b1 * e3 * e3) + self.d2max * np.abs(x2r)
+                sigma2 = implicit_sign_target(s2, K2, dt, a2, b2)
+                b2_ = solve_surface(A2, rho2, sigma2, a1, b1)
+                u2_late = (b2_ / x2r_next - e4 + R4) / dt - d2_hat
+        else:
+            u2_late = 0.0
+
+        u2_early = o["u2_ref"] if self.u2_first is None else np.full(n, self.u2_first)
+        if self.cancel_first_stage:
+            u2_early = u2_early - d2_hat
+        u2 = np.where(late, u2_late, u2_early)
+        if self.saturation_aware:
+            u2 = np.clip(u2, -self.u_max[1], self.u_max[1])
+        u = np.stack([u1, u2], axis=-1)
+        if not self.estimate:
+            return u, None
+        applied = np.clip(u, -self.u_max, self.u_max)
+        new = np.stack([np.minimum(mem[:, 0] + 1.0, 2.0), x2, x4, applied[:, 0], applied[:, 1], m2], axis=-1)
+        return u, new
