@@ -82,7 +82,7 @@ class Args:
     bc_epochs: int = 20
     """Behaviour-cloning epochs over the dataset."""
     eval_freq: int = 10_000
-    """Evaluate the control metrics every this many env steps (and at the end)."""
+    """Evaluate the control metrics every this many env steps and at the end (0: only at the end)."""
     eval_seeds: tuple[int, ...] = (100, 101, 102, 103, 104)
     """Reset seeds of the evaluation episodes (disjoint from the final test seeds)."""
     checkpoint_freq: int = 50_000
@@ -157,6 +157,8 @@ def check_args(args: Args) -> None:
         raise ValueError(
             f"`action_power` is for direct mode, got mode={args.mode!r} and action_power={args.action_power}"
         )
+    if args.eval_freq < 0:
+        raise ValueError(f"`eval_freq` must be >= 0 (0: evaluate only at the end), got {args.eval_freq}")
     if args.total_timesteps < 0 or args.n_envs < 0:
         raise ValueError(f"`total_timesteps` and `n_envs` must be >= 0, got {args.total_timesteps} and {args.n_envs}")
 
@@ -453,7 +455,7 @@ def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary:
             self.last_eval = self.num_timesteps
 
         def _on_step(self) -> bool:
-            if self.num_timesteps - max(self.last_eval, 0) >= args.eval_freq:
+            if args.eval_freq > 0 and self.num_timesteps - max(self.last_eval, 0) >= args.eval_freq:
                 self.evaluate()
             if self.wall_stop is not None and time.time() - start_time > self.wall_stop:
                 print(f"[train] wall-time budget of {args.max_wall_minutes} min reached at {self.num_timesteps} steps")
