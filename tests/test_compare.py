@@ -120,3 +120,38 @@ def test_zero_and_random_policies_are_batched_and_seeded():
     a2 = compare.RandomPolicy(0).predict(obs)[0]
     np.testing.assert_array_equal(a1, a2)
     assert np.all(np.abs(a1) <= 1)
+
+
+def test_a_model_folder_is_loaded_through_its_config(tmp_path, tiny_zip, monkeypatch):
+    """A folder as train.train writes it (config.json + model.zip) is evaluated via train.policies.load_policy."""
+    pytest.importorskip("train.policies")
+    import shutil
+
+    from chained_env import EnvParams
+    from train.policies import SCHEMA
+
+    folder = tmp_path / "models" / "tiny_direct"
+    folder.mkdir(parents=True)
+    shutil.copyfile(tiny_zip, folder / "model.zip")
+    import gymnasium as gym
+
+    high = gym.make("ChainedTracking-v0").observation_space.high.tolist()
+    config = {
+        "schema": SCHEMA, "name": "tiny_direct", "env_id": "ChainedTracking-v0", "env_kwargs": {}, "algo": "ppo",
+        "mode": "direct", "model_file": "model.zip", "u_max": list(EnvParams().u_max), "obs_high": high,
+        "observation": {"wrapper": "raw", "scales": []}, "normalize": {"obs": False, "file": None}, "residual": None,
+    }
+    (folder / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "o"
+    assert compare.main(["--scenarios", "dt_5e-2", "--seeds", "2", "--policies", str(folder), str(tiny_zip), "--out",
+                         str(out), "--no-figures"]) == 0
+    with open(out / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    by = {}
+    for r in rows:
+        by.setdefault(r["policy"], []).append(r["iae"])
+    # The same network through the folder (load_policy) and as a bare zip acts identically.
+    assert set(by) == {"tiny_direct", "tiny_ppo"} and by["tiny_direct"] == by["tiny_ppo"]
+    # Shipped models are found under ./models.
+    monkeypatch.chdir(tmp_path)
+    assert any(p.name == "tiny_direct" for p in compare.shipped_models())

@@ -340,12 +340,16 @@ def fmt(x: float) -> str:
     return f"{x:.2e}"
 
 
+def _pct(v: float) -> str:
+    return "0%" if v == 0 else f"{v:.2%}" if v < 0.01 else f"{v:.1%}" if v < 0.1 else f"{v:.0%}"
+
+
 def cell(row: dict[str, Any], sep: str = " ") -> str:
     """``mean [lo, hi]`` (just the mean when the interval is a point); ``sep`` between the two."""
     m, lo, hi = row["mean"], row["ci_lo"], row["ci_hi"]
     if row["n_censored"] and row["n_censored"] == row["n"]:
         return "never"
-    f = (lambda v: f"{v:.0%}") if row["metric"] in ("success", "saturation_ratio") else fmt
+    f = _pct if row["metric"] in ("success", "saturation_ratio") else fmt
     if lo == hi or any(isinstance(v, float) and math.isnan(v) for v in (lo, hi)):
         return f(m)
     return f"{f(m)}{sep}[{f(lo)}, {f(hi)}]"
