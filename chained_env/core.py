@@ -2,29 +2,63 @@
 
 :class:`TrackingCore` holds the state of a batch of envs (batch shape ``()`` for the scalar env,
 ``(n,)`` for the vector env) and advances all of them with the shared kernels
-(:func:`chained_env.dynamics.zoh_step`, :func:`chained_env.env.observe`,
-:func:`chained_env.env.step_cost`). Randomness is drawn per env, from that env's own generator,
-in the same order as a scalar env would, so ``n`` scalar envs and one vector env seeded alike give
-the same rollouts.
+(:func:`chained_env.dynamics.zoh_update`, :func:`step_cost`'s terms, :func:`observe`'s bounds).
+Randomness is drawn per env, from that env's own generator, in the same order as a scalar env
+would, so ``n`` scalar envs and one vector env seeded alike give the same rollouts, bitwise.
+
+Speed comes from three facts, none of which changes the maths:
+
+- Everything that depends on time only is tabulated once on the grid ``t = k dt``: the reference
+  ``x_ref, u_ref`` and its (clipped, float32) part of the observation, and the disturbance
+  moments of every period (:func:`chained_env.dynamics.zoh_moments`). A sum of sines with random
+  phases is tabulated per sinusoid for the phases 0 and pi/2; an env's realisation is then the
+  combination ``cos(phase) T_0 + sin(phase) T_pi/2`` (bilinear for the moment ``P``), with the
+  per-env coefficients computed at reset. So a step evaluates no transcendental function.
+- The batched state is stored by component, ``X`` of shape ``(4, n)``, and the kernels are
+  written on components with arithmetic only, so each numpy call works on a contiguous row.
+- :class:`FastScalarCore` runs the *same* functions on Python floats for the scalar env (numpy
+  costs microseconds per call on tiny arrays); IEEE arithmetic in the same order gives bitwise the
+  same numbers as the batched path, which the tests check.
+
+Disturbance families that cannot be tabulated (re-drawn signals such as Ornstein-Uhlenbeck noise),
+grids longer than ``TABLE_ROWS_MAX`` and ``integrator="rk4"`` take the generic path: the
+disturbance's own ``integrals``/``value`` through :func:`chained_env.dynamics.zoh_step`, every step.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from .disturbances import Disturbance, make_disturbance
-from .dynamics import zoh_step
+from .disturbances import Disturbance, SumOfSines, make_disturbance
+from .dynamics import zoh_moments, zoh_step, zoh_update
 from .params import EnvParams
 from .references import make_reference
 
-__all__ = ["TrackingCore", "RESET_OPTIONS", "OBS_NAMES", "OBS_INDEX", "observation_bounds", "observe", "step_cost"]
+__all__ = [
+    "TrackingCore",
+    "FastScalarCore",
+    "make_core",
+    "RESET_OPTIONS",
+    "OBS_NAMES",
+    "OBS_INDEX",
+    "observation_bounds",
+    "observe",
+    "step_cost",
+    "TABLE_ROWS_MAX",
+]
 
 #: Observation layout; experts read it by name, so it is part of the public contract.
 OBS_NAMES = ("e1", "e2", "e3", "e4", "x2_ref", "x4_ref", "u1_ref", "u2_ref", "t")
 OBS_INDEX = {name: i for i, name in enumerate(OBS_NAMES)}
 RESET_OPTIONS = ("x0", "e0")
+
+#: Longest time grid that is tabulated (rows = (n_steps + 1) * substeps); beyond it, per-step evaluation.
+TABLE_ROWS_MAX = 1 << 17
+_CHUNK = 64  # grid rows the scalar fast path turns into Python floats at a time
+_TWO_PI = 2.0 * np.pi
 
 
 def observation_bounds(params: EnvParams, reference) -> np.ndarray:
@@ -51,6 +85,32 @@ def observe(e, x_ref, u_ref, t, low, high, noise=None) -> np.ndarray:
     return np.clip(obs, low, high).astype(np.float32)
 
 
+# -- the reward, written once on components (floats or arrays) ---------------------------------------
+def _cost_constants(params: EnvParams) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
+    """``(scales, w_e, w_u, w_r)`` folding the means and the normalisation of :func:`step_cost`."""
+    p = params
+    total = p.w_error + p.w_control + p.w_rate
+    norm = sum(p.error_weights) * len(p.error_scales)
+    w_e = tuple(p.w_error * w / (norm * total) for w in p.error_weights)
+    return tuple(p.error_scales), w_e, p.w_control / (2.0 * total), p.w_rate / (8.0 * total)
+
+
+def _error_terms(ae, scales):
+    """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape)."""
+    f = ae / (ae + scales[0])
+    for s in scales[1:]:
+        f = f + ae / (ae + s)
+    return f
+
+
+def _cost(f1, f2, f3, f4, r1, r2, da1, da2, w_e, w_u, w_r):
+    """The per-step cost from the error terms ``f_i``, the ratios ``r = u/u_max`` and ``da = a - a_prev``."""
+    c = f1 * w_e[0] + f2 * w_e[1] + f3 * w_e[2] + f4 * w_e[3] + (r1 * r1 + r2 * r2) * w_u
+    if w_r:
+        c = c + (da1 * da1 + da2 * da2) * w_r
+    return c
+
+
 def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
     """Batched per-step cost in [0, 1]; the reward is its negative.
 
@@ -58,14 +118,13 @@ def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
     ``c_e = sum_i w_i mean_s |e_i|/(|e_i| + s) / sum_i w_i`` (``w = error_weights``,
     ``s`` in ``error_scales``: multi-scale, bounded, informative from 1e-3 to 1e2),
     ``c_u = mean_j (u_j/u_max_j)^2`` and ``c_du = mean_j ((a_j - a_prev_j)/2)^2``, each in [0, 1].
+    (The envs pass the clipped action for ``u/u_max``, which it is.)
     """
-    weights = np.asarray(params.error_weights)
-    ae = np.abs(e)[..., None]
-    c_e = np.sum(weights * np.mean(ae / (ae + np.asarray(params.error_scales)), axis=-1), axis=-1) / np.sum(weights)
-    c_u = np.mean((u / np.asarray(params.u_max)) ** 2, axis=-1)
-    c_du = np.mean((0.5 * (a - a_prev)) ** 2, axis=-1)
-    total = params.w_error + params.w_control + params.w_rate
-    return (params.w_error * c_e + params.w_control * c_u + params.w_rate * c_du) / total
+    scales, w_e, w_u, w_r = _cost_constants(params)
+    f = _error_terms(np.abs(np.moveaxis(np.asarray(e, dtype=np.float64), -1, 0)), scales)
+    r = np.moveaxis(np.asarray(u, dtype=np.float64) / np.asarray(params.u_max), -1, 0)
+    da = np.moveaxis(np.asarray(a, dtype=np.float64) - np.asarray(a_prev, dtype=np.float64), -1, 0)
+    return np.asarray(_cost(f[0], f[1], f[2], f[3], r[0], r[1], da[0], da[1], w_e, w_u, w_r))
 
 
 def check_action(action, batch_shape: tuple[int, ...]) -> np.ndarray:
@@ -77,21 +136,179 @@ def check_action(action, batch_shape: tuple[int, ...]) -> np.ndarray:
     if not np.issubdtype(a.dtype, np.number):
         raise ValueError(f"action must be numeric, got dtype {a.dtype}")
     a = a.astype(np.float64)
-    if not np.all(np.isfinite(a)):
+    # min/max propagate NaN, so two reductions decide both "finite" and "needs clipping".
+    lo, hi = (a.min(), a.max()) if a.size else (0.0, 0.0)
+    if not (-np.inf < lo and hi < np.inf) and not np.all(np.isfinite(a)):
         raise ValueError(f"action must be finite, got {a.tolist() if a.size <= 8 else 'non-finite entries'}")
-    return np.clip(a, -1.0, 1.0)
+    if lo < -1.0 or hi > 1.0:
+        np.clip(a, -1.0, 1.0, out=a)
+    return a
+
+
+# -- tables on the time grid -------------------------------------------------------------------------
+class _ReferenceTable:
+    """``x_ref, u_ref`` (float64, ``(6, rows)``) and the observation's reference part (float32, ``(5, rows)``)
+    at ``t = k dt``, ``k = 0 .. n_steps``; rows past the table are evaluated on demand."""
+
+    def __init__(self, reference, dt: float, n_rows: int, low: np.ndarray, high: np.ndarray):
+        self.reference, self.dt, self.low, self.high = reference, dt, low, high
+        self.n_rows = n_rows if n_rows <= TABLE_ROWS_MAX else 0
+        if self.n_rows:
+            self.R, self.RO = self._evaluate(np.arange(self.n_rows))
+
+    def _evaluate(self, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = k * self.dt
+        x_ref, u_ref = self.reference.state(t), self.reference.control(t)
+        ro = observe(np.zeros(t.shape + (4,)), x_ref, u_ref, t, self.low, self.high)[..., 4:]
+        return np.ascontiguousarray(np.concatenate([x_ref, u_ref], axis=-1).T), np.ascontiguousarray(ro.T)
+
+    def rows(self, k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(R (6, m), RO (5, m))`` at the integer times ``k (m,)``."""
+        if k.size and k.max() < self.n_rows:
+            return self.R.take(k, axis=1), self.RO.take(k, axis=1)
+        return self._evaluate(k)
+
+    def step_rows(self, k: np.ndarray, ro_out: np.ndarray) -> np.ndarray:
+        """``x_ref (4, m)`` at ``k``; the observation's reference rows are written into ``ro_out (5, m)``."""
+        if k.max() < self.n_rows:
+            np.take(self.RO, k, axis=1, out=ro_out)
+            return self.R[:4].take(k, axis=1)
+        R, ro_out[...] = self._evaluate(k)
+        return R[:4]
+
+
+def _is_deterministic(spec: Disturbance) -> bool:
+    """Families without random parts return themselves from ``realize`` (and draw nothing)."""
+    probe = np.random.Generator(np.random.PCG64(0))
+    before = probe.bit_generator.state
+    return spec.realize(probe) is spec and probe.bit_generator.state == before
+
+
+class _DisturbanceTable:
+    """The disturbance moments of every period on the time grid, as tables times per-env coefficients.
+
+    Row ``r = k * substeps + j`` is the sub-period starting at ``t0 = k dt + j h``. The moments of a
+    row are, for channel 1 then 2, ``(I, J, K, d(t0))``, then ``P`` (:func:`chained_env.dynamics.zoh_moments`).
+
+    ``mode == "fixed"``: a deterministic disturbance, tabulated as it is: ``T (9, rows)``.
+    ``mode == "phases"``: a :class:`SumOfSines` with random phases, ``d_i = sum_q A_iq sin(theta_iq)``
+    with ``theta = w t + p``. Every moment is linear in ``(sin theta(t0), cos theta(t0))`` of each
+    sinusoid (``P`` bilinear), with coefficients that depend on ``w h`` only: the moments at ``t0 = 0``
+    of the phases pi/2 and 0, from the same :func:`~chained_env.dynamics.zoh_moments`. So the table
+    holds ``sin(w t0), cos(w t0)`` on the grid (``T (4 ns, rows)``), an env's coefficients are
+    ``cos p, sin p`` (``G (4 ns, m)``), and ``sin theta = S cos p + C sin p``,
+    ``cos theta = C cos p - S sin p``: no transcendental function per step, four gathered rows.
+    ``mode is None``: not tabulated (generic path).
+    """
+
+    def __init__(self, spec: Disturbance, dt: float, substeps: int, n_k: int, integrator: str):
+        self.spec, self.dt, self.substeps = spec, dt, substeps
+        self.h = dt / substeps
+        rows = n_k * substeps
+        self.mode = self.tabulable(spec, rows, integrator)
+        if self.mode is None:
+            return
+        self.n_rows = rows
+        t0 = (np.arange(n_k)[:, None] * dt + np.arange(substeps) * self.h).reshape(-1)
+        if self.mode == "fixed":
+            self.T = _grid_moments(spec, t0, self.h)
+            return
+        a, w = spec._a, spec._w
+        self.ns = ns = a.shape[1]
+        th = w[:, :, None] * t0  # (2, ns, rows)
+        self.T = np.ascontiguousarray(np.stack([np.sin(th), np.cos(th)]).reshape(4 * ns, rows))
+        zero = np.zeros(1)
+        self.alpha = np.empty((2, ns, 4, 1))  # coefficient of sin theta in (I, J, K, d), per channel and sinusoid
+        self.beta = np.empty((2, ns, 4, 1))  # coefficient of cos theta
+        self.Q = np.empty((ns, ns, 4))  # P's coefficients of s1 s2, s1 c2, c1 s2, c1 c2
+        half = np.pi / 2.0
+        for q in range(ns):
+            for r in range(ns):
+                for i, (f1, f2) in enumerate(((half, half), (half, 0.0), (0.0, half), (0.0, 0.0))):
+                    sig = SumOfSines(((a[0, q],), (a[1, r],)), ((w[0, q],), (w[1, r],)), ((f1,), (f2,)))
+                    m = _grid_moments(sig, zero, self.h)[:, 0]
+                    self.Q[q, r, i] = m[8]
+                    if r == 0 and f2 == half:
+                        (self.alpha if f1 == half else self.beta)[0, q, :, 0] = m[0:4]
+                    if q == 0 and f1 == half:
+                        (self.alpha if f2 == half else self.beta)[1, r, :, 0] = m[4:8]
+
+    @staticmethod
+    def tabulable(spec: Disturbance, rows: int, integrator: str) -> str | None:
+        """The table mode for ``spec`` (``"fixed"``, ``"phases"``), or ``None`` for the generic path."""
+        if integrator != "exact" or rows > TABLE_ROWS_MAX:
+            return None
+        if type(spec) is SumOfSines and spec.phase is None:
+            return "phases"
+        return "fixed" if _is_deterministic(spec) else None
+
+    def coefficients(self, phase: np.ndarray) -> np.ndarray:
+        """Per-env coefficients ``(4 ns, m)``: ``cos p`` then ``sin p`` of the phases ``(m, 2, ns)``."""
+        cs = np.stack([np.cos(phase), np.sin(phase)])  # (2, m, 2, ns)
+        return np.ascontiguousarray(cs.transpose(0, 2, 3, 1).reshape(4 * self.ns, phase.shape[0]))
+
+    def combine(self, T: np.ndarray, G: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(M1 (4, m), M2 (4, m), P (m,))`` from table columns ``T (C, m)`` and coefficients ``G (4 ns, m)``.
+
+        ``G`` broadcasts against ``T``'s columns, so it may be ``(4 ns, 1)`` (one env, many rows).
+        """
+        if self.mode == "fixed":
+            return T[0:4], T[4:8], T[8]
+        ns = self.ns
+        S, C = T.reshape(2, 2, ns, -1)
+        cp, sp = G.reshape(2, 2, ns, -1)
+        s0 = S * cp + C * sp  # sin theta(t0), (channel, sinusoid, m)
+        c0 = C * cp - S * sp
+        lin = s0[:, 0, None] * self.alpha[:, 0] + c0[:, 0, None] * self.beta[:, 0]
+        for q in range(1, ns):
+            lin = lin + s0[:, q, None] * self.alpha[:, q] + c0[:, q, None] * self.beta[:, q]
+        p = None
+        for q in range(ns):
+            s1, c1 = s0[0, q], c0[0, q]
+            for r in range(ns):
+                s2, c2 = s0[1, r], c0[1, r]
+                qq = self.Q[q, r]
+                term = s1 * (s2 * qq[0] + c2 * qq[1]) + c1 * (s2 * qq[2] + c2 * qq[3])
+                p = term if p is None else p + term
+        return lin[0], lin[1], p
+
+    def rows(self, r: np.ndarray, G: np.ndarray | None):
+        """Moments at grid rows ``r (m,)`` (all inside the table)."""
+        return self.combine(self.T.take(r, axis=1), G)
+
+
+def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:
+    """``(9, m)``: ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of ``sig`` for sub-periods ``[t0, t0 + h]``."""
+    with np.errstate(all="ignore"):  # a diverging user signal is the env's to report, not the table's
+        i, j, k, p = zoh_moments(sig, t0, h)
+        d = sig.value(t0)
+    return np.stack([i[..., 0], j[..., 0], k[..., 0], d[..., 0], i[..., 1], j[..., 1], k[..., 1], d[..., 1], p])
+
+
+def _start(x0_ref, z, norm, r, scale):
+    """Random initial state ``x0_ref + r (z / |z|) e0_scale``: floats or broadcastable arrays."""
+    return x0_ref + r * (z / norm) * scale
 
 
 class TrackingCore:
-    """State and step of a batch of chained-form tracking envs.
+    """State and step of a batch of chained-form tracking envs (numpy, component-major).
 
     :param params: the env parameters (validated).
     :param batch_shape: ``()`` for one env, ``(n,)`` for ``n`` envs.
+
+    State: ``x`` (plant state, ``batch + (4,)``; a view of the component-major ``X (4, n)``),
+    ``k`` (steps since reset), ``a_prev`` (last clipped actions), ``disturbance`` (the realised
+    disturbance). With batch shape ``()`` the arrays have one row internally, and :meth:`step`
+    returns Python scalars (float reward, bool flags, ``termination_reason`` ``None`` or a str).
     """
 
     def __init__(self, params: EnvParams, batch_shape: tuple[int, ...] = ()):
         self.params = p = params
-        self.batch_shape = tuple(batch_shape)
+        self.batch_shape = tuple(int(v) for v in batch_shape)
+        if len(self.batch_shape) > 1 or (self.batch_shape and self.batch_shape[0] < 1):
+            raise ValueError(f"`batch_shape` must be () or (n,) with n >= 1, got {batch_shape!r}")
+        self._single = self.batch_shape == ()
+        self._n = n = 1 if self._single else self.batch_shape[0]
         self.reference = make_reference(p.reference)
         self.reference.check_feasible(p.horizon + p.dt, p.x2_ref_min)
         self.disturbance_spec = make_disturbance(p.disturbance)
@@ -106,21 +323,73 @@ class TrackingCore:
         self._noise = np.asarray(p.obs_noise) if any(p.obs_noise) else None
         self.x0_ref = self.reference.state(0.0)
 
-        self.x = np.zeros(self.batch_shape + (4,))
-        self.k = np.zeros(self.batch_shape, dtype=np.int64)
-        self.a_prev = np.zeros(self.batch_shape + (2,))
-        self.disturbance: Disturbance | None = None
+        self._ref = _ReferenceTable(self.reference, p.dt, self.n_steps + 1, self._low, self._high)
+        self._dist = _DisturbanceTable(self.disturbance_spec, p.dt, p.substeps, self.n_steps + 1, p.integrator)
+        self._costc = _cost_constants(p)
+        h = p.dt / p.substeps
+        self._hc = (h, 0.5 * h * h, h * h * h / 3.0)
+        self._umax_col = self.u_max[:, None]
+        self._n_phase_draws = 2 * self._dist.ns if self._dist.mode == "phases" else 0
+        self._log_e0_norm = tuple(float(v) for v in np.log(p.e0_norm))
+        self._e0_scale = np.asarray(p.e0_scale)
+
+        self.X = np.zeros((4, n))
+        self._k = np.zeros(n, dtype=np.int64)
+        self.A_prev = np.zeros((2, n))
+        if self._dist.mode == "phases":
+            self._phase = np.zeros((n, 2, self._dist.ns))
+            self._G = self._dist.coefficients(self._phase)
+        else:
+            self._phase = self._G = None
+        self._realized: Disturbance | None = None  # generic path: the batched realisation
+        self._realized_single: Disturbance | None = None
+
+    # -- public state ----------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """Plant state, ``batch + (4,)`` (a view: do not write to it)."""
+        return self.X[:, 0] if self._single else self.X.T
+
+    @property
+    def k(self):
+        """Steps since reset (an int for the unbatched core)."""
+        return int(self._k[0]) if self._single else self._k
+
+    @property
+    def a_prev(self) -> np.ndarray:
+        """The last clipped actions, ``batch + (2,)``."""
+        return self.A_prev[:, 0] if self._single else self.A_prev.T
+
+    @property
+    def disturbance(self) -> Disturbance | None:
+        """The realised disturbance (batched over the envs for the vector core)."""
+        mode = self._dist.mode
+        if mode == "fixed":
+            return self.disturbance_spec
+        if mode == "phases":
+            spec = self.disturbance_spec
+            if self._single:
+                return SumOfSines(spec.amplitude, spec.omega, self._phase[0].copy())
+            return SumOfSines(spec.amplitude, spec.omega, self._phase.copy(), self.batch_shape)
+        return self._realized_single if self._single else self._realized
+
+    def _batched_disturbance(self) -> Disturbance:
+        if self._dist.mode == "phases":
+            spec = self.disturbance_spec
+            return SumOfSines(spec.amplitude, spec.omega, self._phase.copy(), (self._n,))
+        return self.disturbance_spec if self._dist.mode == "fixed" else self._realized
 
     # -- reset -----------------------------------------------------------------------------------
-    def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None) -> np.ndarray:
-        """Draw (or read from ``options``) one env's initial plant state; validates the options."""
-        options = {} if options is None else dict(options)
+    def _resolve_start(self, options: dict[str, Any] | None) -> np.ndarray | None:
+        """Validate reset options; the initial plant state they set, or ``None``."""
+        if not options:
+            return None
+        options = dict(options)
         unknown = sorted(set(options) - set(RESET_OPTIONS))
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; valid: {list(RESET_OPTIONS)}")
         if "x0" in options and "e0" in options:
             raise ValueError("reset options `x0` and `e0` are exclusive: give one of them")
-        p = self.params
         for name in RESET_OPTIONS:
             if name in options:
                 try:
@@ -130,97 +399,415 @@ class TrackingCore:
                 if v is None or v.shape != (4,) or not np.all(np.isfinite(v)):
                     raise ValueError(f"reset option `{name}` must be 4 finite numbers, got {options[name]!r}")
                 e0 = v - self.x0_ref if name == "x0" else v
-                if np.any(np.abs(e0) > p.e_max):
+                if np.any(np.abs(e0) > self.params.e_max):
                     raise ValueError(
                         f"reset option `{name}` gives an initial error {e0.tolist()} outside the box "
-                        f"|e_i| <= e_max = {p.e_max:g}; raise `e_max` or reduce it"
+                        f"|e_i| <= e_max = {self.params.e_max:g}; raise `e_max` or reduce it"
                     )
                 return self.x0_ref + e0
-        if p.x0 is not None:
-            return np.array(p.x0, dtype=np.float64)
-        v = rng.standard_normal(4)
-        v /= np.linalg.norm(v)
-        lo, hi = p.e0_norm
-        r = np.exp(rng.uniform(np.log(lo), np.log(hi)))
-        return self.x0_ref + r * v * np.asarray(p.e0_scale)
+        return None
+
+    def _radius(self, u):
+        """Log-uniform radius in ``e0_norm`` from uniforms ``u`` (as ``exp(rng.uniform(log lo, log hi))``)."""
+        lo, hi = self._log_e0_norm
+        return np.exp(lo + (hi - lo) * u)
+
+    def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None) -> np.ndarray:
+        """Draw (or read from ``options``) one env's initial plant state; validates the options."""
+        start = self._resolve_start(options)
+        if start is not None:
+            return start
+        if self.params.x0 is not None:
+            return np.array(self.params.x0, dtype=np.float64)
+        z = rng.standard_normal(4)
+        return _start(self.x0_ref, z, math.sqrt(z.dot(z)), self._radius(rng.random()), self._e0_scale)
+
+    def _draw_starts(self, rows, rngs, options):
+        """Initial states ``(m, 4)``, phases ``(m, 2, ns)`` (or ``None``) and generic realisations for ``rows``.
+
+        Per env, in this order: 4 standard normals and one uniform for the initial error (unless the
+        start is fixed), then the disturbance's random parts. Uniforms are drawn as ``rng.random``,
+        which is the same stream as ``rng.uniform(lo, hi) = lo + (hi - lo) * random()``; the phases
+        and the radius come from one call.
+        """
+        p = self.params
+        start = self._resolve_start(options)
+        random_start = start is None and p.x0 is None
+        n_uni = int(random_start) + self._n_phase_draws
+        generic = self._dist.mode is None
+        m = len(rows)
+        z = np.empty((m, 4))
+        w = np.empty((m, n_uni))
+        realized = []
+        for j, i in enumerate(rows):
+            rng = rngs[i]
+            if random_start:
+                z[j] = rng.standard_normal(4)
+            if n_uni:
+                w[j] = rng.random(n_uni)
+            if generic:
+                realized.append(self.disturbance_spec.realize(rng))
+        if start is not None:
+            x0 = np.broadcast_to(start, (m, 4))
+        elif random_start:
+            norm = np.sqrt([zi.dot(zi) for zi in z])  # exactly np.linalg.norm, row by row
+            x0 = _start(self.x0_ref, z, norm[:, None], self._radius(w[:, :1]), self._e0_scale)
+        else:
+            x0 = np.broadcast_to(np.asarray(p.x0, dtype=np.float64), (m, 4))
+        phase = (_TWO_PI * w[:, int(random_start):]).reshape(m, 2, -1) if self._n_phase_draws else None
+        return x0, phase, realized
 
     def reset_rows(self, rows, rngs, options=None) -> None:
-        """Reset the envs at ``rows`` (indices; ``None`` for the unbatched core) with their generators.
+        """Reset the envs at ``rows`` (indices; ``None`` for the unbatched core) with their generators."""
+        if self._single:
+            rows, rngs = [0], [rngs]
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        x0, phase, realized = self._draw_starts(rows, rngs, options)
+        self.X[:, rows] = x0.T
+        self._k[rows] = 0
+        self.A_prev[:, rows] = 0.0
+        if phase is not None:
+            self._phase[rows] = phase
+            self._G[:, rows] = self._dist.coefficients(phase)
+        if self._dist.mode is None:
+            if self._single:
+                self._realized_single = realized[0]
+            self._realized = self.disturbance_spec.stack_rows(self._realized, rows, realized, (self._n,))
 
-        Per env, in this order: the initial state, then the disturbance's random parts.
-        """
-        if self.batch_shape == ():
-            self.x = self.initial_state(rngs, options)
-            self.disturbance = self.disturbance_spec.realize(rngs)
-            self.k = np.zeros((), dtype=np.int64)
-            self.a_prev = np.zeros(2)
-            return
-        rows = np.asarray(rows, dtype=np.int64)
-        new = []
-        for i in rows:
-            self.x[i] = self.initial_state(rngs[i], options)
-            new.append(self.disturbance_spec.realize(rngs[i]))
-        self.disturbance = self.disturbance_spec.stack_rows(self.disturbance, rows, new, self.batch_shape)
-        self.k[rows] = 0
-        self.a_prev[rows] = 0.0
+    # -- observe ---------------------------------------------------------------------------------
+    def _draw_noise(self, rngs, rows: np.ndarray, draw) -> np.ndarray | None:
+        """Observation noise ``(4, m)`` for ``rows``; only the envs in ``draw`` (indices) draw it."""
+        if self._noise is None:
+            return None
+        noise = np.zeros((4, len(rows)))
+        if self._single:
+            rngs = [rngs]
+        pos = {int(i): j for j, i in enumerate(rows)}
+        for i in draw:
+            noise[:, pos[int(i)]] = self._noise * rngs[i].standard_normal(4)
+        return noise
 
-    # -- step ------------------------------------------------------------------------------------
+    def _error_obs(self, E: np.ndarray, noise, cols=None) -> np.ndarray:
+        """The observed errors: ``E (+ noise)``, NaN/inf to the bounds and clipped (as :func:`observe`)."""
+        eo = E if noise is None else E + noise
+        if cols is not None:
+            eo = eo[:, cols]
+        hi, lo = self._high[0], self._low[0]
+        # = clip(nan_to_num(eo, nan=hi, posinf=hi, neginf=-hi), lo, hi), with lo = -hi
+        return np.minimum(np.maximum(np.where(np.isnan(eo), hi, eo), lo), hi)
+
+    def _observe_rows(self, rows, rngs, noise_rows=None):
+        k = self._k if rows is None else self._k[rows]
+        X = self.X if rows is None else self.X[:, rows]
+        idx = np.arange(self._n) if rows is None else np.asarray(rows)
+        R, RO = self._ref.rows(k)
+        with np.errstate(all="ignore"):
+            E = X - R[:4]
+        noise = self._draw_noise(rngs, idx, idx if noise_rows is None else noise_rows)
+        O = np.empty((9, len(k)), dtype=np.float32)
+        O[:4] = self._error_obs(E, noise)
+        O[4:] = RO
+        info = {"t": k * self.params.dt, "x": X.T.copy(), "x_ref": R[:4].T, "e": E.T}
+        return O.T, info
+
     def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Observation and info of the current state.
+        """Observation and info (``t, x, x_ref, e``) of the current state.
 
         With observation noise, only the envs in ``noise_rows`` (default: all) draw it, each from its
         own generator; the others are observed without noise (their rows are to be overwritten).
         """
+        obs, info = self._observe_rows(None, rngs, noise_rows)
+        if self._single:
+            return obs[0], {k: (v[0] if k != "t" else float(v[0])) for k, v in info.items()}
+        return obs, info
+
+    def observe_rows(self, rows, rngs) -> tuple[np.ndarray, dict[str, Any]]:
+        """Observation ``(m, 9)`` and info of the envs at ``rows`` only (each draws its own noise)."""
+        return self._observe_rows(np.asarray(rows, dtype=np.int64), rngs)
+
+    def disturbance_now(self) -> np.ndarray:
+        """The disturbance at each env's current time, ``batch + (2,)``."""
+        S = self.params.substeps
+        if self._dist.mode is not None and self._k.max() * S < self._dist.n_rows:
+            m1, m2, _ = self._dist.rows(self._k * S, self._G)
+            D = np.stack([m1[3], m2[3]])
+        else:
+            D = self._batched_disturbance().value(self._k * self.params.dt).T
+        return D[:, 0].copy() if self._single else D.T
+
+    # -- step ------------------------------------------------------------------------------------
+    def _advance(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(X_next (4, n), d (2, n))``: one control period with ``U (2, n)`` held, ``d`` at its start."""
         p = self.params
-        t = self.k * p.dt
-        x_ref = self.reference.state(t)
-        u_ref = self.reference.control(t)
-        with np.errstate(all="ignore"):
-            e = self.x - x_ref
-        noise = None
-        if self._noise is not None:
-            if self.batch_shape == ():
-                noise = self._noise * rngs.standard_normal(4)
-            else:
-                noise = np.zeros(self.batch_shape + (4,))
-                for i in range(self.batch_shape[0]) if noise_rows is None else noise_rows:
-                    noise[i] = self._noise * rngs[i].standard_normal(4)
-        obs = observe(e, x_ref, u_ref, t, self._low, self._high, noise)
-        return obs, {"t": t, "x": self.x.copy(), "x_ref": x_ref, "e": e}
+        S, k0, X = p.substeps, self._k, self.X
+        if self._dist.mode is not None and (int(k0.max()) + 1) * S <= self._dist.n_rows:
+            h, h2_2, h3_3 = self._hc
+            x1, x2, x3, x4 = X
+            u1, u2 = U
+            base = k0 * S if S > 1 else k0
+            for j in range(S):
+                m1, m2, pp = self._dist.rows(base + j if j else base, self._G)
+                if j == 0:
+                    d = np.stack([m1[3], m2[3]])
+                x1, x2, x3, x4 = zoh_update(
+                    x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m1[0], m2[0], m1[1], m2[1], m1[2], m2[2], pp
+                )
+            return np.stack([x1, x2, x3, x4]), d
+        dist = self._batched_disturbance()
+        t0 = k0 * p.dt
+        d = dist.value(t0).T
+        return zoh_step(X.T, U.T, t0, p.dt, dist, S, p.integrator).T, d
 
     def step(self, action, rngs=None, active=None):
-        """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info`` arrays.
+        """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info``.
 
         ``info`` has ``t, x, x_ref, e, u, d`` and ``termination_reason`` (object: ``None``,
         ``"error_bound"`` or ``"non_finite"``). Envs where the boolean array ``active`` is false keep
-        their state (their outputs are to be overwritten by the caller, who resets them).
+        their state and time (the vector env resets them just before: their outputs are then the
+        reset observation; reward, flags and ``u`` are the caller's to overwrite).
         """
         p = self.params
+        n = self._n
         a = check_action(action, self.batch_shape)
-        u = self.u_max * a
-        t0 = self.k * p.dt
-        d0 = self.disturbance.value(t0)
+        A = np.ascontiguousarray(a.reshape(n, 2).T)
+        U = A * self._umax_col
         with np.errstate(all="ignore"):
-            x = zoh_step(self.x, u, t0, p.dt, self.disturbance, p.substeps, p.integrator)
-        if active is None:
-            self.x, self.k, self.a_prev_old = x, self.k + 1, self.a_prev
-            noise_rows = None
+            Xn, D = self._advance(U)
+            if active is None:
+                kn = self._k + 1
+            else:
+                Xn = np.where(active, Xn, self.X)
+                kn = self._k + active
+            O = np.empty((9, n), dtype=np.float32)
+            x_ref = self._ref.step_rows(kn, O[4:])
+            E = Xn - x_ref
+            ae = np.abs(E)
+            ok = ae.max(axis=0) <= p.e_max
+            all_ok = bool(ok.all())
+            scales, w_e, w_u, w_r = self._costc
+            f = _error_terms(ae, scales)
+            da = A - self.A_prev if w_r else (None, None)
+            reward = -_cost(f[0], f[1], f[2], f[3], A[0], A[1], da[0], da[1], w_e, w_u, w_r)
+        noise = self._draw_noise(rngs, np.arange(n), range(n))
+        if noise is None:
+            O[:4] = E
         else:
-            self.x = np.where(active[:, None], x, self.x)
-            self.k = np.where(active, self.k + 1, self.k)
-            self.a_prev_old = self.a_prev
-            noise_rows = np.flatnonzero(active)
-        obs, info = self.observe(rngs, noise_rows)
-        e = info["e"]
-        non_finite = ~np.all(np.isfinite(self.x), axis=-1)
-        out_of_box = ~non_finite & np.any(np.abs(e) > p.e_max, axis=-1)
-        terminated = non_finite | out_of_box
-        with np.errstate(all="ignore"):
-            cost = step_cost(p, e, u, a, self.a_prev_old)
-        # Ending never pays: the worst per-step cost (1) for this and every remaining step.
-        reward = np.where(terminated, -(1.0 + self.n_steps - self.k), -cost)
-        truncated = ~terminated & (self.k >= self.n_steps)
-        self.a_prev = a if active is None else np.where(active[:, None], a, self.a_prev)
-        reason = np.where(non_finite, "non_finite", np.where(out_of_box, "error_bound", None)).astype(object)
-        info.update(u=u, d=d0, termination_reason=reason)
+            O[:4] = self._error_obs(E, noise)
+        truncated = kn >= self.n_steps
+        reason = np.empty(n, dtype=object)  # all None
+        if all_ok:
+            terminated = np.zeros(n, dtype=bool)
+        else:
+            terminated = ~ok
+            bad = np.flatnonzero(terminated)
+            if noise is None:
+                O[:4, bad] = self._error_obs(E, None, bad)
+            # Ending never pays: the worst per-step cost (1) for this and every remaining step.
+            reward[bad] = -(1.0 + self.n_steps - kn[bad])
+            truncated[bad] = False
+            finite = np.isfinite(Xn[:, bad]).all(axis=0)
+            for i, fin in zip(bad.tolist(), finite.tolist()):
+                reason[i] = "error_bound" if fin else "non_finite"
+        self.X, self._k = Xn, kn
+        self.A_prev = A if active is None else np.where(active, A, self.A_prev)
+        info = {"t": kn * p.dt, "x": Xn.T.copy(), "x_ref": x_ref.T, "e": E.T, "u": U.T, "d": D.T, "termination_reason": reason}
+        obs = O.T
+        if self._single:
+            info = {k: v[0] for k, v in info.items()}
+            info["t"] = float(info["t"])
+            return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
         return obs, reward, terminated, truncated, info
+
+
+class FastScalarCore(TrackingCore):
+    """One env on Python floats: the same tables and the same kernels as :class:`TrackingCore`.
+
+    numpy spends about a microsecond per call on tiny arrays, which is most of a scalar step; this
+    core runs :func:`chained_env.dynamics.zoh_update`, ``_error_terms`` and ``_cost`` on floats
+    instead and reads the tables a chunk of rows at a time. Same IEEE operations in the same order:
+    its outputs equal the batched core's bitwise (tests/test_speed_paths.py). Used by the scalar
+    env whenever :func:`make_core` finds the configuration tabulated.
+    """
+
+    def __init__(self, params: EnvParams):
+        super().__init__(params, ())
+        if self._dist.mode is None or not self._ref.n_rows:
+            raise ValueError("FastScalarCore needs a tabulated configuration; use make_core(params)")
+        p = self.params
+        self._xs = (0.0, 0.0, 0.0, 0.0)
+        self._kk = 0
+        self._ap = (0.0, 0.0)
+        self._gcol = None
+        self._u1max, self._u2max = (float(v) for v in p.u_max)
+        self._e_max, self._dt, self._S = p.e_max, p.dt, p.substeps
+        self._scales = self._costc[0]
+        self._e_hi, self._e_lo = float(self._high[0]), float(self._low[0])
+        self._x0_ref_f, self._e0_scale_f = self.x0_ref.tolist(), self._e0_scale.tolist()
+        # Every episode starts at k = 0: keep those first chunks (the moments' only while they do
+        # not depend on the env's coefficients).
+        self._rchunk0 = self._ref_chunk(0)
+        self._rc0, self._rchunk = 0, self._rchunk0
+        self._mchunk0 = self._moment_chunk(0) if self._dist.mode == "fixed" else None
+        self._mc0, self._mchunk = (0, self._mchunk0) if self._mchunk0 else (-_CHUNK, [])
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array(self._xs)
+
+    @property
+    def k(self) -> int:
+        return self._kk
+
+    @property
+    def a_prev(self) -> np.ndarray:
+        return np.array(self._ap)
+
+    # -- tables as Python floats, a chunk at a time --------------------------------------------
+    def _moment_chunk(self, r: int, length: int = _CHUNK) -> list:
+        """Grid rows ``r .. r + length`` of the moments: lists ``[I1, J1, K1, d1, I2, J2, K2, d2, P]``."""
+        d, p = self._dist, self.params
+        if r < d.n_rows:  # never mix table rows with evaluated ones: the table's rounding is the batched core's
+            length = min(length, d.n_rows - r)
+        stop = r + length
+        if stop <= d.n_rows:
+            m1, m2, pp = d.combine(d.T[:, r:stop], self._gcol)
+            M = np.concatenate([m1, m2, pp[None]])
+        else:  # past the horizon (stepping on after truncation): evaluate, as the batched core does
+            rows = np.arange(r, stop)
+            t0 = (rows // p.substeps) * p.dt + (rows % p.substeps) * d.h
+            M = _grid_moments(self.disturbance, t0, d.h)
+        return M.T.tolist()
+
+    def _ref_chunk(self, k: int) -> list:
+        """Rows ``k .. k + _CHUNK`` of the reference: ``x_ref (4), u_ref (2)``, then the observation part (5)."""
+        n = self._ref.n_rows
+        R, RO = self._ref.rows(np.arange(k, k + (min(_CHUNK, n - k) if k < n else _CHUNK)))
+        return np.concatenate([R, RO.astype(np.float64)]).T.tolist()
+
+    def _ref_row(self, k: int) -> list:
+        c = k - self._rc0
+        if not 0 <= c < len(self._rchunk):
+            self._rchunk, self._rc0, c = (self._rchunk0, 0, k) if k < len(self._rchunk0) else (self._ref_chunk(k), k, 0)
+        return self._rchunk[c]
+
+    def _moment_rows(self, k: int) -> tuple[list, int]:
+        S = self._S
+        r = k * S
+        c = r - self._mc0
+        if c < 0 or c + S > len(self._mchunk):
+            if self._mchunk0 is not None and r + S <= _CHUNK:
+                self._mchunk, self._mc0, c = self._mchunk0, 0, r
+            else:
+                # Just after a reset, a short chunk: many episodes (random policies) end early.
+                length = _CHUNK if r else max(S, _CHUNK // 4)
+                self._mchunk, self._mc0, c = self._moment_chunk(r, length), r, 0
+        return self._mchunk, c
+
+    # -- reset / observe / step --------------------------------------------------------------------
+    def reset_rows(self, rows, rngs, options=None) -> None:
+        if options or self.params.x0 is not None:
+            x0, phase, _ = self._draw_starts([0], [rngs], options)
+            self._xs = tuple(x0[0].tolist())
+        else:  # _draw_starts' random branch, on floats
+            z = rngs.standard_normal(4)
+            w = rngs.random(1 + self._n_phase_draws)
+            norm = math.sqrt(z.dot(z))
+            r = float(self._radius(w[0]))
+            self._xs = tuple(
+                _start(x0, zi, norm, r, s) for x0, zi, s in zip(self._x0_ref_f, z.tolist(), self._e0_scale_f)
+            )
+            phase = (_TWO_PI * w[1:]).reshape(1, 2, -1) if self._n_phase_draws else None
+        self._kk = 0
+        self._ap = (0.0, 0.0)
+        if phase is not None:
+            self._phase = phase
+            self._gcol = self._dist.coefficients(phase)
+            self._mc0 = -_CHUNK  # the coefficients changed: refill
+
+    def _emit(self, k, x1, x2, x3, x4, u1, u2, d1, d2, rngs, noisy=True):
+        """``obs, ok, info, e`` at step count ``k`` (Python floats in, the batched core's rounding out)."""
+        ref = self._rchunk[k - self._rc0] if 0 <= k - self._rc0 < len(self._rchunk) else self._ref_row(k)
+        e1, e2, e3, e4 = x1 - ref[0], x2 - ref[1], x3 - ref[2], x4 - ref[3]
+        e_max = self._e_max
+        ok = abs(e1) <= e_max and abs(e2) <= e_max and abs(e3) <= e_max and abs(e4) <= e_max
+        noise = None if self._noise is None or not noisy else (self._noise * rngs.standard_normal(4)).tolist()
+        if ok and noise is None:
+            obs = np.array((e1, e2, e3, e4, ref[6], ref[7], ref[8], ref[9], ref[10]), dtype=np.float32)
+        elif ok:
+            hi, lo = self._e_hi, self._e_lo
+            eo = [min(max(e + z, lo), hi) for e, z in zip((e1, e2, e3, e4), noise)]
+            obs = np.array((*eo, ref[6], ref[7], ref[8], ref[9], ref[10]), dtype=np.float32)
+        else:
+            with np.errstate(all="ignore"):
+                eo = self._error_obs(np.array([[e1], [e2], [e3], [e4]]), None if noise is None else np.array(noise)[:, None])
+            obs = np.concatenate([eo[:, 0], ref[6:]]).astype(np.float32)
+        buf = np.array((x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], e1, e2, e3, e4, u1, u2, d1, d2))
+        info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[8:12], "u": buf[12:14], "d": buf[14:16]}
+        return obs, ok, info, (e1, e2, e3, e4)
+
+    def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
+        noisy = noise_rows is None or 0 in noise_rows
+        obs, _, info, _ = self._emit(self._kk, *self._xs, 0.0, 0.0, 0.0, 0.0, rngs, noisy)
+        del info["u"], info["d"]
+        return obs, info
+
+    def observe_rows(self, rows, rngs):
+        raise TypeError("observe_rows is for batched cores")
+
+    def disturbance_now(self) -> np.ndarray:
+        chunk, c = self._moment_rows(self._kk)
+        return np.array([chunk[c][3], chunk[c][7]])
+
+    def step(self, action, rngs=None, active=None):
+        if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
+            a1, a2 = action.tolist()
+            if not (math.isfinite(a1) and math.isfinite(a2)):
+                check_action(action, ())  # raises, with the usual message
+        else:
+            a1, a2 = check_action(action, ()).tolist()
+        # Conditional expressions, not min/max: this is the hot path of a scalar step.
+        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)  # noqa: FURB136
+        a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)  # noqa: FURB136
+        u1, u2 = a1 * self._u1max, a2 * self._u2max
+        k = self._kk
+        S = self._S
+        chunk = self._mchunk
+        c = k * S - self._mc0
+        if c < 0 or c + S > len(chunk):
+            chunk, c = self._moment_rows(k)
+        h, h2_2, h3_3 = self._hc
+        x1, x2, x3, x4 = self._xs
+        m = chunk[c]
+        d1, d2 = m[3], m[7]
+        x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m[0], m[4], m[1], m[5], m[2], m[6], m[8])
+        for j in range(1, S):
+            m = chunk[c + j]
+            x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m[0], m[4], m[1], m[5], m[2], m[6], m[8])
+        k += 1
+        obs, ok, info, (e1, e2, e3, e4) = self._emit(k, x1, x2, x3, x4, u1, u2, d1, d2, rngs)
+        if ok:
+            scales, w_e, w_u, w_r = self._costc
+            reward = -_cost(
+                _error_terms(abs(e1), scales), _error_terms(abs(e2), scales), _error_terms(abs(e3), scales),
+                _error_terms(abs(e4), scales), a1, a2, a1 - self._ap[0], a2 - self._ap[1], w_e, w_u, w_r,
+            )
+            terminated, truncated, reason = False, k >= self.n_steps, None
+        else:
+            # Ending never pays: the worst per-step cost (1) for this and every remaining step.
+            reward, terminated, truncated = -(1.0 + self.n_steps - k), True, False
+            reason = "error_bound" if all(map(math.isfinite, (x1, x2, x3, x4))) else "non_finite"
+        info["termination_reason"] = reason
+        self._xs, self._kk, self._ap = (x1, x2, x3, x4), k, (a1, a2)
+        return obs, reward, terminated, truncated, info
+
+
+def make_core(params: EnvParams, batch_shape: tuple[int, ...] = ()) -> TrackingCore:
+    """The core for ``params``: :class:`FastScalarCore` for one env when the configuration is
+    tabulated (exact integrator, tabulable disturbance, grid within ``TABLE_ROWS_MAX``), else
+    :class:`TrackingCore`."""
+    rows = (params.n_steps + 1) * params.substeps
+    if tuple(batch_shape) == () and rows <= TABLE_ROWS_MAX and _DisturbanceTable.tabulable(
+        make_disturbance(params.disturbance), rows, params.integrator
+    ):
+        return FastScalarCore(params)
+    return TrackingCore(params, batch_shape)

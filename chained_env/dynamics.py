@@ -5,22 +5,29 @@
     x3' = x4 * x2
     x4' = u2 + d2(t)
 
-All kernels work on arrays of shape ``(..., 4)`` (state), ``(..., 2)`` (input) and ``(...)``
+All public kernels work on arrays of shape ``(..., 4)`` (state), ``(..., 2)`` (input) and ``(...)``
 (time), so the scalar env, the vector env, the experts' predictions and the tests share them.
 
 Zero-order hold, integrator ``"exact"`` (the default). Over a period ``[t, t + h]`` with ``u``
-held, write ``I(tau)``, ``J(tau)`` for the first and second integrals of ``d`` from ``t``
+held, write ``I(s)``, ``J(s)`` for the first and second integrals of ``d`` from ``t``
 (:meth:`chained_env.disturbances.Signal.integrals`). Then, exactly,
 
-    x2(t+tau) = x2 + u1 tau + I1(tau)        x1(t+h) = x1 + x2 h + u1 h^2/2 + J1(h)
-    x4(t+tau) = x4 + u2 tau + I2(tau)
-    x3(t+h)   = x3 + x4 x2 h + (x4 u1 + x2 u2) h^2/2 + u1 u2 h^3/3                (no d: exact)
-                   + int_0^h [I2 (x2 + u1 s) + I1 (x4 + u2 s) + I1 I2] ds        (8-node Gauss)
+    x2(t+s) = x2 + u1 s + I1(s)              x1(t+h) = x1 + x2 h + u1 h^2/2 + J1(h)
+    x4(t+s) = x4 + u2 s + I2(s)
+    x3(t+h) = x3 + x4 x2 h + (x4 u1 + x2 u2) h^2/2 + u1 u2 h^3/3                 (no d: exact)
+                 + x2 J2(h) + x4 J1(h) + u1 K2 + u2 K1 + P                       (the coupling)
 
-Only the disturbance coupling of x3 is a quadrature; for the closed-form disturbances the error
-is at round-off for ``omega h`` up to about 2. Integrator ``"rk4"``: classical Runge-Kutta on
-``d(t)`` itself, for comparison. ``substeps`` splits ``h`` into equal parts for either one
-(useful for disturbances that are not smooth within a period).
+with the disturbance *moments* of the period (:func:`zoh_moments`)
+
+    K_i = int_0^h s I_i(s) ds,     P = int_0^h I1(s) I2(s) ds.
+
+``I, J`` at ``h`` are the signal's own (closed forms for the built-in families); ``K`` and ``P``
+are 8-node Gauss-Legendre quadratures of the exact ``I`` (round-off for ``omega h`` up to about 2).
+The state update given the moments, :func:`zoh_update`, uses arithmetic only, so the very same
+function advances Python floats (the scalar env's fast path) and numpy arrays (the vector env):
+the equations are written once. Integrator ``"rk4"``: classical Runge-Kutta on ``d(t)`` itself,
+for comparison. ``substeps`` splits ``h`` into equal parts for either one (useful for disturbances
+that are not smooth within a period).
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import numpy as np
 
 from .disturbances import GL_NODES, GL_WEIGHTS, Signal
 
-__all__ = ["rhs", "zoh_step", "INTEGRATORS"]
+__all__ = ["rhs", "zoh_step", "zoh_update", "zoh_moments", "INTEGRATORS"]
 
 INTEGRATORS = ("exact", "rk4")
 
@@ -41,26 +48,53 @@ def rhs(x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.stack([x2, w[..., 0], x4 * x2, w[..., 1]], axis=-1)
 
 
+def zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, i1, i2, j1, j2, k1, k2, p):
+    """One exact zero-order-hold period, given the disturbance moments of the period.
+
+    Arithmetic only: every argument may be a Python float or a numpy array (all broadcastable),
+    and the result is bitwise the same either way (IEEE operations in the same order).
+
+    :param x1, x2, x3, x4: state at the start of the period.
+    :param u1, u2: input held over the period.
+    :param h: the period in s; ``h2_2 = h*h/2`` and ``h3_3 = h*h*h/3`` (precomputed by the caller).
+    :param i1, i2, j1, j2, k1, k2, p: the moments ``I(h), J(h), K, P`` (:func:`zoh_moments`).
+    :return: ``(x1, x2, x3, x4)`` at the end of the period.
+    """
+    x3_new = x3 + (x4 * x2 * h + (x4 * u1 + x2 * u2) * h2_2 + u1 * u2 * h3_3) + (
+        x2 * j2 + x4 * j1 + u1 * k2 + u2 * k1 + p
+    )
+    return x1 + x2 * h + u1 * h2_2 + j1, x2 + u1 * h + i1, x3_new, x4 + u2 * h + i2
+
+
+def zoh_moments(d: Signal, t0, h) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Disturbance moments of the period ``[t0, t0 + h]``: ``(I, J, K, P)``.
+
+    ``I = I(h)``, ``J = J(h)`` and ``K = int_0^h s I(s) ds`` have shape ``S + (2,)``,
+    ``P = int_0^h I1(s) I2(s) ds`` has shape ``S``, for ``S`` the broadcast shape of ``t0`` and
+    ``h``. One call of ``d.integrals`` serves all of them (8 Gauss nodes plus the end point).
+    """
+    t0 = np.asarray(t0, dtype=np.float64)
+    h = np.asarray(h, dtype=np.float64)
+    t0, h = np.broadcast_arrays(t0, h)
+    taus = np.concatenate([h[..., None] * GL_NODES, h[..., None]], axis=-1)
+    i_all, j_all = d.integrals(t0[..., None], taus)
+    i_nodes = i_all[..., :-1, :]
+    s = taus[..., :-1]
+    k = h[..., None] * np.sum((GL_WEIGHTS * s)[..., None] * i_nodes, axis=-2)
+    p = h * np.sum(GL_WEIGHTS * (i_nodes[..., 0] * i_nodes[..., 1]), axis=-1)
+    return i_all[..., -1, :], j_all[..., -1, :], k, p
+
+
 def _exact_step(x, u, t, h, d: Signal):
     x1, x2, x3, x4 = np.moveaxis(x, -1, 0)
     u1, u2 = np.moveaxis(u, -1, 0)
-    h = np.broadcast_to(h, np.broadcast_shapes(np.shape(t), np.shape(h)))
-    # One call gives I at the Gauss nodes and I, J at the end of the period.
-    taus = np.concatenate([h[..., None] * GL_NODES, h[..., None]], axis=-1)
-    i_all, j_all = d.integrals(np.asarray(t, dtype=float)[..., None], taus)
-    i_nodes, i_end, j_end = i_all[..., :-1, :], i_all[..., -1, :], j_all[..., -1, :]
-    s = taus[..., :-1]
-    i1, i2 = i_nodes[..., 0], i_nodes[..., 1]
-    coupling = h * np.sum(
-        GL_WEIGHTS * (i2 * (x2[..., None] + u1[..., None] * s) + i1 * (x4[..., None] + u2[..., None] * s) + i1 * i2),
-        axis=-1,
+    i, j, k, p = zoh_moments(d, t, h)
+    h = np.broadcast_to(h, p.shape)
+    new = zoh_update(
+        x1, x2, x3, x4, u1, u2, h, 0.5 * h * h, h * h * h / 3.0,
+        i[..., 0], i[..., 1], j[..., 0], j[..., 1], k[..., 0], k[..., 1], p,
     )
-    h2 = h * h
-    x1n = x1 + x2 * h + 0.5 * u1 * h2 + j_end[..., 0]
-    x2n = x2 + u1 * h + i_end[..., 0]
-    x3n = x3 + x4 * x2 * h + 0.5 * (x4 * u1 + x2 * u2) * h2 + u1 * u2 * h2 * h / 3.0 + coupling
-    x4n = x4 + u2 * h + i_end[..., 1]
-    return np.stack([x1n, x2n, x3n, x4n], axis=-1)
+    return np.stack(np.broadcast_arrays(*new), axis=-1)
 
 
 def _rk4_step(x, u, t, h, d: Signal):

@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .core import OBS_INDEX, OBS_NAMES, RESET_OPTIONS, TrackingCore, observation_bounds, observe, step_cost
+from .core import OBS_INDEX, OBS_NAMES, RESET_OPTIONS, make_core, observation_bounds, observe, step_cost
 from .params import PRESETS, EnvParams
 
 __all__ = ["ChainedTrackingEnv", "OBS_NAMES", "OBS_INDEX", "RESET_OPTIONS", "observation_bounds", "observe", "step_cost"]
@@ -123,7 +123,8 @@ class ChainedTrackingEnv(gym.Env):
         fps = min(1.0 / p.dt, 50.0)
         self.metadata = {**self.metadata, "render_fps": int(round(fps)) if abs(fps - round(fps)) < 1e-9 else fps}
 
-        self._core = core = TrackingCore(p)
+        # Pure-Python fast path when the configuration is tabulated (chained_env.core.make_core).
+        self._core = core = make_core(p)
         self.reference = core.reference
         self.disturbance_bounds = core.disturbance_bounds
         self.dt = p.dt
@@ -140,7 +141,7 @@ class ChainedTrackingEnv(gym.Env):
         self._core.reset_rows(None, self.np_random, options)
         self._started = True
         obs, info = self._core.observe(self.np_random)
-        info.update(u=np.zeros(2), d=self._core.disturbance.value(0.0), termination_reason=None)
+        info.update(u=np.zeros(2), d=self._core.disturbance_now(), termination_reason=None)
         self._trail_reset()
         return obs, info
 
@@ -148,11 +149,11 @@ class ChainedTrackingEnv(gym.Env):
         if not self._started:
             raise gym.error.ResetNeeded("Call reset() before step().")
         obs, reward, terminated, truncated, info = self._core.step(action, self.np_random)
-        info["termination_reason"] = info["termination_reason"].item()
-        self._trail_append(info)
-        if self.render_mode == "human":
-            self.render()
-        return obs, float(reward), bool(terminated), bool(truncated), info
+        if self.render_mode is not None:
+            self._trail_append(info)
+            if self.render_mode == "human":
+                self.render()
+        return obs, reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:

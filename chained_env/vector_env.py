@@ -115,17 +115,18 @@ class ChainedTrackingVectorEnv(VectorEnv):
         mask = options.pop("reset_mask", None)
         rows = np.arange(self.num_envs) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
         per_env = {k: np.asarray(v, dtype=np.float64) for k, v in options.items() if np.ndim(v) == 2}
+        rngs = self.np_random_generators
         if per_env:
             for i in rows:
                 opts = {**options, **{k: v[i] for k, v in per_env.items()}}
-                self._core.reset_rows([i], self.np_random_generators, opts)
+                self._core.reset_rows([i], rngs, opts)
         else:
-            self._core.reset_rows(rows, self.np_random_generators, options or None)
+            self._core.reset_rows(rows, rngs, options or None)
         self._autoreset[rows] = False
-        obs, info = self._core.observe(self.np_random_generators)
+        obs, info = self._core.observe(rngs)
         info.update(
             u=np.zeros((self.num_envs, 2)),
-            d=self._core.disturbance.value(self._core.k * self.dt),
+            d=self._core.disturbance_now(),
             termination_reason=np.full(self.num_envs, None, dtype=object),
         )
         return obs, self._with_masks(info)
@@ -133,16 +134,12 @@ class ChainedTrackingVectorEnv(VectorEnv):
     def step(self, actions):
         core, rngs = self._core, self.np_random_generators
         if self._mode == AutoresetMode.NEXT_STEP and self._autoreset.any():
-            # Envs that ended last step are reset by this step instead of advanced (as SyncVectorEnv).
+            # Envs that ended last step are reset by this step instead of advanced (as SyncVectorEnv):
+            # reset them first, then one batched step that holds them (active = False) observes them.
             rows = np.flatnonzero(self._autoreset)
-            obs, reward, terminated, truncated, info = core.step(actions, rngs, active=~self._autoreset)
             core.reset_rows(rows, rngs)
-            r_obs, r_info = core.observe(rngs, rows)
-            obs[rows] = r_obs[rows]
-            for k in ("t", "x", "x_ref", "e"):
-                info[k][rows] = r_info[k][rows]
+            obs, reward, terminated, truncated, info = core.step(actions, rngs, active=~self._autoreset)
             info["u"][rows] = 0.0
-            info["d"][rows] = core.disturbance.value(np.zeros(self.num_envs))[rows]
             info["termination_reason"][rows] = None
             reward[rows] = 0.0
             terminated[rows] = False
@@ -159,12 +156,12 @@ class ChainedTrackingVectorEnv(VectorEnv):
                 final_obs[i] = obs[i].copy()
             final_info = self._with_masks({k: v.copy() for k, v in info.items()}, done)
             core.reset_rows(ended, rngs)
-            r_obs, r_info = core.observe(rngs, ended)
-            obs[ended] = r_obs[ended]
+            r_obs, r_info = core.observe_rows(ended, rngs)
+            obs[ended] = r_obs
             for k in ("t", "x", "x_ref", "e"):
-                info[k][ended] = r_info[k][ended]
+                info[k][ended] = r_info[k]
             info.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info, _final_info=done.copy())
-        return obs, reward.astype(np.float64), terminated, truncated, self._with_masks(info)
+        return obs, reward, terminated, truncated, self._with_masks(info)
 
     def _with_masks(self, info: dict[str, Any], present: np.ndarray | None = None) -> dict[str, Any]:
         mask = np.ones(self.num_envs, dtype=bool) if present is None else present

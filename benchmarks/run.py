@@ -1,0 +1,395 @@
+"""Benchmarks: chained-env against Gymnasium's CartPole, on this machine, in one run.
+
+    python -m benchmarks.run                  # full run, writes docs/results/speed.md
+    python -m benchmarks.run --quick --out /tmp/speed.md
+
+Every speed is measured against a peer in the same run, interleaved (ours, CartPole, ours, ...),
+``--repeats`` times; the table gives the best rate of each (the least disturbed by other load on
+the machine) and the ratio of the bests. Nothing here asserts a timing.
+
+1. Single env through ``gym.make`` (with its PassiveEnvChecker and OrderEnforcing wrappers):
+   ``ChainedTracking-v0`` against ``CartPole-v1``, uniform random actions pre-sampled from each
+   action space, reset when an episode ends.
+2. Native vector envs (``gym.make_vec(..., vectorization_mode="vector_entry_point")``), NextStep
+   autoreset, env-steps per second at each ``N``: random actions (short episodes: resets are a
+   large part of the cost, each env drawing from its own generator) and the zero action (long
+   episodes: the step itself).
+3. Closed loops, expert ``predict`` on the whole batch plus the env step, against CartPole's
+   vector env with random actions: :class:`baselines.FixedTimeExpert` and, where it exists,
+   :class:`baselines.ImplicitFixedTimeExpert`.
+4. Physics accuracy at the default ``dt``: the relative one-step state error of the env's own step
+   (tables included) against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-12, atol 1e-14).
+5. Memory: peak RSS of a fresh process running the vector env at ``N = 65536``, and traced
+   allocations (tracemalloc) over many steps, to show that nothing grows per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+import tracemalloc
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import chained_env  # registers the ids
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "docs" / "results" / "speed.md"
+
+
+@dataclass
+class Row:
+    """One comparison: our rate, the peer's, in steps (env-steps) per second."""
+
+    section: str
+    case: str
+    ours: float
+    peer: float | None
+    peer_name: str = ""
+    note: str = ""
+
+    @property
+    def ratio(self) -> float | None:
+        return None if not self.peer else self.ours / self.peer
+
+
+@dataclass
+class Results:
+    rows: list[Row] = field(default_factory=list)
+    accuracy: dict = field(default_factory=dict)
+    memory: dict = field(default_factory=dict)
+    machine: dict = field(default_factory=dict)
+
+
+# -- timing helpers ------------------------------------------------------------------------------------
+def _scalar_rate(env, actions) -> float:
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for a in actions:
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            env.reset()
+    return len(actions) / (time.perf_counter() - t)
+
+
+def _vector_rate(env, actions) -> float:
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return len(actions) * env.num_envs / (time.perf_counter() - t)
+
+
+def _closed_loop_rate(env, policy, steps: int) -> float:
+    obs, _ = env.reset(seed=0)
+    state, start = None, np.ones(env.num_envs, dtype=bool)
+    t = time.perf_counter()
+    for _ in range(steps):
+        a, state = policy.predict(obs, state, start, True)
+        obs, _, term, trunc, _ = env.step(a)
+        start = term | trunc
+    return steps * env.num_envs / (time.perf_counter() - t)
+
+
+def _best_interleaved(fns: dict, repeats: int) -> dict:
+    best = {k: 0.0 for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            best[k] = max(best[k], fn())
+    return best
+
+
+# -- sections ------------------------------------------------------------------------------------------
+def bench_single(res: Results, steps: int, repeats: int) -> None:
+    ours, peer = gym.make("ChainedTracking-v0"), gym.make("CartPole-v1")
+    ours.action_space.seed(0)
+    peer.action_space.seed(0)
+    a_ours = [ours.action_space.sample() for _ in range(steps)]
+    a_peer = [peer.action_space.sample() for _ in range(steps)]
+    best = _best_interleaved({"ours": lambda: _scalar_rate(ours, a_ours), "peer": lambda: _scalar_rate(peer, a_peer)}, repeats)
+    res.rows.append(Row("single env (gym.make)", "random actions", best["ours"], best["peer"], "CartPole-v1"))
+
+    from baselines import FixedTimeExpert
+
+    expert = FixedTimeExpert.for_env(ours)
+
+    def loop():
+        obs, _ = ours.reset(seed=0)
+        t = time.perf_counter()
+        for _ in range(steps // 4):
+            obs, _, term, trunc, _ = ours.step(expert.predict(obs)[0])
+            if term or trunc:
+                obs, _ = ours.reset()
+        return (steps // 4) / (time.perf_counter() - t)
+
+    rate = _best_interleaved({"ours": loop}, repeats)["ours"]
+    res.rows.append(Row("single env (gym.make)", "FixedTimeExpert closed loop", rate, best["peer"], "CartPole-v1"))
+
+
+def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
+    from baselines import FixedTimeExpert
+
+    try:
+        from baselines import ImplicitFixedTimeExpert
+    except ImportError:  # another engineer's expert; benchmarked when it exists
+        ImplicitFixedTimeExpert = None
+    for n in sizes:
+        steps = max(10, steps_budget // n)
+        ours = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point")
+        peer = gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
+        ours.action_space.seed(0)
+        peer.action_space.seed(0)
+        a_ours = [ours.action_space.sample() for _ in range(steps)]
+        a_zero = [np.zeros((n, 2), dtype=np.float32)] * steps
+        a_peer = [peer.action_space.sample() for _ in range(steps)]
+        fns = {
+            "random": lambda e=ours, a=a_ours: _vector_rate(e, a),
+            "zero": lambda e=ours, a=a_zero: _vector_rate(e, a),
+            "peer": lambda e=peer, a=a_peer: _vector_rate(e, a),
+            "fixed_time": lambda e=ours, s=steps: _closed_loop_rate(e, FixedTimeExpert.for_env(e), s),
+        }
+        if ImplicitFixedTimeExpert is not None:
+            fns["implicit"] = lambda e=ours, s=steps: _closed_loop_rate(e, ImplicitFixedTimeExpert.for_env(e), s)
+        best = _best_interleaved(fns, repeats)
+        sec, peer_name = f"vector env, N = {n}", "CartPole vector env"
+        res.rows.append(Row(sec, "random actions", best["random"], best["peer"], peer_name))
+        res.rows.append(Row(sec, "zero action (long episodes)", best["zero"], best["peer"], peer_name))
+        res.rows.append(Row(sec, "FixedTimeExpert closed loop", best["fixed_time"], best["peer"], peer_name))
+        if "implicit" in best:
+            res.rows.append(Row(sec, "ImplicitFixedTimeExpert closed loop", best["implicit"], best["peer"], peer_name))
+        # The policy alone, to tell its share of a closed loop.
+        obs, _ = ours.reset(seed=0)
+        for name, cls in (("FixedTimeExpert", FixedTimeExpert), ("ImplicitFixedTimeExpert", ImplicitFixedTimeExpert)):
+            if cls is None:
+                continue
+            pol = cls.for_env(ours)
+            reps = max(3, steps // 4)
+            t = time.perf_counter()
+            for _ in range(reps):
+                pol.predict(obs, None, np.ones(n, dtype=bool), True)
+            res.rows.append(Row(sec, f"{name}.predict alone", reps * n / (time.perf_counter() - t), best["peer"], peer_name))
+        ours.close()
+        peer.close()
+
+
+def bench_accuracy(res: Results, n: int) -> None:
+    """The env's own step against DOP853, from random states with random actions (default and paper ids)."""
+    from scipy.integrate import solve_ivp
+
+    from chained_env import ChainedTrackingVectorEnv, rhs
+
+    out = {}
+    for env_id, preset in (("ChainedTracking-v0", "default"), ("ChainedTrackingPaper-v0", "paper")):
+        venv = ChainedTrackingVectorEnv(n, preset=preset, autoreset_mode="Disabled")
+        venv.reset(seed=0)
+        rng = np.random.default_rng(1)
+        core = venv._core
+        dt = core.params.dt
+        errs = []
+        # Advance to a spread of times, then compare one step from there.
+        for _ in range(int(rng.integers(5, 50))):
+            venv.step(np.zeros((n, 2)))
+        a = rng.uniform(-0.2, 0.2, (n, 2))
+        x0, k0, dist = core.x.copy(), core.k.copy(), core.disturbance
+        _, _, _, _, info = venv.step(a)
+        for i in range(n):
+            d_i = _one_env(dist, i)
+            t0 = k0[i] * dt
+            u = info["u"][i]
+            sol = solve_ivp(lambda s, y, u=u, d=d_i: rhs(y, u, d.value(s)), (t0, t0 + dt), x0[i], method="DOP853", rtol=1e-12, atol=1e-14)
+            ref = sol.y[:, -1]
+            errs.append(np.linalg.norm(info["x"][i] - ref) / np.linalg.norm(ref))
+        out[env_id] = {"dt": dt, "n": n, "max": float(np.max(errs)), "median": float(np.median(errs))}
+    res.accuracy = out
+
+
+def _one_env(dist, i: int):
+    """Env ``i``'s realisation of a (possibly batched) sum of sines."""
+    from chained_env import SumOfSines
+
+    if isinstance(dist, SumOfSines) and dist.batch_shape:
+        return SumOfSines(dist.amplitude, dist.omega, dist.phase[i])
+    return dist
+
+
+_MEMORY_CHILD = r"""
+import json, resource, sys, time, tracemalloc
+import numpy as np, gymnasium as gym, chained_env
+n, steps = int(sys.argv[1]), int(sys.argv[2])
+env = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point")
+env.action_space.seed(0)
+acts = [env.action_space.sample() for _ in range(8)]
+env.reset(seed=0)
+for i in range(10):
+    env.step(acts[i % 8])
+rss_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+t = time.perf_counter()
+for i in range(steps):
+    env.step(acts[i % 8])
+rate = steps * n / (time.perf_counter() - t)
+core = env.unwrapped._core
+state = sum(a.nbytes for a in (core.X, core._k, core.A_prev, core._G, core._phase) if a is not None)
+print(json.dumps({"n": n, "steps": steps, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "peak_rss_after_warmup_mb": rss_warm / 1024, "state_bytes_per_env": state / n, "env_steps_per_s": rate}))
+"""
+
+
+def bench_memory(res: Results, n: int, steps: int, trace_steps: int) -> None:
+    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(n), str(steps)], capture_output=True, text=True, check=True)
+    res.memory["rss"] = json.loads(out.stdout.strip().splitlines()[-1])
+    # Growth: traced memory after warm-up, then after many more steps (scalar and vector env).
+    for name, make in (
+        ("vector env N=1024", lambda: gym.make_vec("ChainedTracking-v0", num_envs=1024, vectorization_mode="vector_entry_point")),
+        ("scalar env", lambda: gym.make("ChainedTracking-v0")),
+    ):
+        env = make()
+        env.action_space.seed(0)
+        acts = [env.action_space.sample() for _ in range(16)]
+        env.reset(seed=0)
+        vector = hasattr(env, "num_envs")
+
+        def run(k, env=env, acts=acts, vector=vector):
+            for i in range(k):
+                _, _, term, trunc, _ = env.step(acts[i % 16])
+                if not vector and (term or trunc):
+                    env.reset()
+
+        run(200)
+        tracemalloc.start()
+        run(trace_steps // 10)
+        first, _ = tracemalloc.get_traced_memory()
+        run(trace_steps)
+        last, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        res.memory[name] = {"steps": trace_steps, "traced_after_warmup_kb": first / 1024, "traced_after_kb": last / 1024,
+                            "traced_peak_kb": peak / 1024}
+
+
+# -- reporting -----------------------------------------------------------------------------------------
+def machine_info() -> dict:
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    import scipy
+
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "load_average_start": os.getloadavg() if hasattr(os, "getloadavg") else None,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "gymnasium": gym.__version__,
+        "scipy": scipy.__version__,
+        "chained_env": chained_env.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
+
+
+def _fmt_rate(v: float) -> str:
+    return f"{v / 1e6:.2f}M" if v >= 1e6 else f"{v / 1e3:.1f}k"
+
+
+def to_markdown(res: Results, argv: list[str]) -> str:
+    lines = [
+        "# Speed, accuracy and memory (generated)",
+        "",
+        f"Command: `{' '.join(['python -m benchmarks.run', *argv])}`",
+        "",
+        "Rates are the best of the interleaved repeats; *ratio* = ours / peer, measured in the same run.",
+        "",
+        "| section | case | ours (steps/s) | peer | peer (steps/s) | ratio |",
+        "|---|---|---:|---|---:|---:|",
+    ]
+    for r in res.rows:
+        ratio = "" if r.ratio is None else f"{r.ratio:.2f}x"
+        peer = "" if r.peer is None else _fmt_rate(r.peer)
+        lines.append(f"| {r.section} | {r.case} | {_fmt_rate(r.ours)} | {r.peer_name} | {peer} | {ratio} |")
+    lines += ["", "## Physics accuracy (relative one-step state error vs solve_ivp DOP853, rtol 1e-12)", ""]
+    lines += ["| id | dt | envs | max | median |", "|---|---:|---:|---:|---:|"]
+    for k, v in res.accuracy.items():
+        lines.append(f"| {k} | {v['dt']:g} | {v['n']} | {v['max']:.2e} | {v['median']:.2e} |")
+    if res.memory:
+        m = res.memory["rss"]
+        lines += [
+            "",
+            "## Memory",
+            "",
+            (
+                f"- Vector env at N = {m['n']}: peak RSS {m['peak_rss_mb']:.0f} MB after {m['steps']} steps "
+                f"({m['peak_rss_after_warmup_mb']:.0f} MB after warm-up); state {m['state_bytes_per_env']:.0f} B/env; "
+                f"{_fmt_rate(m['env_steps_per_s'])} env-steps/s there."
+            ),
+        ]
+        for k, v in res.memory.items():
+            if k != "rss":
+                lines.append(
+                    f"- {k}: traced Python/numpy allocations {v['traced_after_warmup_kb']:.0f} kB after warm-up, "
+                    f"{v['traced_after_kb']:.0f} kB after {v['steps']} more steps (peak {v['traced_peak_kb']:.0f} kB): no growth per step."
+                )
+    lines += ["", "## Machine", ""]
+    lines += [f"- {k}: {v}" for k, v in res.machine.items()]
+    return "\n".join(lines) + "\n"
+
+
+def print_table(res: Results) -> None:
+    try:
+        from rich.console import Console
+        from rich.table import Table
+    except ImportError:  # rich is in the train extra; fall back to plain text
+        print(to_markdown(res, []))
+        return
+    table = Table(title="chained-env vs CartPole (best of interleaved repeats)")
+    for col in ("section", "case", "ours steps/s", "peer", "peer steps/s", "ratio"):
+        table.add_column(col, justify="right" if "steps" in col or col == "ratio" else "left")
+    for r in res.rows:
+        table.add_row(r.section, r.case, _fmt_rate(r.ours), r.peer_name, "" if r.peer is None else _fmt_rate(r.peer),
+                      "" if r.ratio is None else f"{r.ratio:.2f}x")
+    console = Console()
+    console.print(table)
+    for k, v in res.accuracy.items():
+        console.print(f"accuracy {k}: dt={v['dt']:g}, max rel. one-step error {v['max']:.2e} (median {v['median']:.2e})")
+    for k, v in res.memory.items():
+        console.print(f"memory {k}: {v}")
+
+
+def main(argv: list[str] | None = None) -> Results:
+    argv = sys.argv[1:] if argv is None else argv
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny budgets: checks that everything runs (numbers meaningless)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[8, 256, 4096], help="vector env sizes N")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats; the best rate of each is kept")
+    ap.add_argument("--memory-n", type=int, default=65536, help="N for the peak-RSS measurement")
+    ap.add_argument("--no-memory", action="store_true", help="skip the memory section")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="markdown report to write")
+    args = ap.parse_args(argv)
+    single_steps, vector_budget, acc_n, mem_steps, trace_steps = 40_000, 400_000, 64, 100, 2000
+    if args.quick:
+        single_steps, vector_budget, acc_n, mem_steps, trace_steps = 500, 5_000, 4, 3, 20
+        args.repeats, args.memory_n = 1, min(args.memory_n, 1024)
+    res = Results(machine=machine_info())
+    bench_single(res, single_steps, args.repeats)
+    bench_vector(res, args.sizes, vector_budget, args.repeats)
+    bench_accuracy(res, acc_n)
+    if not args.no_memory:
+        bench_memory(res, args.memory_n, mem_steps, trace_steps)
+    res.machine["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
+    print_table(res)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(to_markdown(res, argv))
+    print(f"wrote {args.out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()

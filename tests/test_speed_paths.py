@@ -1,0 +1,170 @@
+"""The speed paths compute the same maths: floats vs arrays, tables vs the generic kernel, the fast
+scalar core vs the batched core, and the random stream of resets."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import chained_env  # noqa: F401
+from chained_env import ChainedTrackingEnv, EnvParams, zoh_step
+from chained_env.core import FastScalarCore, TrackingCore, _cost, _cost_constants, _error_terms, make_core, step_cost
+from chained_env.disturbances import SumOfSines
+from chained_env.dynamics import zoh_moments, zoh_update
+
+
+def test_zoh_update_floats_equal_arrays_bitwise():
+    rng = np.random.default_rng(0)
+    args = rng.normal(size=(16, 500)) * np.array([5, 5, 5, 5, 50, 2500, 1, 1, 1, 1, 1, 1, 1e-3, 1e-3, 1e-6, 1e-6])[:, None]
+    args[6] = 0.01
+    args[7], args[8] = 0.5 * args[6] ** 2, args[6] ** 3 / 3
+    batched = np.stack(zoh_update(*args))
+    for j in range(args.shape[1]):
+        one = zoh_update(*(float(v) for v in args[:, j]))
+        assert all(type(v) is float for v in one)
+        np.testing.assert_array_equal(np.array(one), batched[:, j])
+
+
+def test_cost_floats_equal_arrays_and_public_step_cost():
+    p = EnvParams(w_rate=0.3, error_weights=(1.0, 2.0, 0.5, 1.0))
+    scales, w_e, w_u, w_r = _cost_constants(p)
+    rng = np.random.default_rng(1)
+    e, a, ap = rng.normal(size=(200, 4)) * 3, rng.uniform(-1, 1, (200, 2)), rng.uniform(-1, 1, (200, 2))
+    f = _error_terms(np.abs(e.T), scales)
+    batched = _cost(*f, *a.T, *(a - ap).T, w_e, w_u, w_r)
+    for i in range(200):
+        fi = [_error_terms(abs(float(v)), scales) for v in e[i]]
+        one = _cost(*fi, *a[i].tolist(), *(a[i] - ap[i]).tolist(), w_e, w_u, w_r)
+        assert one == batched[i]
+    # The public step_cost (u / u_max instead of the clipped action) is the same function.
+    np.testing.assert_allclose(step_cost(p, e, a * np.array(p.u_max), a, ap), batched, rtol=1e-14)
+    # ... and the documented formula.
+    ce = np.sum(np.array(p.error_weights) * np.mean(np.abs(e)[..., None] / (np.abs(e)[..., None] + np.array(scales)), -1), -1)
+    ce /= sum(p.error_weights)
+    doc = (ce + 0.1 * np.mean(a**2, -1) + 0.3 * np.mean((0.5 * (a - ap)) ** 2, -1)) / 1.4
+    np.testing.assert_allclose(batched, doc, rtol=1e-13)
+
+
+@pytest.mark.parametrize("disturbance", ["random_phase", "sines_other", "paper", "zero"])
+@pytest.mark.parametrize("substeps", [1, 3])
+def test_tabulated_step_equals_the_generic_kernel(disturbance, substeps):
+    """The batched core's step (tables) against :func:`zoh_step` on the realised disturbance."""
+    n = 16
+    core = TrackingCore(EnvParams(disturbance=disturbance, substeps=substeps, u_max=(50.0, 50.0), e_max=1e6), (n,))
+    assert core._dist.mode is not None
+    rngs = [np.random.default_rng(i) for i in range(n)]
+    core.reset_rows(np.arange(n), rngs)
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(60):
+        x0, k0, dist = core.x.copy(), core.k.copy(), core.disturbance
+        a = rng.uniform(-1, 1, (n, 2))
+        _, _, _, _, info = core.step(a, rngs)
+        ref = zoh_step(x0, info["u"], k0 * core.params.dt, core.params.dt, dist, substeps)
+        worst = max(worst, float(np.max(np.abs(info["x"] - ref) / np.linalg.norm(ref, axis=1)[:, None])))
+        np.testing.assert_allclose(info["d"], dist.value(k0 * core.params.dt), rtol=0, atol=1e-13)
+    assert worst <= 1e-13, worst
+
+
+def test_phase_table_coefficients_reproduce_the_moments():
+    spec = SumOfSines(((1.0, 0.3), (10.0, 2.0)), ((20.0, 3.0), (10.0, 7.0)), None)
+    core = TrackingCore(EnvParams(disturbance=spec, dt=0.05, horizon=2.0), (5,))
+    rngs = [np.random.default_rng(10 + i) for i in range(5)]
+    core.reset_rows(np.arange(5), rngs)
+    dist, d = core.disturbance, core._dist
+    for k in (0, 7, 39):
+        m1, m2, p = d.rows(np.full(5, k), core._G)
+        i, j, kk, pp = zoh_moments(dist, np.full(5, k * 0.05), 0.05)
+        np.testing.assert_allclose(np.stack([m1[0], m1[1], m1[2]]), np.stack([i[:, 0], j[:, 0], kk[:, 0]]), rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(np.stack([m2[0], m2[1], m2[2]]), np.stack([i[:, 1], j[:, 1], kk[:, 1]]), rtol=1e-12, atol=1e-18)
+        np.testing.assert_allclose(p, pp, rtol=1e-12, atol=1e-20)
+
+
+CONFIGS = [
+    {},
+    {"obs_noise": 0.05, "w_rate": 1.0},
+    {"disturbance": "sines_other", "substeps": 2},
+    {"preset": "paper"},
+    {"disturbance": "zero", "reference": "bounded"},
+    {"reference": "circle", "e_max": 2.0},
+]
+
+
+@pytest.mark.parametrize("kw", CONFIGS, ids=lambda kw: ",".join(kw) or "default")
+def test_fast_scalar_core_equals_the_batched_core_bitwise(kw):
+    """Same seeds, same actions: the float path and the numpy path (batch shape ()) agree bitwise,
+    through terminations, resets and stepping on past the horizon."""
+    from chained_env.params import PRESETS
+
+    kw = dict(kw)
+    preset = kw.pop("preset", "default")
+    p = EnvParams.from_kwargs(**{**PRESETS[preset], "horizon": 0.3, **kw})
+    fast, slow = make_core(p), TrackingCore(p)
+    assert isinstance(fast, FastScalarCore) and type(slow) is TrackingCore
+    r1, r2 = np.random.default_rng(7), np.random.default_rng(7)
+    rng = np.random.default_rng(8)
+    fast.reset_rows(None, r1)
+    slow.reset_rows(None, r2)
+    for step in range(2 * p.n_steps + 5):
+        if step % 17 == 0:
+            (o1, i1), (o2, i2) = fast.observe(r1), slow.observe(r2)
+            np.testing.assert_array_equal(o1, o2)
+            np.testing.assert_array_equal(i1["x"], i2["x"])
+            np.testing.assert_array_equal(fast.disturbance_now(), slow.disturbance_now())
+        a = (rng.uniform(-1.5, 1.5, 2) * (0.02 if preset == "paper" else 1.0)).astype(rng.choice([np.float32, np.float64]))
+        out1, out2 = fast.step(a, r1), slow.step(a, r2)
+        np.testing.assert_array_equal(out1[0], out2[0])
+        assert out1[1:4] == out2[1:4] and type(out1[1]) is float and type(out1[2]) is bool
+        for key in ("t", "x", "x_ref", "e", "u", "d", "termination_reason"):
+            past = fast.k > p.n_steps + 1  # evaluated, not tabulated, rows: rounding may differ
+            if past and key in ("x", "e", "d"):
+                np.testing.assert_allclose(out1[4][key], out2[4][key], rtol=1e-12, atol=1e-12)
+            else:
+                np.testing.assert_array_equal(out1[4][key], out2[4][key], err_msg=key)
+        if out1[2] or (out1[3] and step < p.n_steps):
+            fast.reset_rows(None, r1)
+            slow.reset_rows(None, r2)
+        np.testing.assert_array_equal(fast.x, slow.x)
+
+
+def test_make_core_falls_back_to_the_generic_path():
+    assert type(make_core(EnvParams(integrator="rk4"))) is TrackingCore
+    assert type(make_core(EnvParams(disturbance="ou"))) is TrackingCore
+    assert type(make_core(EnvParams(dt=1e-4, horizon=100.0))) is TrackingCore  # grid too long to tabulate
+    assert type(make_core(EnvParams(), (3,))) is TrackingCore
+
+
+def test_reset_stream_is_the_documented_one():
+    """Per env: 4 normals and a uniform for the start, then the phases, exactly as drawn by
+    ``standard_normal(4)``, ``uniform(log lo, log hi)`` and ``uniform(0, 2 pi, (2, k))``."""
+    env = ChainedTrackingEnv()
+    for seed in range(5):
+        _, info = env.reset(seed=seed)
+        rng = np.random.default_rng(np.random.SeedSequence(seed))
+        v = rng.standard_normal(4)
+        v /= np.linalg.norm(v)
+        r = np.exp(rng.uniform(*np.log(env.params.e0_norm)))
+        np.testing.assert_array_equal(info["x"], env.reference.state(0.0) + r * v * np.asarray(env.params.e0_scale))
+        phase = rng.uniform(0.0, 2.0 * np.pi, size=(2, 1))
+        np.testing.assert_array_equal(env.unwrapped._core.disturbance.phase, phase)
+
+
+def test_scalar_info_arrays_are_fresh():
+    env = gym.make("ChainedTracking-v0")
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+    x = env.unwrapped.state
+    info["x"][:] = 0.0
+    np.testing.assert_array_equal(env.unwrapped.state, x)
+
+
+def test_benchmark_script_runs(tmp_path):
+    out = tmp_path / "speed.md"
+    cmd = [sys.executable, "-m", "benchmarks.run", "--quick", "--no-memory", "--sizes", "8", "--out", str(out)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)
+    text = out.read_text()
+    assert "CartPole-v1" in text and "accuracy" in text.lower()
