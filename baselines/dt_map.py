@@ -48,6 +48,7 @@ __all__ = [
     "DTS",
     "SATURATIONS",
     "RolloutResult",
+    "RowStack",
     "main",
     "make_controller",
     "random_initial_errors",
@@ -115,6 +116,7 @@ def rollout(
     u_max: float | tuple[float, float] = UNSATURATED,
     t_res: float = 0.0,
     record: bool = False,
+    t0: float = 0.0,
 ) -> RolloutResult:
     """Run ``N`` closed loops at once: float32 observation, ``policy.control``, clip, exact ZOH step.
 
@@ -122,12 +124,13 @@ def rollout(
         copies of the float32 observations, with its memory through ``state``).
     :param e0: initial errors, shape ``(N, 4)``; ``x(0) = x_ref(0) + e0``.
     :param dt: control period in s, > 0.
-    :param horizon: simulated time in s, >= dt; ``ceil(horizon/dt)`` steps.
+    :param horizon: simulated duration in s (from ``t0``), >= dt; ``ceil(horizon/dt)`` steps.
     :param disturbance: a realised disturbance, batched over ``N`` or not.
     :param reference: the reference (default: the paper's).
     :param u_max: the env's clip on the physical control, per input.
     :param t_res: start of the window for ``residual`` and ``chatter`` (usually ``T``).
     :param record: also return the traces ``t, e, u``.
+    :param t0: start time in s, >= 0: ``x(t0) = x_ref(t0) + e0`` (the policies start with fresh memory).
     """
     if not (dt > 0 and horizon >= dt):
         raise ValueError(f"`dt` must be > 0 and `horizon` >= dt, got dt={dt!r}, horizon={horizon!r}")
@@ -136,7 +139,9 @@ def rollout(
     n = e0.shape[0]
     umax = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (2,))
     steps = math.ceil(horizon / dt * (1 - 1e-9))
-    x = ref.state(0.0) + e0
+    if not (math.isfinite(t0) and t0 >= 0):
+        raise ValueError(f"`t0` must be finite and >= 0, got {t0!r}")
+    x = ref.state(t0) + e0
     state, start = None, np.ones(n, dtype=bool)
     last_out = np.full(n, -1)
     last_out1 = np.full(n, -1)
@@ -154,7 +159,7 @@ def rollout(
     e = e0
     with np.errstate(all="ignore"):
         for k in range(steps + 1):
-            t = k * dt
+            t = t0 + k * dt
             xr = ref.state(t)
             e = x - xr
             fin = np.all(np.isfinite(x), axis=-1)
@@ -185,7 +190,7 @@ def rollout(
             if record:
                 traces_u.append(u.copy())
             x = zoh_step(x, u, np.full(n, t), dt, disturbance)
-    t_grid = np.arange(steps + 1) * dt
+    t_grid = t0 + np.arange(steps + 1) * dt
 
     def settle(lo):
         return np.where(lo < 0, 0.0, np.where(lo >= steps, np.inf, t_grid[np.minimum(lo + 1, steps)]))
@@ -208,6 +213,37 @@ def rollout(
         e=np.stack(traces_e) if record else None,
         u=np.stack(traces_u) if record else None,
     )
+
+
+class RowStack:
+    """Several policies side by side in one batched rollout: policy ``i`` drives rows ``i*m .. (i+1)*m - 1``.
+
+    A convenience for comparisons (one :func:`rollout` instead of one per controller). Its memory is
+    the tuple of the policies' memories.
+
+    :param policies: the policies (anything with ``control(obs, state, episode_start)``).
+    :param rows_each: rows per policy, >= 1.
+    """
+
+    def __init__(self, policies, rows_each: int = 1):
+        if not policies or rows_each < 1:
+            raise ValueError(f"`policies` must be non-empty and `rows_each` >= 1, got {len(policies)}, {rows_each}")
+        self.policies = list(policies)
+        self.rows_each = int(rows_each)
+
+    def control(self, obs, state=None, episode_start=None):
+        m = self.rows_each
+        if obs.shape[0] != m * len(self.policies):
+            raise ValueError(f"RowStack expects {m * len(self.policies)} rows, got {obs.shape[0]}")
+        state = (None,) * len(self.policies) if state is None else state
+        us, new = [], []
+        for i, (pol, st) in enumerate(zip(self.policies, state)):
+            rows = slice(i * m, (i + 1) * m)
+            start = None if episode_start is None else np.asarray(episode_start)[rows]
+            u, st = pol.control(obs[rows], st, start)
+            us.append(u)
+            new.append(st)
+        return np.concatenate(us), tuple(new)
 
 
 def random_initial_errors(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
@@ -351,6 +387,7 @@ def run_map(
                     "label": row.label,
                     "dt": row.dt,
                     "u_max": row.u_max,
+                    "horizon": horizon,
                     "e0_lo": lo,
                     "e0_hi": hi,
                     "n_runs": int(m.sum()),
@@ -373,6 +410,7 @@ CSV_FIELDS = (
     "label",
     "dt",
     "u_max",
+    "horizon",
     "e0_lo",
     "e0_hi",
     "n_runs",
@@ -398,6 +436,22 @@ def write_csv(records: list[dict], path: str) -> None:
         w.writeheader()
         for rec in records:
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in rec.items() if k in CSV_FIELDS})
+
+
+def _is_dark(im, v: float) -> bool:
+    """Whether the colour of ``v`` in image ``im`` is dark (for the cell text's colour)."""
+    r, g, b, _ = im.cmap(im.norm(v))
+    return 0.299 * r + 0.587 * g + 0.114 * b < 0.45
+
+
+def read_csv(path: str) -> list[dict]:
+    """Records back from :func:`write_csv` (numbers as floats, ``n_runs`` as int)."""
+    text = ("group", "controller", "label")
+    with open(path, newline="", encoding="utf-8") as f:
+        return [
+            {k: (v if k in text else int(v) if k == "n_runs" else float(v)) for k, v in row.items()}
+            for row in csv.DictReader(f)
+        ]
 
 
 def plot_map(records: list[dict], path: str, title: str = "") -> None:
@@ -437,7 +491,16 @@ def plot_map(records: list[dict], path: str, title: str = "") -> None:
             im = ax.imshow(z, aspect="auto", cmap=cmap, vmin=0.0, vmax=1.0)
             fmt = "{:.2f}"
         for (i, j), v in np.ndenumerate(z):
-            ax.text(j, i, "-" if not np.isfinite(v) else fmt.format(v), ha="center", va="center", fontsize=5.5)
+            dark = np.isfinite(v) and (v > 0 or scale is None) and _is_dark(im, v)
+            ax.text(
+                j,
+                i,
+                "-" if not np.isfinite(v) else fmt.format(v),
+                ha="center",
+                va="center",
+                fontsize=5.5,
+                color="w" if dark else "k",
+            )
         for i in range(1, len(labels)):
             if groups[i] != groups[i - 1] or (
                 groups[i] == "dt" and labels[i].split(",")[0] != labels[i - 1].split(",")[0]
@@ -455,6 +518,14 @@ def plot_map(records: list[dict], path: str, title: str = "") -> None:
     plt.close(fig)
 
 
+def _title(records: list[dict], quick: bool) -> str:
+    cmd = "python -m baselines.dt_map" + (" --quick" if quick else "")
+    return (
+        f"Where each controller breaks: {records[0]['n_runs']} runs per |e0| decade, horizon "
+        f"{records[0].get('horizon', float('nan')):g} s (paper reference, random-phase paper disturbance); `{cmd}`"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m baselines.dt_map", description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -466,7 +537,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--png", default=os.path.join("docs", "figures", "dt_map.png"))
     parser.add_argument("--csv", default=os.path.join("docs", "results", "dt_map.csv"))
+    parser.add_argument("--plot-only", action="store_true", help="redraw the PNG from an existing CSV")
     args = parser.parse_args(argv)
+    if args.plot_only:
+        records = read_csv(args.csv)
+        plot_map(records, args.png, _title(records, args.quick))
+        print(f"wrote {args.png} from {args.csv}")
+        return 0
     if args.runs is not None and args.runs < 1:
         raise ValueError(f"`--runs` must be >= 1, got {args.runs}")
     n = args.runs or (4 if args.quick else 40)
@@ -474,13 +551,7 @@ def main(argv: list[str] | None = None) -> int:
     horizon = 7.0 if args.quick else 10.0
     records = run_map(n_per_decade=n, horizon=horizon, dts=dts, seed=args.seed)
     write_csv(records, args.csv)
-    cmd = "python -m baselines.dt_map" + (" --quick" if args.quick else "")
-    plot_map(
-        records,
-        args.png,
-        f"Where each controller breaks: {n} runs per |e0| decade, horizon {horizon:g} s "
-        f"(paper reference, random-phase paper disturbance); `{cmd}`",
-    )
+    plot_map(records, args.png, _title(records, args.quick))
     print(f"wrote {args.png} and {args.csv}")
     return 0
 

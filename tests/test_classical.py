@@ -8,7 +8,7 @@ import pytest
 
 import chained_env  # noqa: F401  (registers the ids)
 from baselines import BacksteppingController, PDController, SlidingModeController, TerminalSlidingModeController
-from baselines.dt_map import UNSATURATED, rollout
+from baselines.dt_map import UNSATURATED, RowStack, rollout
 from chained_env.disturbances import ZeroDisturbance, paper_disturbance
 from chained_env.references import PaperReference
 
@@ -18,21 +18,22 @@ CLASSES = [PDController, BacksteppingController, SlidingModeController, Terminal
 BANDS = np.array([1e-2, 5e-2, 5e-2, 0.1])
 
 
-@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
-def test_tracks_the_paper_reference_without_disturbance(cls):
+def test_each_tracks_the_paper_reference_without_disturbance():
     env = gym.make("ChainedTrackingPaper-v0", disturbance="zero")
-    pol = cls.for_env(env, u_max=UNSATURATED)
-    r = rollout(pol, PAPER_E0, 1e-3, 6.0, ZeroDisturbance(), REF, t_res=5.0)
-    assert not r.diverged[0]
-    assert np.all(r.residual[0] < BANDS), r.residual[0]  # inside every band over [5, 6] s
-    assert r.t_settle[0] < 5.0
+    pols = RowStack([cls.for_env(env, u_max=UNSATURATED) for cls in CLASSES])
+    r = rollout(pols, np.repeat(PAPER_E0, len(CLASSES), axis=0), 2e-3, 6.0, ZeroDisturbance(), REF, t_res=5.0)
+    for i, cls in enumerate(CLASSES):
+        assert not r.diverged[i], cls.__name__
+        assert np.all(r.residual[i] < BANDS), (cls.__name__, r.residual[i])  # inside every band over [5, 6] s
+        assert r.t_settle[i] < 5.0, cls.__name__
 
 
-@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
-def test_stays_bounded_with_the_paper_disturbance_at_dt_1e2(cls):
-    r = rollout(cls(u_max=UNSATURATED), PAPER_E0, 1e-2, 8.0, paper_disturbance(), REF, t_res=5.06)
-    assert not r.diverged[0]
-    assert np.all(r.residual[0] < [0.02, 0.3, 0.5, 0.5]), r.residual[0]
+def test_each_stays_bounded_with_the_paper_disturbance_at_dt_1e2():
+    pols = RowStack([cls(u_max=UNSATURATED) for cls in CLASSES])
+    r = rollout(pols, np.repeat(PAPER_E0, len(CLASSES), axis=0), 1e-2, 8.0, paper_disturbance(), REF, t_res=5.06)
+    for i, cls in enumerate(CLASSES):
+        assert not r.diverged[i], cls.__name__
+        assert np.all(r.residual[i] < [0.02, 0.3, 0.5, 0.5]), (cls.__name__, r.residual[i])
 
 
 def _random_obs(n, seed):
@@ -68,17 +69,11 @@ def test_batched_and_single_predictions_agree_exactly(pol):
 
 
 def test_boundary_layer_removes_the_sampled_chattering():
-    sign = rollout(SlidingModeController(u_max=UNSATURATED), PAPER_E0, 1e-2, 7.0, paper_disturbance(), REF, t_res=5.06)
-    layer = rollout(
-        SlidingModeController(phi1=0.5, phi2=5.0, u_max=UNSATURATED),
-        PAPER_E0,
-        1e-2,
-        7.0,
-        paper_disturbance(),
-        REF,
-        t_res=5.06,
+    pols = RowStack(
+        [SlidingModeController(u_max=UNSATURATED), SlidingModeController(phi1=0.5, phi2=5.0, u_max=UNSATURATED)]
     )
-    assert np.all(layer.chatter[0] < sign.chatter[0] / 10)
+    r = rollout(pols, np.repeat(PAPER_E0, 2, axis=0), 1e-2, 7.0, paper_disturbance(), REF, t_res=5.06)
+    assert np.all(r.chatter[1] < r.chatter[0] / 10)
 
 
 def test_pd_law_as_documented():

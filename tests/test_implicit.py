@@ -8,7 +8,7 @@ import pytest
 
 import chained_env  # noqa: F401  (registers the ids)
 from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
-from baselines.dt_map import UNSATURATED, random_initial_errors, rollout
+from baselines.dt_map import UNSATURATED, RowStack, random_initial_errors, rollout
 from baselines.implicit import MEMORY_FIELDS, implicit_sign_target, solve_surface, surface_exact
 from chained_env.disturbances import paper_disturbance, random_phase_disturbance
 from chained_env.references import PaperReference
@@ -60,32 +60,34 @@ def test_implicit_sign_target_solves_the_implicit_euler_step():
 # -- closed loop ---------------------------------------------------------------------------------
 def test_converges_at_dt_2e2_where_the_explicit_law_diverges():
     dt, T = 2e-2, implicit(2e-2).T
-    ex = rollout(FixedTimeExpert(u_max=UNSATURATED), PAPER_E0, dt, 8.0, paper_disturbance(), REF, t_res=T)
-    im = rollout(implicit(dt), PAPER_E0, dt, 8.0, paper_disturbance(), REF, t_res=T)
-    assert ex.diverged[0]
-    assert not im.diverged[0] and not im.any_nan[0]
-    assert im.t_settle1[0] <= implicit(dt).Ts
-    assert im.t_settle[0] <= T  # all four bands, before T, kept to the end
-    assert np.all(im.residual[0] < [1e-3, 1e-2, 2e-2, 2e-2])
+    pols = RowStack([FixedTimeExpert(u_max=UNSATURATED), implicit(dt)])
+    r = rollout(pols, np.repeat(PAPER_E0, 2, axis=0), dt, 8.0, paper_disturbance(), REF, t_res=T)
+    assert r.diverged[0]  # explicit
+    assert not r.diverged[1] and not r.any_nan[1]
+    assert r.t_settle1[1] <= implicit(dt).Ts
+    assert r.t_settle[1] <= T  # all four bands, before T, kept to the end
+    assert np.all(r.residual[1] < [1e-3, 1e-2, 2e-2, 2e-2])
 
 
 def test_chattering_index_below_one_percent_of_the_explicit_law_at_dt_1e3():
+    # Steady state after T on the paper reference and disturbance: start both laws on the
+    # reference shortly before T (the full paper scenario is in the benchmark) and measure over 0.3 s.
     dt, T = 1e-3, implicit(1e-3).T
-    horizon = T + 0.5
-    ex = rollout(FixedTimeExpert(u_max=UNSATURATED), PAPER_E0, dt, horizon, paper_disturbance(), REF, t_res=T)
-    im = rollout(implicit(dt), PAPER_E0, dt, horizon, paper_disturbance(), REF, t_res=T)
-    assert np.all(ex.chatter[0] > 1.0)  # the explicit law does chatter here
-    ratio = im.chatter[0] / ex.chatter[0]
+    pols = RowStack([FixedTimeExpert(u_max=UNSATURATED), implicit(dt)])
+    e0 = np.full((2, 4), 1e-3)
+    r = rollout(pols, e0, dt, 0.5, paper_disturbance(), REF, t_res=T, t0=T - 0.2)
+    assert np.all(r.chatter[0] > 1.0)  # the explicit law does chatter here
+    ratio = r.chatter[1] / r.chatter[0]
     assert np.all(ratio <= 0.01), ratio
 
 
 def test_estimate_removes_the_sigma2_offset_at_dt_1e2():
     dt = 1e-2
     T = implicit(dt).T
-    on = rollout(implicit(dt), PAPER_E0, dt, 7.0, paper_disturbance(), REF, t_res=T)
-    off = rollout(implicit(dt, estimate=False), PAPER_E0, dt, 7.0, paper_disturbance(), REF, t_res=T)
-    assert off.residual[0, 2] > 0.05  # without it, e3 keeps an offset absorbing d2 x2_ref
-    assert on.residual[0, 2] < 0.05 / 10
+    pols = RowStack([implicit(dt), implicit(dt, estimate=False)])
+    r = rollout(pols, np.repeat(PAPER_E0, 2, axis=0), dt, 7.0, paper_disturbance(), REF, t_res=T)
+    assert r.residual[1, 2] > 0.05  # without it, e3 keeps an offset absorbing d2 x2_ref
+    assert r.residual[0, 2] < 0.05 / 10
 
 
 def test_large_random_initial_errors_at_dt_5e2_do_not_diverge():
