@@ -31,7 +31,7 @@ def tiny_zip(tmp_path_factory):
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory, tiny_zip):
     out = tmp_path_factory.mktemp("cmp")
-    rc = compare.main(TINY + ["--policies", "fixed_time", "zero", "random", str(tiny_zip), "--out", str(out)])
+    rc = compare.main(TINY + ["--policies", "fixed_time", "zero", "random", str(tiny_zip), "--out", str(out), "--workers", "2"])
     assert rc == 0
     return out
 
@@ -59,8 +59,10 @@ def test_end_to_end_writes_every_output(full_run, capsys):
 
 
 def test_identical_seeds_give_identical_results(full_run, tmp_path, tiny_zip):
+    """Also across worker counts: the first run used 2 processes, this one runs in-process."""
     again = tmp_path / "again"
-    rc = compare.main(TINY + ["--policies", "fixed_time", "zero", "random", str(tiny_zip), "--out", str(again), "--no-figures"])
+    rc = compare.main(TINY + ["--policies", "fixed_time", "zero", "random", str(tiny_zip), "--out", str(again), "--no-figures",
+                              "--workers", "1"])
     assert rc == 0
     for name in ("episodes.csv", "summary.csv"):
         assert (again / name).read_bytes() == (full_run / name).read_bytes(), name
@@ -95,7 +97,7 @@ def test_update_docs_writes_the_fragment_and_figures(tmp_path, monkeypatch):
     doc.write_text("intro\n<!-- compare-table:begin -->\nold\n<!-- compare-table:end -->\noutro\n"
                    "<!-- compare-scenarios:begin --><!-- compare-scenarios:end -->\n")
     rc = compare.main(["--scenarios", "dt_5e-2", "--seeds", "1", "--policies", "zero", "--out", str(tmp_path / "o"),
-                       "--update-docs"])
+                       "--update-docs", "--workers", "1"])
     assert rc == 0
     frag = (tmp_path / "docs/results/compare_quick.md").read_text()
     assert "python -m train.compare --scenarios dt_5e-2" in frag and "--update-docs" in frag and "| dt_5e-2 | zero |" in frag
@@ -144,7 +146,7 @@ def test_a_model_folder_is_loaded_through_its_config(tmp_path, tiny_zip, monkeyp
     (folder / "config.json").write_text(json.dumps(config))
     out = tmp_path / "o"
     assert compare.main(["--scenarios", "dt_5e-2", "--seeds", "2", "--policies", str(folder), str(tiny_zip), "--out",
-                         str(out), "--no-figures"]) == 0
+                         str(out), "--no-figures", "--workers", "1"]) == 0
     with open(out / "episodes.csv") as f:
         rows = list(csv.DictReader(f))
     by = {}

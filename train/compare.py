@@ -91,6 +91,10 @@ class Args:
     """Bootstrap resamples for the 95% CIs (fixed generator: same episodes, same intervals)."""
     device: str = "cpu"
     """Torch device of SB3 models."""
+    torch_threads: int = 1
+    """Torch CPU threads per process (a batch of a few observations per step runs fastest on one)."""
+    workers: int = 0
+    """Processes evaluating (policy, scenario) pairs in parallel; 0: min(2, CPU count). Results do not depend on it."""
     list: bool = False
     """Print the scenarios and policy names, then exit."""
 
@@ -134,6 +138,8 @@ class PolicySpec:
     description: str
     make: Callable[[Any], Any]
     source: str
+    key: str = ""
+    """What named it on the command line (a worker process resolves it again from this)."""
 
 
 #: Built-in controllers: name -> (module, class, keyword overrides, description).
@@ -327,6 +333,7 @@ def resolve_policies(names, device: str = "cpu") -> list[PolicySpec]:
                 f"unknown policy {raw!r}; valid names: {', '.join(avail)}, or the path of a model folder "
                 f"(with config.json) or an SB3 .zip"
             )
+        specs[-1] = dataclasses.replace(specs[-1], key=raw)
         taken.add(specs[-1].name)
     return specs
 
@@ -589,6 +596,76 @@ def update_docs(title: str, table_md: str, command: str, seeds_note: str, second
         replace_between(doc, "compare-scenarios", scenarios_markdown())
 
 
+# -- evaluation --------------------------------------------------------------------------------------
+def _set_torch_threads(n: int) -> None:
+    try:
+        import torch
+    except ImportError:
+        return
+    torch.set_num_threads(n)
+
+
+@functools.lru_cache(maxsize=None)
+def _worker_spec(key: str, device: str, torch_threads: int) -> PolicySpec:
+    _set_torch_threads(torch_threads)
+    return resolve_policies([key], device)[0]
+
+
+def _evaluate_pair(key: str, name: str, device: str, torch_threads: int, scenario: str, seeds, T: float):
+    """Worker: resolve the policy again from its command-line key (once per process) and roll it on one scenario."""
+    spec = _worker_spec(key, device, torch_threads)
+    t0 = time.perf_counter()
+    episodes = rollout(spec.make, SUITE[scenario], seeds, name, T)
+    return episodes, time.perf_counter() - t0
+
+
+def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Args):
+    """Every (policy, scenario) pair, with a progress bar; in ``args.workers`` processes if > 1.
+
+    Each pair is deterministic and independent, so the episodes (returned in pair order) do not
+    depend on the number of workers.
+    """
+    import os
+
+    from tqdm.auto import tqdm
+
+    pairs = [(p, s) for p in policies for s in scenarios]
+    workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
+    workers = max(1, min(workers, len(pairs)))
+    results: list[list[Episode]] = [[] for _ in pairs]
+    timings: dict[str, float] = {}
+    bar = tqdm(total=len(pairs), desc="compare", unit="run", file=sys.stderr, dynamic_ncols=True)
+    with bar:
+        if workers == 1:
+            if any(p.source != "builtin" for p in policies):
+                _set_torch_threads(args.torch_threads)
+            for i, (pol, scen) in enumerate(pairs):
+                bar.set_postfix_str(f"{pol.name} / {scen.name}")
+                t0 = time.perf_counter()
+                results[i] = rollout(pol.make, scen, scen.seeds_for(n_seeds), pol.name, T)
+                timings[f"{pol.name}/{scen.name}"] = time.perf_counter() - t0
+                bar.update()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            # spawn, not fork: torch and BLAS threads do not survive a fork reliably.
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = {
+                    pool.submit(_evaluate_pair, pol.key, pol.name, args.device, args.torch_threads, scen.name,
+                                scen.seeds_for(n_seeds), T): i
+                    for i, (pol, scen) in enumerate(pairs)
+                }
+                for fut in as_completed(futures):
+                    i = futures[fut]
+                    results[i], seconds = fut.result()
+                    pol, scen = pairs[i]
+                    timings[f"{pol.name}/{scen.name}"] = seconds
+                    bar.set_postfix_str(f"{pol.name} / {scen.name}")
+                    bar.update()
+    return [ep for eps in results for ep in eps], timings
+
+
 # -- main --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Plan:
@@ -605,6 +682,8 @@ def plan(args: Args) -> Plan:
         raise ValueError(f"`seeds` must be >= 0, got {args.seeds}")
     if args.bootstrap < 1:
         raise ValueError(f"`bootstrap` must be >= 1, got {args.bootstrap}")
+    if args.torch_threads < 1 or args.workers < 0:
+        raise ValueError(f"`torch_threads` must be >= 1 and `workers` >= 0, got {args.torch_threads} and {args.workers}")
     scenarios = get_scenarios(args.scenarios or (QUICK if args.quick else None))
     policies = resolve_policies(args.policies or default_policies(), args.device)
     if not policies:
@@ -619,20 +698,8 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
     out = Path(args.out) if args.out else Path("runs/compare") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     T = benchmark_T()
-
-    from tqdm.auto import tqdm
-
-    episodes: list[Episode] = []
-    timings: dict[str, float] = {}
     start = time.perf_counter()
-    pairs = [(p, s) for p in policies for s in scenarios]
-    with tqdm(total=len(pairs), desc="compare", unit="run", file=sys.stderr, dynamic_ncols=True) as bar:
-        for pol, scen in pairs:
-            bar.set_postfix_str(f"{pol.name} / {scen.name}")
-            t0 = time.perf_counter()
-            episodes += rollout(pol.make, scen, scen.seeds_for(n_seeds), pol.name, T)
-            timings[f"{pol.name}/{scen.name}"] = time.perf_counter() - t0
-            bar.update()
+    episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args)
     eval_time = time.perf_counter() - start
 
     pnames, snames = [p.name for p in policies], [s.name for s in scenarios]
