@@ -605,7 +605,7 @@ def _set_torch_threads(n: int) -> None:
     torch.set_num_threads(n)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _worker_spec(key: str, device: str, torch_threads: int) -> PolicySpec:
     _set_torch_threads(torch_threads)
     return resolve_policies([key], device)[0]
