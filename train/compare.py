@@ -487,7 +487,7 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
     width = 0.8 / max(1, len(policies))
     x = np.arange(len(scenarios))
     for metric in BAR_METRICS:
-        fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(scenarios) + 2), 4))
+        fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(scenarios) + 3), 4))
         means_all = []
         for k, p in enumerate(policies):
             rows = [idx.get((p, s, metric)) for s in scenarios]
@@ -504,8 +504,8 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
         desc, better = METRICS[metric]
         ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds)", fontsize=9)
-        ax.legend(fontsize=7, ncol=min(4, len(policies)))
-        fig.subplots_adjust(left=0.08, right=0.99, top=0.86, bottom=0.25)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        fig.subplots_adjust(left=0.07, right=0.83, top=0.86, bottom=0.25)
         save(fig, f"bars_{metric}")
     return written
 
