@@ -96,10 +96,10 @@ def _cost_constants(params: EnvParams) -> tuple[tuple[float, ...], tuple[float, 
 
 
 def _error_terms(ae, scales):
-    """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape)."""
-    f = ae / (ae + scales[0])
-    for s in scales[1:]:
-        f = f + ae / (ae + s)
+    """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape), in the order of ``scales``."""
+    f = None
+    for s in scales:
+        f = ae / (ae + s) if f is None else f + ae / (ae + s)
     return f
 
 
@@ -191,7 +191,7 @@ class _DisturbanceTable:
     row are, for channel 1 then 2, ``(I, J, K, d(t0))``, then ``P`` (:func:`chained_env.dynamics.zoh_moments`).
 
     ``mode == "fixed"``: a deterministic disturbance, tabulated as it is: ``T (9, rows)``.
-    ``mode == "phases"``: a :class:`SumOfSines` with random phases, ``d_i = sum_q A_iq sin(theta_iq)``
+    ``mode == "phases"``: a :class:`SumOfSines` (random or fixed phases), ``d_i = sum_q A_iq sin(theta_iq)``
     with ``theta = w t + p``. Every moment is linear in ``(sin theta(t0), cos theta(t0))`` of each
     sinusoid (``P`` bilinear), with coefficients that depend on ``w h`` only: the moments at ``t0 = 0``
     of the phases pi/2 and 0, from the same :func:`~chained_env.dynamics.zoh_moments`. So the table
@@ -238,7 +238,7 @@ class _DisturbanceTable:
         """The table mode for ``spec`` (``"fixed"``, ``"phases"``), or ``None`` for the generic path."""
         if integrator != "exact" or rows > TABLE_ROWS_MAX:
             return None
-        if type(spec) is SumOfSines and spec.phase is None:
+        if type(spec) is SumOfSines and not spec.batch_shape:  # random phases, or fixed ones
             return "phases"
         return "fixed" if _is_deterministic(spec) else None
 
@@ -329,7 +329,10 @@ class TrackingCore:
         h = p.dt / p.substeps
         self._hc = (h, 0.5 * h * h, h * h * h / 3.0)
         self._umax_col = self.u_max[:, None]
-        self._n_phase_draws = 2 * self._dist.ns if self._dist.mode == "phases" else 0
+        phases = self._dist.mode == "phases"
+        self._n_phase_draws = 2 * self._dist.ns if phases and self.disturbance_spec.phase is None else 0
+        # Coefficients that no reset changes: the first table rows of an episode can be kept.
+        self._fixed_coefficients = self._dist.mode == "fixed" or (phases and not self._n_phase_draws)
         self._log_e0_norm = tuple(float(v) for v in np.log(p.e0_norm))
         self._e0_scale = np.asarray(p.e0_scale)
 
@@ -338,6 +341,8 @@ class TrackingCore:
         self.A_prev = np.zeros((2, n))
         if self._dist.mode == "phases":
             self._phase = np.zeros((n, 2, self._dist.ns))
+            if not self._n_phase_draws:
+                self._phase[:] = self.disturbance_spec._p
             self._G = self._dist.coefficients(self._phase)
         else:
             self._phase = self._G = None
@@ -368,16 +373,18 @@ class TrackingCore:
             return self.disturbance_spec
         if mode == "phases":
             spec = self.disturbance_spec
+            if spec.phase is not None:
+                return spec
             if self._single:
                 return SumOfSines(spec.amplitude, spec.omega, self._phase[0].copy())
             return SumOfSines(spec.amplitude, spec.omega, self._phase.copy(), self.batch_shape)
         return self._realized_single if self._single else self._realized
 
     def _batched_disturbance(self) -> Disturbance:
-        if self._dist.mode == "phases":
+        if self._dist.mode == "phases" and self.disturbance_spec.phase is None:
             spec = self.disturbance_spec
             return SumOfSines(spec.amplitude, spec.omega, self._phase.copy(), (self._n,))
-        return self.disturbance_spec if self._dist.mode == "fixed" else self._realized
+        return self.disturbance_spec if self._dist.mode is not None else self._realized
 
     # -- reset -----------------------------------------------------------------------------------
     def _resolve_start(self, options: dict[str, Any] | None) -> np.ndarray | None:
@@ -647,7 +654,9 @@ class FastScalarCore(TrackingCore):
         # not depend on the env's coefficients).
         self._rchunk0 = self._ref_chunk(0)
         self._rc0, self._rchunk = 0, self._rchunk0
-        self._mchunk0 = self._moment_chunk(0) if self._dist.mode == "fixed" else None
+        if self._dist.mode == "phases":
+            self._gcol = self._G  # (4 ns, 1); replaced at each reset when the phases are drawn
+        self._mchunk0 = self._moment_chunk(0) if self._fixed_coefficients else None
         self._mc0, self._mchunk = (0, self._mchunk0) if self._mchunk0 else (-_CHUNK, [])
 
     @property
@@ -695,7 +704,7 @@ class FastScalarCore(TrackingCore):
         r = k * S
         c = r - self._mc0
         if c < 0 or c + S > len(self._mchunk):
-            if self._mchunk0 is not None and r + S <= _CHUNK:
+            if self._mchunk0 is not None and r + S <= len(self._mchunk0):
                 self._mchunk, self._mc0, c = self._mchunk0, 0, r
             else:
                 # Just after a reset, a short chunk: many episodes (random policies) end early.
@@ -728,12 +737,16 @@ class FastScalarCore(TrackingCore):
         """``obs, ok, info, e`` at step count ``k`` (Python floats in, the batched core's rounding out)."""
         ref = self._rchunk[k - self._rc0] if 0 <= k - self._rc0 < len(self._rchunk) else self._ref_row(k)
         e1, e2, e3, e4 = x1 - ref[0], x2 - ref[1], x3 - ref[2], x4 - ref[3]
+        ae = abs(e1), abs(e2), abs(e3), abs(e4)
         e_max = self._e_max
-        ok = abs(e1) <= e_max and abs(e2) <= e_max and abs(e3) <= e_max and abs(e4) <= e_max
+        ok = ae[0] <= e_max and ae[1] <= e_max and ae[2] <= e_max and ae[3] <= e_max
         noise = None if self._noise is None or not noisy else (self._noise * rngs.standard_normal(4)).tolist()
         if ok and noise is None:
-            obs = np.array((e1, e2, e3, e4, ref[6], ref[7], ref[8], ref[9], ref[10]), dtype=np.float32)
-        elif ok:
+            # One buffer: the info arrays are views of it, the observation a float32 copy of its tail.
+            buf = np.array((x1, x2, x3, x4, *ref[:4], u1, u2, d1, d2, e1, e2, e3, e4, *ref[6:11]))
+            info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[12:16], "u": buf[8:10], "d": buf[10:12]}
+            return buf[12:21].astype(np.float32), ok, info, ae
+        if ok:
             hi, lo = self._e_hi, self._e_lo
             eo = [min(max(e + z, lo), hi) for e, z in zip((e1, e2, e3, e4), noise)]
             obs = np.array((*eo, ref[6], ref[7], ref[8], ref[9], ref[10]), dtype=np.float32)
@@ -743,7 +756,7 @@ class FastScalarCore(TrackingCore):
             obs = np.concatenate([eo[:, 0], ref[6:]]).astype(np.float32)
         buf = np.array((x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], e1, e2, e3, e4, u1, u2, d1, d2))
         info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[8:12], "u": buf[12:14], "d": buf[14:16]}
-        return obs, ok, info, (e1, e2, e3, e4)
+        return obs, ok, info, ae
 
     def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
         noisy = noise_rows is None or 0 in noise_rows
@@ -784,12 +797,12 @@ class FastScalarCore(TrackingCore):
             m = chunk[c + j]
             x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m[0], m[4], m[1], m[5], m[2], m[6], m[8])
         k += 1
-        obs, ok, info, (e1, e2, e3, e4) = self._emit(k, x1, x2, x3, x4, u1, u2, d1, d2, rngs)
+        obs, ok, info, ae = self._emit(k, x1, x2, x3, x4, u1, u2, d1, d2, rngs)
         if ok:
             scales, w_e, w_u, w_r = self._costc
             reward = -_cost(
-                _error_terms(abs(e1), scales), _error_terms(abs(e2), scales), _error_terms(abs(e3), scales),
-                _error_terms(abs(e4), scales), a1, a2, a1 - self._ap[0], a2 - self._ap[1], w_e, w_u, w_r,
+                _error_terms(ae[0], scales), _error_terms(ae[1], scales), _error_terms(ae[2], scales),
+                _error_terms(ae[3], scales), a1, a2, a1 - self._ap[0], a2 - self._ap[1], w_e, w_u, w_r,
             )
             terminated, truncated, reason = False, k >= self.n_steps, None
         else:
