@@ -560,7 +560,8 @@ def scenarios_markdown() -> str:
     for s in SUITE.values():
         kw = ", ".join(f"{k}={v!r}" for k, v in s.kwargs.items()) or "-"
         seeds = f"{s.seeds[0]}" if s.deterministic else f"{s.seeds[0]}..{s.seeds[-1]}"
-        lines.append(f"| {s.name} | {s.family} | {s.description} | {s.env_id} | `{kw}` | {seeds} | {'yes' if s.name in QUICK else ''} |")
+        desc = s.description.replace("|", "\\|")
+        lines.append(f"| {s.name} | {s.family} | {desc} | {s.env_id} | `{kw}` | {seeds} | {'yes' if s.name in QUICK else ''} |")
     return "\n".join(lines)
 
 
