@@ -14,7 +14,6 @@ import pytest
 import yaml
 
 import chained_env  # noqa: F401
-from chained_env.wrappers import MultiScaleObservation
 from train.policies import evaluate_control, load_policy, make_base_policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,6 +22,7 @@ MODELS = ROOT / "models"
 SHIPPED = sorted(p for p in MODELS.glob("*") if (p / "config.json").exists()) if MODELS.exists() else []
 
 pytest.importorskip("stable_baselines3")
+from stable_baselines3.common.monitor import Monitor
 
 
 def _tiny_yaml(tmp_path: Path, name: str, **over) -> Path:
@@ -127,6 +127,15 @@ def test_residual_starts_near_the_expert(tmp_path):
     )
     assert abs(rows[0]["ise"] - expert[0]["ise"]) <= 0.05 * expert[0]["ise"]
 
+    # The final-table CLI and the learning-curve plot on the same folder.
+    from train.plot_curves import plot_curves
+    from train.policies import main as table
+
+    result = table([str(out), "fixed_time", "--seeds", "5", "--write-eval"])
+    assert set(result) == {str(out), "fixed_time"} and result["fixed_time"]["n_episodes"] == 1
+    assert json.loads((out / "eval.json").read_text())["test"]["seeds"] == [5]
+    assert plot_curves([out], tmp_path / "curves.png").stat().st_size > 0
+
 
 def test_bc_warm_start_and_dataset_export(tmp_path):
     from train.export_expert import main as export
@@ -193,7 +202,7 @@ def test_bad_args_are_refused():
 def test_evaluate_policy_on_the_expert():
     from stable_baselines3.common.evaluation import evaluate_policy
 
-    env = gym.make("ChainedTracking-v0", horizon=1.0)
+    env = Monitor(gym.make("ChainedTracking-v0", horizon=1.0))
     mean, _ = evaluate_policy(make_base_policy("auto", env), env, n_eval_episodes=1)
     assert -100 <= mean <= 0
 
@@ -206,7 +215,6 @@ def test_shipped_model_loads_and_evaluates(path):
     cfg = json.loads((path / "config.json").read_text())
     for key in ("command", "seed", "total_timesteps", "wall_time_s", "versions"):
         assert key in cfg
-    env = gym.make(cfg["env_id"], **cfg["env_kwargs"], horizon=1.0)
+    env = Monitor(gym.make(cfg["env_id"], **cfg["env_kwargs"], horizon=1.0))
     mean, _ = evaluate_policy(load_policy(path, env), env, n_eval_episodes=1)
     assert np.isfinite(mean)
-    assert isinstance(MultiScaleObservation, type)

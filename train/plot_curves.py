@@ -20,9 +20,11 @@ __all__ = ["Args", "plot_curves"]
 PANELS = (
     ("success", "success rate (eval seeds)", False),
     ("ise", "ISE = int |e|^2 dt", True),
-    ("settling_time", "settling time, s (median)", False),
+    ("settling_time", "settling time, s (median; 10 = never)", False),
     ("chatter_u2", "chattering of u2 after T (mean |du2|/step)", True),
+    ("episode_return", "episode return", False),
 )
+NEVER = 10.0  # the horizon of ChainedTracking-v0: an unsettled run is drawn there
 
 
 @dataclass(frozen=True)
@@ -46,27 +48,29 @@ def plot_curves(folders, out: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4.2 * len(PANELS), 3.4), constrained_layout=True)
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(3.8 * len(PANELS), 3.4), constrained_layout=True)
+    experts: dict[tuple, str] = {}
     for i, folder in enumerate(folders):
         folder = Path(folder)
         curve = _read(folder / "evaluations.csv")
         if not curve:
             continue
         expert = json.loads((folder / "eval.json").read_text())["expert"]
-        color = f"C{i}"
+        values = tuple(min(float(expert[k]), NEVER) if k == "settling_time" else float(expert[k]) for k, _, _ in PANELS)
+        experts.setdefault(tuple(float(f"{v:.4g}") for v in values), expert["name"])
         for ax, (key, title, log) in zip(axes, PANELS):
-            ax.plot(curve["timesteps"], curve[key], "o-", color=color, ms=3, label=folder.name)
-            ax.axhline(
-                expert[key],
-                color=color,
-                ls="--",
-                lw=1,
-                label=f"expert ({expert['name']})" if key == "success" else None,
-            )
+            y = [min(v, NEVER) for v in curve[key]] if key == "settling_time" else curve[key]
+            ax.plot(curve["timesteps"], y, "o-", color=f"C{i}", ms=3, label=folder.name)
             ax.set_title(title, fontsize=9)
             ax.set_xlabel("env steps")
+            ax.set_xscale("log")
             if log:
                 ax.set_yscale("log")
+    for j, (values, name) in enumerate(experts.items()):
+        for ax, v in zip(axes, values):
+            ax.axhline(
+                v, color="k", ls="--" if j == 0 else ":", lw=1, label=f"expert ({name})" if ax is axes[0] else None
+            )
     axes[0].set_ylim(-0.05, 1.05)
     axes[0].legend(fontsize=7, loc="center right")
     out = Path(out)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import time
 from pathlib import Path
 from typing import Any
 
@@ -334,3 +335,66 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, float]:
                 )
     out["n_episodes"] = len(rows)
     return out
+
+
+# -- command line: the final table -------------------------------------------------------------------
+TABLE = (
+    ("success", "success", "{:.0%}"),
+    ("settling_time", "settling time [s] (median)", "{:.2f}"),
+    ("ise", "ISE", "{:.3g}"),
+    ("rms_after_T", "RMS after T", "{:.2g}"),
+    ("chatter_u1", "chatter u1", "{:.3g}"),
+    ("chatter_u2", "chatter u2", "{:.3g}"),
+    ("tv_rate_u1", "TV rate u1 [1/s]", "{:.3g}"),
+    ("tv_rate_u2", "TV rate u2 [1/s]", "{:.3g}"),
+    ("effort_l2_u1", "effort int u1^2", "{:.3g}"),
+    ("effort_l2_u2", "effort int u2^2", "{:.3g}"),
+    ("peak_u2", "peak u2", "{:.3g}"),
+    ("episode_return", "return", "{:.1f}"),
+)
+
+
+def _policy_from_name(name: str, env):
+    if name in BASE_POLICIES or name == "auto":
+        return make_base_policy(name, env)
+    return load_policy(name, env)
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
+    """``python -m train.policies [--seeds 1000 ... ] [--write-eval] POLICY ...``: the metric table on test seeds.
+
+    POLICY is a base controller name (``implicit``, ``fixed_time``) or a model folder. Prints a
+    markdown table (mean over episodes, median settling time); ``--write-eval`` stores each model's
+    row under ``"test"`` in its ``eval.json``.
+    """
+    import argparse
+
+    import gymnasium as gym
+
+    parser = argparse.ArgumentParser(description="control metrics of policies on ChainedTracking-v0 test seeds")
+    parser.add_argument("policies", nargs="+", help="base controller names or model folders")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(1000, 1020)), help="reset seeds")
+    parser.add_argument("--env-id", default="ChainedTracking-v0")
+    parser.add_argument("--write-eval", action="store_true", help="store the rows in each model's eval.json")
+    args = parser.parse_args(argv)
+    env = gym.make(args.env_id)
+    table = {}
+    for name in args.policies:
+        start = time.time()
+        rows = evaluate_control(_policy_from_name(name, env), args.seeds, args.env_id)
+        table[name] = {**aggregate(rows), "eval_wall_s": time.time() - start}
+        if args.write_eval and Path(name, "eval.json").exists():
+            path = Path(name, "eval.json")
+            data = json.loads(path.read_text())
+            data["test"] = {"seeds": args.seeds, "env_id": args.env_id, **table[name]}
+            path.write_text(json.dumps(data, indent=2) + "\n")
+    print(f"{args.env_id}, {len(args.seeds)} test seeds ({args.seeds[0]}..{args.seeds[-1]})\n")
+    print("| policy | " + " | ".join(h for _, h, _ in TABLE) + " |")
+    print("|---" * (len(TABLE) + 1) + "|")
+    for name, m in table.items():
+        print(f"| {Path(name).name} | " + " | ".join(fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+    return table
+
+
+if __name__ == "__main__":
+    main()
