@@ -164,11 +164,18 @@ def measure_targets(quick: bool = False, seed: int = 0, progress: bool = True) -
     for dt in (1e-2, 2e-2, 5e-2, 1e-1):
         paper[dt] = rollout(_implicit(dt, ref), e0p, dt, HORIZON, paper_disturbance(), ref, t_res=T)
     bad = {dt: (bool(r.diverged[0]), bool(r.any_nan[0])) for dt, r in paper.items()}
+    ex_div = {
+        dt: bool(rollout(FixedTimeExpert(u_max=UNSATURATED), e0p, dt, HORIZON, paper_disturbance(), ref).diverged[0])
+        for dt in paper
+    }
     rows.append(
         Target(
             "paper scenario, dt in {1e-2, 2e-2, 5e-2, 1e-1}: divergence / NaN",
             "0 / 0",
-            ", ".join(f"dt={dt:g}: {int(d)}/{int(n)}" for dt, (d, n) in bad.items()),
+            ", ".join(f"dt={dt:g}: {int(d)}/{int(n)}" for dt, (d, n) in bad.items())
+            + " (explicit law diverged: "
+            + ", ".join(f"{dt:g}: {'yes' if v else 'no'}" for dt, v in ex_div.items())
+            + ")",
             not any(d or n for d, n in bad.values()),
         )
     )
@@ -254,6 +261,21 @@ def measure_targets(quick: bool = False, seed: int = 0, progress: bool = True) -
         )
     )
 
+    # Long horizon (IMPLICIT.md: the disturbance in zeta4 coordinates grows with x2_ref).
+    t_long = 30.0 if quick else 100.0
+    log(f"paper scenario over {t_long:g} s at dt = 1e-2")
+    long = rollout(_implicit(1e-2, ref), e0p, 1e-2, t_long, paper_disturbance(), ref, t_res=T)
+    rows.append(
+        Target(
+            f"dt=1e-2, paper scenario over {t_long:g} s: residual max |e_i| over [T, {t_long:g} s]",
+            "report (bands 1e-2, 5e-2, 5e-2, 0.1)",
+            f"{_fmt(long.residual[0])}; all bands held from {long.t_settle[0]:.2f} s to {t_long:g} s"
+            if np.isfinite(long.t_settle[0])
+            else f"{_fmt(long.residual[0])}; bands not held to {t_long:g} s",
+            None,
+        )
+    )
+
     # 7. Sigma2 residual at dt = 5e-2 against the physical floor.
     floor = 10.0 * 5e-2
     rows.append(
@@ -297,9 +319,13 @@ def to_markdown(rows: list[Target], command: str) -> str:
         "| Target | Required | Measured | Pass |",
         "|---|---|---|---|",
     ]
+
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")
+
     for r in rows:
         mark = "-" if r.passed is None else ("yes" if r.passed else "**no**")
-        lines.append(f"| {r.name} | {r.required} | {r.measured} | {mark} |")
+        lines.append(f"| {cell(r.name)} | {cell(r.required)} | {cell(r.measured)} | {mark} |")
     return "\n".join(lines) + "\n"
 
 
