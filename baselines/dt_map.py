@@ -1,7 +1,7 @@
 """Where each controller breaks: settling, divergence and chattering against ``dt`` and ``|e0|``.
 
 ``python -m baselines.dt_map [--quick]`` writes ``docs/figures/dt_map.png`` and
-``docs/results/dt_map.csv``. Rows of the map:
+``docs/results/dt_map.csv`` (``--plot-only`` redraws the PNG from the CSV). Rows of the map:
 
 - the explicit expert (:class:`FixedTimeExpert`) and the implicit one
   (:class:`ImplicitFixedTimeExpert`, with and without the disturbance estimate) at

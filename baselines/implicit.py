@@ -64,7 +64,8 @@ __all__ = ["MEMORY_FIELDS", "ImplicitFixedTimeExpert", "implicit_sign_target", "
 #: control applied over the previous period, and the previous (clipped) mean of d2.
 MEMORY_FIELDS = ("n_seen", "x2", "x4", "u1", "u2", "m2")
 
-#: Newton iterations of the two scalar solves (fixed: same cost and result for every row).
+#: Newton iterations of the two scalar solves, at most: a row stops once its step is at round-off,
+#: and the loop once every row has (each row's result depends on its own iterates only).
 TARGET_ITERS = 5
 SURFACE_ITERS = 6
 
