@@ -85,7 +85,7 @@ def rollout(
     env = scenario.make_vec(n)
     try:
         policy = make_policy(env)
-        p = env.unwrapped.params if hasattr(env, "unwrapped") else env.params
+        p = env.unwrapped.params
         obs, info = env.reset(seed=seeds)
         steps = env.unwrapped.n_steps
         ts = np.full((n, steps + 1), np.nan)
