@@ -473,9 +473,11 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         for ep in eps:
             ax.plot(ep.x[:, 0], ep.x[:, 2], color=colors[ep.policy], lw=0.9, label=ep.policy)
             ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=colors[ep.policy], ms=3)
-        lim = np.abs(ref[:, [0, 2]]).max() * 1.5 + 1.0
-        ax.set_xlim(min(ref[:, 0].min(), 0) - 0.1 * lim, ref[:, 0].max() + 0.1 * lim)
-        ax.set_ylim(ref[:, 2].min() - 0.3 * lim / 1.5, ref[:, 2].max() + 0.3 * lim / 1.5)
+        # Frame the reference (with a margin): a diverged path must not shrink it to a dot.
+        lo, hi = ref[:, [0, 2]].min(axis=0), ref[:, [0, 2]].max(axis=0)
+        pad = 0.2 * (hi - lo) + 1.0
+        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
         ax.set_xlabel("x1")
         ax.set_ylabel("x3")
         ax.set_title(f"{s}: plane path (x1, x3) (seed {eps[0].seed})", fontsize=9)
