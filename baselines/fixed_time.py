@@ -33,7 +33,7 @@ import numpy as np
 
 from .policy import ChainedPolicy, EnvFacts, sig, unpack_obs
 
-__all__ = ["FixedTimeExpert", "surface", "phi", "settling_times"]
+__all__ = ["FixedTimeBase", "FixedTimeExpert", "phi", "settling_times", "surface"]
 
 PAPER_GAINS = {"alpha1": 20.0, "alpha2": 10.0, "beta1": 20.0, "beta2": 10.0}
 
@@ -58,7 +58,51 @@ def phi(s, g, k, alpha1: float, alpha2: float, beta1: float, beta2: float) -> np
     return -((alpha1 + 3.0 * beta1 * g * g) / 2.0 + k) * np.sign(s) - sig(alpha2 * s + beta2 * sig(s, 3), 0.5)
 
 
-class FixedTimeExpert(ChainedPolicy):
+class FixedTimeBase(ChainedPolicy):
+    """What both fixed-time experts share: the gains of eq. (13)-(15), the declared bounds, ``Ts``, ``T``.
+
+    :param gains: ``alpha1, alpha2, beta1, beta2``, each finite and > 0.
+    :param d1max: declared bound of ``|d1|``, >= 0.
+    :param d2max: declared bound of ``|d2|``, >= 0.
+    :param u_max: the env's action scaling.
+    :param u2_first: ``u2`` for ``t < Ts``, finite, or ``None`` for ``u2_ref``.
+    :param Ts: switching time in s, >= 0; ``None`` = eq. (15).
+    """
+
+    def __init__(self, gains: dict[str, float], d1max: float, d2max: float, u_max, u2_first: float | None, Ts: float | None):
+        super().__init__(u_max)
+        for name, v in gains.items():
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"`{name}` must be finite and > 0, got {v!r}")
+        for name, v in (("d1max", d1max), ("d2max", d2max)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
+        if u2_first is not None and not (isinstance(u2_first, (int, float)) and math.isfinite(u2_first)):
+            raise ValueError(f"`u2_first` must be finite or None (u2_ref), got {u2_first!r}")
+        if Ts is not None and not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts >= 0):
+            raise ValueError(f"`Ts` must be finite and >= 0, got {Ts!r}")
+        self.gains = {k: float(v) for k, v in gains.items()}
+        self.d1max, self.d2max = float(d1max), float(d2max)
+        self.u2_first = None if u2_first is None else float(u2_first)
+        self._Ts = settling_times(**self.gains)[0] if Ts is None else float(Ts)
+
+    @property
+    def Ts(self) -> float:
+        """Switching time in s: Sigma1 has settled by then (eq. 15)."""
+        return self._Ts
+
+    @property
+    def T(self) -> float:
+        """Settling time bound ``2 Ts`` in s (eq. 15): the paper's 'T = 4.5 s' does not follow from it."""
+        return 2.0 * self._Ts
+
+    @classmethod
+    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
+        d1, d2 = facts.disturbance_bounds
+        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
+
+
+class FixedTimeExpert(FixedTimeBase):
     """Theorem 1's controller as a policy (explicit: evaluated at the sample, held over ``dt``).
 
     :param alpha1: gain > 0 (paper: 20).
@@ -96,47 +140,18 @@ class FixedTimeExpert(ChainedPolicy):
         exact_zeta4: bool = False,
         Ts: float | None = None,
     ):
-        super().__init__(u_max)
-        for name, v in (("alpha1", alpha1), ("alpha2", alpha2), ("beta1", beta1), ("beta2", beta2)):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"`{name}` must be finite and > 0, got {v!r}")
-        for name, v in (("d1max", d1max), ("d2max", d2max)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
-        self.gains = {"alpha1": float(alpha1), "alpha2": float(alpha2), "beta1": float(beta1), "beta2": float(beta2)}
-        self.d1max, self.d2max = float(d1max), float(d2max)
         self.paper_literal = bool(paper_literal)
-        fix = not self.paper_literal
-        self.phi2_uses_e3 = fix if phi2_uses_e3 is None else bool(phi2_uses_e3)
-        self.k2_scales_with_speed = fix if k2_scales_with_speed is None else bool(k2_scales_with_speed)
-        self.signed_s2 = fix if signed_s2 is None else bool(signed_s2)
         if isinstance(u2_first, str):
             if u2_first != "default":
                 raise ValueError(f"`u2_first` must be a number, None (u2_ref) or 'default', got {u2_first!r}")
             u2_first = 1.0 if self.paper_literal else None
-        if u2_first is not None and not math.isfinite(u2_first):
-            raise ValueError(f"`u2_first` must be finite or None, got {u2_first!r}")
-        self.u2_first = None if u2_first is None else float(u2_first)
+        gains = {"alpha1": alpha1, "alpha2": alpha2, "beta1": beta1, "beta2": beta2}
+        super().__init__(gains, d1max, d2max, u_max, u2_first, Ts)
+        fix = not self.paper_literal
+        self.phi2_uses_e3 = fix if phi2_uses_e3 is None else bool(phi2_uses_e3)
+        self.k2_scales_with_speed = fix if k2_scales_with_speed is None else bool(k2_scales_with_speed)
+        self.signed_s2 = fix if signed_s2 is None else bool(signed_s2)
         self.exact_zeta4 = bool(exact_zeta4)
-        ts, _ = settling_times(**self.gains)
-        if Ts is not None and not (math.isfinite(Ts) and Ts >= 0):
-            raise ValueError(f"`Ts` must be finite and >= 0, got {Ts!r}")
-        self._Ts = ts if Ts is None else float(Ts)
-
-    @property
-    def Ts(self) -> float:
-        """Switching time in s: Sigma1 has settled by then (eq. 15)."""
-        return self._Ts
-
-    @property
-    def T(self) -> float:
-        """Settling time bound ``2 Ts`` in s (eq. 15): the paper's 'T = 4.5 s' does not follow from it."""
-        return 2.0 * self._Ts
-
-    @classmethod
-    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
-        d1, d2 = facts.disturbance_bounds
-        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
 
     def control(self, obs, state=None, episode_start=None):
         o = unpack_obs(obs)

@@ -55,8 +55,8 @@ import numpy as np
 
 from chained_env.references import Reference
 
-from .fixed_time import PAPER_GAINS, settling_times
-from .policy import ChainedPolicy, EnvFacts, unpack_obs
+from .fixed_time import PAPER_GAINS, FixedTimeBase
+from .policy import EnvFacts, unpack_obs
 
 __all__ = ["MEMORY_FIELDS", "ImplicitFixedTimeExpert", "implicit_sign_target", "solve_surface"]
 
@@ -221,7 +221,7 @@ def solve_surface(
     return b
 
 
-class ImplicitFixedTimeExpert(ChainedPolicy):
+class ImplicitFixedTimeExpert(FixedTimeBase):
     """Theorem 1's law (corrected), discretised implicitly; see the module docstring for the scheme.
 
     No divergence and no chattering when sampled at RL control periods: the sign terms act at the
@@ -279,47 +279,23 @@ class ImplicitFixedTimeExpert(ChainedPolicy):
         Ts: float | None = None,
         snap_time: bool = True,
     ):
-        super().__init__(u_max)
-        for name, v in (("alpha1", alpha1), ("alpha2", alpha2), ("beta1", beta1), ("beta2", beta2)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"`{name}` must be finite and > 0, got {v!r}")
-        for name, v in (("d1max", d1max), ("d2max", d2max)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"`{name}` must be finite and >= 0, got {v!r}")
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0 < dt <= 1):
             raise ValueError(f"`dt` must be a number in (0, 1] s, got {dt!r}")
         if reference is not None and not isinstance(reference, Reference):
             raise ValueError(f"`reference` must be a chained_env Reference or None, got {reference!r}")
-        if u2_first is not None and not (isinstance(u2_first, (int, float)) and math.isfinite(u2_first)):
-            raise ValueError(f"`u2_first` must be finite or None (u2_ref), got {u2_first!r}")
-        if Ts is not None and not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts >= 0):
-            raise ValueError(f"`Ts` must be finite and >= 0, got {Ts!r}")
-        self.gains = {"alpha1": float(alpha1), "alpha2": float(alpha2), "beta1": float(beta1), "beta2": float(beta2)}
-        self.d1max, self.d2max = float(d1max), float(d2max)
+        gains = {"alpha1": alpha1, "alpha2": alpha2, "beta1": beta1, "beta2": beta2}
+        super().__init__(gains, d1max, d2max, u_max, u2_first, Ts)
         self.dt = float(dt)
         self.reference = reference
         self.estimate = bool(estimate)
         self.extrapolate_d2 = bool(extrapolate_d2)
         self.saturation_aware = bool(saturation_aware)
         self.cancel_first_stage = bool(cancel_first_stage)
-        self.u2_first = None if u2_first is None else float(u2_first)
         self.snap_time = bool(snap_time)
-        self._Ts = settling_times(**self.gains)[0] if Ts is None else float(Ts)
-
-    @property
-    def Ts(self) -> float:
-        """Switching time in s (eq. 15)."""
-        return self._Ts
-
-    @property
-    def T(self) -> float:
-        """Settling-time bound ``2 Ts`` in s (eq. 15)."""
-        return 2.0 * self._Ts
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
-        d1, d2 = facts.disturbance_bounds
-        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2, "dt": facts.dt, "reference": facts.reference}
+        return {**super()._from_facts(facts), "dt": facts.dt, "reference": facts.reference}
 
     # -- memory ----------------------------------------------------------------------------------
     def initial_state(self, n: int) -> np.ndarray:
