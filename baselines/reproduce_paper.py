@@ -20,6 +20,7 @@ import numpy as np
 
 from chained_env import EnvParams
 from chained_env.metrics import default_band, in_band, settling_time, summarize
+from chained_env.rollout import run_episodes
 from chained_env.vector_env import ChainedTrackingVectorEnv
 
 from .fixed_time import FixedTimeExpert
@@ -42,28 +43,12 @@ class Run:
     expert: FixedTimeExpert
 
 
-def simulate(law: str, dt: float, progress: bool = True) -> Run:
+def simulate(law: str, dt: float) -> Run:
     """Run the paper scenario (``ChainedTrackingPaper-v0`` at ``dt``) with the corrected or literal law."""
     env = ChainedTrackingVectorEnv(1, preset="paper", autoreset_mode="Disabled", dt=dt)
     expert = FixedTimeExpert.for_env(env, **LAWS[law])
-    obs, info = env.reset(seed=0)
-    n = env.n_steps
-    xs, xr, es, us = [info["x"][0]], [info["x_ref"][0]], [info["e"][0]], []
-    terminated, reason = False, None
-    steps = range(n)
-    if progress:
-        from tqdm import tqdm
-
-        steps = tqdm(steps, desc=f"{law:9s} dt={dt:g}", leave=False, mininterval=0.5)
-    for _ in steps:
-        action, _ = expert.predict(obs)
-        obs, _, term, trunc, info = env.step(action)
-        xs.append(info["x"][0]), xr.append(info["x_ref"][0]), es.append(info["e"][0]), us.append(info["u"][0])
-        if term[0] or trunc[0]:
-            terminated, reason = bool(term[0]), info["termination_reason"][0]
-            break
-    t = np.arange(len(xs)) * dt
-    return Run(law, dt, t, np.array(xs), np.array(xr), np.array(es), np.array(us), terminated, reason, expert)
+    ep = run_episodes(expert, env, seed=0, record=("t", "x", "x_ref", "e", "u")).episode(0)
+    return Run(law, dt, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["terminated"], ep["termination_reason"], expert)
 
 
 def table_row(run: Run) -> dict:
@@ -191,14 +176,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--figures", type=Path, default=Path("docs/figures"), help="output folder for PNGs")
     ap.add_argument("--results", type=Path, default=Path("docs/results"), help="output folder for the table")
     args = ap.parse_args(argv)
+    from tqdm import tqdm
+
     dt_fig = EnvParams.paper().dt
     runs = {law: simulate(law, dt_fig) for law in LAWS}
     for p in plot_figures(runs, args.figures):
         print("wrote", p)
-    rows = []
-    for dt in DTS[1:] if args.quick else DTS:
-        for law in LAWS:
-            rows.append(table_row(runs[law] if dt == dt_fig else simulate(law, dt)))
+    cases = [(dt, law) for dt in (DTS[1:] if args.quick else DTS) for law in LAWS]
+    rows = [table_row(runs[law] if dt == dt_fig else simulate(law, dt)) for dt, law in tqdm(cases, desc="dt table")]
     print(write_table(rows, args.results))
 
 

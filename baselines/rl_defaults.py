@@ -15,6 +15,7 @@ import argparse
 import numpy as np
 
 from chained_env import EnvParams
+from chained_env.rollout import run_episodes
 from chained_env.vector_env import ChainedTrackingVectorEnv
 
 from .fixed_time import FixedTimeExpert
@@ -35,20 +36,8 @@ def _policy(name: str, env):
 def peak_controls(policy_name: str = "fixed_time", episodes: int = 2000, seed: int = 0, **env_kwargs) -> np.ndarray:
     """Peak requested ``|u|`` per episode, shape ``(episodes, 2)``, with actions left unbounded."""
     env = ChainedTrackingVectorEnv(episodes, autoreset_mode="Disabled", **{"u_max": 1e7, "e_max": 1e4, **env_kwargs})
-    policy = _policy(policy_name, env)
-    obs, _ = env.reset(seed=seed)
-    peak = np.zeros((episodes, 2))
-    alive = np.ones(episodes, dtype=bool)
-    state, start = None, np.ones(episodes, dtype=bool)
-    for _ in range(env.n_steps):
-        action, state = policy.predict(obs, state=state, episode_start=start)
-        start[:] = False
-        obs, _, term, trunc, info = env.step(action)
-        peak[alive] = np.maximum(peak[alive], np.abs(info["u"][alive]))
-        alive &= ~(term | trunc)
-        if not alive.any():
-            break
-    return peak
+    run = run_episodes(_policy(policy_name, env), env, seed=seed, record=("u",))
+    return np.nanmax(np.abs(run.u), axis=1)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from chained_env.metrics import METRICS, RolloutMetrics, summarize
+from chained_env.rollout import run_episodes
 from chained_env.scenarios import Scenario
 
 __all__ = ["Episode", "benchmark_T", "rollout", "aggregate", "bootstrap_ci", "iqm", "TIME_METRICS"]
@@ -86,48 +87,20 @@ def rollout(
     try:
         policy = make_policy(env)
         p = env.unwrapped.params
-        obs, info = env.reset(seed=seeds)
-        steps = env.unwrapped.n_steps
-        ts = np.full((n, steps + 1), np.nan)
-        xs = np.full((n, steps + 1, 4), np.nan)
-        xr = np.full((n, steps + 1, 4), np.nan)
-        es = np.full((n, steps + 1, 4), np.nan)
-        us = np.full((n, steps, 2), np.nan)
-        rs = np.full((n, steps), np.nan)
-        ts[:, 0], xs[:, 0], xr[:, 0], es[:, 0] = info["t"], info["x"], info["x_ref"], info["e"]
-        length = np.full(n, steps)
-        alive = np.ones(n, dtype=bool)
-        terminated = np.zeros(n, dtype=bool)
-        reason = np.full(n, None, dtype=object)
-        state, starts = None, np.ones(n, dtype=bool)
-        for k in range(steps):
-            action, state = policy.predict(obs, state, starts, deterministic)
-            starts = np.zeros(n, dtype=bool)
-            obs, r, term, trunc, info = env.step(np.asarray(action, dtype=np.float64).reshape(n, 2))
-            rows = alive.copy()
-            ts[rows, k + 1], xs[rows, k + 1], xr[rows, k + 1] = info["t"][rows], info["x"][rows], info["x_ref"][rows]
-            es[rows, k + 1], us[rows, k], rs[rows, k] = info["e"][rows], info["u"][rows], r[rows]
-            ended = alive & (term | trunc)
-            new_term = alive & term
-            terminated |= new_term
-            reason[new_term] = info["termination_reason"][new_term]
-            length[ended] = k + 1
-            alive &= ~ended
-            if not alive.any():
-                break
+        run = run_episodes(policy, env, seed=seeds, deterministic=deterministic)
         bounds = tuple(env.unwrapped.disturbance_bounds)
     finally:
         env.close()
     episodes = []
     for i, s in enumerate(seeds):
-        m = int(length[i])
+        ep = run.episode(i)
         metrics = summarize(
-            ts[i, : m + 1], es[i, : m + 1], us[i, :m], u_max=p.u_max, dt=p.dt, T=T, rewards=rs[i, :m],
-            disturbance_bounds=bounds, terminated=bool(terminated[i]), horizon=p.horizon, e_max=p.e_max,
+            ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
+            disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
         )
         episodes.append(
-            Episode(policy_name, scenario.name, s, ts[i, : m + 1], xs[i, : m + 1], xr[i, : m + 1], es[i, : m + 1],
-                    us[i, :m], rs[i, :m], bool(terminated[i]), reason[i], metrics, float(p.horizon))
+            Episode(policy_name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
+                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon))
         )
     return episodes
 
