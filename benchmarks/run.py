@@ -114,8 +114,17 @@ def bench_single(res: Results, steps: int, repeats: int) -> None:
     peer.action_space.seed(0)
     a_ours = [ours.action_space.sample() for _ in range(steps)]
     a_peer = [peer.action_space.sample() for _ in range(steps)]
-    best = _best_interleaved({"ours": lambda: _scalar_rate(ours, a_ours), "peer": lambda: _scalar_rate(peer, a_peer)}, repeats)
+    a_zero = [np.zeros(2, dtype=np.float32)] * steps
+    best = _best_interleaved(
+        {
+            "ours": lambda: _scalar_rate(ours, a_ours),
+            "peer": lambda: _scalar_rate(peer, a_peer),
+            "zero": lambda: _scalar_rate(ours, a_zero),
+        },
+        repeats,
+    )
     res.rows.append(Row("single env (gym.make)", "random actions", best["ours"], best["peer"], "CartPole-v1"))
+    res.rows.append(Row("single env (gym.make)", "zero action (long episodes)", best["zero"], best["peer"], "CartPole-v1"))
 
     from baselines import FixedTimeExpert
 
@@ -264,13 +273,16 @@ def bench_memory(res: Results, n: int, steps: int, trace_steps: int) -> None:
 
         run(200)
         tracemalloc.start()
-        run(trace_steps // 10)
-        first, _ = tracemalloc.get_traced_memory()
-        run(trace_steps)
-        last, peak = tracemalloc.get_traced_memory()
+        samples = []
+        for _ in range(20):  # lazily refilled table chunks come and go; a leak would trend upwards
+            run(max(1, trace_steps // 20))
+            samples.append(tracemalloc.get_traced_memory()[0])
+        peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
-        res.memory[name] = {"steps": trace_steps, "traced_after_warmup_kb": first / 1024, "traced_after_kb": last / 1024,
-                            "traced_peak_kb": peak / 1024}
+        half = len(samples) // 2
+        trend = (np.mean(samples[half:]) - np.mean(samples[:half])) / (half * max(1, trace_steps // 20))
+        res.memory[name] = {"steps": trace_steps, "traced_min_kb": min(samples) / 1024, "traced_max_kb": max(samples) / 1024,
+                            "traced_peak_kb": peak / 1024, "trend_bytes_per_step": float(trend)}
 
 
 # -- reporting -----------------------------------------------------------------------------------------
@@ -334,8 +346,9 @@ def to_markdown(res: Results, argv: list[str]) -> str:
         for k, v in res.memory.items():
             if k != "rss":
                 lines.append(
-                    f"- {k}: traced Python/numpy allocations {v['traced_after_warmup_kb']:.0f} kB after warm-up, "
-                    f"{v['traced_after_kb']:.0f} kB after {v['steps']} more steps (peak {v['traced_peak_kb']:.0f} kB): no growth per step."
+                    f"- {k}, {v['steps']} steps under tracemalloc: live traced allocations between "
+                    f"{v['traced_min_kb']:.0f} and {v['traced_max_kb']:.0f} kB (peak {v['traced_peak_kb']:.0f} kB, "
+                    f"one step's temporaries), trend {v['trend_bytes_per_step']:+.1f} B/step between the halves."
                 )
     lines += ["", "## Machine", ""]
     lines += [f"- {k}: {v}" for k, v in res.machine.items()]

@@ -10,10 +10,11 @@ Speed comes from three facts, none of which changes the maths:
 
 - Everything that depends on time only is tabulated once on the grid ``t = k dt``: the reference
   ``x_ref, u_ref`` and its (clipped, float32) part of the observation, and the disturbance
-  moments of every period (:func:`chained_env.dynamics.zoh_moments`). A sum of sines with random
-  phases is tabulated per sinusoid for the phases 0 and pi/2; an env's realisation is then the
-  combination ``cos(phase) T_0 + sin(phase) T_pi/2`` (bilinear for the moment ``P``), with the
-  per-env coefficients computed at reset. So a step evaluates no transcendental function.
+  moments of every period (:func:`chained_env.dynamics.zoh_moments`). For a sum of sines the table
+  holds ``sin, cos`` of ``w t`` only; the moments are linear in ``sin, cos`` of ``w t + phase``
+  (bilinear for ``P``) with coefficients computed once from ``zoh_moments`` itself, and an env's
+  phases enter through ``cos(phase), sin(phase)``, computed at reset. So a step evaluates no
+  transcendental function.
 - The batched state is stored by component, ``X`` of shape ``(4, n)``, and the kernels are
   written on components with arithmetic only, so each numpy call works on a contiguous row.
 - :class:`FastScalarCore` runs the *same* functions on Python floats for the scalar env (numpy
