@@ -98,9 +98,12 @@ def _cost_constants(params: EnvParams) -> tuple[tuple[float, ...], tuple[float, 
 
 def _error_terms(ae, scales):
     """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape), in the order of ``scales``."""
-    f = None
-    for s in scales:
-        f = ae / (ae + s) if f is None else f + ae / (ae + s)
+    if len(scales) == 4:  # the default; the same left-to-right sum, without the loop (a scalar step calls this 4 times)
+        s0, s1, s2, s3 = scales
+        return ae / (ae + s0) + ae / (ae + s1) + ae / (ae + s2) + ae / (ae + s3)
+    f = ae / (ae + scales[0])
+    for s in scales[1:]:
+        f = f + ae / (ae + s)
     return f
 
 
