@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from .fixed_time import PAPER_GAINS, settling_times
-from .policy import ChainedPolicy, EnvFacts, unpack_obs
+from .policy import ChainedPolicy, EnvFacts, bounded_facts, unpack_obs
 
 __all__ = ["BacksteppingController", "PDController", "SlidingModeController", "TerminalSlidingModeController"]
 
@@ -64,6 +64,20 @@ class _TwoStage(ChainedPolicy):
     def __init__(self, u_max, t_switch):
         super().__init__(u_max)
         self.t_switch = _positive("t_switch", t_switch, allow_zero=True)
+
+
+class _Sliding(_TwoStage):
+    """The reaching margins, boundary layers and declared bounds both sliding-mode laws share."""
+
+    def __init__(self, u_max, t_switch, eta1, eta2, phi1, phi2, d1max, d2max):
+        super().__init__(u_max, t_switch)
+        self.eta1, self.eta2 = _positive("eta1", eta1), _positive("eta2", eta2)
+        self.phi1, self.phi2 = _positive("phi1", phi1, True), _positive("phi2", phi2, True)
+        self.d1max, self.d2max = _positive("d1max", d1max, True), _positive("d2max", d2max, True)
+
+    @classmethod
+    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
+        return bounded_facts(facts)
 
 
 class PDController(_TwoStage):
@@ -185,7 +199,7 @@ class BacksteppingController(_TwoStage):
         return np.stack([u1, _switch(u2_late, o, self.t_switch)], axis=-1), None
 
 
-class SlidingModeController(_TwoStage):
+class SlidingModeController(_Sliding):
     """Conventional first-order sliding-mode control, with an optional boundary layer.
 
         s1 = e2 + lambda1 e1,      u1 = u1_ref - lambda1 e2 - k1 sat(s1 / phi1),     k1 = d1max + eta1
@@ -227,16 +241,8 @@ class SlidingModeController(_TwoStage):
         t_switch: float = PAPER_TS,
         u_max: float | tuple[float, float] = (1e4, 1e4),
     ):
-        super().__init__(u_max, t_switch)
+        super().__init__(u_max, t_switch, eta1, eta2, phi1, phi2, d1max, d2max)
         self.lambda1, self.lambda2 = _positive("lambda1", lambda1), _positive("lambda2", lambda2)
-        self.eta1, self.eta2 = _positive("eta1", eta1), _positive("eta2", eta2)
-        self.phi1, self.phi2 = _positive("phi1", phi1, True), _positive("phi2", phi2, True)
-        self.d1max, self.d2max = _positive("d1max", d1max, True), _positive("d2max", d2max, True)
-
-    @classmethod
-    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
-        d1, d2 = facts.disturbance_bounds
-        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
 
     def control(self, obs, state=None, episode_start=None):
         o = unpack_obs(obs)
@@ -251,7 +257,7 @@ class SlidingModeController(_TwoStage):
         return np.stack([u1, _switch(_zeta4_input(v2, o), o, self.t_switch)], axis=-1), None
 
 
-class TerminalSlidingModeController(_TwoStage):
+class TerminalSlidingModeController(_Sliding):
     """Nonsingular terminal sliding-mode control (finite time; Feng, Yu & Man, Automatica 2002).
 
     With ``r = p/q`` in (1, 2) and ``sig(z)^r = sign(z)|z|^r``:
@@ -297,19 +303,11 @@ class TerminalSlidingModeController(_TwoStage):
         t_switch: float = PAPER_TS,
         u_max: float | tuple[float, float] = (1e4, 1e4),
     ):
-        super().__init__(u_max, t_switch)
+        super().__init__(u_max, t_switch, eta1, eta2, phi1, phi2, d1max, d2max)
         if not (isinstance(p, int) and isinstance(q, int) and p % 2 == 1 and q % 2 == 1 and 0 < q < p < 2 * q):
             raise ValueError(f"`p` and `q` must be odd positive integers with q < p < 2q, got p={p!r}, q={q!r}")
         self.p, self.q = p, q
         self.gamma1, self.gamma2 = _positive("gamma1", gamma1), _positive("gamma2", gamma2)
-        self.eta1, self.eta2 = _positive("eta1", eta1), _positive("eta2", eta2)
-        self.phi1, self.phi2 = _positive("phi1", phi1, True), _positive("phi2", phi2, True)
-        self.d1max, self.d2max = _positive("d1max", d1max, True), _positive("d2max", d2max, True)
-
-    @classmethod
-    def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
-        d1, d2 = facts.disturbance_bounds
-        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
 
     def control(self, obs, state=None, episode_start=None):
         o = unpack_obs(obs)

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .policy import ChainedPolicy, EnvFacts, sig, unpack_obs
+from .policy import ChainedPolicy, EnvFacts, bounded_facts, sig, unpack_obs
 
 __all__ = ["FixedTimeBase", "FixedTimeExpert", "phi", "settling_times", "surface"]
 
@@ -98,8 +98,7 @@ class FixedTimeBase(ChainedPolicy):
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
-        d1, d2 = facts.disturbance_bounds
-        return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
+        return bounded_facts(facts)
 
 
 class FixedTimeExpert(FixedTimeBase):

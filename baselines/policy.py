@@ -18,7 +18,7 @@ import numpy as np
 from chained_env import OBS_INDEX, OBS_NAMES
 from chained_env.references import Reference
 
-__all__ = ["ChainedPolicy", "EnvFacts", "env_facts", "sig", "unpack_obs"]
+__all__ = ["ChainedPolicy", "EnvFacts", "bounded_facts", "env_facts", "sig", "unpack_obs"]
 
 OBS_DIM = len(OBS_NAMES)
 
@@ -60,6 +60,12 @@ def env_facts(env: Any) -> EnvFacts:
         else:
             params, bounds, reference = base.params, base.disturbance_bounds, base.reference
     return EnvFacts(float(params.dt), tuple(params.u_max), tuple(bounds), reference)
+
+
+def bounded_facts(facts: EnvFacts) -> dict[str, Any]:
+    """Constructor keywords of a controller that uses the declared bounds: ``u_max``, ``d1max``, ``d2max``."""
+    d1, d2 = facts.disturbance_bounds
+    return {"u_max": facts.u_max, "d1max": d1, "d2max": d2}
 
 
 class ChainedPolicy:
