@@ -32,7 +32,8 @@ def _tiny_yaml(tmp_path: Path, name: str, **over) -> Path:
     if kind == "ppo":
         entry.update(n_steps=64, batch_size=32, n_epochs=1, policy_kwargs="dict(net_arch=[16])")
     else:
-        entry.update(learning_starts=50, buffer_size=1000, batch_size=16, policy_kwargs="dict(net_arch=[16])")
+        net = "dict(net_arch=[16], n_quantiles=5)" if kind == "tqc" else "dict(net_arch=[16])"
+        entry.update(learning_starts=50, buffer_size=1000, batch_size=16, policy_kwargs=net)
     entry.update(over)
     path = tmp_path / name
     path.write_text(yaml.safe_dump({"ChainedTracking-v0": entry}))
@@ -74,6 +75,7 @@ CASES = [
     ("sac", "direct", ()),
     ("td3", "residual", ()),
     ("td3", "direct", ()),
+    ("tqc", "residual", ()),
     ("ppo", "direct", ("--n-envs", "2")),
     ("ppo", "residual", ("--n-envs", "2", "--normalize", "on")),
 ]
