@@ -57,7 +57,9 @@ def plot_curves(folders, out: str | Path) -> Path:
             continue
         expert = json.loads((folder / "eval.json").read_text())["expert"]
         values = tuple(min(float(expert[k]), NEVER) if k == "settling_time" else float(expert[k]) for k, _, _ in PANELS)
-        experts.setdefault(tuple(float(f"{v:.4g}") for v in values), expert["name"])
+        # Runs with another reward (e.g. --w-rate) give the expert another return: one line each.
+        label = expert["name"] if not experts else f"{expert['name']}, reward of {folder.name}"
+        experts.setdefault(tuple(float(f"{v:.4g}") for v in values), label)
         for ax, (key, title, log) in zip(axes, PANELS):
             y = [min(v, NEVER) for v in curve[key]] if key == "settling_time" else curve[key]
             ax.plot(curve["timesteps"], y, "o-", color=f"C{i}", ms=3, label=folder.name)
