@@ -269,6 +269,7 @@ def evaluate_control(
 
     from chained_env import PRESETS, ChainedTrackingVectorEnv
     from chained_env.metrics import summarize
+    from chained_env.rollout import run_episodes
 
     seeds = [int(s) for s in seeds]
     preset = gym.spec(env_id).kwargs.get("preset", "default") if env_id in gym.registry else "default"
@@ -277,41 +278,14 @@ def evaluate_control(
     venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
     if T is None:
         T = expert_times(None)[1]
-    obs, info = venv.reset(seed=seeds)
-    n = len(seeds)
-    ts, es, us, rs = [info["t"].copy()], [info["e"].copy()], [], []
-    done = np.zeros(n, bool)
-    length = np.full(n, venv.n_steps)
-    terminated = np.zeros(n, bool)
-    state, starts = None, np.ones(n, bool)
-    for k in range(venv.n_steps):
-        a, state = policy.predict(obs, state, starts, deterministic)
-        starts = np.zeros(n, bool)
-        obs, r, term, trunc, info = venv.step(np.asarray(a, dtype=np.float64))
-        ts.append(info["t"].copy()), es.append(info["e"].copy()), us.append(info["u"].copy()), rs.append(r.copy())
-        new_term = term & ~done
-        terminated |= new_term
-        length[new_term] = k + 1
-        done |= term | trunc
-        if done.all():
-            break
-    ts, es, us, rs = np.array(ts), np.array(es), np.array(us), np.array(rs)
+    run = run_episodes(policy, venv, seed=seeds, deterministic=deterministic, record=("t", "e", "u", "rewards"))
     p = venv.params
     out = []
     for i, s in enumerate(seeds):
-        m = length[i]
+        ep = run.episode(i)
         res = summarize(
-            ts[: m + 1, i],
-            es[: m + 1, i],
-            us[:m, i],
-            u_max=p.u_max,
-            dt=p.dt,
-            T=T,
-            rewards=rs[:m, i],
-            disturbance_bounds=venv.disturbance_bounds,
-            terminated=bool(terminated[i]),
-            horizon=p.horizon,
-            e_max=p.e_max,
+            ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
+            disturbance_bounds=venv.disturbance_bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
         )
         out.append({"seed": s, **res.as_dict()})
     venv.close()
