@@ -231,7 +231,7 @@ class SumOfSines(Disturbance):
         th0 = t0[..., None, None] * w + p
         wt = tau[..., None, None] * w
         s0, c0 = np.sin(th0), np.cos(th0)
-        sw, cw = np.sin(wt), np.cos(wt)
+        sw = np.sin(wt)
         # int_0^tau sin(th0 + w s) ds = (cos th0 - cos(th0 + w tau)) / w = (s0 sin w tau + c0 (1 - cos w tau)) / w, with
         # 1 - cos(w tau) = 2 sin^2(w tau / 2) to avoid cancellation at small w tau.
         one_m_cw = 2.0 * np.sin(0.5 * wt) ** 2
