@@ -110,6 +110,15 @@ def write_table(rows: list[dict], out: Path) -> str:
     return md
 
 
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_figures(runs: dict[str, Run], out: Path) -> list[Path]:
     """Figures 1-5 of the paper (x1..x4 against the reference, errors), corrected beside literal."""
     import matplotlib
@@ -132,11 +141,7 @@ def plot_figures(runs: dict[str, Run], out: Path) -> list[Path]:
             ax.set_xlabel("t (s)")
             ax.legend(loc="best", fontsize=8)
         fig.suptitle(f"Fig. {i + 1}: x{i + 1} and x{i + 1}_ref  (dotted: Ts = {ts:.2f} s, dash-dot: T = {t_bound:.2f} s)")
-        fig.tight_layout()
-        p = out / f"paper_fig{i + 1}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(fig, out / f"paper_fig{i + 1}.png"))
     fig, axes = plt.subplots(2, 2, figsize=(10, 6))
     for i, ax in enumerate(axes.flat):
         for law, run in runs.items():
@@ -148,25 +153,17 @@ def plot_figures(runs: dict[str, Run], out: Path) -> list[Path]:
         ax.set_yscale("symlog", linthresh=1e-3)
         ax.legend(fontsize=8)
     fig.suptitle("Fig. 5: tracking errors (symlog scale)")
-    fig.tight_layout()
-    p = out / "paper_fig5.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / "paper_fig5.png"))
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
     for j, ax in enumerate(axes):
         for law, run in runs.items():
-            ax.plot(run.t[1:], run.u[:, j], lw=0.6, label=law)
+            ax.step(run.t[:-1], run.u[:, j], where="post", lw=0.6, label=law)  # u[k] held over [t_k, t_k+1]
         ax.set_yscale("symlog", linthresh=10)
         ax.set_xlabel("t (s)")
         ax.set_ylabel(f"u{j + 1}")
         ax.legend(fontsize=8)
     fig.suptitle("Controls (symlog): the explicit law's chattering and its peak at t = 0")
-    fig.tight_layout()
-    p = out / "paper_controls.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / "paper_controls.png"))
     return paths
 
 
