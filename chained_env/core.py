@@ -29,6 +29,7 @@ disturbance's own ``integrals``/``value`` through :func:`chained_env.dynamics.zo
 from __future__ import annotations
 
 import math
+import operator
 from typing import Any
 
 import numpy as np
@@ -97,10 +98,18 @@ def _cost_constants(params: EnvParams) -> tuple[tuple[float, ...], tuple[float, 
 
 
 def _error_terms(ae, scales):
-    """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape), in the order of ``scales``."""
-    if len(scales) == 4:  # the default; the same left-to-right sum, without the loop (a scalar step calls this 4 times)
+    """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape), in the order of ``scales``.
+
+    With four scales (the default) over one common denominator: one division instead of four (a
+    division costs as much as the rest of a vector step's arithmetic per env). All terms are
+    positive, so nothing cancels: a few ulps from the four-division sum, and no overflow for
+    ``ae <= e_max <= 1e60`` (``EnvParams`` checks the bound).
+    """
+    if len(scales) == 4:
         s0, s1, s2, s3 = scales
-        return ae / (ae + s0) + ae / (ae + s1) + ae / (ae + s2) + ae / (ae + s3)
+        b0, b1, b2, b3 = ae + s0, ae + s1, ae + s2, ae + s3
+        b01, b23 = b0 * b1, b2 * b3
+        return ae * ((b0 + b1) * b23 + (b2 + b3) * b01) / (b01 * b23)
     f = ae / (ae + scales[0])
     for s in scales[1:]:
         f = f + ae / (ae + s)
@@ -289,6 +298,12 @@ def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:
     return np.stack([i[..., 0], j[..., 0], k[..., 0], d[..., 0], i[..., 1], j[..., 1], k[..., 1], d[..., 1], p])
 
 
+def _sq_norm4(z0, z1, z2, z3):
+    """``|z|^2`` of a 4-vector, summed left to right (floats or arrays alike). Not ``z.dot(z)``: BLAS
+    may fuse or reorder it, which would make the initial states depend on the machine's BLAS."""
+    return ((z0 * z0 + z1 * z1) + z2 * z2) + z3 * z3
+
+
 def _start(x0_ref, z, norm, r, scale):
     """Random initial state ``x0_ref + r (z / |z|) e0_scale``: floats or broadcastable arrays."""
     return x0_ref + r * (z / norm) * scale
@@ -299,6 +314,8 @@ class TrackingCore:
 
     :param params: the env parameters (validated).
     :param batch_shape: ``()`` for one env, ``(n,)`` for ``n`` envs.
+    :param backend: ``"auto"`` (default: numba when installed), ``"numba"`` or ``"numpy"``: how a
+        batched, tabulated step runs (:mod:`chained_env._fused`; both give bitwise the same numbers).
 
     State: ``x`` (plant state, ``batch + (4,)``; a view of the component-major ``X (4, n)``),
     ``k`` (steps since reset), ``a_prev`` (last clipped actions), ``disturbance`` (the realised
@@ -306,7 +323,7 @@ class TrackingCore:
     returns Python scalars (float reward, bool flags, ``termination_reason`` ``None`` or a str).
     """
 
-    def __init__(self, params: EnvParams, batch_shape: tuple[int, ...] = ()):
+    def __init__(self, params: EnvParams, batch_shape: tuple[int, ...] = (), backend: str | None = "auto"):
         self.params = p = params
         self.batch_shape = tuple(int(v) for v in batch_shape)
         if len(self.batch_shape) > 1 or (self.batch_shape and self.batch_shape[0] < 1):
@@ -352,6 +369,18 @@ class TrackingCore:
             self._phase = self._G = None
         self._realized: Disturbance | None = None  # generic path: the batched realisation
         self._realized_single: Disturbance | None = None
+        self._fused = None
+        self._addr_keep = self._addrs = None
+        if not self._single and self._dist.mode is not None and self._ref.n_rows and self._noise is None:
+            from . import _fused
+
+            if _fused.resolve_backend(backend) == "numba":
+                self._fused = self._fused_constants()
+        else:
+            from ._fused import resolve_backend
+
+            resolve_backend(backend)  # validates the argument
+        self.backend = "numba" if self._fused is not None else "numpy"
 
     # -- public state ----------------------------------------------------------------------------
     @property
@@ -431,7 +460,7 @@ class TrackingCore:
         if self.params.x0 is not None:
             return np.array(self.params.x0, dtype=np.float64)
         z = rng.standard_normal(4)
-        return _start(self.x0_ref, z, math.sqrt(z.dot(z)), self._radius(rng.random()), self._e0_scale)
+        return _start(self.x0_ref, z, math.sqrt(_sq_norm4(*z.tolist())), self._radius(rng.random()), self._e0_scale)
 
     def _draw_starts(self, rows, rngs, options):
         """Initial states ``(m, 4)``, phases ``(m, 2, ns)`` (or ``None``) and generic realisations for ``rows``.
@@ -447,26 +476,47 @@ class TrackingCore:
         n_uni = int(random_start) + self._n_phase_draws
         generic = self._dist.mode is None
         m = len(rows)
-        z = np.empty((m, 4))
-        w = np.empty((m, n_uni))
         realized = []
-        for j, i in enumerate(rows):
-            rng = rngs[i]
-            if random_start:
-                z[j] = rng.standard_normal(4)
-            if n_uni:
-                w[j] = rng.random(n_uni)
-            if generic:
-                realized.append(self.disturbance_spec.realize(rng))
+        addrs = None if generic or self._fused is None else self._state_addresses(rngs, rows)
+        if addrs is not None:  # one compiled loop over the envs' own generators (chained_env._fused)
+            from ._fused import draw_resets
+
+            z, w = draw_resets(addrs, 4 if random_start else 0, n_uni)
+        else:
+            z = np.empty((m, 4))
+            w = np.empty((m, n_uni))
+            for j, i in enumerate(rows):
+                rng = rngs[i]
+                if random_start:
+                    z[j] = rng.standard_normal(4)
+                if n_uni:
+                    w[j] = rng.random(n_uni)
+                if generic:
+                    realized.append(self.disturbance_spec.realize(rng))
         if start is not None:
             x0 = np.broadcast_to(start, (m, 4))
         elif random_start:
-            norm = np.sqrt([zi.dot(zi) for zi in z])  # exactly np.linalg.norm, row by row
+            norm = np.sqrt(_sq_norm4(z[:, 0], z[:, 1], z[:, 2], z[:, 3]))
             x0 = _start(self.x0_ref, z, norm[:, None], self._radius(w[:, :1]), self._e0_scale)
         else:
             x0 = np.broadcast_to(np.asarray(p.x0, dtype=np.float64), (m, 4))
         phase = (_TWO_PI * w[:, int(random_start):]).reshape(m, 2, -1) if self._n_phase_draws else None
         return x0, phase, realized
+
+    def _state_addresses(self, rngs, rows) -> np.ndarray | None:
+        """The PCG64 state addresses of ``rngs[rows]`` (kept while the generators are the same objects)."""
+        keep = self._addr_keep
+        if len(rows) == 0:
+            return np.zeros(0, dtype=np.int64) if keep is not None else None
+        get = operator.itemgetter(*rows.tolist(), rows[0])  # always a tuple (C loops; compares by identity first)
+        if keep is None or len(keep) != len(rngs) or get(rngs) != get(keep):
+            from ._fused import state_addresses
+
+            addrs = state_addresses(rngs)
+            if addrs is None:
+                return None
+            self._addr_keep, self._addrs = list(rngs), addrs  # the list keeps the states alive
+        return self._addrs[rows]
 
     def reset_rows(self, rows, rngs, options=None) -> None:
         """Reset the envs at ``rows`` (indices; ``None`` for the unbatched core) with their generators."""
@@ -569,6 +619,57 @@ class TrackingCore:
         d = dist.value(t0).T
         return zoh_step(X.T, U.T, t0, p.dt, dist, S, p.integrator).T, d
 
+    def _fused_constants(self) -> tuple:
+        d = self._dist
+        if d.mode == "fixed":
+            mode, G, alpha, beta, Q = 0, np.zeros((1, 1)), np.zeros((2, 1, 4, 1)), np.zeros((2, 1, 4, 1)), np.zeros((1, 1, 4))
+        else:
+            mode, G, alpha, beta, Q = 1, None, d.alpha, d.beta, d.Q
+        p = self.params
+        scales, w_e, w_u, w_r = self._costc
+        costc = (tuple(float(v) for v in scales), tuple(float(v) for v in w_e), float(w_u), float(w_r))
+        return (mode, G, alpha, beta, Q, costc, np.ones(self._n, dtype=np.uint8), float(p.dt), float(p.e_max))
+
+    def _step_fused(self, action, active):
+        """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
+        it does not apply (action not a float array of the right shape, times past the tables)."""
+        if not (type(action) is np.ndarray and action.dtype.kind == "f" and action.shape == (self._n, 2)):
+            return None
+        p, n, d = self.params, self._n, self._dist
+        S = p.substeps
+        kmax = int(self._k.max()) + 1
+        if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
+            return None
+        from ._fused import vector_step
+
+        mode, G, alpha, beta, Q, costc, ones, dt, e_max = self._fused
+        act = ones if active is None else np.ascontiguousarray(active, dtype=np.uint8)
+        Xn, Kn, A = np.empty((4, n)), np.empty(n, dtype=np.int64), np.empty((2, n))
+        obs, reward, ok = np.empty((n, 9), dtype=np.float32), np.empty(n), np.empty(n, dtype=bool)
+        t, x, x_ref, e = np.empty(n), np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
+        u, dd = np.empty((n, 2)), np.empty((n, 2))
+        bad_actions = vector_step(
+            self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64), act, mode, S, d.T,
+            self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
+            self.u_max, e_max, self.n_steps, costc, Xn, Kn, A, obs, reward, ok, t, x, x_ref, e, u, dd,
+        )
+        if bad_actions >= 0:
+            check_action(action, self.batch_shape)  # raises with the usual message
+        truncated = Kn >= self.n_steps
+        reason = np.empty(n, dtype=object)  # all None
+        if ok.all():
+            terminated = np.zeros(n, dtype=bool)
+        else:
+            terminated = ~ok
+            bad = np.flatnonzero(terminated)
+            with np.errstate(all="ignore"):
+                obs[bad, :4] = self._error_obs(e.T, None, bad).T
+            truncated[bad] = False
+            reason[bad] = np.where(np.isfinite(x[bad]).all(axis=1), "error_bound", "non_finite")
+        self.X, self._k, self.A_prev = Xn, Kn, A
+        info = {"t": t, "x": x, "x_ref": x_ref, "e": e, "u": u, "d": dd, "termination_reason": reason}
+        return obs, reward, terminated, truncated, info
+
     def step(self, action, rngs=None, active=None):
         """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info``.
 
@@ -577,6 +678,10 @@ class TrackingCore:
         their state and time (the vector env resets them just before: their outputs are then the
         reset observation; reward, flags and ``u`` are the caller's to overwrite).
         """
+        if self._fused is not None:
+            out = self._step_fused(action, active)
+            if out is not None:
+                return out
         p = self.params
         n = self._n
         a = check_action(action, self.batch_shape)
@@ -616,9 +721,7 @@ class TrackingCore:
             # Ending never pays: the worst per-step cost (1) for this and every remaining step.
             reward[bad] = -(1.0 + self.n_steps - kn[bad])
             truncated[bad] = False
-            finite = np.isfinite(Xn[:, bad]).all(axis=0)
-            for i, fin in zip(bad.tolist(), finite.tolist()):
-                reason[i] = "error_bound" if fin else "non_finite"
+            reason[bad] = np.where(np.isfinite(Xn[:, bad]).all(axis=0), "error_bound", "non_finite")
         self.X, self._k = Xn, kn
         self.A_prev = A if active is None else np.where(active, A, self.A_prev)
         info = {"t": kn * p.dt, "x": Xn.T.copy(), "x_ref": x_ref.T, "e": E.T, "u": U.T, "d": D.T, "termination_reason": reason}
@@ -640,8 +743,8 @@ class FastScalarCore(TrackingCore):
     env whenever :func:`make_core` finds the configuration tabulated.
     """
 
-    def __init__(self, params: EnvParams):
-        super().__init__(params, ())
+    def __init__(self, params: EnvParams, backend: str | None = "auto"):
+        super().__init__(params, (), backend)
         if self._dist.mode is None or not self._ref.n_rows:
             raise ValueError("FastScalarCore needs a tabulated configuration; use make_core(params)")
         p = self.params
@@ -649,6 +752,13 @@ class FastScalarCore(TrackingCore):
         self._kk = 0
         self._ap = (0.0, 0.0)
         self._gcol = None
+        self._chunk = None  # compiled fill of the moment chunks (sum of sines, numba backend)
+        if self._dist.mode == "phases":
+            from . import _fused
+
+            if _fused.resolve_backend(backend) == "numba":
+                self._chunk = _fused.moment_chunk
+                self.backend = "numba"
         self._u1max, self._u2max = (float(v) for v in p.u_max)
         self._e_max, self._dt, self._S = p.e_max, p.dt, p.substeps
         self._scales = self._costc[0]
@@ -682,6 +792,8 @@ class FastScalarCore(TrackingCore):
         if r < d.n_rows:  # never mix table rows with evaluated ones: the table's rounding is the batched core's
             length = min(length, d.n_rows - r)
         stop = r + length
+        if stop <= d.n_rows and self._chunk is not None:
+            return self._chunk(1, d.T, r, stop - r, self._gcol, d.alpha, d.beta, d.Q).tolist()
         if stop <= d.n_rows:
             m1, m2, pp = d.combine(d.T[:, r:stop], self._gcol)
             M = np.concatenate([m1, m2, pp[None]])
@@ -724,7 +836,7 @@ class FastScalarCore(TrackingCore):
         else:  # _draw_starts' random branch, on floats
             z = rngs.standard_normal(4)
             w = rngs.random(1 + self._n_phase_draws)
-            norm = math.sqrt(z.dot(z))
+            norm = math.sqrt(_sq_norm4(*z.tolist()))
             r = float(self._radius(w[0]))
             self._xs = tuple(
                 _start(x0, zi, norm, r, s) for x0, zi, s in zip(self._x0_ref_f, z.tolist(), self._e0_scale_f)
@@ -818,7 +930,7 @@ class FastScalarCore(TrackingCore):
         return obs, reward, terminated, truncated, info
 
 
-def make_core(params: EnvParams, batch_shape: tuple[int, ...] = ()) -> TrackingCore:
+def make_core(params: EnvParams, batch_shape: tuple[int, ...] = (), backend: str | None = "auto") -> TrackingCore:
     """The core for ``params``: :class:`FastScalarCore` for one env when the configuration is
     tabulated (exact integrator, tabulable disturbance, grid within ``TABLE_ROWS_MAX``), else
     :class:`TrackingCore`."""
@@ -826,5 +938,5 @@ def make_core(params: EnvParams, batch_shape: tuple[int, ...] = ()) -> TrackingC
     if tuple(batch_shape) == () and rows <= TABLE_ROWS_MAX and _DisturbanceTable.tabulable(
         make_disturbance(params.disturbance), rows, params.integrator
     ):
-        return FastScalarCore(params)
-    return TrackingCore(params, batch_shape)
+        return FastScalarCore(params, backend)
+    return TrackingCore(params, batch_shape, backend)

@@ -96,7 +96,8 @@ class ChainedTrackingEnv(gym.Env):
     ## Arguments
 
     Every field of :class:`chained_env.EnvParams` is a keyword (unknown ones raise ``TypeError``,
-    invalid values ``ValueError``), plus ``render_mode`` and ``preset``.
+    invalid values ``ValueError``), plus ``render_mode``, ``preset`` and ``backend`` (``"auto"``:
+    numba for the table fills when installed; ``"numpy"``; ``"numba"``: bitwise the same numbers).
 
     ```python
     >>> import gymnasium as gym, chained_env
@@ -112,7 +113,7 @@ class ChainedTrackingEnv(gym.Env):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
-    def __init__(self, render_mode: str | None = None, preset: str = "default", **kwargs: Any):
+    def __init__(self, render_mode: str | None = None, preset: str = "default", backend: str = "auto", **kwargs: Any):
         if preset not in PRESETS:
             raise ValueError(f"`preset` must be one of {sorted(PRESETS)}, got {preset!r}")
         self.params = EnvParams.from_kwargs(**{**PRESETS[preset], **kwargs})
@@ -124,7 +125,7 @@ class ChainedTrackingEnv(gym.Env):
         self.metadata = {**self.metadata, "render_fps": int(round(fps)) if abs(fps - round(fps)) < 1e-9 else fps}
 
         # Pure-Python fast path when the configuration is tabulated (chained_env.core.make_core).
-        self._core = core = make_core(p)
+        self._core = core = make_core(p, (), backend)
         self.reference = core.reference
         self.disturbance_bounds = core.disturbance_bounds
         self.dt = p.dt

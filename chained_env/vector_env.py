@@ -39,6 +39,8 @@ class ChainedTrackingVectorEnv(VectorEnv):
     :param preset: ``"default"`` (``ChainedTracking-v0``) or ``"paper"``.
     :param autoreset_mode: ``"NextStep"``, ``"SameStep"``, ``"Disabled"`` or an ``AutoresetMode``.
     :param render_mode: only ``None`` (render a scalar env instead).
+    :param backend: ``"auto"`` (numba when installed, else numpy), ``"numba"`` or ``"numpy"``: how
+        the batched step runs (:mod:`chained_env._fused`); the numbers are bitwise the same.
     :param kwargs: any :class:`chained_env.EnvParams` field.
     """
 
@@ -50,6 +52,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         preset: str = "default",
         autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        backend: str = "auto",
         **kwargs: Any,
     ):
         if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
@@ -69,7 +72,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self.render_mode = None
         self.metadata = {**self.metadata, "autoreset_mode": mode}
         self._mode = mode
-        self._core = core = TrackingCore(self.params, (self.num_envs,))
+        self._core = core = TrackingCore(self.params, (self.num_envs,), backend)
         self.reference = core.reference
         self.disturbance_bounds = core.disturbance_bounds
         self.dt = self.params.dt

@@ -140,13 +140,15 @@ def test_make_core_falls_back_to_the_generic_path():
 
 def test_reset_stream_is_the_documented_one():
     """Per env: 4 normals and a uniform for the start, then the phases, exactly as drawn by
-    ``standard_normal(4)``, ``uniform(log lo, log hi)`` and ``uniform(0, 2 pi, (2, k))``."""
+    ``standard_normal(4)``, ``uniform(log lo, log hi)`` and ``uniform(0, 2 pi, (2, k))``. The norm
+    is summed left to right (not BLAS's ``dot``, whose rounding depends on the machine)."""
     env = ChainedTrackingEnv()
     for seed in range(5):
         _, info = env.reset(seed=seed)
         rng = np.random.default_rng(np.random.SeedSequence(seed))
         v = rng.standard_normal(4)
-        v /= np.linalg.norm(v)
+        v /= np.sqrt(((v[0] * v[0] + v[1] * v[1]) + v[2] * v[2]) + v[3] * v[3])
+        np.testing.assert_allclose(np.linalg.norm(v), 1.0, rtol=1e-15)
         r = np.exp(rng.uniform(*np.log(env.params.e0_norm)))
         np.testing.assert_array_equal(info["x"], env.reference.state(0.0) + r * v * np.asarray(env.params.e0_scale))
         phase = rng.uniform(0.0, 2.0 * np.pi, size=(2, 1))

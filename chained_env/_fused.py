@@ -1,0 +1,277 @@
+"""Optional compiled step of the tabulated vector env (numba): one pass over the envs.
+
+The numpy path of :meth:`chained_env.core.TrackingCore.step` runs every operation as its own pass
+over ``n`` envs (about fifty of them). This module runs the same step as one loop, compiled by
+numba, calling the *same* kernel functions, compiled from their own source:
+:func:`chained_env.dynamics.zoh_update` (the exact zero-order-hold step),
+``chained_env.core._error_terms`` and ``_cost`` (the reward). What is written here is the loop,
+the table lookups and the sum-of-sines recombination of
+``chained_env.core._DisturbanceTable.combine``, with the same IEEE operations in the same order,
+so both paths give bitwise the same numbers (``tests/test_fused.py`` checks it on every mode).
+numba compiles without ``fastmath``: no reassociation, no fused multiply-add.
+
+Import never fails: without numba, :data:`AVAILABLE` is false and the env uses numpy. The set
+``CHAINED_ENV_BACKEND=numpy`` forces the numpy path (for comparisons and debugging).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .core import _cost, _error_terms
+from .dynamics import zoh_update
+
+__all__ = ["AVAILABLE", "BACKENDS", "resolve_backend", "vector_step", "moment_chunk", "draw_resets", "state_addresses"]
+
+BACKENDS = ("auto", "numba", "numpy")
+
+try:  # pragma: no cover - exercised by whichever of the two the environment has
+    import numba
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover
+    numba = None
+    AVAILABLE = False
+
+
+def resolve_backend(backend: str | None) -> str:
+    """``"numba"`` or ``"numpy"`` for a requested backend (``None``/``"auto"``: numba when installed,
+    unless the environment variable ``CHAINED_ENV_BACKEND`` says ``numpy``)."""
+    if backend is None:
+        backend = "auto"
+    if backend not in BACKENDS:
+        raise ValueError(f"`backend` must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        env = os.environ.get("CHAINED_ENV_BACKEND", "auto")
+        if env not in BACKENDS:
+            raise ValueError(f"environment variable CHAINED_ENV_BACKEND must be one of {BACKENDS}, got {env!r}")
+        backend = env if env != "auto" else ("numba" if AVAILABLE else "numpy")
+    if backend == "numba" and not AVAILABLE:
+        raise ValueError("`backend='numba'` needs numba: pip install 'chained-env[fast]' (or use backend='numpy')")
+    return backend
+
+
+def _moments_py(mode, T, r, G, i, alpha, beta, Q, s0, c0):
+    """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of table row ``r`` for env ``i`` (column of ``G``);
+    ``s0, c0 (2, ns)`` are scratch."""
+    if mode == 0:
+        i1, j1, k1, d1 = T[0, r], T[1, r], T[2, r], T[3, r]
+        i2, j2, k2, d2 = T[4, r], T[5, r], T[6, r], T[7, r]
+        p = T[8, r]
+    else:  # _DisturbanceTable.combine for one env and one row (same operations, same order)
+        ns = alpha.shape[1]
+        for c in range(2):
+            for q in range(ns):
+                sv, cv = T[c * ns + q, r], T[(2 + c) * ns + q, r]
+                cp, sp = G[c * ns + q, i], G[(2 + c) * ns + q, i]
+                s0[c, q] = sv * cp + cv * sp
+                c0[c, q] = cv * cp - sv * sp
+        sa, ca = s0[0, 0], c0[0, 0]
+        i1 = sa * alpha[0, 0, 0, 0] + ca * beta[0, 0, 0, 0]
+        j1 = sa * alpha[0, 0, 1, 0] + ca * beta[0, 0, 1, 0]
+        k1 = sa * alpha[0, 0, 2, 0] + ca * beta[0, 0, 2, 0]
+        d1 = sa * alpha[0, 0, 3, 0] + ca * beta[0, 0, 3, 0]
+        sb, cb = s0[1, 0], c0[1, 0]
+        i2 = sb * alpha[1, 0, 0, 0] + cb * beta[1, 0, 0, 0]
+        j2 = sb * alpha[1, 0, 1, 0] + cb * beta[1, 0, 1, 0]
+        k2 = sb * alpha[1, 0, 2, 0] + cb * beta[1, 0, 2, 0]
+        d2 = sb * alpha[1, 0, 3, 0] + cb * beta[1, 0, 3, 0]
+        for q in range(1, ns):
+            sa, ca, sb, cb = s0[0, q], c0[0, q], s0[1, q], c0[1, q]
+            i1 = i1 + sa * alpha[0, q, 0, 0] + ca * beta[0, q, 0, 0]
+            j1 = j1 + sa * alpha[0, q, 1, 0] + ca * beta[0, q, 1, 0]
+            k1 = k1 + sa * alpha[0, q, 2, 0] + ca * beta[0, q, 2, 0]
+            d1 = d1 + sa * alpha[0, q, 3, 0] + ca * beta[0, q, 3, 0]
+            i2 = i2 + sb * alpha[1, q, 0, 0] + cb * beta[1, q, 0, 0]
+            j2 = j2 + sb * alpha[1, q, 1, 0] + cb * beta[1, q, 1, 0]
+            k2 = k2 + sb * alpha[1, q, 2, 0] + cb * beta[1, q, 2, 0]
+            d2 = d2 + sb * alpha[1, q, 3, 0] + cb * beta[1, q, 3, 0]
+        p = 0.0
+        for q in range(ns):
+            sa, ca = s0[0, q], c0[0, q]
+            for rr in range(ns):
+                sb, cb = s0[1, rr], c0[1, rr]
+                term = sa * (sb * Q[q, rr, 0] + cb * Q[q, rr, 1]) + ca * (sb * Q[q, rr, 2] + cb * Q[q, rr, 3])
+                p = term if (q == 0 and rr == 0) else p + term
+    return i1, j1, k1, d1, i2, j2, k2, d2, p
+
+
+def _chunk_py(mode, T, r0, G, alpha, beta, Q, out):
+    """``out[j] = _moments(row r0 + j)`` for env 0 of ``G``: the scalar core's table chunks."""
+    ns = alpha.shape[1]
+    s0 = np.empty((2, ns))
+    c0 = np.empty((2, ns))
+    for j in range(out.shape[0]):
+        m = _moments(mode, T, r0 + j, G, 0, alpha, beta, Q, s0, c0)
+        for c in range(9):
+            out[j, c] = m[c]
+
+
+def _step_py(
+    X, K, A_prev, action, active, mode, S, T, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, n_steps, costc,
+    Xn, Kn, A_out, obs, reward, ok_out, t_out, x_out, xr_out, e_out, u_out, d_out,
+):
+    """One step of every env (the loop that numba compiles; callable as plain Python for debugging).
+
+    ``mode``: 0 = fixed table ``T (9, rows)``, 1 = sum of sines (``T (4 ns, rows)``, ``G (4 ns, n)``,
+    ``alpha, beta (2, ns, 4, 1)``, ``Q (ns, ns, 4)``). ``active[i] == 0`` holds env ``i`` (autoreset).
+    Reads ``X (4, n), K, A_prev (2, n)`` and writes the next ones to ``Xn, Kn, A_out`` (so a rejected
+    action changes nothing), the outputs to the rest. Returns the number of non-finite actions (then
+    the outputs are not to be used), or ``-1``.
+    """
+    n = X.shape[1]
+    h, h2_2, h3_3 = hc
+    u1max, u2max = u_max[0], u_max[1]
+    scales, w_e, w_u, w_r = costc
+    ns = alpha.shape[1]
+    s0 = np.empty((2, ns))
+    c0 = np.empty((2, ns))
+    bad_actions = 0
+    for i in range(n):
+        a1 = np.float64(action[i, 0])
+        a2 = np.float64(action[i, 1])
+        if not (np.isfinite(a1) and np.isfinite(a2)):
+            bad_actions += 1
+            continue
+        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)
+        a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)
+        u1 = a1 * u1max
+        u2 = a2 * u2max
+        k0 = K[i]
+        x1, x2, x3, x4 = X[0, i], X[1, i], X[2, i], X[3, i]
+        go = active[i] != 0
+        for j in range(S):
+            r = k0 * S + j
+            i1, j1, k1, d1, i2, j2, k2, d2, p = _moments(mode, T, r, G, i, alpha, beta, Q, s0, c0)
+            if j == 0:
+                d_out[i, 0] = d1
+                d_out[i, 1] = d2
+                if not go:
+                    break
+            x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, i1, i2, j1, j2, k1, k2, p)
+        kn = k0 + 1 if go else k0
+        Xn[0, i], Xn[1, i], Xn[2, i], Xn[3, i] = x1, x2, x3, x4
+        xr1, xr2, xr3, xr4 = R[0, kn], R[1, kn], R[2, kn], R[3, kn]
+        e1, e2, e3, e4 = x1 - xr1, x2 - xr2, x3 - xr3, x4 - xr4
+        ae1, ae2, ae3, ae4 = abs(e1), abs(e2), abs(e3), abs(e4)
+        ok = ae1 <= e_max and ae2 <= e_max and ae3 <= e_max and ae4 <= e_max
+        ok_out[i] = ok
+        if ok:
+            reward[i] = -_cost(
+                _error_terms(ae1, scales), _error_terms(ae2, scales), _error_terms(ae3, scales),
+                _error_terms(ae4, scales), a1, a2, a1 - A_prev[0, i], a2 - A_prev[1, i], w_e, w_u, w_r,
+            )
+        else:
+            reward[i] = -(1.0 + n_steps - kn)
+        obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4  # bad rows are redone by the caller
+        for m in range(5):
+            obs[i, 4 + m] = RO[m, kn]
+        Kn[i] = kn
+        t_out[i] = kn * dt
+        x_out[i, 0], x_out[i, 1], x_out[i, 2], x_out[i, 3] = x1, x2, x3, x4
+        xr_out[i, 0], xr_out[i, 1], xr_out[i, 2], xr_out[i, 3] = xr1, xr2, xr3, xr4
+        e_out[i, 0], e_out[i, 1], e_out[i, 2], e_out[i, 3] = e1, e2, e3, e4
+        u_out[i, 0], u_out[i, 1] = u1, u2
+        if go:
+            A_out[0, i], A_out[1, i] = a1, a2
+        else:
+            A_out[0, i], A_out[1, i] = A_prev[0, i], A_prev[1, i]
+    return bad_actions if bad_actions else -1
+
+
+if AVAILABLE:
+    _jit = numba.njit(cache=False, nogil=True, error_model="numpy")
+    _inline = numba.njit(nogil=True, error_model="numpy", inline="always")
+    def _compile(fn, **kernels):
+        """``fn`` compiled with the names in ``kernels`` bound to compiled functions (same source)."""
+        return _jit(type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__))
+
+    _moments = _inline(_moments_py)
+    _chunk_jit = _compile(_chunk_py, _moments=_moments)
+    _step_jit = _compile(
+        _step_py, zoh_update=_inline(zoh_update), _error_terms=_inline(_error_terms), _cost=_inline(_cost), _moments=_moments
+    )
+else:  # pragma: no cover
+    _step_jit = None
+
+
+def vector_step(*args):
+    """Run the compiled step (see :func:`_step_py` for the arguments)."""
+    return _step_jit(*args)
+
+
+def moment_chunk(mode, T, r0, length, G, alpha, beta, Q) -> np.ndarray:
+    """``(length, 9)`` moments of table rows ``r0 ..`` for the one env of ``G (4 ns, 1)`` (see :func:`_chunk_py`)."""
+    out = np.empty((length, 9))
+    _chunk_jit(mode, T, r0, G, alpha, beta, Q, out)
+    return out
+
+
+# -- reset draws, straight from each env's PCG64 ------------------------------------------------------
+# A reset draws, per env and from that env's own generator, ``standard_normal(4)`` then
+# ``random(k)``. In Python that is two generator calls per env (about 1.5 us with the loop); here it
+# is one compiled loop over the envs that calls the bit generator's own C functions on each env's
+# state (numpy's documented ctypes interface, ``BitGenerator.ctypes``): ``random()`` is
+# ``next_double``, and ``standard_normal()`` is numpy's ziggurat (``random_standard_normal`` in
+# numpy/random/src/distributions/distributions.c) on ``next_uint64``, with its tables as numba
+# ships them for its own bitwise-compatible ``np.random.Generator`` support. The generators'
+# states advance exactly as the Python calls would advance them (tests/test_fused.py compares
+# the streams, the ziggurat's rare branches included).
+def state_addresses(rngs) -> np.ndarray | None:
+    """The PCG64 state addresses of ``rngs`` (``int64``), or ``None`` if one is not a PCG64."""
+    if not AVAILABLE or not all(type(r.bit_generator) is np.random.PCG64 for r in rngs):
+        return None
+    return np.array([r.bit_generator.ctypes.state_address for r in rngs], dtype=np.int64)
+
+
+def _normal_py(state):
+    """numpy's ``random_standard_normal`` (ziggurat, 256 layers) on one PCG64 state."""
+    while True:
+        r = _next_uint64(state)
+        idx = r & 0xFF
+        r >>= 8
+        sign = r & 0x1
+        rabs = (r >> 1) & 0x000FFFFFFFFFFFFF
+        x = rabs * _WI[idx]
+        if sign & 0x1:
+            x = -x
+        if rabs < _KI[idx]:
+            return x  # 99.3% of the draws
+        if idx == 0:
+            while True:
+                xx = -_NOR_INV_R * np.log1p(-_next_double(state))
+                yy = -np.log1p(-_next_double(state))
+                if yy + yy > xx * xx:
+                    return -(_NOR_R + xx) if (rabs >> 8) & 0x1 else _NOR_R + xx
+        elif (_FI[idx - 1] - _FI[idx]) * _next_double(state) + _FI[idx] < np.exp(-0.5 * x * x):
+            return x
+
+
+def _draw_py(addrs, z, w):
+    """Row ``j``: ``z[j] = standard_normal(z.shape[1])``, then ``w[j] = random(w.shape[1])``, from state ``addrs[j]``."""
+    for j in range(addrs.shape[0]):
+        st = addrs[j]
+        for c in range(z.shape[1]):
+            z[j, c] = _normal(st)
+        for c in range(w.shape[1]):
+            w[j, c] = _next_double(st)
+
+
+if AVAILABLE:
+    from numba.np.random import _constants as _zc
+
+    _KI, _WI, _FI = (np.ascontiguousarray(a) for a in (_zc.ki_double, _zc.wi_double, _zc.fi_double))
+    _NOR_R, _NOR_INV_R = float(_zc.ziggurat_nor_r), float(_zc.ziggurat_nor_inv_r)
+    _probe = np.random.PCG64(0).ctypes
+    _next_uint64, _next_double = _probe.next_uint64, _probe.next_double  # the same C functions for every PCG64
+    _normal = _jit(_normal_py)
+    _draw_jit = _compile(_draw_py, _normal=_normal)
+
+
+def draw_resets(addrs: np.ndarray, n_normal: int, n_uniform: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(z (m, n_normal), w (m, n_uniform))`` drawn from the generators at ``addrs`` (see above)."""
+    z, w = np.empty((len(addrs), n_normal)), np.empty((len(addrs), n_uniform))
+    _draw_jit(addrs, z, w)
+    return z, w

@@ -1,0 +1,170 @@
+"""The compiled (numba) paths equal the numpy ones bitwise: vector step, reset draws, scalar table fills."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, _fused
+
+pytestmark = pytest.mark.skipif(not _fused.AVAILABLE, reason="numba is not installed (pip install 'chained-env[fast]')")
+
+CONFIGS = [
+    {},  # random-phase sum of sines, one sinusoid per channel
+    {"preset": "paper"},  # fixed phases, dt = 1e-3
+    {"substeps": 3},
+    {"disturbance": "zero"},  # fixed table
+    {"disturbance": "paper_x2"},  # fixed table of a scaled signal
+    {"disturbance": "sines_other"},  # two sinusoids per channel: the bilinear P terms
+]
+
+
+def _assert_same(out_a, out_b, where):
+    for j, name in enumerate(("obs", "reward", "terminated", "truncated")):
+        np.testing.assert_array_equal(out_a[j], out_b[j], err_msg=f"{name} at {where}")
+        assert out_a[j].dtype == out_b[j].dtype, (name, where)
+    _assert_same_info(out_a[4], out_b[4], where)
+
+
+def _assert_same_info(ia, ib, where):
+    assert ia.keys() == ib.keys()
+    for key, va in ia.items():
+        vb = ib[key]
+        if key == "termination_reason":
+            assert list(va) == list(vb), where
+        elif key == "final_obs":
+            for oa, ob in zip(va, vb):
+                assert (oa is None and ob is None) or np.array_equal(oa, ob), where
+        elif key == "final_info":
+            _assert_same_info(va, vb, f"{where} final_info")
+        else:
+            np.testing.assert_array_equal(va, vb, err_msg=f"info[{key!r}] at {where}")
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items()) or "default")
+@pytest.mark.parametrize("autoreset_mode", ["NextStep", "SameStep"])
+def test_vector_step_numba_equals_numpy(config, autoreset_mode):
+    n = 48
+    envs = [ChainedTrackingVectorEnv(n, autoreset_mode=autoreset_mode, backend=b, **config) for b in ("numba", "numpy")]
+    assert [e._core.backend for e in envs] == ["numba", "numpy"]
+    outs = [e.reset(seed=7)[0] for e in envs]
+    np.testing.assert_array_equal(*outs)
+    rng = np.random.default_rng(0)
+    ended = 0
+    for k in range(400):
+        # Large actions (clipped, many episodes end on the error bound) alternate with small ones.
+        a = rng.uniform(-1.5, 1.5, (n, 2)) * (1.0 if k % 3 == 0 else 0.02)
+        a = a.astype(np.float32 if k % 2 else np.float64)
+        out = [e.step(a) for e in envs]
+        _assert_same(out[0], out[1], f"step {k}")
+        ended += int(out[0][2].sum())
+    assert ended > 10  # the termination branch was exercised
+    np.testing.assert_array_equal(envs[0]._core.X, envs[1]._core.X)
+
+
+def test_vector_numba_equals_scalar_envs_with_options_and_reset_mask():
+    n = 6
+    venv = ChainedTrackingVectorEnv(n, autoreset_mode="Disabled", backend="numba")
+    scal = [ChainedTrackingEnv(backend="numpy") for _ in range(n)]
+    e0 = np.random.default_rng(1).uniform(-0.5, 0.5, (n, 4))
+    obs, _ = venv.reset(seed=3, options={"e0": e0})
+    for i, env in enumerate(scal):
+        o, _ = env.reset(seed=3 + i, options={"e0": e0[i]})
+        np.testing.assert_array_equal(obs[i], o)
+    rng = np.random.default_rng(2)
+    for k in range(120):
+        a = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+        obs, rew, term, trunc, _ = venv.step(a)
+        for i, env in enumerate(scal):
+            o, r, te, tr, _ = env.step(a[i])
+            np.testing.assert_array_equal(obs[i], o, err_msg=f"env {i} step {k}")
+            assert r == rew[i] and te == term[i] and tr == trunc[i]
+        done = term | trunc
+        if done.any():
+            obs, _ = venv.reset(options={"reset_mask": done})
+            for i in np.flatnonzero(done):
+                o, _ = scal[i].reset()
+                np.testing.assert_array_equal(obs[i], o)
+
+
+def test_non_finite_action_is_rejected_and_changes_nothing():
+    env = ChainedTrackingVectorEnv(4, backend="numba")
+    env.reset(seed=0)
+    x, k = env._core.X.copy(), env._core._k.copy()
+    a = np.zeros((4, 2), dtype=np.float32)
+    a[2, 1] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        env.step(a)
+    np.testing.assert_array_equal(env._core.X, x)
+    np.testing.assert_array_equal(env._core._k, k)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros((3, 2)))
+
+
+def test_reset_draws_equal_the_generators_own_calls():
+    """The compiled draws advance each PCG64 exactly as ``standard_normal(4)`` then ``random(k)``."""
+    rngs = [np.random.default_rng(s) for s in range(40)]
+    twins = [np.random.default_rng(s) for s in range(40)]
+    addrs = _fused.state_addresses(rngs)
+    for _ in range(300):
+        z, w = _fused.draw_resets(addrs, 4, 3)
+        for j, r in enumerate(twins):
+            np.testing.assert_array_equal(z[j], r.standard_normal(4))
+            np.testing.assert_array_equal(w[j], r.random(3))
+    # 2e5 normals from one generator reach the ziggurat's rare branches (tail and wedges) many times.
+    z, _ = _fused.draw_resets(addrs[:1], 200_000, 0)
+    np.testing.assert_array_equal(z[0], twins[0].standard_normal(200_000))
+    assert np.abs(z[0]).max() > 3.6541528853610088  # the tail (idx == 0) was drawn
+    assert _fused.state_addresses([np.random.Generator(np.random.MT19937(0))]) is None  # not a PCG64: Python draws
+
+
+def test_replaced_generator_is_noticed():
+    env = ChainedTrackingVectorEnv(3, autoreset_mode="Disabled", backend="numba")
+    env.reset(seed=0)
+    env.np_random_generators[1] = np.random.default_rng(123)
+    twin = ChainedTrackingEnv(backend="numpy")
+    twin.reset(seed=0)
+    twin.np_random = np.random.default_rng(123)
+    obs, _ = env.reset(options={"reset_mask": np.array([False, True, False])})
+    o, _ = twin.reset()
+    np.testing.assert_array_equal(obs[1], o)
+
+
+@pytest.mark.parametrize("config", CONFIGS[:3] + CONFIGS[5:], ids=["default", "paper", "substeps3", "sines_other"])
+def test_scalar_env_numba_equals_numpy(config):
+    envs = [ChainedTrackingEnv(backend=b, **config) for b in ("numba", "numpy")]
+    assert envs[0]._core.backend == "numba" and envs[1]._core.backend == "numpy"
+    rng = np.random.default_rng(0)
+    for ep in range(4):
+        outs = [e.reset(seed=ep) for e in envs]
+        np.testing.assert_array_equal(outs[0][0], outs[1][0])
+        for k in range(300):
+            a = (rng.uniform(-1, 1, 2) * (1.0 if ep == 0 else 0.05)).astype(np.float32)
+            out = [e.step(a) for e in envs]
+            np.testing.assert_array_equal(out[0][0], out[1][0])
+            assert out[0][1:4] == out[1][1:4], (ep, k)
+            for key in out[0][4]:
+                if key == "termination_reason":
+                    assert out[0][4][key] == out[1][4][key]
+                else:
+                    np.testing.assert_array_equal(out[0][4][key], out[1][4][key])
+            if out[0][2] or out[0][3]:
+                break
+
+
+def test_backend_argument_and_environment_variable(monkeypatch):
+    with pytest.raises(ValueError, match="backend"):
+        ChainedTrackingVectorEnv(2, backend="cuda")
+    with pytest.raises(ValueError, match="backend"):
+        ChainedTrackingEnv(backend="fortran")
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
+    assert ChainedTrackingVectorEnv(2)._core.backend == "numpy"
+    assert ChainedTrackingVectorEnv(2, backend="numba")._core.backend == "numba"  # an explicit choice wins
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "gpu")
+    with pytest.raises(ValueError, match="CHAINED_ENV_BACKEND"):
+        ChainedTrackingVectorEnv(2)
+    monkeypatch.delenv("CHAINED_ENV_BACKEND")
+    # Configurations without tables (re-drawn disturbances, RK4) run on numpy whatever the backend.
+    assert ChainedTrackingVectorEnv(2, disturbance="ou", backend="numba")._core.backend == "numpy"
+    assert ChainedTrackingVectorEnv(2, integrator="rk4", backend="numba")._core.backend == "numpy"
+    assert ChainedTrackingVectorEnv(2, obs_noise=(0.1, 0, 0, 0), backend="numba")._core.backend == "numpy"
