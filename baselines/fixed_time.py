@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from .policy import ChainedPolicy, EnvFacts, bounded_facts, sig, unpack_obs
+from .policy import OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, sig, unpack_obs
 
-__all__ = ["FixedTimeBase", "FixedTimeExpert", "phi", "settling_times", "surface"]
+__all__ = ["FixedTimeBase", "FixedTimeExpert", "fixed_time_law", "phi", "settling_times", "surface"]
 
 PAPER_GAINS = {"alpha1": 20.0, "alpha2": 10.0, "beta1": 20.0, "beta2": 10.0}
 
@@ -49,7 +49,7 @@ def surface(a, b, alpha1: float, beta1: float, signed: bool = True) -> np.ndarra
     if signed:
         inner = sig(b, 2) + alpha1 * a + beta1 * sig(a, 3)
     else:
-        inner = b * b + alpha1 * a + beta1 * np.abs(a) ** 3
+        inner = b * b + alpha1 * a + beta1 * (np.abs(a) * np.abs(a) * np.abs(a))
     return b + sig(inner, 0.5)
 
 
@@ -119,6 +119,8 @@ class FixedTimeExpert(FixedTimeBase):
     :param u2_first: ``u2`` for ``t < Ts``; ``None`` = ``u2_ref`` (default; literal: 1.0).
     :param exact_zeta4: defect 5 compensated (default False).
     :param Ts: switching time in s; ``None`` = eq. (15) (2.530 s with the paper's gains).
+    :param backend: ``"auto"`` (the compiled row loop when numba is installed), ``"numba"`` or
+        ``"numpy"``: the same IEEE operations either way, so bitwise the same actions.
     """
 
     def __init__(
@@ -138,6 +140,7 @@ class FixedTimeExpert(FixedTimeBase):
         u2_first: float | None | str = "default",
         exact_zeta4: bool = False,
         Ts: float | None = None,
+        backend: str = "auto",
     ):
         self.paper_literal = bool(paper_literal)
         if isinstance(u2_first, str):
@@ -151,29 +154,108 @@ class FixedTimeExpert(FixedTimeBase):
         self.k2_scales_with_speed = fix if k2_scales_with_speed is None else bool(k2_scales_with_speed)
         self.signed_s2 = fix if signed_s2 is None else bool(signed_s2)
         self.exact_zeta4 = bool(exact_zeta4)
+        from chained_env._fused import resolve_backend
+
+        self.backend = resolve_backend(backend)
+        self._compiled = _compiled_law_loop() if self.backend == "numba" else None
+        g = self.gains
+        self._law_args = (
+            g["alpha1"], g["alpha2"], g["beta1"], g["beta2"], self.d1max, self.d2max, self._Ts,
+            1.0 if self.u2_first is None else self.u2_first, self.u2_first is None, self.k2_scales_with_speed,
+            self.phi2_uses_e3, self.signed_s2, self.exact_zeta4,
+        )
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = observation
+        if self._compiled is not None and type(obs) is np.ndarray and obs.ndim == 2 and obs.shape[1] >= OBS_DIM:
+            if obs.dtype not in (np.float32, np.float64):
+                obs = obs.astype(np.float64)
+            a = np.empty((obs.shape[0], 2))
+            self._compiled(obs, self._law_args, self.u_max, a, True)  # the law and the clip in one pass
+            return a, None
+        return super().predict(observation, state, episode_start, deterministic)
 
     def control(self, obs, state=None, episode_start=None):
+        if self._compiled is not None and obs.ndim == 2:
+            u = np.empty((obs.shape[0], 2))
+            self._compiled(obs, self._law_args, self.u_max, u, False)
+            return u, None
         o = unpack_obs(obs)
-        g = self.gains
-        a1, a2, b1, b2 = g["alpha1"], g["alpha2"], g["beta1"], g["beta2"]
-        e1, e2, e3, e4 = o["e1"], o["e2"], o["e3"], o["e4"]
-        x2r, x4r, u1r, u2r, t = o["x2_ref"], o["x4_ref"], o["u1_ref"], o["u2_ref"], o["t"]
-
-        s1 = surface(e1, e2, a1, b1)
-        u1 = u1r + phi(s1, e1, self.d1max, a1, a2, b1, b2)
-
-        k2 = self.d2max * np.abs(x2r) if self.k2_scales_with_speed else self.d2max
-        g2 = e3 if self.phi2_uses_e3 else e2
         with np.errstate(divide="ignore", invalid="ignore"):
-            if self.exact_zeta4:
-                x2, x4 = e2 + x2r, e4 + x4r
-                zeta4 = x4 * x2 - x4r * x2r
-                s2 = surface(e3, zeta4, a1, b1, self.signed_s2)
-                u2_late = (u2r * x2r + x4r * u1r - x4 * u1 + phi(s2, g2, k2, a1, a2, b1, b2)) / x2
-            else:
-                zeta4 = e4 * x2r
-                s2 = surface(e3, zeta4, a1, b1, self.signed_s2)
-                u2_late = u2r - e4 * u1r / x2r + phi(s2, g2, k2, a1, a2, b1, b2) / x2r
-        u2_early = u2r if self.u2_first is None else np.full_like(u2r, self.u2_first)
-        u2 = np.where(t < self._Ts, u2_early, u2_late)
+            u1, u2 = fixed_time_law(
+                o["e1"], o["e2"], o["e3"], o["e4"], o["x2_ref"], o["x4_ref"], o["u1_ref"], o["u2_ref"], o["t"],
+                *self._law_args,
+            )
         return np.stack([u1, u2], axis=-1), None
+
+
+def _select(cond, a, b):
+    """``a`` where ``cond`` else ``b`` (numpy; the compiled law binds a scalar version)."""
+    return np.where(cond, a, b)
+
+
+def fixed_time_law(
+    e1, e2, e3, e4, x2r, x4r, u1r, u2r, t,
+    a1, a2, b1, b2, d1max, d2max, Ts, u2_first, u2_first_is_ref, k2_scales_with_speed, phi2_uses_e3,
+    signed_s2, exact_zeta4,
+):
+    """``(u1, u2)`` of :class:`FixedTimeExpert` from the observation's components (floats or arrays).
+
+    The whole law in one place, for the numpy path (arrays) and the compiled one (floats, with
+    :func:`surface`, :func:`phi`, :func:`baselines.policy.sig` compiled from the same source).
+    """
+    s1 = surface(e1, e2, a1, b1)
+    u1 = u1r + phi(s1, e1, d1max, a1, a2, b1, b2)
+    k2 = d2max * np.abs(x2r) if k2_scales_with_speed else d2max
+    g2 = e3 if phi2_uses_e3 else e2
+    if exact_zeta4:
+        x2, x4 = e2 + x2r, e4 + x4r
+        zeta4 = x4 * x2 - x4r * x2r
+        s2 = surface(e3, zeta4, a1, b1, signed_s2)
+        u2_late = (u2r * x2r + x4r * u1r - x4 * u1 + phi(s2, g2, k2, a1, a2, b1, b2)) / x2
+    else:
+        zeta4 = e4 * x2r
+        s2 = surface(e3, zeta4, a1, b1, signed_s2)
+        u2_late = u2r - e4 * u1r / x2r + phi(s2, g2, k2, a1, a2, b1, b2) / x2r
+    u2 = _select(t < Ts, u2r if u2_first_is_ref else u2_first, u2_late)
+    return u1, u2
+
+
+def _law_loop_py(obs, args, u_max, u, normalise):
+    """``u[i] = fixed_time_law(obs[i, :9], *args)`` for every row (compiled by numba); with
+    ``normalise``, the action ``clip(u / u_max, -1, 1)`` instead (as :meth:`ChainedPolicy.predict`)."""
+    for i in range(obs.shape[0]):
+        u1, u2 = fixed_time_law(
+            np.float64(obs[i, 0]), np.float64(obs[i, 1]), np.float64(obs[i, 2]), np.float64(obs[i, 3]),
+            np.float64(obs[i, 4]), np.float64(obs[i, 5]), np.float64(obs[i, 6]), np.float64(obs[i, 7]),
+            np.float64(obs[i, 8]), *args,
+        )
+        if normalise:
+            u1, u2 = u1 / u_max[0], u2 / u_max[1]
+            u1 = -1.0 if u1 < -1.0 else (1.0 if u1 > 1.0 else u1)  # noqa: FURB136 (np.clip: NaN stays NaN)
+            u2 = -1.0 if u2 < -1.0 else (1.0 if u2 > 1.0 else u2)  # noqa: FURB136
+        u[i, 0], u[i, 1] = u1, u2
+
+
+_LAW_LOOP = None
+
+
+def _compiled_law_loop():
+    """The compiled row loop (built on first use; ``None`` without numba)."""
+    global _LAW_LOOP
+    if _LAW_LOOP is None:
+        from chained_env import _fused
+
+        if not _fused.AVAILABLE:
+            return None
+        jit, compile_with = _fused.inline_jit, _fused.compile_with
+        sig_c = jit(sig)
+        surface_c = compile_with(surface, inline=True, sig=sig_c)
+        phi_c = compile_with(phi, inline=True, sig=sig_c)
+        law_c = compile_with(fixed_time_law, surface=surface_c, phi=phi_c, _select=jit(_scalar_select))
+        _LAW_LOOP = compile_with(_law_loop_py, fixed_time_law=law_c)
+    return _LAW_LOOP
+
+
+def _scalar_select(cond, a, b):
+    return a if cond else b

@@ -24,8 +24,23 @@ OBS_DIM = len(OBS_NAMES)
 
 
 def sig(z: np.ndarray, p: float) -> np.ndarray:
-    """``sig(z)^p = sign(z) |z|^p`` (the paper's floor-ceil bracket). Never ``z ** p``."""
-    return np.sign(z) * np.abs(z) ** p
+    """``sig(z)^p = sign(z) |z|^p`` (the paper's floor-ceil bracket). Never ``z ** p``.
+
+    The powers the laws use are exact IEEE operations: ``sqrt`` for 1/2, products for 2 and 3
+    (numpy's ``|z| ** 3`` goes through a vectorised ``pow`` whose last bit depends on the CPU's
+    instruction set). So the result is the same on every machine, for floats and arrays, in numpy
+    and compiled (:mod:`baselines.fixed_time`'s numba loop). Other powers use ``** p``.
+    """
+    a = np.abs(z)
+    if p == 0.5:
+        m = np.sqrt(a)
+    elif p == 2:
+        m = a * a
+    elif p == 3:
+        m = a * a * a
+    else:
+        m = a**p
+    return np.sign(z) * m
 
 
 def unpack_obs(obs: np.ndarray) -> dict[str, np.ndarray]:

@@ -23,7 +23,7 @@ import numpy as np
 from .core import _cost, _error_terms
 from .dynamics import zoh_update
 
-__all__ = ["AVAILABLE", "BACKENDS", "resolve_backend", "vector_step", "moment_chunk", "draw_resets", "state_addresses"]
+__all__ = ["AVAILABLE", "BACKENDS", "draw_resets", "moment_chunk", "resolve_backend", "state_addresses", "vector_step"]
 
 BACKENDS = ("auto", "numba", "numpy")
 
@@ -135,8 +135,8 @@ def _step_py(
         if not (np.isfinite(a1) and np.isfinite(a2)):
             bad_actions += 1
             continue
-        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)
-        a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)
+        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)  # noqa: FURB136 (as the scalar core)
+        a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)  # noqa: FURB136
         u1 = a1 * u1max
         u2 = a2 * u2max
         k0 = K[i]
@@ -184,9 +184,14 @@ def _step_py(
 if AVAILABLE:
     _jit = numba.njit(cache=False, nogil=True, error_model="numpy")
     _inline = numba.njit(nogil=True, error_model="numpy", inline="always")
-    def _compile(fn, **kernels):
-        """``fn`` compiled with the names in ``kernels`` bound to compiled functions (same source)."""
-        return _jit(type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__))
+    def compile_with(fn, inline: bool = False, **kernels):
+        """``fn`` compiled with the global names in ``kernels`` bound to compiled functions: the same
+        source as the numpy path, with its callees swapped for their compiled selves."""
+        rebound = type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__, fn.__defaults__)
+        return (_inline if inline else _jit)(rebound)
+
+    _compile = compile_with
+    inline_jit = _inline
 
     _moments = _inline(_moments_py)
     _chunk_jit = _compile(_chunk_py, _moments=_moments)

@@ -168,3 +168,48 @@ def test_backend_argument_and_environment_variable(monkeypatch):
     assert ChainedTrackingVectorEnv(2, disturbance="ou", backend="numba")._core.backend == "numpy"
     assert ChainedTrackingVectorEnv(2, integrator="rk4", backend="numba")._core.backend == "numpy"
     assert ChainedTrackingVectorEnv(2, obs_noise=(0.1, 0, 0, 0), backend="numba")._core.backend == "numpy"
+
+
+def _random_obs(n, seed=0):
+    rng = np.random.default_rng(seed)
+    e = rng.normal(0.0, 1.0, (n, 4)) * np.exp(rng.uniform(-9.0, 3.0, (n, 1)))
+    ref = rng.uniform(-3.0, 3.0, (n, 4))
+    ref[:3, 0] = 0.0  # x2_ref = 0: the law divides by it (inf/NaN, as numpy gives them)
+    t = rng.uniform(0.0, 8.0, (n, 1))
+    t[:3] = 7.5  # after Ts: u2 uses the division
+    return np.concatenate([e, ref, t], axis=1)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [{}, {"paper_literal": True}, {"exact_zeta4": True}, {"u2_first": 1.0, "signed_s2": False}, {"Ts": 0.0}],
+    ids=["corrected", "literal", "exact_zeta4", "unsigned_s2", "Ts0"],
+)
+def test_fixed_time_expert_numba_equals_numpy(kw):
+    from baselines import FixedTimeExpert
+
+    fast = FixedTimeExpert(backend="numba", u_max=(50.0, 2500.0), **kw)
+    slow = FixedTimeExpert(backend="numpy", u_max=(50.0, 2500.0), **kw)
+    obs64 = _random_obs(3000)
+    for obs in (obs64, obs64.astype(np.float32)):
+        a_fast, s_fast = fast.predict(obs)
+        a_slow, s_slow = slow.predict(obs)
+        np.testing.assert_array_equal(a_fast, a_slow)
+        assert s_fast is None and s_slow is None and a_fast.dtype == a_slow.dtype == np.float64
+        for i in (0, 5, 100):  # one observation at a time
+            np.testing.assert_array_equal(fast.predict(obs[i])[0], a_slow[i])
+    u_slow = slow.control(obs64)[0]
+    np.testing.assert_array_equal(fast.control(obs64)[0], u_slow)  # the raw u too
+    if not kw.get("exact_zeta4"):  # (which divides by x2, not x2_ref)
+        assert not np.isfinite(u_slow[:3, 1]).any()  # the division by x2_ref = 0 was exercised
+
+
+def test_sig_uses_exact_operations_for_the_laws_powers():
+    from baselines.policy import sig
+
+    z = np.random.default_rng(0).normal(0.0, 10.0, 10_000)
+    np.testing.assert_array_equal(sig(z, 3), np.sign(z) * (np.abs(z) * np.abs(z) * np.abs(z)))
+    np.testing.assert_array_equal(sig(z, 2), z * np.abs(z))
+    np.testing.assert_array_equal(sig(z, 0.5), np.sign(z) * np.sqrt(np.abs(z)))
+    np.testing.assert_allclose(sig(z, 1.5), np.sign(z) * np.abs(z) ** 1.5)
+    assert [sig(float(v), 3) for v in z[:50]] == sig(z[:50], 3).tolist()  # floats and arrays alike
