@@ -3,8 +3,8 @@
 The numpy path of :meth:`chained_env.core.TrackingCore.step` runs every operation as its own pass
 over ``n`` envs (about fifty of them). This module runs the same step as one loop, compiled by
 numba, calling the *same* kernel functions, compiled from their own source:
-:func:`chained_env.dynamics.zoh_update` (the exact zero-order-hold step),
-``chained_env.core._error_terms`` and ``_cost`` (the reward). What is written here is the loop,
+:func:`chained_env.dynamics.zoh_update` (the exact zero-order-hold step) and
+``chained_env.core._outcome`` (errors, the error bound, the reward: ``_error_terms``, ``_cost``). What is written here is the loop,
 the table lookups and the sum-of-sines recombination of
 ``chained_env.core._DisturbanceTable.combine``, with the same IEEE operations in the same order,
 so both paths give bitwise the same numbers (``tests/test_fused.py`` checks it on every mode).
@@ -20,7 +20,7 @@ import os
 
 import numpy as np
 
-from .core import _cost, _error_terms
+from .core import _cost, _error_terms, _outcome
 from .dynamics import zoh_update
 
 __all__ = ["AVAILABLE", "BACKENDS", "draw_resets", "moment_chunk", "resolve_backend", "state_addresses", "vector_step"]
@@ -124,7 +124,6 @@ def _step_py(
     n = X.shape[1]
     h, h2_2, h3_3 = hc
     u1max, u2max = u_max[0], u_max[1]
-    scales, w_e, w_u, w_r = costc
     ns = alpha.shape[1]
     s0 = np.empty((2, ns))
     c0 = np.empty((2, ns))
@@ -154,17 +153,9 @@ def _step_py(
         kn = k0 + 1 if go else k0
         Xn[0, i], Xn[1, i], Xn[2, i], Xn[3, i] = x1, x2, x3, x4
         xr1, xr2, xr3, xr4 = R[0, kn], R[1, kn], R[2, kn], R[3, kn]
-        e1, e2, e3, e4 = x1 - xr1, x2 - xr2, x3 - xr3, x4 - xr4
-        ae1, ae2, ae3, ae4 = abs(e1), abs(e2), abs(e3), abs(e4)
-        ok = ae1 <= e_max and ae2 <= e_max and ae3 <= e_max and ae4 <= e_max
+        e1, e2, e3, e4, ok, rew = _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, A_prev[0, i], A_prev[1, i], e_max, costc)
         ok_out[i] = ok
-        if ok:
-            reward[i] = -_cost(
-                _error_terms(ae1, scales), _error_terms(ae2, scales), _error_terms(ae3, scales),
-                _error_terms(ae4, scales), a1, a2, a1 - A_prev[0, i], a2 - A_prev[1, i], w_e, w_u, w_r,
-            )
-        else:
-            reward[i] = -(1.0 + n_steps - kn)
+        reward[i] = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
         obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4  # bad rows are redone by the caller
         for m in range(5):
             obs[i, 4 + m] = RO[m, kn]
@@ -181,6 +172,44 @@ def _step_py(
     return bad_actions if bad_actions else -1
 
 
+def _scalar_step_py(action, x1, x2, x3, x4, k0, ap1, ap2, mode, S, T, G, alpha, beta, Q, R, RO, fc, n_steps, costc, buf):
+    """One env's step for the scalar core, into ``buf (24,)``: ``x (4), x_ref (4), u (2), d (2), e (4)``,
+    the observation's reference part (5, float32 values), the reward and the clipped action
+    (``fc = (h, h2_2, h3_3, u1max, u2max, e_max)``). :func:`_step_py`'s operations for one env,
+    without its arrays (a call costs what its arguments cost to pass). Returns ``-1`` for a
+    non-finite action (nothing written), else ``ok`` as 1 or 0.
+    """
+    a1 = np.float64(action[0])
+    a2 = np.float64(action[1])
+    if not (np.isfinite(a1) and np.isfinite(a2)):
+        return -1
+    a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)  # noqa: FURB136 (as the scalar core)
+    a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)  # noqa: FURB136
+    u1 = a1 * fc[3]
+    u2 = a2 * fc[4]
+    ns = alpha.shape[1]
+    s0 = np.empty((2, ns))
+    c0 = np.empty((2, ns))
+    d1 = d2 = 0.0
+    for j in range(S):
+        i1, j1, k1, dj1, i2, j2, k2, dj2, p = _moments(mode, T, k0 * S + j, G, 0, alpha, beta, Q, s0, c0)
+        if j == 0:
+            d1, d2 = dj1, dj2
+        x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, fc[0], fc[1], fc[2], i1, i2, j1, j2, k1, k2, p)
+    kn = k0 + 1
+    xr1, xr2, xr3, xr4 = R[0, kn], R[1, kn], R[2, kn], R[3, kn]
+    e1, e2, e3, e4, ok, rew = _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, fc[5], costc)
+    buf[0], buf[1], buf[2], buf[3] = x1, x2, x3, x4
+    buf[4], buf[5], buf[6], buf[7] = xr1, xr2, xr3, xr4
+    buf[8], buf[9], buf[10], buf[11] = u1, u2, d1, d2
+    buf[12], buf[13], buf[14], buf[15] = e1, e2, e3, e4
+    for m in range(5):
+        buf[16 + m] = RO[m, kn]
+    buf[21] = rew if ok else -(1.0 + n_steps - kn)
+    buf[22], buf[23] = a1, a2
+    return 1 if ok else 0
+
+
 if AVAILABLE:
     _jit = numba.njit(cache=False, nogil=True, error_model="numpy")
     _inline = numba.njit(nogil=True, error_model="numpy", inline="always")
@@ -195,11 +224,12 @@ if AVAILABLE:
 
     _moments = _inline(_moments_py)
     _chunk_jit = _compile(_chunk_py, _moments=_moments)
-    _step_jit = _compile(
-        _step_py, zoh_update=_inline(zoh_update), _error_terms=_inline(_error_terms), _cost=_inline(_cost), _moments=_moments
-    )
+    _outcome_c = compile_with(_outcome, inline=True, _error_terms=_inline(_error_terms), _cost=_inline(_cost))
+    _kernels = {"zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments}
+    _step_jit = compile_with(_step_py, **_kernels)
+    scalar_step = compile_with(_scalar_step_py, **_kernels)
 else:  # pragma: no cover
-    _step_jit = None
+    _step_jit = scalar_step = None
 
 
 def vector_step(*args):

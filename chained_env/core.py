@@ -124,6 +124,20 @@ def _cost(f1, f2, f3, f4, r1, r2, da1, da2, w_e, w_u, w_r):
     return c
 
 
+def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc):
+    """``(e1, e2, e3, e4, ok, r)`` of a step that ended at ``x`` with reference ``x_ref``: the errors,
+    whether all ``|e_i| <= e_max`` (false for NaN), and the running reward ``r = -cost`` (the caller
+    applies the termination rule where not ``ok``). Floats or arrays alike; the scalar, vector and
+    compiled steps all call this one function."""
+    scales, w_e, w_u, w_r = costc
+    e1, e2, e3, e4 = x1 - xr1, x2 - xr2, x3 - xr3, x4 - xr4
+    ae1, ae2, ae3, ae4 = abs(e1), abs(e2), abs(e3), abs(e4)
+    ok = (ae1 <= e_max) & (ae2 <= e_max) & (ae3 <= e_max) & (ae4 <= e_max)
+    f1, f2 = _error_terms(ae1, scales), _error_terms(ae2, scales)
+    f3, f4 = _error_terms(ae3, scales), _error_terms(ae4, scales)
+    return e1, e2, e3, e4, ok, -_cost(f1, f2, f3, f4, a1, a2, a1 - ap1, a2 - ap2, w_e, w_u, w_r)
+
+
 def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
     """Batched per-step cost in [0, 1]; the reward is its negative.
 
@@ -696,14 +710,9 @@ class TrackingCore:
                 kn = self._k + active
             O = np.empty((9, n), dtype=np.float32)
             x_ref = self._ref.step_rows(kn, O[4:])
-            E = Xn - x_ref
-            ae = np.abs(E)
-            ok = ae.max(axis=0) <= p.e_max
+            *e, ok, reward = _outcome(*Xn, *x_ref, A[0], A[1], self.A_prev[0], self.A_prev[1], p.e_max, self._costc)
+            E = np.stack(e)
             all_ok = bool(ok.all())
-            scales, w_e, w_u, w_r = self._costc
-            f = _error_terms(ae, scales)
-            da = A - self.A_prev if w_r else (None, None)
-            reward = -_cost(f[0], f[1], f[2], f[3], A[0], A[1], da[0], da[1], w_e, w_u, w_r)
         noise = self._draw_noise(rngs, np.arange(n), range(n))
         if noise is None:
             O[:4] = E
@@ -753,12 +762,23 @@ class FastScalarCore(TrackingCore):
         self._ap = (0.0, 0.0)
         self._gcol = None
         self._chunk = None  # compiled fill of the moment chunks (sum of sines, numba backend)
-        if self._dist.mode == "phases":
-            from . import _fused
+        self._sstep = None  # compiled step (chained_env._fused.scalar_step), numba backend without noise
+        from . import _fused
 
-            if _fused.resolve_backend(backend) == "numba":
+        if _fused.resolve_backend(backend) == "numba":
+            self.backend = "numba"
+            d = self._dist
+            if d.mode == "phases":
                 self._chunk = _fused.moment_chunk
-                self.backend = "numba"
+            if self._noise is None:
+                self._sstep = _fused.scalar_step
+                mode, _, alpha, beta, Q, costc, _, dt, e_max = self._fused_constants()
+                self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
+                fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
+                self._s_consts = (fc, self.n_steps, costc)
+                self._s_gfixed = np.zeros((1, 1)) if d.mode == "fixed" else None
+                # Steps from k < _s_klimit stay inside the tables (x_ref at k + 1, moments up to (k + 1) S).
+                self._s_klimit = min(self._ref.n_rows - 1, d.n_rows // p.substeps)
         self._u1max, self._u2max = (float(v) for v in p.u_max)
         self._e_max, self._dt, self._S = p.e_max, p.dt, p.substeps
         self._scales = self._costc[0]
@@ -849,19 +869,17 @@ class FastScalarCore(TrackingCore):
             self._gcol = self._dist.coefficients(phase)
             self._mc0 = -_CHUNK  # the coefficients changed: refill
 
-    def _emit(self, k, x1, x2, x3, x4, u1, u2, d1, d2, rngs, noisy=True):
-        """``obs, ok, info, e`` at step count ``k`` (Python floats in, the batched core's rounding out)."""
-        ref = self._rchunk[k - self._rc0] if 0 <= k - self._rc0 < len(self._rchunk) else self._ref_row(k)
-        e1, e2, e3, e4 = x1 - ref[0], x2 - ref[1], x3 - ref[2], x4 - ref[3]
-        ae = abs(e1), abs(e2), abs(e3), abs(e4)
-        e_max = self._e_max
-        ok = ae[0] <= e_max and ae[1] <= e_max and ae[2] <= e_max and ae[3] <= e_max
+    def _ref_now(self, k: int) -> list:
+        return self._rchunk[k - self._rc0] if 0 <= k - self._rc0 < len(self._rchunk) else self._ref_row(k)
+
+    def _emit(self, k, ref, x1, x2, x3, x4, u1, u2, d1, d2, e1, e2, e3, e4, ok, rngs, noisy=True):
+        """``obs, info`` at step count ``k`` (Python floats in, the batched core's rounding out)."""
         noise = None if self._noise is None or not noisy else (self._noise * rngs.standard_normal(4)).tolist()
         if ok and noise is None:
             # One buffer: the info arrays are views of it, the observation a float32 copy of its tail.
             buf = np.array((x1, x2, x3, x4, *ref[:4], u1, u2, d1, d2, e1, e2, e3, e4, *ref[6:11]))
             info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[12:16], "u": buf[8:10], "d": buf[10:12]}
-            return buf[12:21].astype(np.float32), ok, info, ae
+            return buf[12:21].astype(np.float32), info
         if ok:
             hi, lo = self._e_hi, self._e_lo
             eo = [min(max(e + z, lo), hi) for e, z in zip((e1, e2, e3, e4), noise)]
@@ -872,11 +890,14 @@ class FastScalarCore(TrackingCore):
             obs = np.concatenate([eo[:, 0], ref[6:]]).astype(np.float32)
         buf = np.array((x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], e1, e2, e3, e4, u1, u2, d1, d2))
         info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[8:12], "u": buf[12:14], "d": buf[14:16]}
-        return obs, ok, info, ae
+        return obs, info
 
     def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
         noisy = noise_rows is None or 0 in noise_rows
-        obs, _, info, _ = self._emit(self._kk, *self._xs, 0.0, 0.0, 0.0, 0.0, rngs, noisy)
+        k, (x1, x2, x3, x4) = self._kk, self._xs
+        ref = self._ref_now(k)
+        e1, e2, e3, e4, ok, _ = _outcome(x1, x2, x3, x4, *ref[:4], 0.0, 0.0, 0.0, 0.0, self._e_max, self._costc)
+        obs, info = self._emit(k, ref, x1, x2, x3, x4, 0.0, 0.0, 0.0, 0.0, e1, e2, e3, e4, ok, rngs, noisy)
         del info["u"], info["d"]
         return obs, info
 
@@ -887,7 +908,39 @@ class FastScalarCore(TrackingCore):
         chunk, c = self._moment_rows(self._kk)
         return np.array([chunk[c][3], chunk[c][7]])
 
+    def _step_compiled(self, action):
+        """:meth:`step` through :func:`chained_env._fused.scalar_step`; ``None`` when it does not apply."""
+        k = self._kk
+        if k >= self._s_klimit or not (type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f"):
+            return None
+        x1, x2, x3, x4 = self._xs
+        mode, S, T, alpha, beta, Q, R, RO = self._s_tables
+        fc, n_steps, costc = self._s_consts
+        G = self._gcol if self._s_gfixed is None else self._s_gfixed
+        buf = np.empty(24)  # x (4), x_ref (4), u (2), d (2), e (4), reference obs (5), reward, a1, a2
+        code = self._sstep(action, x1, x2, x3, x4, k, self._ap[0], self._ap[1], mode, S, T, G, alpha, beta, Q, R, RO, fc, n_steps, costc, buf)
+        if code < 0:
+            check_action(action, ())  # raises, with the usual message
+        vals = buf.tolist()
+        k += 1
+        info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[12:16], "u": buf[8:10], "d": buf[10:12]}
+        if code:
+            obs, terminated, truncated, reason = buf[12:21].astype(np.float32), False, k >= n_steps, None
+        else:
+            with np.errstate(all="ignore"):
+                eo = self._error_obs(buf[12:16, None], None)
+            obs = np.concatenate([eo[:, 0], buf[16:21]]).astype(np.float32)
+            terminated, truncated = True, False
+            reason = "error_bound" if np.isfinite(buf[0:4]).all() else "non_finite"
+        info["termination_reason"] = reason
+        self._xs, self._kk, self._ap = (vals[0], vals[1], vals[2], vals[3]), k, (vals[22], vals[23])
+        return obs, vals[21], terminated, truncated, info
+
     def step(self, action, rngs=None, active=None):
+        if self._sstep is not None:
+            out = self._step_compiled(action)
+            if out is not None:
+                return out
         if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
             a1, a2 = action.tolist()
             if not (math.isfinite(a1) and math.isfinite(a2)):
@@ -913,13 +966,12 @@ class FastScalarCore(TrackingCore):
             m = chunk[c + j]
             x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m[0], m[4], m[1], m[5], m[2], m[6], m[8])
         k += 1
-        obs, ok, info, ae = self._emit(k, x1, x2, x3, x4, u1, u2, d1, d2, rngs)
+        ref = self._ref_now(k)
+        e1, e2, e3, e4, ok, reward = _outcome(
+            x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], a1, a2, self._ap[0], self._ap[1], self._e_max, self._costc
+        )
+        obs, info = self._emit(k, ref, x1, x2, x3, x4, u1, u2, d1, d2, e1, e2, e3, e4, ok, rngs)
         if ok:
-            scales, w_e, w_u, w_r = self._costc
-            reward = -_cost(
-                _error_terms(ae[0], scales), _error_terms(ae[1], scales), _error_terms(ae[2], scales),
-                _error_terms(ae[3], scales), a1, a2, a1 - self._ap[0], a2 - self._ap[1], w_e, w_u, w_r,
-            )
             terminated, truncated, reason = False, k >= self.n_steps, None
         else:
             # Ending never pays: the worst per-step cost (1) for this and every remaining step.
