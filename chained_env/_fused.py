@@ -20,7 +20,7 @@ import os
 
 import numpy as np
 
-from .core import _cost, _error_terms, _outcome
+from .core import _cost, _error_terms, _outcome, _sq_norm4, _start
 from .dynamics import zoh_update
 
 __all__ = ["AVAILABLE", "BACKENDS", "draw_resets", "moment_chunk", "resolve_backend", "state_addresses", "vector_step"]
@@ -294,6 +294,28 @@ def _draw_py(addrs, z, w):
             w[j, c] = _next_double(st)
 
 
+def _reset_fill_py(rows, z, rad, ph, cp, sp, x0_ref, scale, X, K, A_prev, phase, G):
+    """Write the resets of ``rows`` into the batched state: ``x0 = x0_ref + r (z / |z|) scale`` (as
+    ``chained_env.core._start``, ``|z|`` summed as ``_sq_norm4``), ``k = 0``, ``a_prev = 0``, and the
+    phases with their ``cos``/``sin`` (computed by numpy, ``(m, 2 ns)``) laid out as
+    ``_DisturbanceTable.coefficients``. ``ph`` has no columns when the phases are not drawn."""
+    n_ph = ph.shape[1]
+    ns = n_ph // 2
+    for j in range(rows.shape[0]):
+        i = rows[j]
+        norm = np.sqrt(_sq_norm4(z[j, 0], z[j, 1], z[j, 2], z[j, 3]))
+        r = rad[j]
+        for c in range(4):
+            X[c, i] = _start(x0_ref[c], z[j, c], norm, r, scale[c])
+        K[i] = 0
+        A_prev[0, i] = 0.0
+        A_prev[1, i] = 0.0
+        for c in range(n_ph):
+            phase[i, c // ns, c % ns] = ph[j, c]
+            G[c, i] = cp[j, c]
+            G[n_ph + c, i] = sp[j, c]
+
+
 if AVAILABLE:
     from numba.np.random import _constants as _zc
 
@@ -303,6 +325,9 @@ if AVAILABLE:
     _next_uint64, _next_double = _probe.next_uint64, _probe.next_double  # the same C functions for every PCG64
     _normal = _jit(_normal_py)
     _draw_jit = _compile(_draw_py, _normal=_normal)
+    reset_fill = compile_with(_reset_fill_py, _sq_norm4=_inline(_sq_norm4), _start=_inline(_start))
+else:  # pragma: no cover
+    reset_fill = None
 
 
 def draw_resets(addrs: np.ndarray, n_normal: int, n_uniform: int) -> tuple[np.ndarray, np.ndarray]:

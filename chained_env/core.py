@@ -522,6 +522,8 @@ class TrackingCore:
         keep = self._addr_keep
         if len(rows) == 0:
             return np.zeros(0, dtype=np.int64) if keep is not None else None
+        if type(rngs) is tuple and rngs is keep:  # the vector env's (immutable) generators: nothing to check
+            return self._addrs[rows]
         get = operator.itemgetter(*rows.tolist(), rows[0])  # always a tuple (C loops; compares by identity first)
         if keep is None or len(keep) != len(rngs) or get(rngs) != get(keep):
             from ._fused import state_addresses
@@ -529,14 +531,37 @@ class TrackingCore:
             addrs = state_addresses(rngs)
             if addrs is None:
                 return None
-            self._addr_keep, self._addrs = list(rngs), addrs  # the list keeps the states alive
+            # The tuple keeps the states alive (and is the vector env's own object when it passes one).
+            self._addr_keep, self._addrs = (rngs if type(rngs) is tuple else tuple(rngs)), addrs
         return self._addrs[rows]
+
+    def _reset_compiled(self, rows: np.ndarray, rngs) -> bool:
+        """Random resets of ``rows`` in three compiled/numpy passes (draws, ``exp``/``cos``/``sin``, fill);
+        ``False`` (nothing done) when the generators are not all PCG64. Same numbers as :meth:`_draw_starts`."""
+        addrs = self._state_addresses(rngs, rows)
+        if addrs is None:
+            return False
+        from ._fused import draw_resets, reset_fill
+
+        z, w = draw_resets(addrs, 4, 1 + self._n_phase_draws)
+        rad = self._radius(w[:, 0])
+        ph = _TWO_PI * w[:, 1:]
+        if self._n_phase_draws:
+            cp, sp = np.cos(ph), np.sin(ph)
+            phase, G = self._phase, self._G
+        else:
+            cp = sp = ph
+            phase, G = np.zeros((1, 1, 1)), np.zeros((1, 1))
+        reset_fill(rows, z, rad, ph, cp, sp, self.x0_ref, self._e0_scale, self.X, self._k, self.A_prev, phase, G)
+        return True
 
     def reset_rows(self, rows, rngs, options=None) -> None:
         """Reset the envs at ``rows`` (indices; ``None`` for the unbatched core) with their generators."""
         if self._single:
             rows, rngs = [0], [rngs]
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if self._fused is not None and not options and self.params.x0 is None and self._reset_compiled(rows, rngs):
+            return
         x0, phase, realized = self._draw_starts(rows, rngs, options)
         self.X[:, rows] = x0.T
         self._k[rows] = 0

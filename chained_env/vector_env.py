@@ -82,14 +82,14 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._rngs: list[np.random.Generator] | None = None
+        self._rngs: tuple[np.random.Generator, ...] | None = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
 
     def _seed(self, seed) -> None:
         if seed is None:
             if self._rngs is None:
                 ss = np.random.SeedSequence()
-                self._rngs = [np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(self.num_envs)]
+                self._rngs = tuple(np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(self.num_envs))
             return
         if isinstance(seed, (int, np.integer)):
             seeds = [int(seed) + i for i in range(self.num_envs)]
@@ -99,11 +99,12 @@ class ChainedTrackingVectorEnv(VectorEnv):
                 raise ValueError(f"`seed` list must have num_envs = {self.num_envs} entries, got {len(seeds)}")
         from gymnasium.utils import seeding
 
-        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._rngs = tuple(seeding.np_random(s)[0] for s in seeds)
 
     @property
-    def np_random_generators(self) -> list[np.random.Generator]:
-        """The per-env generators (env ``i`` draws only from ``[i]``)."""
+    def np_random_generators(self) -> tuple[np.random.Generator, ...]:
+        """The per-env generators (env ``i`` draws only from ``[i]``); a tuple, replaced as a whole
+        by ``reset(seed=...)`` (the compiled resets keep their state addresses while it lives)."""
         if self._rngs is None:
             self._seed(None)
         return self._rngs

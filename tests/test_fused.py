@@ -118,16 +118,31 @@ def test_reset_draws_equal_the_generators_own_calls():
     assert _fused.state_addresses([np.random.Generator(np.random.MT19937(0))]) is None  # not a PCG64: Python draws
 
 
-def test_replaced_generator_is_noticed():
-    env = ChainedTrackingVectorEnv(3, autoreset_mode="Disabled", backend="numba")
+def test_reseeding_replaces_the_generators_and_their_addresses():
+    n = 3
+    env = ChainedTrackingVectorEnv(n, autoreset_mode="Disabled", backend="numba")
     env.reset(seed=0)
-    env.np_random_generators[1] = np.random.default_rng(123)
+    first = env.np_random_generators
+    assert type(first) is tuple  # immutable: the compiled resets may keep its state addresses
+    for _ in range(5):
+        env.step(np.zeros((n, 2)))
+    obs, _ = env.reset(seed=11)
+    assert env.np_random_generators is not first
+    twins = [ChainedTrackingEnv(backend="numpy") for _ in range(n)]
+    for i, twin in enumerate(twins):
+        np.testing.assert_array_equal(obs[i], twin.reset(seed=11 + i)[0])
+    obs, _ = env.reset(options={"reset_mask": np.array([False, True, True])})
+    for i in (1, 2):
+        np.testing.assert_array_equal(obs[i], twins[i].reset()[0])
+    # A core driven with a list of generators checks, per reset row, that they are the same objects.
+    core, rngs = env._core, list(env.np_random_generators)
+    rngs[1] = np.random.default_rng(123)
+    core.reset_rows(np.array([1]), rngs)
     twin = ChainedTrackingEnv(backend="numpy")
     twin.reset(seed=0)
     twin.np_random = np.random.default_rng(123)
-    obs, _ = env.reset(options={"reset_mask": np.array([False, True, False])})
     o, _ = twin.reset()
-    np.testing.assert_array_equal(obs[1], o)
+    np.testing.assert_array_equal(core.observe_rows([1], rngs)[0][0], o)
 
 
 @pytest.mark.parametrize("config", CONFIGS[:3] + CONFIGS[5:], ids=["default", "paper", "substeps3", "sines_other"])
