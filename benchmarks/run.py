@@ -21,6 +21,11 @@ the machine) and the ratio of the bests. Nothing here asserts a timing.
    (tables included) against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-12, atol 1e-14).
 5. Memory: peak RSS of a fresh process running the vector env at ``N = 65536``, and traced
    allocations (tracemalloc) over many steps, to show that nothing grows per step.
+6. Start-up: in fresh processes, the import and the first steps with each backend (numba compiles
+   its kernels at the first step of a process).
+
+Sections 1-3 run each case with the default backend (numba when installed) and with
+``backend="numpy"``, so the table shows what the compiled paths earn.
 """
 
 from __future__ import annotations
@@ -110,6 +115,7 @@ def _best_interleaved(fns: dict, repeats: int) -> dict:
 # -- sections ------------------------------------------------------------------------------------------
 def bench_single(res: Results, steps: int, repeats: int) -> None:
     ours, peer = gym.make("ChainedTracking-v0"), gym.make("CartPole-v1")
+    slow = gym.make("ChainedTracking-v0", backend="numpy")
     ours.action_space.seed(0)
     peer.action_space.seed(0)
     a_ours = [ours.action_space.sample() for _ in range(steps)]
@@ -120,11 +126,16 @@ def bench_single(res: Results, steps: int, repeats: int) -> None:
             "ours": lambda: _scalar_rate(ours, a_ours),
             "peer": lambda: _scalar_rate(peer, a_peer),
             "zero": lambda: _scalar_rate(ours, a_zero),
+            "numpy": lambda: _scalar_rate(slow, a_ours),
+            "numpy_zero": lambda: _scalar_rate(slow, a_zero),
         },
         repeats,
     )
-    res.rows.append(Row("single env (gym.make)", "random actions", best["ours"], best["peer"], "CartPole-v1"))
-    res.rows.append(Row("single env (gym.make)", "zero action (long episodes)", best["zero"], best["peer"], "CartPole-v1"))
+    sec, backend = "single env (gym.make)", ours.unwrapped._core.backend
+    res.rows.append(Row(sec, f"random actions ({backend})", best["ours"], best["peer"], "CartPole-v1"))
+    res.rows.append(Row(sec, f"zero action, long episodes ({backend})", best["zero"], best["peer"], "CartPole-v1"))
+    res.rows.append(Row(sec, "random actions (backend='numpy')", best["numpy"], best["peer"], "CartPole-v1"))
+    res.rows.append(Row(sec, "zero action, long episodes (backend='numpy')", best["numpy_zero"], best["peer"], "CartPole-v1"))
 
     from baselines import FixedTimeExpert
 
@@ -153,25 +164,35 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
     for n in sizes:
         steps = max(10, steps_budget // n)
         ours = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point")
+        slow = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point", backend="numpy")
         peer = gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
         ours.action_space.seed(0)
         peer.action_space.seed(0)
         a_ours = [ours.action_space.sample() for _ in range(steps)]
         a_zero = [np.zeros((n, 2), dtype=np.float32)] * steps
         a_peer = [peer.action_space.sample() for _ in range(steps)]
+        expert_numpy = FixedTimeExpert.for_env(ours, backend="numpy")
         fns = {
             "random": lambda e=ours, a=a_ours: _vector_rate(e, a),
             "zero": lambda e=ours, a=a_zero: _vector_rate(e, a),
             "peer": lambda e=peer, a=a_peer: _vector_rate(e, a),
+            "numpy": lambda e=slow, a=a_ours: _vector_rate(e, a),
+            "numpy_zero": lambda e=slow, a=a_zero: _vector_rate(e, a),
             "fixed_time": lambda e=ours, s=steps: _closed_loop_rate(e, FixedTimeExpert.for_env(e), s),
+            "fixed_time_numpy": lambda e=slow, s=steps, x=expert_numpy: _closed_loop_rate(e, x, s),
         }
         if ImplicitFixedTimeExpert is not None:
             fns["implicit"] = lambda e=ours, s=steps: _closed_loop_rate(e, ImplicitFixedTimeExpert.for_env(e), s)
         best = _best_interleaved(fns, repeats)
-        sec, peer_name = f"vector env, N = {n}", "CartPole vector env"
-        res.rows.append(Row(sec, "random actions", best["random"], best["peer"], peer_name))
-        res.rows.append(Row(sec, "zero action (long episodes)", best["zero"], best["peer"], peer_name))
-        res.rows.append(Row(sec, "FixedTimeExpert closed loop", best["fixed_time"], best["peer"], peer_name))
+        sec, peer_name, backend = f"vector env, N = {n}", "CartPole vector env", ours.unwrapped._core.backend
+        res.rows.append(Row(sec, f"random actions ({backend})", best["random"], best["peer"], peer_name))
+        res.rows.append(Row(sec, f"zero action, long episodes ({backend})", best["zero"], best["peer"], peer_name))
+        res.rows.append(Row(sec, "random actions (backend='numpy')", best["numpy"], best["peer"], peer_name))
+        res.rows.append(Row(sec, "zero action, long episodes (backend='numpy')", best["numpy_zero"], best["peer"], peer_name))
+        res.rows.append(Row(sec, f"FixedTimeExpert closed loop ({backend})", best["fixed_time"], best["peer"], peer_name))
+        res.rows.append(
+            Row(sec, "FixedTimeExpert closed loop (backend='numpy')", best["fixed_time_numpy"], best["peer"], peer_name)
+        )
         if "implicit" in best:
             res.rows.append(Row(sec, "ImplicitFixedTimeExpert closed loop", best["implicit"], best["peer"], peer_name))
         # The policy alone, to tell its share of a closed loop.
@@ -187,6 +208,34 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
             res.rows.append(Row(sec, f"{name}.predict alone", reps * n / (time.perf_counter() - t), best["peer"], peer_name))
         ours.close()
         peer.close()
+
+
+_FIRST_STEP_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import numpy as np, gymnasium as gym, chained_env
+t1 = time.perf_counter()
+backend = sys.argv[1]
+env = gym.make_vec("ChainedTracking-v0", num_envs=8, vectorization_mode="vector_entry_point", backend=backend)
+env.reset(seed=0)
+env.step(np.zeros((8, 2), dtype=np.float32))
+t2 = time.perf_counter()
+one = gym.make("ChainedTracking-v0", backend=backend)
+one.reset(seed=0)
+one.step(np.zeros(2, dtype=np.float32))
+t3 = time.perf_counter()
+print(json.dumps({"import_s": t1 - t0, "vector_first_step_s": t2 - t1, "scalar_first_step_s": t3 - t2}))
+"""
+
+
+def bench_first_step(res: Results) -> None:
+    """Start-up cost in fresh processes: import, then the first vector and scalar steps (numba compiles there)."""
+    for backend in ("numba", "numpy"):
+        try:
+            out = subprocess.run([sys.executable, "-c", _FIRST_STEP_CHILD, backend], capture_output=True, text=True, check=True)
+        except subprocess.CalledProcessError:  # numba not installed
+            continue
+        res.memory[f"first step ({backend})"] = json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def bench_accuracy(res: Results, n: int) -> None:
@@ -332,19 +381,21 @@ def to_markdown(res: Results, argv: list[str]) -> str:
     for k, v in res.accuracy.items():
         lines.append(f"| {k} | {v['dt']:g} | {v['n']} | {v['max']:.2e} | {v['median']:.2e} |")
     if res.memory:
-        m = res.memory["rss"]
-        lines += [
-            "",
-            "## Memory",
-            "",
-            (
+        lines += ["", "## Memory and start-up", ""]
+        m = res.memory.get("rss")
+        if m:
+            lines.append(
                 f"- Vector env at N = {m['n']}: peak RSS {m['peak_rss_mb']:.0f} MB after {m['steps']} steps "
                 f"({m['peak_rss_after_warmup_mb']:.0f} MB after warm-up); state {m['state_bytes_per_env']:.0f} B/env; "
                 f"{_fmt_rate(m['env_steps_per_s'])} env-steps/s there."
-            ),
-        ]
+            )
         for k, v in res.memory.items():
-            if k != "rss":
+            if k.startswith("first step"):
+                lines.append(
+                    f"- {k}: import {v['import_s']:.2f} s; first vector-env step {v['vector_first_step_s']:.2f} s, "
+                    f"first scalar-env step {v['scalar_first_step_s']:.2f} s (compilation, once per process)."
+                )
+            elif k != "rss":
                 lines.append(
                     f"- {k}, {v['steps']} steps under tracemalloc: live traced allocations between "
                     f"{v['traced_min_kb']:.0f} and {v['traced_max_kb']:.0f} kB (peak {v['traced_peak_kb']:.0f} kB, "
@@ -396,6 +447,7 @@ def main(argv: list[str] | None = None) -> Results:
     bench_accuracy(res, acc_n)
     if not args.no_memory:
         bench_memory(res, args.memory_n, mem_steps, trace_steps)
+    bench_first_step(res)
     res.machine["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     print_table(res)
     args.out.parent.mkdir(parents=True, exist_ok=True)
