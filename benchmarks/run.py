@@ -279,30 +279,41 @@ def _one_env(dist, i: int):
 
 
 _MEMORY_CHILD = r"""
-import json, resource, sys, time, tracemalloc
+import json, sys, time, tracemalloc
 import numpy as np, gymnasium as gym, chained_env
-n, steps = int(sys.argv[1]), int(sys.argv[2])
-env = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point")
+def peak_kb():  # VmHWM: this process's own peak (ru_maxrss would include the parent's RSS at fork)
+    with open("/proc/self/status") as f:
+        return next(int(ln.split()[1]) for ln in f if ln.startswith("VmHWM"))
+n, steps, backend = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+rss_import = peak_kb()
+env = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point", backend=backend)
 env.action_space.seed(0)
 acts = [env.action_space.sample() for _ in range(8)]
 env.reset(seed=0)
 for i in range(10):
     env.step(acts[i % 8])
-rss_warm = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+rss_warm = peak_kb()
 t = time.perf_counter()
 for i in range(steps):
     env.step(acts[i % 8])
 rate = steps * n / (time.perf_counter() - t)
 core = env.unwrapped._core
 state = sum(a.nbytes for a in (core.X, core._k, core.A_prev, core._G, core._phase) if a is not None)
-print(json.dumps({"n": n, "steps": steps, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+print(json.dumps({"n": n, "steps": steps, "backend": backend, "rss_after_import_mb": rss_import / 1024,
+                  "peak_rss_mb": peak_kb() / 1024,
                   "peak_rss_after_warmup_mb": rss_warm / 1024, "state_bytes_per_env": state / n, "env_steps_per_s": rate}))
 """
 
 
 def bench_memory(res: Results, n: int, steps: int, trace_steps: int) -> None:
-    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(n), str(steps)], capture_output=True, text=True, check=True)
-    res.memory["rss"] = json.loads(out.stdout.strip().splitlines()[-1])
+    for backend in ("numba", "numpy"):
+        try:
+            out = subprocess.run(
+                [sys.executable, "-c", _MEMORY_CHILD, str(n), str(steps), backend], capture_output=True, text=True, check=True
+            )
+        except subprocess.CalledProcessError:  # numba not installed
+            continue
+        res.memory["rss" if backend == "numba" else "rss (numpy)"] = json.loads(out.stdout.strip().splitlines()[-1])
     # Growth: traced memory after warm-up, then after many more steps (scalar and vector env).
     for name, make in (
         ("vector env N=1024", lambda: gym.make_vec("ChainedTracking-v0", num_envs=1024, vectorization_mode="vector_entry_point")),
@@ -382,20 +393,22 @@ def to_markdown(res: Results, argv: list[str]) -> str:
         lines.append(f"| {k} | {v['dt']:g} | {v['n']} | {v['max']:.2e} | {v['median']:.2e} |")
     if res.memory:
         lines += ["", "## Memory and start-up", ""]
-        m = res.memory.get("rss")
-        if m:
-            lines.append(
-                f"- Vector env at N = {m['n']}: peak RSS {m['peak_rss_mb']:.0f} MB after {m['steps']} steps "
-                f"({m['peak_rss_after_warmup_mb']:.0f} MB after warm-up); state {m['state_bytes_per_env']:.0f} B/env; "
-                f"{_fmt_rate(m['env_steps_per_s'])} env-steps/s there."
-            )
+        for key in ("rss", "rss (numpy)"):
+            m = res.memory.get(key)
+            if m:
+                lines.append(
+                    f"- Vector env at N = {m['n']}, backend {m['backend']}: peak RSS {m['peak_rss_mb']:.0f} MB after "
+                    f"{m['steps']} steps ({m['peak_rss_after_warmup_mb']:.0f} MB after warm-up, "
+                    f"{m['rss_after_import_mb']:.0f} MB after the imports); state {m['state_bytes_per_env']:.0f} B/env; "
+                    f"{_fmt_rate(m['env_steps_per_s'])} env-steps/s there."
+                )
         for k, v in res.memory.items():
             if k.startswith("first step"):
                 lines.append(
                     f"- {k}: import {v['import_s']:.2f} s; first vector-env step {v['vector_first_step_s']:.2f} s, "
                     f"first scalar-env step {v['scalar_first_step_s']:.2f} s (compilation, once per process)."
                 )
-            elif k != "rss":
+            elif not k.startswith("rss"):
                 lines.append(
                     f"- {k}, {v['steps']} steps under tracemalloc: live traced allocations between "
                     f"{v['traced_min_kb']:.0f} and {v['traced_max_kb']:.0f} kB (peak {v['traced_peak_kb']:.0f} kB, "
