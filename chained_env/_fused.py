@@ -111,15 +111,17 @@ def _chunk_py(mode, T, r0, G, alpha, beta, Q, out):
 
 def _step_py(
     X, K, A_prev, action, active, mode, S, T, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, n_steps, costc,
-    Xn, Kn, A_out, obs, reward, ok_out, t_out, x_out, xr_out, e_out, u_out, d_out,
+    Xn, Kn, A_out, obs, reward, term_out, trunc_out, t_out, x_out, xr_out, e_out, u_out, d_out,
 ):
     """One step of every env (the loop that numba compiles; callable as plain Python for debugging).
 
     ``mode``: 0 = fixed table ``T (9, rows)``, 1 = sum of sines (``T (4 ns, rows)``, ``G (4 ns, n)``,
     ``alpha, beta (2, ns, 4, 1)``, ``Q (ns, ns, 4)``). ``active[i] == 0`` holds env ``i`` (autoreset).
     Reads ``X (4, n), K, A_prev (2, n)`` and writes the next ones to ``Xn, Kn, A_out`` (so a rejected
-    action changes nothing), the outputs to the rest. Returns the number of non-finite actions (then
-    the outputs are not to be used), or ``-1``.
+    action changes nothing), the outputs to the rest (``terminated`` where the error bound is
+    broken; ``truncated`` where ``kn >= n_steps`` and not terminated). Returns ``(bad_actions,
+    ended, k_max)``: the number of non-finite actions (if any, the outputs are not to be used), of
+    terminated envs, and the largest new step count.
     """
     n = X.shape[1]
     h, h2_2, h3_3 = hc
@@ -128,6 +130,8 @@ def _step_py(
     s0 = np.empty((2, ns))
     c0 = np.empty((2, ns))
     bad_actions = 0
+    ended = 0
+    k_max = 0
     for i in range(n):
         a1 = np.float64(action[i, 0])
         a2 = np.float64(action[i, 1])
@@ -154,7 +158,10 @@ def _step_py(
         Xn[0, i], Xn[1, i], Xn[2, i], Xn[3, i] = x1, x2, x3, x4
         xr1, xr2, xr3, xr4 = R[0, kn], R[1, kn], R[2, kn], R[3, kn]
         e1, e2, e3, e4, ok, rew = _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, A_prev[0, i], A_prev[1, i], e_max, costc)
-        ok_out[i] = ok
+        term_out[i] = not ok
+        trunc_out[i] = ok and kn >= n_steps
+        ended += not ok
+        k_max = max(k_max, kn)
         reward[i] = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
         obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4  # bad rows are redone by the caller
         for m in range(5):
@@ -169,7 +176,7 @@ def _step_py(
             A_out[0, i], A_out[1, i] = a1, a2
         else:
             A_out[0, i], A_out[1, i] = A_prev[0, i], A_prev[1, i]
-    return bad_actions if bad_actions else -1
+    return bad_actions, ended, k_max
 
 
 def _scalar_step_py(action, x1, x2, x3, x4, k0, ap1, ap2, mode, S, T, G, alpha, beta, Q, R, RO, fc, n_steps, costc, buf):

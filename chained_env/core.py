@@ -20,6 +20,11 @@ Speed comes from three facts, none of which changes the maths:
 - :class:`FastScalarCore` runs the *same* functions on Python floats for the scalar env (numpy
   costs microseconds per call on tiny arrays); IEEE arithmetic in the same order gives bitwise the
   same numbers as the batched path, which the tests check.
+- With numba installed (the ``fast`` extra; ``backend="auto"``), :mod:`chained_env._fused` runs a
+  tabulated step as one compiled loop over the envs, and the scalar core's step as one compiled
+  call, both built from these same functions (:func:`chained_env.dynamics.zoh_update`,
+  :func:`_outcome`); resets draw straight from each env's PCG64. Bitwise the same numbers again
+  (tests/test_fused.py); ``backend="numpy"`` keeps the numpy/Python paths.
 
 Disturbance families that cannot be tabulated (re-drawn signals such as Ornstein-Uhlenbeck noise),
 grids longer than ``TABLE_ROWS_MAX`` and ``integrator="rk4"`` take the generic path: the
@@ -385,6 +390,7 @@ class TrackingCore:
         self._realized_single: Disturbance | None = None
         self._fused = None
         self._addr_keep = self._addrs = None
+        self._k_bound = 0  # an upper bound of max(k) (the compiled step's table check)
         if not self._single and self._dist.mode is not None and self._ref.n_rows and self._noise is None:
             from . import _fused
 
@@ -667,43 +673,42 @@ class TrackingCore:
         p = self.params
         scales, w_e, w_u, w_r = self._costc
         costc = (tuple(float(v) for v in scales), tuple(float(v) for v in w_e), float(w_u), float(w_r))
-        return (mode, G, alpha, beta, Q, costc, np.ones(self._n, dtype=np.uint8), float(p.dt), float(p.e_max))
+        from ._fused import vector_step
+
+        return (mode, G, alpha, beta, Q, costc, np.ones(self._n, dtype=np.uint8), float(p.dt), float(p.e_max), vector_step)
 
     def _step_fused(self, action, active):
         """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
         it does not apply (action not a float array of the right shape, times past the tables)."""
         if not (type(action) is np.ndarray and action.dtype.kind == "f" and action.shape == (self._n, 2)):
             return None
-        p, n, d = self.params, self._n, self._dist
-        S = p.substeps
-        kmax = int(self._k.max()) + 1
+        n, d, S = self._n, self._dist, self.params.substeps
+        kmax = self._k_bound + 1  # an upper bound of the step counts after this step
         if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
-            return None
-        from ._fused import vector_step
-
-        mode, G, alpha, beta, Q, costc, ones, dt, e_max = self._fused
+            self._k_bound = int(self._k.max())
+            kmax = self._k_bound + 1
+            if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
+                return None
+        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step = self._fused
         act = ones if active is None else np.ascontiguousarray(active, dtype=np.uint8)
         Xn, Kn, A = np.empty((4, n)), np.empty(n, dtype=np.int64), np.empty((2, n))
-        obs, reward, ok = np.empty((n, 9), dtype=np.float32), np.empty(n), np.empty(n, dtype=bool)
+        obs, reward = np.empty((n, 9), dtype=np.float32), np.empty(n)
+        terminated, truncated = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
         t, x, x_ref, e = np.empty(n), np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
         u, dd = np.empty((n, 2)), np.empty((n, 2))
-        bad_actions = vector_step(
+        bad_actions, ended, self._k_bound = vector_step(
             self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64), act, mode, S, d.T,
             self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
-            self.u_max, e_max, self.n_steps, costc, Xn, Kn, A, obs, reward, ok, t, x, x_ref, e, u, dd,
+            self.u_max, e_max, self.n_steps, costc, Xn, Kn, A, obs, reward, terminated, truncated, t, x, x_ref, e, u, dd,
         )
-        if bad_actions >= 0:
+        if bad_actions:
+            self._k_bound = int(self._k.max())
             check_action(action, self.batch_shape)  # raises with the usual message
-        truncated = Kn >= self.n_steps
         reason = np.empty(n, dtype=object)  # all None
-        if ok.all():
-            terminated = np.zeros(n, dtype=bool)
-        else:
-            terminated = ~ok
+        if ended:
             bad = np.flatnonzero(terminated)
             with np.errstate(all="ignore"):
                 obs[bad, :4] = self._error_obs(e.T, None, bad).T
-            truncated[bad] = False
             reason[bad] = np.where(np.isfinite(x[bad]).all(axis=1), "error_bound", "non_finite")
         self.X, self._k, self.A_prev = Xn, Kn, A
         info = {"t": t, "x": x, "x_ref": x_ref, "e": e, "u": u, "d": dd, "termination_reason": reason}
@@ -757,6 +762,7 @@ class TrackingCore:
             truncated[bad] = False
             reason[bad] = np.where(np.isfinite(Xn[:, bad]).all(axis=0), "error_bound", "non_finite")
         self.X, self._k = Xn, kn
+        self._k_bound += 1  # (a step adds at most one to any k)
         self.A_prev = A if active is None else np.where(active, A, self.A_prev)
         info = {"t": kn * p.dt, "x": Xn.T.copy(), "x_ref": x_ref.T, "e": E.T, "u": U.T, "d": D.T, "termination_reason": reason}
         obs = O.T
@@ -771,10 +777,12 @@ class FastScalarCore(TrackingCore):
     """One env on Python floats: the same tables and the same kernels as :class:`TrackingCore`.
 
     numpy spends about a microsecond per call on tiny arrays, which is most of a scalar step; this
-    core runs :func:`chained_env.dynamics.zoh_update`, ``_error_terms`` and ``_cost`` on floats
-    instead and reads the tables a chunk of rows at a time. Same IEEE operations in the same order:
-    its outputs equal the batched core's bitwise (tests/test_speed_paths.py). Used by the scalar
-    env whenever :func:`make_core` finds the configuration tabulated.
+    core runs :func:`chained_env.dynamics.zoh_update` and :func:`_outcome` on floats instead and
+    reads the tables a chunk of rows at a time. Same IEEE operations in the same order: its outputs
+    equal the batched core's bitwise (tests/test_speed_paths.py). With the numba backend (and no
+    observation noise) a step is one call of :func:`chained_env._fused.scalar_step` on the full
+    tables instead, again bitwise equal (tests/test_fused.py). Used by the scalar env whenever
+    :func:`make_core` finds the configuration tabulated.
     """
 
     def __init__(self, params: EnvParams, backend: str | None = "auto"):
@@ -797,7 +805,7 @@ class FastScalarCore(TrackingCore):
                 self._chunk = _fused.moment_chunk
             if self._noise is None:
                 self._sstep = _fused.scalar_step
-                mode, _, alpha, beta, Q, costc, _, dt, e_max = self._fused_constants()
+                mode, _, alpha, beta, Q, costc, _, dt, e_max, _ = self._fused_constants()
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
                 self._s_consts = (fc, self.n_steps, costc)

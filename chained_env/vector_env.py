@@ -168,10 +168,11 @@ class ChainedTrackingVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, self._with_masks(info)
 
     def _with_masks(self, info: dict[str, Any], present: np.ndarray | None = None) -> dict[str, Any]:
-        mask = np.ones(self.num_envs, dtype=bool) if present is None else present
-        for k in _INFO_KEYS:
-            if k in info:
-                info[f"_{k}"] = mask.copy()
+        keys = [k for k in _INFO_KEYS if k in info]
+        # One allocation: a row per key (separate memory, so the masks are independent arrays).
+        masks = np.ones((len(keys), self.num_envs), dtype=bool) if present is None else np.tile(present, (len(keys), 1))
+        for k, m in zip(keys, masks):
+            info[f"_{k}"] = m
         return info
 
     def close_extras(self, **kwargs: Any) -> None:

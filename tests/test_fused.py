@@ -228,3 +228,26 @@ def test_sig_uses_exact_operations_for_the_laws_powers():
     np.testing.assert_array_equal(sig(z, 0.5), np.sign(z) * np.sqrt(np.abs(z)))
     np.testing.assert_allclose(sig(z, 1.5), np.sign(z) * np.abs(z) ** 1.5)
     assert [sig(float(v), 3) for v in z[:50]] == sig(z[:50], 3).tolist()  # floats and arrays alike
+
+
+def test_stepping_past_the_tables_and_mixed_action_types():
+    """Past the horizon (autoreset disabled) the compiled step hands over to numpy, and actions that
+    are not float arrays (lists) take the numpy path; both backends agree throughout."""
+    n = 5
+    kw = dict(horizon=0.3, autoreset_mode="Disabled")
+    envs = [ChainedTrackingVectorEnv(n, backend=b, **kw) for b in ("numba", "numpy")]
+    for env in envs:
+        env.reset(seed=2)
+    steps = envs[0]._core.n_steps
+    rng = np.random.default_rng(3)
+    for k in range(steps + 6):
+        a = rng.uniform(-0.1, 0.1, (n, 2))
+        a = a.tolist() if k % 4 == 1 else a
+        out = [env.step(a) for env in envs]
+        _assert_same(out[0], out[1], f"step {k}")
+    assert envs[0]._core.k.max() == steps + 6
+    obs, _ = envs[0].reset(seed=2)
+    np.testing.assert_array_equal(obs, envs[1].reset(seed=2)[0])
+    for k in range(3):  # and back inside the tables
+        a = np.full((n, 2), 0.05)
+        _assert_same(envs[0].step(a), envs[1].step(a), f"after reset {k}")
