@@ -20,7 +20,7 @@ import os
 
 import numpy as np
 
-from .core import _cost, _error_terms, _outcome, _sq_norm4, _start
+from .core import _cost, _error_terms, _observed_error, _outcome, _sq_norm4, _start
 from .dynamics import zoh_update
 
 __all__ = ["AVAILABLE", "BACKENDS", "draw_resets", "moment_chunk", "resolve_backend", "state_addresses", "vector_step"]
@@ -110,7 +110,7 @@ def _chunk_py(mode, T, r0, G, alpha, beta, Q, out):
 
 
 def _step_py(
-    X, K, A_prev, action, active, mode, S, T, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, n_steps, costc,
+    X, K, A_prev, action, active, mode, S, T, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, e_bounds, n_steps, costc,
     Xn, Kn, A_out, obs, reward, term_out, trunc_out, t_out, x_out, xr_out, e_out, u_out, d_out,
 ):
     """One step of every env (the loop that numba compiles; callable as plain Python for debugging).
@@ -163,7 +163,12 @@ def _step_py(
         ended += not ok
         k_max = max(k_max, kn)
         reward[i] = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
-        obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4  # bad rows are redone by the caller
+        if ok:
+            obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4
+        else:  # beyond the bound, the observation's errors are clipped (NaN to the upper bound)
+            lo, hi = e_bounds
+            obs[i, 0], obs[i, 1] = _observed_error(e1, lo, hi), _observed_error(e2, lo, hi)
+            obs[i, 2], obs[i, 3] = _observed_error(e3, lo, hi), _observed_error(e4, lo, hi)
         for m in range(5):
             obs[i, 4 + m] = RO[m, kn]
         Kn[i] = kn
@@ -232,7 +237,10 @@ if AVAILABLE:
     _moments = _inline(_moments_py)
     _chunk_jit = _compile(_chunk_py, _moments=_moments)
     _outcome_c = compile_with(_outcome, inline=True, _error_terms=_inline(_error_terms), _cost=_inline(_cost))
-    _kernels = {"zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments}
+    _kernels = {
+        "zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments,
+        "_observed_error": _inline(_observed_error),
+    }
     _step_jit = compile_with(_step_py, **_kernels)
     scalar_step = compile_with(_scalar_step_py, **_kernels)
 else:  # pragma: no cover

@@ -108,7 +108,7 @@ def _error_terms(ae, scales):
     With four scales (the default) over one common denominator: one division instead of four (a
     division costs as much as the rest of a vector step's arithmetic per env). All terms are
     positive, so nothing cancels: a few ulps from the four-division sum, and no overflow for
-    ``ae <= e_max <= 1e60`` (``EnvParams`` checks the bound).
+    ``ae <= e_max <= 1e30`` (``EnvParams`` checks the bound).
     """
     if len(scales) == 4:
         s0, s1, s2, s3 = scales
@@ -141,6 +141,14 @@ def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc)
     f1, f2 = _error_terms(ae1, scales), _error_terms(ae2, scales)
     f3, f4 = _error_terms(ae3, scales), _error_terms(ae4, scales)
     return e1, e2, e3, e4, ok, -_cost(f1, f2, f3, f4, a1, a2, a1 - ap1, a2 - ap2, w_e, w_u, w_r)
+
+
+def _observed_error(v, lo, hi):
+    """One observed error of a row that broke the bound (a float): NaN to ``hi``, then clipped into
+    ``[lo, hi]``, as :meth:`TrackingCore._error_obs` does on arrays (for the compiled steps)."""
+    if v != v:
+        return hi
+    return lo if v < lo else (hi if v > hi else v)  # noqa: FURB136 (NaN handled above; same as np.clip)
 
 
 def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
@@ -360,6 +368,7 @@ class TrackingCore:
         low[-1] = 0.0
         self.obs_high, self.obs_low = high, low
         self._low, self._high = low.astype(np.float64), high.astype(np.float64)
+        self._e_lo_f, self._e_hi_f = float(self._low[0]), float(self._high[0])
         self._noise = np.asarray(p.obs_noise) if any(p.obs_noise) else None
         self.x0_ref = self.reference.state(0.0)
 
@@ -396,6 +405,7 @@ class TrackingCore:
 
             if _fused.resolve_backend(backend) == "numba":
                 self._fused = self._fused_constants()
+                self._reset_kernels = (_fused.draw_resets, _fused.reset_fill)
         else:
             from ._fused import resolve_backend
 
@@ -547,8 +557,7 @@ class TrackingCore:
         addrs = self._state_addresses(rngs, rows)
         if addrs is None:
             return False
-        from ._fused import draw_resets, reset_fill
-
+        draw_resets, reset_fill = self._reset_kernels
         z, w = draw_resets(addrs, 4, 1 + self._n_phase_draws)
         rad = self._radius(w[:, 0])
         ph = _TWO_PI * w[:, 1:]
@@ -675,7 +684,8 @@ class TrackingCore:
         costc = (tuple(float(v) for v in scales), tuple(float(v) for v in w_e), float(w_u), float(w_r))
         from ._fused import vector_step
 
-        return (mode, G, alpha, beta, Q, costc, np.ones(self._n, dtype=np.uint8), float(p.dt), float(p.e_max), vector_step)
+        ones = np.ones(self._n, dtype=np.uint8)
+        return (mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo_f, self._e_hi_f))
 
     def _step_fused(self, action, active):
         """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
@@ -689,7 +699,7 @@ class TrackingCore:
             kmax = self._k_bound + 1
             if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
                 return None
-        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step = self._fused
+        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step, e_bounds = self._fused
         act = ones if active is None else np.ascontiguousarray(active, dtype=np.uint8)
         Xn, Kn, A = np.empty((4, n)), np.empty(n, dtype=np.int64), np.empty((2, n))
         obs, reward = np.empty((n, 9), dtype=np.float32), np.empty(n)
@@ -699,16 +709,15 @@ class TrackingCore:
         bad_actions, ended, self._k_bound = vector_step(
             self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64), act, mode, S, d.T,
             self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
-            self.u_max, e_max, self.n_steps, costc, Xn, Kn, A, obs, reward, terminated, truncated, t, x, x_ref, e, u, dd,
+            self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, obs, reward, terminated, truncated, t, x, x_ref,
+            e, u, dd,
         )
         if bad_actions:
             self._k_bound = int(self._k.max())
             check_action(action, self.batch_shape)  # raises with the usual message
         reason = np.empty(n, dtype=object)  # all None
-        if ended:
+        if ended:  # (the kernel has clipped their observed errors)
             bad = np.flatnonzero(terminated)
-            with np.errstate(all="ignore"):
-                obs[bad, :4] = self._error_obs(e.T, None, bad).T
             reason[bad] = np.where(np.isfinite(x[bad]).all(axis=1), "error_bound", "non_finite")
         self.X, self._k, self.A_prev = Xn, Kn, A
         info = {"t": t, "x": x, "x_ref": x_ref, "e": e, "u": u, "d": dd, "termination_reason": reason}
@@ -745,7 +754,8 @@ class TrackingCore:
             all_ok = bool(ok.all())
         noise = self._draw_noise(rngs, np.arange(n), range(n))
         if noise is None:
-            O[:4] = E
+            with np.errstate(over="ignore"):  # rows beyond the bound overflow float32 here; redone below
+                O[:4] = E
         else:
             O[:4] = self._error_obs(E, noise)
         truncated = kn >= self.n_steps
@@ -805,7 +815,7 @@ class FastScalarCore(TrackingCore):
                 self._chunk = _fused.moment_chunk
             if self._noise is None:
                 self._sstep = _fused.scalar_step
-                mode, _, alpha, beta, Q, costc, _, dt, e_max, _ = self._fused_constants()
+                mode, _, alpha, beta, Q, costc, _, dt, e_max, _, _ = self._fused_constants()
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
                 self._s_consts = (fc, self.n_steps, costc)

@@ -42,7 +42,7 @@ class EnvParams:
     :param horizon: episode length in s (truncation), >= dt. Holds for any ``dt``.
     :param u_max: physical bound per input, a number or a pair ``(u1_max, u2_max)``, > 0. The
         action ``a`` in [-1, 1]^2 maps to ``u = u_max * a``.
-    :param e_max: termination when any ``|e_i| > e_max``, in (0, 1e60]; also the observation bound on ``e``.
+    :param e_max: termination when any ``|e_i| > e_max``, in (0, 1e30] (float32 observations); also the observation bound on ``e``.
     :param reference: a name in ``chained_env.references.REFERENCES`` or a ``Reference``.
     :param disturbance: a name in ``chained_env.disturbances.DISTURBANCES`` or a ``Disturbance``.
     :param x0: fixed initial plant state (4 numbers), or ``None`` to draw the initial *error*.
@@ -88,8 +88,8 @@ class EnvParams:
         if not (isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon >= self.dt):
             raise ValueError(f"`horizon` must be finite and >= dt = {self.dt} s, got {self.horizon!r}")
         set_("u_max", _vector("u_max", self.u_max, 2, positive=True))
-        if not (isinstance(self.e_max, (int, float)) and math.isfinite(self.e_max) and 0 < self.e_max <= 1e60):
-            raise ValueError(f"`e_max` must be a number in (0, 1e60], got {self.e_max!r}")
+        if not (isinstance(self.e_max, (int, float)) and math.isfinite(self.e_max) and 0 < self.e_max <= 1e30):
+            raise ValueError(f"`e_max` must be a number in (0, 1e30] (a float32 observation bound), got {self.e_max!r}")
         if not isinstance(self.reference, Reference) and self.reference not in REFERENCES:
             raise ValueError(
                 f"`reference` must be a Reference or one of {sorted(REFERENCES)}, got {self.reference!r}"

@@ -251,3 +251,25 @@ def test_stepping_past_the_tables_and_mixed_action_types():
     for k in range(3):  # and back inside the tables
         a = np.full((n, 2), 0.05)
         _assert_same(envs[0].step(a), envs[1].step(a), f"after reset {k}")
+
+
+@pytest.mark.parametrize("u_max, reason", [(1e35, "error_bound"), (1e300, "non_finite")])
+def test_huge_errors_end_with_clipped_observations(u_max, reason):
+    """Errors beyond float32 (u_max 1e35: finite, past e_max) and a plant driven to inf/NaN
+    (u_max 1e300): both backends end those envs alike, with clipped, finite observations."""
+    import warnings
+
+    n = 4
+    kw = dict(u_max=(u_max, u_max), e_max=1e30)
+    envs = [ChainedTrackingVectorEnv(n, backend=b, **kw) for b in ("numba", "numpy")]
+    for env in envs:
+        env.reset(seed=0)
+    a = np.array([[1.0, 1.0], [-1.0, 1.0], [0.0, 0.0], [1.0, -1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning from the casts either
+        out = [env.step(a) for env in envs]
+    _assert_same(out[0], out[1], "first step")
+    assert np.isfinite(out[0][0]).all()
+    assert list(out[0][2]) == [True, True, False, True]
+    assert set(out[0][4]["termination_reason"][[0, 1, 3]]) == {reason}
+    np.testing.assert_array_equal(np.abs(out[0][0][[0, 1, 3], 1]), np.float32(1e30))  # e2 at the bound
