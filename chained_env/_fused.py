@@ -53,48 +53,55 @@ def resolve_backend(backend: str | None) -> str:
     return backend
 
 
+def _sin_cos_py(T, G, r, i, c, q, ns):
+    """``(sin, cos)`` of ``theta = w t0 + phase`` of sinusoid ``q`` of channel ``c`` at table row ``r``, env ``i``."""
+    sv, cv = T[c * ns + q, r], T[(2 + c) * ns + q, r]
+    cp, sp = G[c * ns + q, i], G[(2 + c) * ns + q, i]
+    return sv * cp + cv * sp, cv * cp - sv * sp
+
+
 def _moments_py(mode, T, r, G, i, alpha, beta, Q, s0, c0):
-    """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of table row ``r`` for env ``i`` (column of ``G``);
-    ``s0, c0 (2, ns)`` are scratch."""
+    """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of table row ``r`` for env ``i`` (column of ``G``).
+
+    ``_DisturbanceTable.combine`` for one env and one row: the same operations in the same order
+    (``sin, cos`` of each sinusoid are recomputed where needed rather than stored: cheaper than a
+    round trip through memory). ``s0, c0`` are unused (kept for the signature).
+    """
     if mode == 0:
-        i1, j1, k1, d1 = T[0, r], T[1, r], T[2, r], T[3, r]
-        i2, j2, k2, d2 = T[4, r], T[5, r], T[6, r], T[7, r]
-        p = T[8, r]
-    else:  # _DisturbanceTable.combine for one env and one row (same operations, same order)
-        ns = alpha.shape[1]
-        for c in range(2):
-            for q in range(ns):
-                sv, cv = T[c * ns + q, r], T[(2 + c) * ns + q, r]
-                cp, sp = G[c * ns + q, i], G[(2 + c) * ns + q, i]
-                s0[c, q] = sv * cp + cv * sp
-                c0[c, q] = cv * cp - sv * sp
-        sa, ca = s0[0, 0], c0[0, 0]
-        i1 = sa * alpha[0, 0, 0, 0] + ca * beta[0, 0, 0, 0]
-        j1 = sa * alpha[0, 0, 1, 0] + ca * beta[0, 0, 1, 0]
-        k1 = sa * alpha[0, 0, 2, 0] + ca * beta[0, 0, 2, 0]
-        d1 = sa * alpha[0, 0, 3, 0] + ca * beta[0, 0, 3, 0]
-        sb, cb = s0[1, 0], c0[1, 0]
-        i2 = sb * alpha[1, 0, 0, 0] + cb * beta[1, 0, 0, 0]
-        j2 = sb * alpha[1, 0, 1, 0] + cb * beta[1, 0, 1, 0]
-        k2 = sb * alpha[1, 0, 2, 0] + cb * beta[1, 0, 2, 0]
-        d2 = sb * alpha[1, 0, 3, 0] + cb * beta[1, 0, 3, 0]
-        for q in range(1, ns):
-            sa, ca, sb, cb = s0[0, q], c0[0, q], s0[1, q], c0[1, q]
-            i1 = i1 + sa * alpha[0, q, 0, 0] + ca * beta[0, q, 0, 0]
-            j1 = j1 + sa * alpha[0, q, 1, 0] + ca * beta[0, q, 1, 0]
-            k1 = k1 + sa * alpha[0, q, 2, 0] + ca * beta[0, q, 2, 0]
-            d1 = d1 + sa * alpha[0, q, 3, 0] + ca * beta[0, q, 3, 0]
-            i2 = i2 + sb * alpha[1, q, 0, 0] + cb * beta[1, q, 0, 0]
-            j2 = j2 + sb * alpha[1, q, 1, 0] + cb * beta[1, q, 1, 0]
-            k2 = k2 + sb * alpha[1, q, 2, 0] + cb * beta[1, q, 2, 0]
-            d2 = d2 + sb * alpha[1, q, 3, 0] + cb * beta[1, q, 3, 0]
-        p = 0.0
+        return T[0, r], T[1, r], T[2, r], T[3, r], T[4, r], T[5, r], T[6, r], T[7, r], T[8, r]
+    ns = alpha.shape[1]
+    sa, ca = _sin_cos(T, G, r, i, 0, 0, ns)
+    i1 = sa * alpha[0, 0, 0, 0] + ca * beta[0, 0, 0, 0]
+    j1 = sa * alpha[0, 0, 1, 0] + ca * beta[0, 0, 1, 0]
+    k1 = sa * alpha[0, 0, 2, 0] + ca * beta[0, 0, 2, 0]
+    d1 = sa * alpha[0, 0, 3, 0] + ca * beta[0, 0, 3, 0]
+    sb, cb = _sin_cos(T, G, r, i, 1, 0, ns)
+    i2 = sb * alpha[1, 0, 0, 0] + cb * beta[1, 0, 0, 0]
+    j2 = sb * alpha[1, 0, 1, 0] + cb * beta[1, 0, 1, 0]
+    k2 = sb * alpha[1, 0, 2, 0] + cb * beta[1, 0, 2, 0]
+    d2 = sb * alpha[1, 0, 3, 0] + cb * beta[1, 0, 3, 0]
+    p = sa * (sb * Q[0, 0, 0] + cb * Q[0, 0, 1]) + ca * (sb * Q[0, 0, 2] + cb * Q[0, 0, 3])
+    for q in range(1, ns):
+        sa, ca = _sin_cos(T, G, r, i, 0, q, ns)
+        sb, cb = _sin_cos(T, G, r, i, 1, q, ns)
+        i1 = i1 + sa * alpha[0, q, 0, 0] + ca * beta[0, q, 0, 0]
+        j1 = j1 + sa * alpha[0, q, 1, 0] + ca * beta[0, q, 1, 0]
+        k1 = k1 + sa * alpha[0, q, 2, 0] + ca * beta[0, q, 2, 0]
+        d1 = d1 + sa * alpha[0, q, 3, 0] + ca * beta[0, q, 3, 0]
+        i2 = i2 + sb * alpha[1, q, 0, 0] + cb * beta[1, q, 0, 0]
+        j2 = j2 + sb * alpha[1, q, 1, 0] + cb * beta[1, q, 1, 0]
+        k2 = k2 + sb * alpha[1, q, 2, 0] + cb * beta[1, q, 2, 0]
+        d2 = d2 + sb * alpha[1, q, 3, 0] + cb * beta[1, q, 3, 0]
+    if ns > 1:  # P's double sum, in combine's order (q outer, r inner; the (0, 0) term is above)
+        p0 = p
         for q in range(ns):
-            sa, ca = s0[0, q], c0[0, q]
+            sa, ca = _sin_cos(T, G, r, i, 0, q, ns)
             for rr in range(ns):
-                sb, cb = s0[1, rr], c0[1, rr]
-                term = sa * (sb * Q[q, rr, 0] + cb * Q[q, rr, 1]) + ca * (sb * Q[q, rr, 2] + cb * Q[q, rr, 3])
-                p = term if (q == 0 and rr == 0) else p + term
+                if q == 0 and rr == 0:
+                    p = p0
+                    continue
+                sb, cb = _sin_cos(T, G, r, i, 1, rr, ns)
+                p = p + (sa * (sb * Q[q, rr, 0] + cb * Q[q, rr, 1]) + ca * (sb * Q[q, rr, 2] + cb * Q[q, rr, 3]))
     return i1, j1, k1, d1, i2, j2, k2, d2, p
 
 
@@ -234,7 +241,7 @@ if AVAILABLE:
     _compile = compile_with
     inline_jit = _inline
 
-    _moments = _inline(_moments_py)
+    _moments = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py))
     _chunk_jit = _compile(_chunk_py, _moments=_moments)
     _outcome_c = compile_with(_outcome, inline=True, _error_terms=_inline(_error_terms), _cost=_inline(_cost))
     _kernels = {
