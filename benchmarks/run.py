@@ -1,6 +1,7 @@
 """Benchmarks: chained-env against Gymnasium's CartPole, on this machine, in one run.
 
     python -m benchmarks.run                  # full run, writes docs/results/speed.md
+    python -m benchmarks.run --update-docs    # ... and the ratios table of README.md and docs/speed.md
     python -m benchmarks.run --quick --out /tmp/speed.md
 
 Every speed is measured against a peer in the same run, interleaved (ours, CartPole, ours, ...),
@@ -419,6 +420,63 @@ def to_markdown(res: Results, argv: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _ratio(res: Results, section: str, case: str) -> str:
+    for r in res.rows:
+        if r.section == section and r.case.startswith(case) and r.ratio is not None:
+            return f"{r.ratio:.2f}x"
+    return "-"
+
+
+def summary_markdown(res: Results, sizes) -> str:
+    """The ratios table that ``--update-docs`` puts into README.md and docs/speed.md."""
+    one = "single env (gym.make)"
+    lines = [
+        "| ours / CartPole (same run) | numba (default) | `backend='numpy'` |",
+        "|---|---:|---:|",
+        f"| single env, `gym.make`, random actions (short episodes: resets count) | **{_ratio(res, one, 'random actions (numba')}** "
+        f"| {_ratio(res, one, 'random actions (backend')} |",
+        f"| single env, zero action (long episodes: the step itself) | **{_ratio(res, one, 'zero action, long episodes (numba')}** "
+        f"| {_ratio(res, one, 'zero action, long episodes (backend')} |",
+    ]
+    for kind, label in (("random actions", "random actions"), ("zero action, long episodes", "zero action")):
+        fast = " / ".join(_ratio(res, f"vector env, N = {n}", f"{kind} (numba") for n in sizes)
+        slow = " / ".join(_ratio(res, f"vector env, N = {n}", f"{kind} (backend") for n in sizes)
+        lines.append(f"| vector env, N = {' / '.join(map(str, sizes))}, {label} | **{fast}** | {slow} |")
+    big = f"vector env, N = {max(sizes)}"
+    lines.append(
+        f"| `FixedTimeExpert` + vector env closed loop, N = {max(sizes)} | **{_ratio(res, big, 'FixedTimeExpert closed loop (numba')}** "
+        f"| {_ratio(res, big, 'FixedTimeExpert closed loop (backend')} |"
+    )
+    lines.append(f"| `ImplicitFixedTimeExpert` (numpy) + vector env closed loop, N = {max(sizes)} | "
+                 f"{_ratio(res, big, 'ImplicitFixedTimeExpert closed loop')} | |")
+    acc = " / ".join(f"{v['max']:.1e}" for v in res.accuracy.values())
+    dts = " / ".join(f"{v['dt']:g}" for v in res.accuracy.values())
+    lines.append(f"| physics: max relative one-step error vs `solve_ivp` DOP853 (rtol 1e-12), dt = {dts} | {acc} | |")
+    m, mn = res.memory.get("rss"), res.memory.get("rss (numpy)")
+    if m or mn:
+        n = (m or mn)["n"]
+        cell = lambda v: "-" if not v else f"{v['peak_rss_mb']:.0f} MB"  # noqa: E731
+        lines.append(f"| memory: peak RSS of a process running the vector env at N = {n} (104 B of state per env) | {cell(m)} | {cell(mn)} |")
+    fs = res.memory.get("first step (numba)")
+    if fs:
+        lines.append(
+            f"| start-up: first vector / scalar step of a process (numba compiles) | {fs['vector_first_step_s']:.1f} s / "
+            f"{fs['scalar_first_step_s']:.1f} s | |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def update_docs(res: Results, sizes) -> None:
+    table = summary_markdown(res, sizes)
+    for path in (ROOT / "README.md", ROOT / "docs" / "speed.md"):
+        text = path.read_text()
+        begin, end = "<!-- speed-table:begin -->", "<!-- speed-table:end -->"
+        if begin in text and end in text:
+            head, rest = text.split(begin, 1)
+            path.write_text(head + begin + "\n" + table + end + rest.split(end, 1)[1])
+            print(f"updated {path}")
+
+
 def print_table(res: Results) -> None:
     try:
         from rich.console import Console
@@ -449,6 +507,7 @@ def main(argv: list[str] | None = None) -> Results:
     ap.add_argument("--memory-n", type=int, default=65536, help="N for the peak-RSS measurement")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory section")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="markdown report to write")
+    ap.add_argument("--update-docs", action="store_true", help="write the ratios table into README.md and docs/speed.md")
     args = ap.parse_args(argv)
     single_steps, vector_budget, acc_n, mem_steps, trace_steps = 40_000, 400_000, 64, 100, 2000
     if args.quick:
@@ -466,6 +525,8 @@ def main(argv: list[str] | None = None) -> Results:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(to_markdown(res, argv))
     print(f"wrote {args.out}")
+    if args.update_docs:
+        update_docs(res, args.sizes)
     return res
 
 

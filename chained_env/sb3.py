@@ -154,7 +154,7 @@ def make_sb3_vec_env(num_envs: int = 8, seed: int | None = None, info_keys: Iter
     :param num_envs: envs in the batch, >= 1.
     :param seed: if given, env ``i`` is seeded with ``seed + i`` at the first reset (SB3's convention).
     :param info_keys: see :class:`GymnasiumVecEnvToSB3`.
-    :param kwargs: ``preset`` or any :class:`chained_env.EnvParams` field.
+    :param kwargs: ``preset``, ``backend`` or any :class:`chained_env.EnvParams` field.
     """
     venv = GymnasiumVecEnvToSB3(ChainedTrackingVectorEnv(num_envs, autoreset_mode="SameStep", **kwargs), info_keys)
     if seed is not None:
