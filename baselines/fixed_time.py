@@ -167,12 +167,13 @@ class FixedTimeExpert(FixedTimeBase):
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation
-        if self._compiled is not None and type(obs) is np.ndarray and obs.ndim == 2 and obs.shape[1] >= OBS_DIM:
+        if self._compiled is not None and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM:
             if obs.dtype not in (np.float32, np.float64):
                 obs = obs.astype(np.float64)
-            a = np.empty((obs.shape[0], 2))
-            self._compiled(obs, self._law_args, self.u_max, a, True)  # the law and the clip in one pass
-            return a, None
+            batch = obs.reshape(-1, obs.shape[-1])
+            a = np.empty((batch.shape[0], 2))
+            self._compiled(batch, self._law_args, self.u_max, a, True)  # the law and the clip in one pass
+            return (a[0] if obs.ndim == 1 else a), None
         return super().predict(observation, state, episode_start, deterministic)
 
     def control(self, obs, state=None, episode_start=None):
