@@ -433,10 +433,15 @@ def summary_markdown(res: Results, sizes) -> str:
     lines = [
         "| ours / CartPole (same run) | numba (default) | `backend='numpy'` |",
         "|---|---:|---:|",
-        f"| single env, `gym.make`, random actions (short episodes: resets count) | **{_ratio(res, one, 'random actions (numba')}** "
-        f"| {_ratio(res, one, 'random actions (backend')} |",
-        f"| single env, zero action (long episodes: the step itself) | **{_ratio(res, one, 'zero action, long episodes (numba')}** "
-        f"| {_ratio(res, one, 'zero action, long episodes (backend')} |",
+        (
+            f"| single env, `gym.make`, random actions (short episodes: resets count) "
+            f"| **{_ratio(res, one, 'random actions (numba')}** | {_ratio(res, one, 'random actions (backend')} |"
+        ),
+        (
+            f"| single env, zero action (long episodes: the step itself) "
+            f"| **{_ratio(res, one, 'zero action, long episodes (numba')}** "
+            f"| {_ratio(res, one, 'zero action, long episodes (backend')} |"
+        ),
     ]
     for kind, label in (("random actions", "random actions"), ("zero action, long episodes", "zero action")):
         fast = " / ".join(_ratio(res, f"vector env, N = {n}", f"{kind} (numba") for n in sizes)
@@ -455,7 +460,9 @@ def summary_markdown(res: Results, sizes) -> str:
     m, mn = res.memory.get("rss"), res.memory.get("rss (numpy)")
     if m or mn:
         n = (m or mn)["n"]
-        cell = lambda v: "-" if not v else f"{v['peak_rss_mb']:.0f} MB"  # noqa: E731
+        def cell(v):
+            return "-" if not v else f"{v['peak_rss_mb']:.0f} MB"
+
         lines.append(f"| memory: peak RSS of a process running the vector env at N = {n} (104 B of state per env) | {cell(m)} | {cell(mn)} |")
     fs = res.memory.get("first step (numba)")
     if fs:

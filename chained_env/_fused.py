@@ -1,17 +1,19 @@
-"""Optional compiled step of the tabulated vector env (numba): one pass over the envs.
+"""Optional compiled (numba) paths of the tabulated envs: the vector step as one loop over the envs,
+the scalar step as one call, the resets' draws and fill, and :func:`compile_with` for the experts.
 
 The numpy path of :meth:`chained_env.core.TrackingCore.step` runs every operation as its own pass
-over ``n`` envs (about fifty of them). This module runs the same step as one loop, compiled by
-numba, calling the *same* kernel functions, compiled from their own source:
-:func:`chained_env.dynamics.zoh_update` (the exact zero-order-hold step) and
-``chained_env.core._outcome`` (errors, the error bound, the reward: ``_error_terms``, ``_cost``). What is written here is the loop,
+over ``n`` envs (about fifty of them). Here the same step is one compiled loop that calls the
+*same* kernel functions, compiled from their own source: :func:`chained_env.dynamics.zoh_update`
+(the exact zero-order-hold step) and ``chained_env.core._outcome`` (the errors, the error-bound
+test and the reward, through ``_error_terms`` and ``_cost``). What is written here is the loop,
 the table lookups and the sum-of-sines recombination of
-``chained_env.core._DisturbanceTable.combine``, with the same IEEE operations in the same order,
-so both paths give bitwise the same numbers (``tests/test_fused.py`` checks it on every mode).
+``chained_env.core._DisturbanceTable.combine`` for one env and one row, with the same IEEE
+operations in the same order, so all paths give bitwise the same numbers (tests/test_fused.py).
 numba compiles without ``fastmath``: no reassociation, no fused multiply-add.
 
-Import never fails: without numba, :data:`AVAILABLE` is false and the env uses numpy. The set
-``CHAINED_ENV_BACKEND=numpy`` forces the numpy path (for comparisons and debugging).
+Import never fails: without numba, :data:`AVAILABLE` is false and everything runs on numpy.
+``backend="numpy"`` on an env, or ``CHAINED_ENV_BACKEND=numpy`` in the environment, forces the
+numpy path (for comparisons and debugging).
 """
 
 from __future__ import annotations
@@ -23,7 +25,10 @@ import numpy as np
 from .core import _cost, _error_terms, _observed_error, _outcome, _sq_norm4, _start
 from .dynamics import zoh_update
 
-__all__ = ["AVAILABLE", "BACKENDS", "draw_resets", "moment_chunk", "resolve_backend", "state_addresses", "vector_step"]
+__all__ = [
+    "AVAILABLE", "BACKENDS", "compile_with", "draw_resets", "moment_chunk", "reset_fill", "resolve_backend",
+    "scalar_step", "state_addresses", "vector_step",
+]
 
 BACKENDS = ("auto", "numba", "numpy")
 
@@ -60,12 +65,12 @@ def _sin_cos_py(T, G, r, i, c, q, ns):
     return sv * cp + cv * sp, cv * cp - sv * sp
 
 
-def _moments_py(mode, T, r, G, i, alpha, beta, Q, s0, c0):
+def _moments_py(mode, T, r, G, i, alpha, beta, Q):
     """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of table row ``r`` for env ``i`` (column of ``G``).
 
     ``_DisturbanceTable.combine`` for one env and one row: the same operations in the same order
     (``sin, cos`` of each sinusoid are recomputed where needed rather than stored: cheaper than a
-    round trip through memory). ``s0, c0`` are unused (kept for the signature).
+    round trip through memory).
     """
     if mode == 0:
         return T[0, r], T[1, r], T[2, r], T[3, r], T[4, r], T[5, r], T[6, r], T[7, r], T[8, r]
@@ -105,13 +110,14 @@ def _moments_py(mode, T, r, G, i, alpha, beta, Q, s0, c0):
     return i1, j1, k1, d1, i2, j2, k2, d2, p
 
 
+_sin_cos = _sin_cos_py  # plain Python until compiled below (the kernels can run uncompiled, for debugging)
+_moments = _moments_py
+
+
 def _chunk_py(mode, T, r0, G, alpha, beta, Q, out):
     """``out[j] = _moments(row r0 + j)`` for env 0 of ``G``: the scalar core's table chunks."""
-    ns = alpha.shape[1]
-    s0 = np.empty((2, ns))
-    c0 = np.empty((2, ns))
     for j in range(out.shape[0]):
-        m = _moments(mode, T, r0 + j, G, 0, alpha, beta, Q, s0, c0)
+        m = _moments(mode, T, r0 + j, G, 0, alpha, beta, Q)
         for c in range(9):
             out[j, c] = m[c]
 
@@ -133,9 +139,6 @@ def _step_py(
     n = X.shape[1]
     h, h2_2, h3_3 = hc
     u1max, u2max = u_max[0], u_max[1]
-    ns = alpha.shape[1]
-    s0 = np.empty((2, ns))
-    c0 = np.empty((2, ns))
     bad_actions = 0
     ended = 0
     k_max = 0
@@ -154,7 +157,7 @@ def _step_py(
         go = active[i] != 0
         for j in range(S):
             r = k0 * S + j
-            i1, j1, k1, d1, i2, j2, k2, d2, p = _moments(mode, T, r, G, i, alpha, beta, Q, s0, c0)
+            i1, j1, k1, d1, i2, j2, k2, d2, p = _moments(mode, T, r, G, i, alpha, beta, Q)
             if j == 0:
                 d_out[i, 0] = d1
                 d_out[i, 1] = d2
@@ -206,12 +209,9 @@ def _scalar_step_py(action, x1, x2, x3, x4, k0, ap1, ap2, mode, S, T, G, alpha, 
     a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)  # noqa: FURB136
     u1 = a1 * fc[3]
     u2 = a2 * fc[4]
-    ns = alpha.shape[1]
-    s0 = np.empty((2, ns))
-    c0 = np.empty((2, ns))
     d1 = d2 = 0.0
     for j in range(S):
-        i1, j1, k1, dj1, i2, j2, k2, dj2, p = _moments(mode, T, k0 * S + j, G, 0, alpha, beta, Q, s0, c0)
+        i1, j1, k1, dj1, i2, j2, k2, dj2, p = _moments(mode, T, k0 * S + j, G, 0, alpha, beta, Q)
         if j == 0:
             d1, d2 = dj1, dj2
         x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, fc[0], fc[1], fc[2], i1, i2, j1, j2, k1, k2, p)
@@ -232,17 +232,17 @@ def _scalar_step_py(action, x1, x2, x3, x4, k0, ap1, ap2, mode, S, T, G, alpha, 
 if AVAILABLE:
     _jit = numba.njit(cache=False, nogil=True, error_model="numpy")
     _inline = numba.njit(nogil=True, error_model="numpy", inline="always")
+
     def compile_with(fn, inline: bool = False, **kernels):
         """``fn`` compiled with the global names in ``kernels`` bound to compiled functions: the same
         source as the numpy path, with its callees swapped for their compiled selves."""
         rebound = type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__, fn.__defaults__)
         return (_inline if inline else _jit)(rebound)
 
-    _compile = compile_with
     inline_jit = _inline
 
     _moments = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py))
-    _chunk_jit = _compile(_chunk_py, _moments=_moments)
+    _chunk_jit = compile_with(_chunk_py, _moments=_moments)
     _outcome_c = compile_with(_outcome, inline=True, _error_terms=_inline(_error_terms), _cost=_inline(_cost))
     _kernels = {
         "zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments,
@@ -251,7 +251,7 @@ if AVAILABLE:
     _step_jit = compile_with(_step_py, **_kernels)
     scalar_step = compile_with(_scalar_step_py, **_kernels)
 else:  # pragma: no cover
-    _step_jit = scalar_step = None
+    _step_jit = scalar_step = compile_with = inline_jit = None
 
 
 def vector_step(*args):
@@ -343,10 +343,10 @@ if AVAILABLE:
 
     _KI, _WI, _FI = (np.ascontiguousarray(a) for a in (_zc.ki_double, _zc.wi_double, _zc.fi_double))
     _NOR_R, _NOR_INV_R = float(_zc.ziggurat_nor_r), float(_zc.ziggurat_nor_inv_r)
-    _probe = np.random.PCG64(0).ctypes
-    _next_uint64, _next_double = _probe.next_uint64, _probe.next_double  # the same C functions for every PCG64
+    _PROBE = np.random.PCG64(0)  # kept alive with its ctypes interface
+    _next_uint64, _next_double = _PROBE.ctypes.next_uint64, _PROBE.ctypes.next_double  # the same C functions for every PCG64
     _normal = _jit(_normal_py)
-    _draw_jit = _compile(_draw_py, _normal=_normal)
+    _draw_jit = compile_with(_draw_py, _normal=_normal)
     reset_fill = compile_with(_reset_fill_py, _sq_norm4=_inline(_sq_norm4), _start=_inline(_start))
 else:  # pragma: no cover
     reset_fill = None

@@ -146,7 +146,7 @@ def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc)
 def _observed_error(v, lo, hi):
     """One observed error of a row that broke the bound (a float): NaN to ``hi``, then clipped into
     ``[lo, hi]``, as :meth:`TrackingCore._error_obs` does on arrays (for the compiled steps)."""
-    if v != v:
+    if math.isnan(v):
         return hi
     return lo if v < lo else (hi if v > hi else v)  # noqa: FURB136 (NaN handled above; same as np.clip)
 
@@ -815,7 +815,7 @@ class FastScalarCore(TrackingCore):
                 self._chunk = _fused.moment_chunk
             if self._noise is None:
                 self._sstep = _fused.scalar_step
-                mode, _, alpha, beta, Q, costc, _, dt, e_max, _, _ = self._fused_constants()
+                mode, _, alpha, beta, Q, costc, _, _, e_max, _, _ = self._fused_constants()
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
                 self._s_consts = (fc, self.n_steps, costc)

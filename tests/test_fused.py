@@ -234,7 +234,7 @@ def test_stepping_past_the_tables_and_mixed_action_types():
     """Past the horizon (autoreset disabled) the compiled step hands over to numpy, and actions that
     are not float arrays (lists) take the numpy path; both backends agree throughout."""
     n = 5
-    kw = dict(horizon=0.3, autoreset_mode="Disabled")
+    kw = {"horizon": 0.3, "autoreset_mode": "Disabled"}
     envs = [ChainedTrackingVectorEnv(n, backend=b, **kw) for b in ("numba", "numpy")]
     for env in envs:
         env.reset(seed=2)
@@ -260,7 +260,7 @@ def test_huge_errors_end_with_clipped_observations(u_max, reason):
     import warnings
 
     n = 4
-    kw = dict(u_max=(u_max, u_max), e_max=1e30)
+    kw = {"u_max": (u_max, u_max), "e_max": 1e30}
     envs = [ChainedTrackingVectorEnv(n, backend=b, **kw) for b in ("numba", "numpy")]
     for env in envs:
         env.reset(seed=0)
