@@ -22,7 +22,7 @@ import os
 
 import numpy as np
 
-from .core import _cost, _error_terms, _observed_error, _outcome, _sq_norm4, _start
+from .core import _cost, _error_terms, _errors, _observed_error, _outcome, _sq_norm4, _start
 from .dynamics import zoh_update
 
 __all__ = [
@@ -243,7 +243,9 @@ if AVAILABLE:
 
     _moments = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py))
     _chunk_jit = compile_with(_chunk_py, _moments=_moments)
-    _outcome_c = compile_with(_outcome, inline=True, _error_terms=_inline(_error_terms), _cost=_inline(_cost))
+    _outcome_c = compile_with(
+        _outcome, inline=True, _errors=_inline(_errors), _error_terms=_inline(_error_terms), _cost=_inline(_cost)
+    )
     _kernels = {
         "zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments,
         "_observed_error": _inline(_observed_error),

@@ -129,15 +129,21 @@ def _cost(f1, f2, f3, f4, r1, r2, da1, da2, w_e, w_u, w_r):
     return c
 
 
-def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc):
-    """``(e1, e2, e3, e4, ok, r)`` of a step that ended at ``x`` with reference ``x_ref``: the errors,
-    whether all ``|e_i| <= e_max`` (false for NaN), and the running reward ``r = -cost`` (the caller
-    applies the termination rule where not ``ok``). Floats or arrays alike; the scalar, vector and
-    compiled steps all call this one function."""
-    scales, w_e, w_u, w_r = costc
+def _errors(x1, x2, x3, x4, xr1, xr2, xr3, xr4, e_max):
+    """``(e1, e2, e3, e4, ae1, ae2, ae3, ae4, ok)``: the errors, their sizes, and whether all
+    ``|e_i| <= e_max`` (false for NaN). Floats or arrays alike."""
     e1, e2, e3, e4 = x1 - xr1, x2 - xr2, x3 - xr3, x4 - xr4
     ae1, ae2, ae3, ae4 = abs(e1), abs(e2), abs(e3), abs(e4)
-    ok = (ae1 <= e_max) & (ae2 <= e_max) & (ae3 <= e_max) & (ae4 <= e_max)
+    return e1, e2, e3, e4, ae1, ae2, ae3, ae4, (ae1 <= e_max) & (ae2 <= e_max) & (ae3 <= e_max) & (ae4 <= e_max)
+
+
+def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc):
+    """``(e1, e2, e3, e4, ok, r)`` of a step that ended at ``x`` with reference ``x_ref``: the errors
+    and the bound (:func:`_errors`), and the running reward ``r = -cost`` (the caller applies the
+    termination rule where not ``ok``). Floats or arrays alike; the scalar, vector and compiled
+    steps all call this one function."""
+    scales, w_e, w_u, w_r = costc
+    e1, e2, e3, e4, ae1, ae2, ae3, ae4, ok = _errors(x1, x2, x3, x4, xr1, xr2, xr3, xr4, e_max)
     f1, f2 = _error_terms(ae1, scales), _error_terms(ae2, scales)
     f3, f4 = _error_terms(ae3, scales), _error_terms(ae4, scales)
     return e1, e2, e3, e4, ok, -_cost(f1, f2, f3, f4, a1, a2, a1 - ap1, a2 - ap2, w_e, w_u, w_r)
@@ -814,7 +820,7 @@ class FastScalarCore(TrackingCore):
             if d.mode == "phases":
                 self._chunk = _fused.moment_chunk
             if self._noise is None:
-                self._sstep = _fused.scalar_step
+                self._sstep, self._chunk_fn = _fused.scalar_step, _fused.moment_chunk
                 mode, _, alpha, beta, Q, costc, _, _, e_max, _, _ = self._fused_constants()
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
@@ -909,7 +915,9 @@ class FastScalarCore(TrackingCore):
         self._ap = (0.0, 0.0)
         if phase is not None:
             self._phase = phase
-            self._gcol = self._dist.coefficients(phase)
+            # = self._dist.coefficients(phase) for one env: cos p then sin p, channel-major
+            ph = phase.reshape(-1)
+            self._gcol = np.concatenate([np.cos(ph), np.sin(ph)])[:, None]
             self._mc0 = -_CHUNK  # the coefficients changed: refill
 
     def _ref_now(self, k: int) -> list:
@@ -939,7 +947,7 @@ class FastScalarCore(TrackingCore):
         noisy = noise_rows is None or 0 in noise_rows
         k, (x1, x2, x3, x4) = self._kk, self._xs
         ref = self._ref_now(k)
-        e1, e2, e3, e4, ok, _ = _outcome(x1, x2, x3, x4, *ref[:4], 0.0, 0.0, 0.0, 0.0, self._e_max, self._costc)
+        e1, e2, e3, e4, *_, ok = _errors(x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], self._e_max)
         obs, info = self._emit(k, ref, x1, x2, x3, x4, 0.0, 0.0, 0.0, 0.0, e1, e2, e3, e4, ok, rngs, noisy)
         del info["u"], info["d"]
         return obs, info
@@ -948,7 +956,13 @@ class FastScalarCore(TrackingCore):
         raise TypeError("observe_rows is for batched cores")
 
     def disturbance_now(self) -> np.ndarray:
-        chunk, c = self._moment_rows(self._kk)
+        k = self._kk
+        if self._sstep is not None and k < self._s_klimit:  # one row, not a chunk (the compiled step reads no chunks)
+            mode, S, T, alpha, beta, Q, _, _ = self._s_tables
+            G = self._gcol if self._s_gfixed is None else self._s_gfixed
+            m = self._chunk_fn(mode, T, k * S, 1, G, alpha, beta, Q)[0]
+            return np.array([m[3], m[7]])
+        chunk, c = self._moment_rows(k)
         return np.array([chunk[c][3], chunk[c][7]])
 
     def _step_compiled(self, action):

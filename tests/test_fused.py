@@ -31,7 +31,7 @@ def _assert_same_info(ia, ib, where):
     for key, va in ia.items():
         vb = ib[key]
         if key == "termination_reason":
-            assert list(va) == list(vb), where
+            assert (list(va) if isinstance(va, np.ndarray) else va) == (list(vb) if isinstance(vb, np.ndarray) else vb), where
         elif key == "final_obs":
             for oa, ob in zip(va, vb):
                 assert (oa is None and ob is None) or np.array_equal(oa, ob), where
@@ -153,6 +153,7 @@ def test_scalar_env_numba_equals_numpy(config):
     for ep in range(4):
         outs = [e.reset(seed=ep) for e in envs]
         np.testing.assert_array_equal(outs[0][0], outs[1][0])
+        _assert_same_info(outs[0][1], outs[1][1], f"reset {ep}")  # d at t = 0 included
         for k in range(300):
             a = (rng.uniform(-1, 1, 2) * (1.0 if ep == 0 else 0.05)).astype(np.float32)
             out = [e.step(a) for e in envs]
