@@ -124,7 +124,7 @@ def _chunk_py(mode, T, r0, G, alpha, beta, Q, out):
 
 def _step_py(
     X, K, A_prev, action, active, mode, S, T, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, e_bounds, n_steps, costc,
-    Xn, Kn, A_out, obs, reward, term_out, trunc_out, t_out, x_out, xr_out, e_out, u_out, d_out,
+    Xn, Kn, A_out, obs, reward, term_out, trunc_out, why_out, t_out, x_out, xr_out, e_out, u_out, d_out,
 ):
     """One step of every env (the loop that numba compiles; callable as plain Python for debugging).
 
@@ -132,7 +132,8 @@ def _step_py(
     ``alpha, beta (2, ns, 4, 1)``, ``Q (ns, ns, 4)``). ``active[i] == 0`` holds env ``i`` (autoreset).
     Reads ``X (4, n), K, A_prev (2, n)`` and writes the next ones to ``Xn, Kn, A_out`` (so a rejected
     action changes nothing), the outputs to the rest (``terminated`` where the error bound is
-    broken; ``truncated`` where ``kn >= n_steps`` and not terminated). Returns ``(bad_actions,
+    broken; ``truncated`` where ``kn >= n_steps`` and not terminated; ``why_out`` 0, 1, 2 for no
+    termination, ``"error_bound"``, ``"non_finite"``). Returns ``(bad_actions,
     ended, k_max)``: the number of non-finite actions (if any, the outputs are not to be used), of
     terminated envs, and the largest new step count.
     """
@@ -168,11 +169,20 @@ def _step_py(
         Xn[0, i], Xn[1, i], Xn[2, i], Xn[3, i] = x1, x2, x3, x4
         xr1, xr2, xr3, xr4 = R[0, kn], R[1, kn], R[2, kn], R[3, kn]
         e1, e2, e3, e4, ok, rew = _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, A_prev[0, i], A_prev[1, i], e_max, costc)
-        term_out[i] = not ok
-        trunc_out[i] = ok and kn >= n_steps
-        ended += not ok
         k_max = max(k_max, kn)
-        reward[i] = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
+        if not go:  # held (just reset): the step reports the reset observation, reward 0, no flags
+            term_out[i] = trunc_out[i] = False
+            reward[i] = 0.0
+            why_out[i] = 0
+        else:
+            term_out[i] = not ok
+            trunc_out[i] = ok and kn >= n_steps
+            ended += not ok
+            reward[i] = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
+            if ok:
+                why_out[i] = 0
+            else:
+                why_out[i] = 1 if np.isfinite(x1) and np.isfinite(x2) and np.isfinite(x3) and np.isfinite(x4) else 2
         if ok:
             obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4
         else:  # beyond the bound, the observation's errors are clipped (NaN to the upper bound)
@@ -186,7 +196,7 @@ def _step_py(
         x_out[i, 0], x_out[i, 1], x_out[i, 2], x_out[i, 3] = x1, x2, x3, x4
         xr_out[i, 0], xr_out[i, 1], xr_out[i, 2], xr_out[i, 3] = xr1, xr2, xr3, xr4
         e_out[i, 0], e_out[i, 1], e_out[i, 2], e_out[i, 3] = e1, e2, e3, e4
-        u_out[i, 0], u_out[i, 1] = u1, u2
+        u_out[i, 0], u_out[i, 1] = (u1, u2) if go else (0.0, 0.0)
         if go:
             A_out[0, i], A_out[1, i] = a1, a2
         else:

@@ -65,6 +65,7 @@ RESET_OPTIONS = ("x0", "e0")
 #: Longest time grid that is tabulated (rows = (n_steps + 1) * substeps); beyond it, per-step evaluation.
 TABLE_ROWS_MAX = 1 << 17
 _CHUNK = 64  # grid rows the scalar fast path turns into Python floats at a time
+_REASONS = np.array([None, "error_bound", "non_finite"], dtype=object)  # termination_reason by code
 _TWO_PI = 2.0 * np.pi
 
 
@@ -709,22 +710,20 @@ class TrackingCore:
         act = ones if active is None else np.ascontiguousarray(active, dtype=np.uint8)
         Xn, Kn, A = np.empty((4, n)), np.empty(n, dtype=np.int64), np.empty((2, n))
         obs, reward = np.empty((n, 9), dtype=np.float32), np.empty(n)
-        terminated, truncated = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
+        terminated, truncated, why = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n, dtype=np.uint8)
         t, x, x_ref, e = np.empty(n), np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
         u, dd = np.empty((n, 2)), np.empty((n, 2))
         bad_actions, ended, self._k_bound = vector_step(
             self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64), act, mode, S, d.T,
             self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
-            self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, obs, reward, terminated, truncated, t, x, x_ref,
-            e, u, dd,
+            self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, obs, reward, terminated, truncated, why, t, x,
+            x_ref, e, u, dd,
         )
         if bad_actions:
             self._k_bound = int(self._k.max())
             check_action(action, self.batch_shape)  # raises with the usual message
-        reason = np.empty(n, dtype=object)  # all None
-        if ended:  # (the kernel has clipped their observed errors)
-            bad = np.flatnonzero(terminated)
-            reason[bad] = np.where(np.isfinite(x[bad]).all(axis=1), "error_bound", "non_finite")
+        # (the kernel has clipped the observed errors of the ended envs, and coded their reasons)
+        reason = _REASONS.take(why) if ended else np.empty(n, dtype=object)
         self.X, self._k, self.A_prev = Xn, Kn, A
         info = {"t": t, "x": x, "x_ref": x_ref, "e": e, "u": u, "d": dd, "termination_reason": reason}
         return obs, reward, terminated, truncated, info
@@ -734,8 +733,8 @@ class TrackingCore:
 
         ``info`` has ``t, x, x_ref, e, u, d`` and ``termination_reason`` (object: ``None``,
         ``"error_bound"`` or ``"non_finite"``). Envs where the boolean array ``active`` is false keep
-        their state and time (the vector env resets them just before: their outputs are then the
-        reset observation; reward, flags and ``u`` are the caller's to overwrite).
+        their state and time (the vector env resets them just before, for a NextStep autoreset):
+        their outputs are the reset observation, reward 0, no flags, ``u = 0`` and no reason.
         """
         if self._fused is not None:
             out = self._step_fused(action, active)
@@ -781,6 +780,14 @@ class TrackingCore:
         self._k_bound += 1  # (a step adds at most one to any k)
         self.A_prev = A if active is None else np.where(active, A, self.A_prev)
         info = {"t": kn * p.dt, "x": Xn.T.copy(), "x_ref": x_ref.T, "e": E.T, "u": U.T, "d": D.T, "termination_reason": reason}
+        if active is not None and not active.all():  # held envs (just reset): as the compiled step reports them
+            held = ~active
+            info["u"] = info["u"].copy()
+            info["u"][held] = 0.0
+            reason[held] = None
+            reward[held] = 0.0
+            terminated[held] = False
+            truncated[held] = False
         obs = O.T
         if self._single:
             info = {k: v[0] for k, v in info.items()}

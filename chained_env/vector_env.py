@@ -140,14 +140,9 @@ class ChainedTrackingVectorEnv(VectorEnv):
         if self._mode == AutoresetMode.NEXT_STEP and self._autoreset.any():
             # Envs that ended last step are reset by this step instead of advanced (as SyncVectorEnv):
             # reset them first, then one batched step that holds them (active = False) observes them.
-            rows = np.flatnonzero(self._autoreset)
-            core.reset_rows(rows, rngs)
+            core.reset_rows(np.flatnonzero(self._autoreset), rngs)
+            # Held envs report reward 0, no flags, u = 0 (TrackingCore.step, both backends).
             obs, reward, terminated, truncated, info = core.step(actions, rngs, active=~self._autoreset)
-            info["u"][rows] = 0.0
-            info["termination_reason"][rows] = None
-            reward[rows] = 0.0
-            terminated[rows] = False
-            truncated[rows] = False
         else:
             obs, reward, terminated, truncated, info = core.step(actions, rngs)
         done = terminated | truncated
