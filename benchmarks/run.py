@@ -115,6 +115,9 @@ def _best_interleaved(fns: dict, repeats: int) -> dict:
 
 # -- sections ------------------------------------------------------------------------------------------
 def bench_single(res: Results, steps: int, repeats: int) -> None:
+    # Twice the repeats on half the steps: the same time, interleaved more finely (a slow stretch of
+    # the shared machine then spoils fewer of one case's repeats).
+    steps, repeats = max(1, steps // 2), 2 * repeats
     ours, peer = gym.make("ChainedTracking-v0"), gym.make("CartPole-v1")
     slow = gym.make("ChainedTracking-v0", backend="numpy")
     ours.action_space.seed(0)
