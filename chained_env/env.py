@@ -97,7 +97,7 @@ class ChainedTrackingEnv(gym.Env):
 
     Every field of :class:`chained_env.EnvParams` is a keyword (unknown ones raise ``TypeError``,
     invalid values ``ValueError``), plus ``render_mode``, ``preset`` and ``backend`` (``"auto"``:
-    numba for the table fills when installed; ``"numpy"``; ``"numba"``: bitwise the same numbers).
+    the numba-compiled step when numba is installed, ``"numba"`` or ``"numpy"``; bitwise the same numbers).
 
     ```python
     >>> import gymnasium as gym, chained_env
