@@ -375,7 +375,7 @@ class TrackingCore:
         low[-1] = 0.0
         self.obs_high, self.obs_low = high, low
         self._low, self._high = low.astype(np.float64), high.astype(np.float64)
-        self._e_lo_f, self._e_hi_f = float(self._low[0]), float(self._high[0])
+        self._e_hi, self._e_lo = float(self._high[0]), float(self._low[0])  # the observed errors' bounds
         self._noise = np.asarray(p.obs_noise) if any(p.obs_noise) else None
         self.x0_ref = self.reference.state(0.0)
 
@@ -404,19 +404,15 @@ class TrackingCore:
             self._phase = self._G = None
         self._realized: Disturbance | None = None  # generic path: the batched realisation
         self._realized_single: Disturbance | None = None
+        from . import _fused
+
+        self._numba = _fused.resolve_backend(backend) == "numba"  # (validates the argument)
         self._fused = None
         self._addr_keep = self._addrs = None
         self._k_bound = 0  # an upper bound of max(k) (the compiled step's table check)
-        if not self._single and self._dist.mode is not None and self._ref.n_rows and self._noise is None:
-            from . import _fused
-
-            if _fused.resolve_backend(backend) == "numba":
-                self._fused = self._fused_constants()
-                self._reset_kernels = (_fused.draw_resets, _fused.reset_fill)
-        else:
-            from ._fused import resolve_backend
-
-            resolve_backend(backend)  # validates the argument
+        if self._numba and not self._single and self._dist.mode is not None and self._ref.n_rows and self._noise is None:
+            self._fused = self._fused_constants()
+            self._reset_kernels = (_fused.draw_resets, _fused.reset_fill)
         self.backend = "numba" if self._fused is not None else "numpy"
 
     # -- public state ----------------------------------------------------------------------------
@@ -513,23 +509,17 @@ class TrackingCore:
         n_uni = int(random_start) + self._n_phase_draws
         generic = self._dist.mode is None
         m = len(rows)
+        z = np.empty((m, 4))
+        w = np.empty((m, n_uni))
         realized = []
-        addrs = None if generic or self._fused is None else self._state_addresses(rngs, rows)
-        if addrs is not None:  # one compiled loop over the envs' own generators (chained_env._fused)
-            from ._fused import draw_resets
-
-            z, w = draw_resets(addrs, 4 if random_start else 0, n_uni)
-        else:
-            z = np.empty((m, 4))
-            w = np.empty((m, n_uni))
-            for j, i in enumerate(rows):
-                rng = rngs[i]
-                if random_start:
-                    z[j] = rng.standard_normal(4)
-                if n_uni:
-                    w[j] = rng.random(n_uni)
-                if generic:
-                    realized.append(self.disturbance_spec.realize(rng))
+        for j, i in enumerate(rows):
+            rng = rngs[i]
+            if random_start:
+                z[j] = rng.standard_normal(4)
+            if n_uni:
+                w[j] = rng.random(n_uni)
+            if generic:
+                realized.append(self.disturbance_spec.realize(rng))
         if start is not None:
             x0 = np.broadcast_to(start, (m, 4))
         elif random_start:
@@ -692,7 +682,7 @@ class TrackingCore:
         from ._fused import vector_step
 
         ones = np.ones(self._n, dtype=np.uint8)
-        return (mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo_f, self._e_hi_f))
+        return (mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo, self._e_hi))
 
     def _step_fused(self, action, active):
         """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
@@ -782,8 +772,7 @@ class TrackingCore:
         info = {"t": kn * p.dt, "x": Xn.T.copy(), "x_ref": x_ref.T, "e": E.T, "u": U.T, "d": D.T, "termination_reason": reason}
         if active is not None and not active.all():  # held envs (just reset): as the compiled step reports them
             held = ~active
-            info["u"] = info["u"].copy()
-            info["u"][held] = 0.0
+            info["u"][held] = 0.0  # (a view of this step's U)
             reason[held] = None
             reward[held] = 0.0
             terminated[held] = False
@@ -817,28 +806,26 @@ class FastScalarCore(TrackingCore):
         self._kk = 0
         self._ap = (0.0, 0.0)
         self._gcol = None
-        self._chunk = None  # compiled fill of the moment chunks (sum of sines, numba backend)
+        self._chunk = None  # compiled fill of moment rows (numba backend)
         self._sstep = None  # compiled step (chained_env._fused.scalar_step), numba backend without noise
-        from . import _fused
+        if self._numba:
+            from . import _fused
 
-        if _fused.resolve_backend(backend) == "numba":
             self.backend = "numba"
             d = self._dist
-            if d.mode == "phases":
-                self._chunk = _fused.moment_chunk
+            self._chunk = _fused.moment_chunk
             if self._noise is None:
-                self._sstep, self._chunk_fn = _fused.scalar_step, _fused.moment_chunk
-                mode, _, alpha, beta, Q, costc, _, _, e_max, _, _ = self._fused_constants()
+                self._sstep = _fused.scalar_step
+                mode, G, alpha, beta, Q, costc, _, _, e_max, _, _ = self._fused_constants()
+                self._gcol = G  # a placeholder for a fixed table (its combine ignores it); sines: set below
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
                 self._s_consts = (fc, self.n_steps, costc)
-                self._s_gfixed = np.zeros((1, 1)) if d.mode == "fixed" else None
                 # Steps from k < _s_klimit stay inside the tables (x_ref at k + 1, moments up to (k + 1) S).
                 self._s_klimit = min(self._ref.n_rows - 1, d.n_rows // p.substeps)
         self._u1max, self._u2max = (float(v) for v in p.u_max)
         self._e_max, self._dt, self._S = p.e_max, p.dt, p.substeps
         self._scales = self._costc[0]
-        self._e_hi, self._e_lo = float(self._high[0]), float(self._low[0])
         self._x0_ref_f, self._e0_scale_f = self.x0_ref.tolist(), self._e0_scale.tolist()
         # Every episode starts at k = 0: keep those first chunks (the moments' only while they do
         # not depend on the env's coefficients).
@@ -868,7 +855,7 @@ class FastScalarCore(TrackingCore):
         if r < d.n_rows:  # never mix table rows with evaluated ones: the table's rounding is the batched core's
             length = min(length, d.n_rows - r)
         stop = r + length
-        if stop <= d.n_rows and self._chunk is not None:
+        if stop <= d.n_rows and self._chunk is not None and d.mode == "phases":
             return self._chunk(1, d.T, r, stop - r, self._gcol, d.alpha, d.beta, d.Q).tolist()
         if stop <= d.n_rows:
             m1, m2, pp = d.combine(d.T[:, r:stop], self._gcol)
@@ -966,8 +953,7 @@ class FastScalarCore(TrackingCore):
         k = self._kk
         if self._sstep is not None and k < self._s_klimit:  # one row, not a chunk (the compiled step reads no chunks)
             mode, S, T, alpha, beta, Q, _, _ = self._s_tables
-            G = self._gcol if self._s_gfixed is None else self._s_gfixed
-            m = self._chunk_fn(mode, T, k * S, 1, G, alpha, beta, Q)[0]
+            m = self._chunk(mode, T, k * S, 1, self._gcol, alpha, beta, Q)[0]
             return np.array([m[3], m[7]])
         chunk, c = self._moment_rows(k)
         return np.array([chunk[c][3], chunk[c][7]])
@@ -980,9 +966,11 @@ class FastScalarCore(TrackingCore):
         x1, x2, x3, x4 = self._xs
         mode, S, T, alpha, beta, Q, R, RO = self._s_tables
         fc, n_steps, costc = self._s_consts
-        G = self._gcol if self._s_gfixed is None else self._s_gfixed
         buf = np.empty(24)  # x (4), x_ref (4), u (2), d (2), e (4), reference obs (5), reward, a1, a2
-        code = self._sstep(action, x1, x2, x3, x4, k, self._ap[0], self._ap[1], mode, S, T, G, alpha, beta, Q, R, RO, fc, n_steps, costc, buf)
+        code = self._sstep(
+            action, x1, x2, x3, x4, k, self._ap[0], self._ap[1], mode, S, T, self._gcol, alpha, beta, Q, R, RO, fc, n_steps,
+            costc, buf,
+        )
         if code < 0:
             check_action(action, ())  # raises, with the usual message
         vals = buf.tolist()
