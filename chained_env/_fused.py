@@ -27,7 +27,7 @@ from .dynamics import zoh_update
 
 __all__ = [
     "AVAILABLE", "BACKENDS", "compile_with", "draw_resets", "moment_chunk", "reset_fill", "resolve_backend",
-    "scalar_step", "state_addresses", "vector_step",
+    "scalar_step", "state_addresses", "vector_kernel", "vector_step",
 ]
 
 BACKENDS = ("auto", "numba", "numpy")
@@ -72,9 +72,9 @@ def _moments_py(mode, T, r, G, i, alpha, beta, Q):
     (``sin, cos`` of each sinusoid are recomputed where needed rather than stored: cheaper than a
     round trip through memory).
     """
-    if mode == 0:
+    if (_MODE if _MODE >= 0 else mode) == 0:
         return T[0, r], T[1, r], T[2, r], T[3, r], T[4, r], T[5, r], T[6, r], T[7, r], T[8, r]
-    ns = alpha.shape[1]
+    ns = _NS if _NS else alpha.shape[1]
     sa, ca = _sin_cos(T, G, r, i, 0, 0, ns)
     i1 = sa * alpha[0, 0, 0, 0] + ca * beta[0, 0, 0, 0]
     j1 = sa * alpha[0, 0, 1, 0] + ca * beta[0, 0, 1, 0]
@@ -122,86 +122,117 @@ def _chunk_py(mode, T, r0, G, alpha, beta, Q, out):
             out[j, c] = m[c]
 
 
+_S = 0  # compile-time constants (bound by :func:`_vector_kernel`; 0: read them from the arguments)
+_NS = 0
+_MODE = -1  # (-1: from the argument)
+
+
 def _step_py(
-    X, K, A_prev, action, active, mode, S, T, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, e_bounds, n_steps, costc,
-    Xn, Kn, A_out, obs, reward, term_out, trunc_out, why_out, t_out, x_out, xr_out, e_out, u_out, d_out,
+    X, K, A_prev, action, active, mode, S, T, Tg, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, e_bounds, n_steps,
+    costc, Xn, Kn, A_out, O, reward, term_out, trunc_out, why_out, t_out, x_out, xr_out, e_out, u_out, d_out, done_rows,
 ):
     """One step of every env (the loop that numba compiles; callable as plain Python for debugging).
 
     ``mode``: 0 = fixed table ``T (9, rows)``, 1 = sum of sines (``T (4 ns, rows)``, ``G (4 ns, n)``,
     ``alpha, beta (2, ns, 4, 1)``, ``Q (ns, ns, 4)``). ``active[i] == 0`` holds env ``i`` (autoreset).
-    Reads ``X (4, n), K, A_prev (2, n)`` and writes the next ones to ``Xn, Kn, A_out`` (so a rejected
-    action changes nothing), the outputs to the rest (``terminated`` where the error bound is
-    broken; ``truncated`` where ``kn >= n_steps`` and not terminated; ``why_out`` 0, 1, 2 for no
-    termination, ``"error_bound"``, ``"non_finite"``). Returns ``(bad_actions,
-    ended, k_max)``: the number of non-finite actions (if any, the outputs are not to be used), of
-    terminated envs, and the largest new step count.
+    Reads ``X (4, n), K, A_prev (2, n)`` and the actions ``action (2 n)`` (flat, env-major) and writes
+    the next state to ``Xn, Kn, A_out`` (so a rejected action changes nothing), the outputs to the
+    rest, all component-major as the numpy path's (``O (9, n)`` the observation, ``x_out, xr_out,
+    e_out (4, n)``, ``u_out, d_out (2, n)``; ``terminated`` where the error bound is broken;
+    ``truncated`` where ``kn >= n_steps`` and not terminated; ``why_out`` 0, 1, 2 for no termination,
+    ``"error_bound"``, ``"non_finite"``; ``done_rows[:n_done]`` the envs terminated or truncated).
+    Returns ``(bad_actions, ended, k_max, n_done)``: the number of non-finite actions (if any, the
+    outputs are not to be used), of terminated envs, the largest new step count, and the number of
+    ended episodes. ``Tg (T rows, S n)`` is scratch.
+
+    Shaped for LLVM's loop vectoriser. A first loop gathers what each env reads at its own time index
+    (the disturbance table's columns into ``Tg``, the reference's into ``xr_out`` and ``O[4:]``);
+    the arithmetic loop then reads and writes only rows indexed by the env (contiguous, no row
+    strides for the dependence analysis to doubt). It has no early exits: every env computes every
+    value and two-way choices pick among them (held envs compute a step and keep their state), and
+    with the trip counts ``S`` and ``ns`` and the ``mode`` bound at compile time (``_S``, ``_NS``,
+    ``_MODE``: :func:`vector_kernel`) its inner loops unroll away. Picking among computed values
+    changes no value, and vector lanes do the same IEEE operations (no fastmath, so no reassociation
+    and no fused multiply-add): the numbers are those of the numpy path, bitwise.
     """
     n = X.shape[1]
+    S = _S if _S else S
     h, h2_2, h3_3 = hc
+    lo, hi = e_bounds
     u1max, u2max = u_max[0], u_max[1]
+    nt = Tg.shape[0]
     bad_actions = 0
     ended = 0
     k_max = 0
-    for i in range(n):
-        a1 = np.float64(action[i, 0])
-        a2 = np.float64(action[i, 1])
-        if not (np.isfinite(a1) and np.isfinite(a2)):
-            bad_actions += 1
-            continue
-        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)  # noqa: FURB136 (as the scalar core)
-        a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)  # noqa: FURB136
-        u1 = a1 * u1max
-        u2 = a2 * u2max
+    for i in range(n):  # the gathers
         k0 = K[i]
-        x1, x2, x3, x4 = X[0, i], X[1, i], X[2, i], X[3, i]
-        go = active[i] != 0
-        for j in range(S):
-            r = k0 * S + j
-            i1, j1, k1, d1, i2, j2, k2, d2, p = _moments(mode, T, r, G, i, alpha, beta, Q)
-            if j == 0:
-                d_out[i, 0] = d1
-                d_out[i, 1] = d2
-                if not go:
-                    break
-            x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, i1, i2, j1, j2, k1, k2, p)
-        kn = k0 + 1 if go else k0
-        Xn[0, i], Xn[1, i], Xn[2, i], Xn[3, i] = x1, x2, x3, x4
-        xr1, xr2, xr3, xr4 = R[0, kn], R[1, kn], R[2, kn], R[3, kn]
-        e1, e2, e3, e4, ok, rew = _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, A_prev[0, i], A_prev[1, i], e_max, costc)
-        k_max = max(k_max, kn)
-        if not go:  # held (just reset): the step reports the reset observation, reward 0, no flags
-            term_out[i] = trunc_out[i] = False
-            reward[i] = 0.0
-            why_out[i] = 0
-        else:
-            term_out[i] = not ok
-            trunc_out[i] = ok and kn >= n_steps
-            ended += not ok
-            reward[i] = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
-            if ok:
-                why_out[i] = 0
-            else:
-                why_out[i] = 1 if np.isfinite(x1) and np.isfinite(x2) and np.isfinite(x3) and np.isfinite(x4) else 2
-        if ok:
-            obs[i, 0], obs[i, 1], obs[i, 2], obs[i, 3] = e1, e2, e3, e4
-        else:  # beyond the bound, the observation's errors are clipped (NaN to the upper bound)
-            lo, hi = e_bounds
-            obs[i, 0], obs[i, 1] = _observed_error(e1, lo, hi), _observed_error(e2, lo, hi)
-            obs[i, 2], obs[i, 3] = _observed_error(e3, lo, hi), _observed_error(e4, lo, hi)
+        kn = k0 + (active[i] != 0)
+        for s in range(S):
+            for c in range(nt):
+                Tg[c, s * n + i] = T[c, k0 * S + s]
+        for c in range(4):
+            xr_out[c, i] = R[c, kn]
         for m in range(5):
-            obs[i, 4 + m] = RO[m, kn]
+            O[4 + m, i] = RO[m, kn]
         Kn[i] = kn
         t_out[i] = kn * dt
-        x_out[i, 0], x_out[i, 1], x_out[i, 2], x_out[i, 3] = x1, x2, x3, x4
-        xr_out[i, 0], xr_out[i, 1], xr_out[i, 2], xr_out[i, 3] = xr1, xr2, xr3, xr4
-        e_out[i, 0], e_out[i, 1], e_out[i, 2], e_out[i, 3] = e1, e2, e3, e4
-        u_out[i, 0], u_out[i, 1] = (u1, u2) if go else (0.0, 0.0)
-        if go:
-            A_out[0, i], A_out[1, i] = a1, a2
-        else:
-            A_out[0, i], A_out[1, i] = A_prev[0, i], A_prev[1, i]
-    return bad_actions, ended, k_max
+        k_max = max(k_max, kn)
+    for i in range(n):  # the arithmetic (every choice a two-way one, `&` not `and`: selects, not branches)
+        a1 = np.float64(action[2 * i])
+        a2 = np.float64(action[2 * i + 1])
+        bad_actions += not (np.isfinite(a1) & np.isfinite(a2))
+        a1 = -1.0 if a1 < -1.0 else a1  # noqa: FURB136 (the clip of the scalar core)
+        a1 = 1.0 if a1 > 1.0 else a1  # noqa: FURB136
+        a2 = -1.0 if a2 < -1.0 else a2  # noqa: FURB136
+        a2 = 1.0 if a2 > 1.0 else a2  # noqa: FURB136
+        u1 = a1 * u1max
+        u2 = a2 * u2max
+        go = active[i] != 0
+        x1, x2, x3, x4 = X[0, i], X[1, i], X[2, i], X[3, i]
+        y1, y2, y3, y4 = x1, x2, x3, x4
+        dd1 = dd2 = 0.0
+        for s in range(S):  # (the column index is unsigned: no negative-index wraparound to analyse)
+            i1, j1, k1, d1, i2, j2, k2, d2, p = _moments(mode, Tg, np.uint64(s * n + i), G, i, alpha, beta, Q)
+            if s == 0:
+                dd1, dd2 = d1, d2
+            y1, y2, y3, y4 = zoh_update(y1, y2, y3, y4, u1, u2, h, h2_2, h3_3, i1, i2, j1, j2, k1, k2, p)
+        x1 = y1 if go else x1
+        x2 = y2 if go else x2
+        x3 = y3 if go else x3
+        x4 = y4 if go else x4
+        kn = Kn[i]
+        xr1, xr2, xr3, xr4 = xr_out[0, i], xr_out[1, i], xr_out[2, i], xr_out[3, i]
+        e1, e2, e3, e4, ok, rew = _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, A_prev[0, i], A_prev[1, i], e_max, costc)
+        # held (just reset): the step reports the reset observation, reward 0, no flags
+        term = go & (not ok)
+        ended += term
+        term_out[i] = term
+        trunc_out[i] = go & ok & (kn >= n_steps)
+        rew = rew if ok else -(1.0 + n_steps - kn)  # ending never pays (as the numpy path)
+        reward[i] = rew if go else 0.0
+        why = 1 if np.isfinite(x1) & np.isfinite(x2) & np.isfinite(x3) & np.isfinite(x4) else 2
+        why_out[i] = why if term else 0
+        # beyond the bound, the observation's errors are clipped (NaN to the upper bound)
+        o1, o2 = _observed_error(e1, lo, hi), _observed_error(e2, lo, hi)
+        o3, o4 = _observed_error(e3, lo, hi), _observed_error(e4, lo, hi)
+        O[0, i] = e1 if ok else o1
+        O[1, i] = e2 if ok else o2
+        O[2, i] = e3 if ok else o3
+        O[3, i] = e4 if ok else o4
+        Xn[0, i], Xn[1, i], Xn[2, i], Xn[3, i] = x1, x2, x3, x4
+        x_out[0, i], x_out[1, i], x_out[2, i], x_out[3, i] = x1, x2, x3, x4
+        e_out[0, i], e_out[1, i], e_out[2, i], e_out[3, i] = e1, e2, e3, e4
+        d_out[0, i], d_out[1, i] = dd1, dd2
+        u_out[0, i] = u1 if go else 0.0
+        u_out[1, i] = u2 if go else 0.0
+        A_out[0, i] = a1 if go else A_prev[0, i]
+        A_out[1, i] = a2 if go else A_prev[1, i]
+    n_done = 0
+    for i in range(n):  # the envs whose episode ended, in order
+        if term_out[i] | trunc_out[i]:
+            done_rows[n_done] = i
+            n_done += 1
+    return bad_actions, ended, k_max, n_done
 
 
 def _scalar_step_py(action, x1, x2, x3, x4, k0, ap1, ap2, mode, S, T, G, alpha, beta, Q, R, RO, fc, n_steps, costc, buf):
@@ -243,11 +274,30 @@ if AVAILABLE:
     _jit = numba.njit(cache=False, nogil=True, error_model="numpy")
     _inline = numba.njit(nogil=True, error_model="numpy", inline="always")
 
-    def compile_with(fn, inline: bool = False, **kernels):
-        """``fn`` compiled with the global names in ``kernels`` bound to compiled functions: the same
-        source as the numpy path, with its callees swapped for their compiled selves."""
+    def _noalias_jit():
+        """``njit`` that marks the array arguments ``noalias`` (numba's own flag, which its parallel
+        gufuncs set; this numba does not list it among the ``jit`` options, so it is mapped here).
+        Without it, LLVM must check at run time that none of the step's 30 arrays overlap, and with
+        that many pairs it gives up on vectorising. The step's arrays never overlap: all but the
+        (read-only) actions are the core's own, and the ones written are fresh or scratch. Falls
+        back to plain ``njit`` (slower, same numbers) if numba's internals differ."""
+        try:
+            from numba.core import cpu, options
+
+            if not isinstance(getattr(cpu.CPUTargetOptions, "noalias", None), options.TargetOptions.Mapping):
+                cpu.CPUTargetOptions.noalias = options.TargetOptions.Mapping("noalias")
+            jit = numba.njit(cache=False, nogil=True, error_model="numpy", noalias=True)
+            jit(lambda a: a)(np.zeros(1))  # (the options are checked when compiling)
+            return jit
+        except Exception:  # pragma: no cover - depends on numba's internals
+            return _jit
+
+    def compile_with(fn, inline: bool = False, jit=None, **kernels):
+        """``fn`` compiled (by ``jit``, default plain ``njit``) with the global names in ``kernels``
+        bound to compiled functions (or constants): the same source as the numpy path, with its
+        callees swapped for their compiled selves."""
         rebound = type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__, fn.__defaults__)
-        return (_inline if inline else _jit)(rebound)
+        return (_inline if inline else (jit or _jit))(rebound)
 
     inline_jit = _inline
 
@@ -260,15 +310,40 @@ if AVAILABLE:
         "zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments,
         "_observed_error": _inline(_observed_error),
     }
-    _step_jit = compile_with(_step_py, **_kernels)
+    _noalias = _noalias_jit()
+    _step_jit = compile_with(_step_py, jit=_noalias, **_kernels)
+    _step_kernels = {}
+
+    def _vector_kernel(mode: int, S: int, ns: int):
+        kern = _step_kernels.get((mode, S, ns))
+        if kern is None:
+            mom = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py), _NS=ns, _MODE=mode)
+            kern = _step_kernels[(mode, S, ns)] = compile_with(
+                _step_py, jit=_noalias, **{**_kernels, "_moments": mom, "_S": S}
+            )
+        return kern
+
     scalar_step = compile_with(_scalar_step_py, **_kernels)
 else:  # pragma: no cover
     _step_jit = scalar_step = compile_with = inline_jit = None
 
 
+_MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a config gets its own kernel
+
+
 def vector_step(*args):
-    """Run the compiled step (see :func:`_step_py` for the arguments)."""
+    """Run the compiled step (see :func:`_step_py` for the arguments), the generic kernel."""
     return _step_jit(*args)
+
+
+def vector_kernel(mode: int, S: int, ns: int):
+    """The compiled step for table ``mode``, ``S`` substeps and ``ns`` sinusoids per channel: up to
+    ``S * ns = 8``, a kernel with these fixed at compile time (its inner loops unroll and its loop
+    over the envs vectorises; a few seconds of compilation at first use of each triple), beyond,
+    the generic kernel. The same source and the same numbers either way."""
+    if S * ns <= _MAX_UNROLL:
+        return _vector_kernel(int(mode), int(S), int(ns))
+    return _step_jit
 
 
 def moment_chunk(mode, T, r0, length, G, alpha, beta, Q) -> np.ndarray:

@@ -153,9 +153,9 @@ def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc)
 def _observed_error(v, lo, hi):
     """One observed error of a row that broke the bound (a float): NaN to ``hi``, then clipped into
     ``[lo, hi]``, as :meth:`TrackingCore._error_obs` does on arrays (for the compiled steps)."""
-    if math.isnan(v):
-        return hi
-    return lo if v < lo else (hi if v > hi else v)  # noqa: FURB136 (NaN handled above; same as np.clip)
+    v = hi if math.isnan(v) else v
+    v = lo if v < lo else v  # noqa: FURB136 (same as np.clip; one two-way choice per line, which LLVM
+    return hi if v > hi else v  # noqa: FURB136  turns into selects where a nested one stays branches)
 
 
 def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
@@ -410,6 +410,7 @@ class TrackingCore:
         self._fused = None
         self._addr_keep = self._addrs = None
         self._k_bound = 0  # an upper bound of max(k) (the compiled step's table check)
+        self.done_rows = np.zeros(0, dtype=np.int64)  # the envs whose episode the last step ended
         if self._numba and not self._single and self._dist.mode is not None and self._ref.n_rows and self._noise is None:
             self._fused = self._fused_constants()
             self._reset_kernels = (_fused.draw_resets, _fused.reset_fill)
@@ -679,10 +680,12 @@ class TrackingCore:
         p = self.params
         scales, w_e, w_u, w_r = self._costc
         costc = (tuple(float(v) for v in scales), tuple(float(v) for v in w_e), float(w_u), float(w_r))
-        from ._fused import vector_step
+        from ._fused import vector_kernel
 
+        vector_step = vector_kernel(mode, p.substeps, alpha.shape[1])
         ones = np.ones(self._n, dtype=np.uint8)
-        return (mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo, self._e_hi))
+        Tg = np.empty((d.T.shape[0], p.substeps * self._n))  # the kernel's scratch (each env's table columns)
+        return (mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo, self._e_hi), Tg)
 
     def _step_fused(self, action, active):
         """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
@@ -696,27 +699,36 @@ class TrackingCore:
             kmax = self._k_bound + 1
             if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
                 return None
-        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step, e_bounds = self._fused
-        act = ones if active is None else np.ascontiguousarray(active, dtype=np.uint8)
+        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step, e_bounds, Tg = self._fused
+        if active is None:
+            act = ones
+        elif active.dtype == bool and active.flags.c_contiguous:
+            act = active.view(np.uint8)
+        else:
+            act = np.ascontiguousarray(active, dtype=np.uint8)
         Xn, Kn, A = np.empty((4, n)), np.empty(n, dtype=np.int64), np.empty((2, n))
-        obs, reward = np.empty((n, 9), dtype=np.float32), np.empty(n)
+        # the outputs component-major, as the numpy path's (obs, x_ref, e, u, d: transposed views)
+        O, reward = np.empty((9, n), dtype=np.float32), np.empty(n)
         terminated, truncated, why = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n, dtype=np.uint8)
-        t, x, x_ref, e = np.empty(n), np.empty((n, 4)), np.empty((n, 4)), np.empty((n, 4))
-        u, dd = np.empty((n, 2)), np.empty((n, 2))
-        bad_actions, ended, self._k_bound = vector_step(
-            self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64), act, mode, S, d.T,
-            self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
-            self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, obs, reward, terminated, truncated, why, t, x,
-            x_ref, e, u, dd,
+        t, x, x_ref, e = np.empty(n), np.empty((4, n)), np.empty((4, n)), np.empty((4, n))
+        u, dd, rows = np.empty((2, n)), np.empty((2, n)), np.empty(n, dtype=np.int64)
+        bad_actions, ended, self._k_bound, n_done = vector_step(
+            self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64).reshape(-1), act, mode, S,
+            d.T, Tg, self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
+            self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, O, reward, terminated, truncated, why, t, x,
+            x_ref, e, u, dd, rows,
         )
         if bad_actions:
             self._k_bound = int(self._k.max())
             check_action(action, self.batch_shape)  # raises with the usual message
         # (the kernel has clipped the observed errors of the ended envs, and coded their reasons)
-        reason = _REASONS.take(why) if ended else np.empty(n, dtype=object)
+        reason = np.empty(n, dtype=object)  # all None
+        self.done_rows = rows = rows[:n_done]
+        if ended:
+            reason[rows] = _REASONS[why[rows]]  # (None for the truncated)
         self.X, self._k, self.A_prev = Xn, Kn, A
-        info = {"t": t, "x": x, "x_ref": x_ref, "e": e, "u": u, "d": dd, "termination_reason": reason}
-        return obs, reward, terminated, truncated, info
+        info = {"t": t, "x": x.T, "x_ref": x_ref.T, "e": e.T, "u": u.T, "d": dd.T, "termination_reason": reason}
+        return O.T, reward, terminated, truncated, info
 
     def step(self, action, rngs=None, active=None):
         """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info``.
@@ -778,6 +790,7 @@ class TrackingCore:
             terminated[held] = False
             truncated[held] = False
         obs = O.T
+        self.done_rows = np.flatnonzero(terminated | truncated)
         if self._single:
             info = {k: v[0] for k, v in info.items()}
             info["t"] = float(info["t"])
@@ -816,7 +829,7 @@ class FastScalarCore(TrackingCore):
             self._chunk = _fused.moment_chunk
             if self._noise is None:
                 self._sstep = _fused.scalar_step
-                mode, G, alpha, beta, Q, costc, _, _, e_max, _, _ = self._fused_constants()
+                mode, G, alpha, beta, Q, costc, _, _, e_max, _, _, _ = self._fused_constants()
                 self._gcol = G  # a placeholder for a fixed table (its combine ignores it); sines: set below
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])

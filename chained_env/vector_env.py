@@ -83,7 +83,8 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._rngs: tuple[np.random.Generator, ...] | None = None
-        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)  # NextStep: the envs this step resets
+        self._reset_next = np.zeros(0, dtype=np.int64)  # (their indices)
 
     def _seed(self, seed) -> None:
         if seed is None:
@@ -127,6 +128,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         else:
             self._core.reset_rows(rows, rngs, options or None)
         self._autoreset[rows] = False
+        self._reset_next = np.flatnonzero(self._autoreset)
         obs, info = self._core.observe(rngs)
         info.update(
             u=np.zeros((self.num_envs, 2)),
@@ -137,17 +139,17 @@ class ChainedTrackingVectorEnv(VectorEnv):
 
     def step(self, actions):
         core, rngs = self._core, self.np_random_generators
-        if self._mode == AutoresetMode.NEXT_STEP and self._autoreset.any():
+        if self._mode == AutoresetMode.NEXT_STEP and len(self._reset_next):
             # Envs that ended last step are reset by this step instead of advanced (as SyncVectorEnv):
             # reset them first, then one batched step that holds them (active = False) observes them.
-            core.reset_rows(np.flatnonzero(self._autoreset), rngs)
+            core.reset_rows(self._reset_next, rngs)
             # Held envs report reward 0, no flags, u = 0 (TrackingCore.step, both backends).
             obs, reward, terminated, truncated, info = core.step(actions, rngs, active=~self._autoreset)
         else:
             obs, reward, terminated, truncated, info = core.step(actions, rngs)
         done = terminated | truncated
         if self._mode == AutoresetMode.NEXT_STEP:
-            self._autoreset = done
+            self._autoreset, self._reset_next = done, core.done_rows
         elif self._mode == AutoresetMode.SAME_STEP and done.any():
             ended = np.flatnonzero(done)
             final_obs = np.full(self.num_envs, None, dtype=object)
