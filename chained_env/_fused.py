@@ -22,7 +22,7 @@ import os
 
 import numpy as np
 
-from .core import _cost, _error_terms, _errors, _observed_error, _outcome, _sq_norm4, _start
+from .core import _TWO_PI, _cost, _error_terms, _errors, _observed_error, _outcome, _sq_norm4, _start
 from .dynamics import zoh_update
 
 __all__ = [
@@ -393,14 +393,32 @@ def _normal_py(state):
             return x
 
 
-def _draw_py(addrs, z, w):
-    """Row ``j``: ``z[j] = standard_normal(z.shape[1])``, then ``w[j] = random(w.shape[1])``, from state ``addrs[j]``."""
-    for j in range(addrs.shape[0]):
+def _draw_py(addrs, z, w, lo, span):
+    """Row ``j``: ``z[j] = standard_normal(z.shape[1])``, then ``w[j] = random(w.shape[1])``, from state
+    ``addrs[j]``; then ``w[j, 0]`` becomes the radius' exponent ``lo + span w`` and the rest the phases
+    ``2 pi w`` (as ``TrackingCore._radius`` and ``_draw_starts`` compute them).
+
+    The states first: prefetched, all of them, before any draw (a reset's state is cold: last
+    touched an episode ago), so their cache misses overlap instead of coming one after another.
+    """
+    m = addrs.shape[0]
+    for j in range(m):
+        _prefetch(addrs[j], 0)
+    for j in range(m):
+        _prefetch(addrs[j], 1)
+    for j in range(m):
         st = addrs[j]
         for c in range(z.shape[1]):
             z[j, c] = _normal(st)
         for c in range(w.shape[1]):
-            w[j, c] = _next_double(st)
+            u = _next_double(st)
+            w[j, c] = lo + span * u if c == 0 else _TWO_PI * u
+
+
+def _prefetch(addr, level):
+    """Prefetch (a hint; it cannot fault) the PCG64 state at ``addr`` (``level`` 0: numpy's
+    ``pcg64_state``, in the bit generator object) or the 128-bit state its first field points to
+    (``level`` 1). No-op in plain Python."""
 
 
 def _reset_fill_py(rows, z, rad, ph, cp, sp, x0_ref, scale, X, K, A_prev, phase, G):
@@ -433,14 +451,38 @@ if AVAILABLE:
     _PROBE = np.random.PCG64(0)  # kept alive with its ctypes interface
     _next_uint64, _next_double = _PROBE.ctypes.next_uint64, _PROBE.ctypes.next_double  # the same C functions for every PCG64
     _normal = _jit(_normal_py)
-    _draw_jit = compile_with(_draw_py, _normal=_normal)
+
+    from llvmlite import ir as _ir
+    from numba.core import cgutils
+    from numba.core import types as _types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _prefetch_c(typingctx, addr, level):
+        def codegen(context, builder, signature, args):
+            p8 = _ir.IntType(8).as_pointer()
+            ptr = builder.inttoptr(args[0], p8)
+            if signature.args[1].literal_value == 1:  # the first field of the struct at addr: a pointer
+                ptr = builder.load(builder.bitcast(ptr, p8.as_pointer()))
+            i32 = _ir.IntType(32)
+            fnty = _ir.FunctionType(_ir.VoidType(), [p8, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+            builder.call(fn, [ptr, i32(0), i32(3), i32(1)])  # read, keep in all levels, data
+            return context.get_dummy_value()
+
+        if not isinstance(level, _types.IntegerLiteral):
+            return None
+        return _types.void(_types.int64, level), codegen
+
+    _draw_jit = compile_with(_draw_py, _normal=_normal, _prefetch=_prefetch_c)
     reset_fill = compile_with(_reset_fill_py, _sq_norm4=_inline(_sq_norm4), _start=_inline(_start))
 else:  # pragma: no cover
     reset_fill = None
 
 
-def draw_resets(addrs: np.ndarray, n_normal: int, n_uniform: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(z (m, n_normal), w (m, n_uniform))`` drawn from the generators at ``addrs`` (see above)."""
+def draw_resets(addrs: np.ndarray, n_normal: int, n_uniform: int, lo: float, span: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(z (m, n_normal), w (m, n_uniform))`` drawn from the generators at ``addrs``, ``w[:, 0]`` as
+    the radius' exponent and ``w[:, 1:]`` as phases (see :func:`_draw_py`)."""
     z, w = np.empty((len(addrs), n_normal)), np.empty((len(addrs), n_uniform))
-    _draw_jit(addrs, z, w)
+    _draw_jit(addrs, z, w, lo, span)
     return z, w

@@ -556,9 +556,10 @@ class TrackingCore:
         if addrs is None:
             return False
         draw_resets, reset_fill = self._reset_kernels
-        z, w = draw_resets(addrs, 4, 1 + self._n_phase_draws)
-        rad = self._radius(w[:, 0])
-        ph = _TWO_PI * w[:, 1:]
+        lo, hi = self._log_e0_norm
+        z, w = draw_resets(addrs, 4, 1 + self._n_phase_draws, lo, hi - lo)
+        rad = np.exp(w[:, 0])  # (= self._radius of the uniforms: the kernel has made them exponents)
+        ph = w[:, 1:]
         if self._n_phase_draws:
             cp, sp = np.cos(ph), np.sin(ph)
             phase, G = self._phase, self._G

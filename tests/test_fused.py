@@ -102,17 +102,20 @@ def test_non_finite_action_is_rejected_and_changes_nothing():
 
 
 def test_reset_draws_equal_the_generators_own_calls():
-    """The compiled draws advance each PCG64 exactly as ``standard_normal(4)`` then ``random(k)``."""
+    """The compiled draws advance each PCG64 exactly as ``standard_normal(4)`` then ``random(k)``, and
+    turn the uniforms into the radius' exponent and the phases as the numpy path does."""
     rngs = [np.random.default_rng(s) for s in range(40)]
     twins = [np.random.default_rng(s) for s in range(40)]
     addrs = _fused.state_addresses(rngs)
+    lo, span = np.log(0.05), np.log(2.0) - np.log(0.05)
     for _ in range(300):
-        z, w = _fused.draw_resets(addrs, 4, 3)
+        z, w = _fused.draw_resets(addrs, 4, 3, lo, span)
         for j, r in enumerate(twins):
             np.testing.assert_array_equal(z[j], r.standard_normal(4))
-            np.testing.assert_array_equal(w[j], r.random(3))
+            u = r.random(3)
+            np.testing.assert_array_equal(w[j], [lo + span * u[0], *(2.0 * np.pi * u[1:])])
     # 2e5 normals from one generator reach the ziggurat's rare branches (tail and wedges) many times.
-    z, _ = _fused.draw_resets(addrs[:1], 200_000, 0)
+    z, _ = _fused.draw_resets(addrs[:1], 200_000, 0, lo, span)
     np.testing.assert_array_equal(z[0], twins[0].standard_normal(200_000))
     assert np.abs(z[0]).max() > 3.6541528853610088  # the tail (idx == 0) was drawn
     assert _fused.state_addresses([np.random.Generator(np.random.MT19937(0))]) is None  # not a PCG64: Python draws
