@@ -128,13 +128,16 @@ _MODE = -1  # (-1: from the argument)
 
 
 def _step_py(
-    X, K, A_prev, action, active, mode, S, T, Tg, G, alpha, beta, Q, R, RO, hc, dt, u_max, e_max, e_bounds, n_steps,
+    X, K, A_prev, action, active, mode, S, Tr, Tg, G, alpha, beta, Q, Rr, hc, dt, u_max, e_max, e_bounds, n_steps,
     costc, Xn, Kn, A_out, O, reward, term_out, trunc_out, why_out, t_out, x_out, xr_out, e_out, u_out, d_out, done_rows,
 ):
     """One step of every env (the loop that numba compiles; callable as plain Python for debugging).
 
     ``mode``: 0 = fixed table ``T (9, rows)``, 1 = sum of sines (``T (4 ns, rows)``, ``G (4 ns, n)``,
-    ``alpha, beta (2, ns, 4, 1)``, ``Q (ns, ns, 4)``). ``active[i] == 0`` holds env ``i`` (autoreset).
+    ``alpha, beta (2, ns, 4, 1)``, ``Q (ns, ns, 4)``), given row-major as ``Tr = T.T``; ``Rr (rows, 9)``
+    holds the reference's ``R[:4]`` and ``RO`` (float32 values, exact as float64) row by row (an
+    env's gathers then read two records rather than thirteen rows). ``active[i] == 0`` holds env
+    ``i`` (autoreset).
     Reads ``X (4, n), K, A_prev (2, n)`` and the actions ``action (2 n)`` (flat, env-major) and writes
     the next state to ``Xn, Kn, A_out`` (so a rejected action changes nothing), the outputs to the
     rest, all component-major as the numpy path's (``O (9, n)`` the observation, ``x_out, xr_out,
@@ -160,7 +163,7 @@ def _step_py(
     h, h2_2, h3_3 = hc
     lo, hi = e_bounds
     u1max, u2max = u_max[0], u_max[1]
-    nt = Tg.shape[0]
+    nt = (9 if _MODE == 0 else 4 * _NS) if _MODE >= 0 and _NS else Tg.shape[0]
     bad_actions = 0
     ended = 0
     k_max = 0
@@ -169,11 +172,11 @@ def _step_py(
         kn = k0 + (active[i] != 0)
         for s in range(S):
             for c in range(nt):
-                Tg[c, s * n + i] = T[c, k0 * S + s]
+                Tg[c, s * n + i] = Tr[k0 * S + s, c]
         for c in range(4):
-            xr_out[c, i] = R[c, kn]
+            xr_out[c, i] = Rr[kn, c]
         for m in range(5):
-            O[4 + m, i] = RO[m, kn]
+            O[4 + m, i] = Rr[kn, 4 + m]
         Kn[i] = kn
         t_out[i] = kn * dt
         k_max = max(k_max, kn)
@@ -319,7 +322,7 @@ if AVAILABLE:
         if kern is None:
             mom = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py), _NS=ns, _MODE=mode)
             kern = _step_kernels[(mode, S, ns)] = compile_with(
-                _step_py, jit=_noalias, **{**_kernels, "_moments": mom, "_S": S}
+                _step_py, jit=_noalias, **{**_kernels, "_moments": mom, "_S": S, "_NS": ns, "_MODE": mode}
             )
         return kern
 

@@ -686,7 +686,13 @@ class TrackingCore:
         vector_step = vector_kernel(mode, p.substeps, alpha.shape[1])
         ones = np.ones(self._n, dtype=np.uint8)
         Tg = np.empty((d.T.shape[0], p.substeps * self._n))  # the kernel's scratch (each env's table columns)
-        return (mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo, self._e_hi), Tg)
+        # The tables row-major for the kernel's gathers (an env reads a record, not a column of rows).
+        Tr = np.ascontiguousarray(d.T.T)
+        Rr = np.ascontiguousarray(np.concatenate([self._ref.R[:4], self._ref.RO.astype(np.float64)]).T)
+        return (
+            mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo, self._e_hi),
+            Tg, Tr, Rr,
+        )
 
     def _step_fused(self, action, active):
         """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
@@ -700,7 +706,7 @@ class TrackingCore:
             kmax = self._k_bound + 1
             if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
                 return None
-        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step, e_bounds, Tg = self._fused
+        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step, e_bounds, Tg, Tr, Rr = self._fused
         if active is None:
             act = ones
         elif active.dtype == bool and active.flags.c_contiguous:
@@ -715,7 +721,7 @@ class TrackingCore:
         u, dd, rows = np.empty((2, n)), np.empty((2, n)), np.empty(n, dtype=np.int64)
         bad_actions, ended, self._k_bound, n_done = vector_step(
             self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64).reshape(-1), act, mode, S,
-            d.T, Tg, self._G if G is None else G, alpha, beta, Q, self._ref.R, self._ref.RO, self._hc, dt,
+            Tr, Tg, self._G if G is None else G, alpha, beta, Q, Rr, self._hc, dt,
             self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, O, reward, terminated, truncated, why, t, x,
             x_ref, e, u, dd, rows,
         )
@@ -830,7 +836,7 @@ class FastScalarCore(TrackingCore):
             self._chunk = _fused.moment_chunk
             if self._noise is None:
                 self._sstep = _fused.scalar_step
-                mode, G, alpha, beta, Q, costc, _, _, e_max, _, _, _ = self._fused_constants()
+                mode, G, alpha, beta, Q, costc, _, _, e_max, _, _, _, _, _ = self._fused_constants()
                 self._gcol = G  # a placeholder for a fixed table (its combine ignores it); sines: set below
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
                 fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
