@@ -397,9 +397,10 @@ def _normal_py(state):
 
 
 def _draw_py(addrs, z, w, lo, span):
-    """Row ``j``: ``z[j] = standard_normal(z.shape[1])``, then ``w[j] = random(w.shape[1])``, from state
-    ``addrs[j]``; then ``w[j, 0]`` becomes the radius' exponent ``lo + span w`` and the rest the phases
-    ``2 pi w`` (as ``TrackingCore._radius`` and ``_draw_starts`` compute them).
+    """Env ``j``: ``z[j] = standard_normal(z.shape[1])``, then ``w[:, j] = random(w.shape[0])``, from
+    state ``addrs[j]``, with ``w[0, j]`` made the radius' exponent ``lo + span u`` and the rest the
+    phases ``2 pi u`` (as ``TrackingCore._radius`` and ``_draw_starts`` compute them; ``w`` is
+    component-major so that numpy's ``exp``/``cos``/``sin`` then run on contiguous rows).
 
     The states first: prefetched, all of them, before any draw (a reset's state is cold: last
     touched an episode ago), so their cache misses overlap instead of coming one after another.
@@ -413,9 +414,9 @@ def _draw_py(addrs, z, w, lo, span):
         st = addrs[j]
         for c in range(z.shape[1]):
             z[j, c] = _normal(st)
-        for c in range(w.shape[1]):
+        for c in range(w.shape[0]):
             u = _next_double(st)
-            w[j, c] = lo + span * u if c == 0 else _TWO_PI * u
+            w[c, j] = lo + span * u if c == 0 else _TWO_PI * u
 
 
 def _prefetch(addr, level):
@@ -427,9 +428,9 @@ def _prefetch(addr, level):
 def _reset_fill_py(rows, z, rad, ph, cp, sp, x0_ref, scale, X, K, A_prev, phase, G):
     """Write the resets of ``rows`` into the batched state: ``x0 = x0_ref + r (z / |z|) scale`` (as
     ``chained_env.core._start``, ``|z|`` summed as ``_sq_norm4``), ``k = 0``, ``a_prev = 0``, and the
-    phases with their ``cos``/``sin`` (computed by numpy, ``(m, 2 ns)``) laid out as
+    phases with their ``cos``/``sin`` (computed by numpy, ``(2 ns, m)``) laid out as
     ``_DisturbanceTable.coefficients``. ``ph`` has no columns when the phases are not drawn."""
-    n_ph = ph.shape[1]
+    n_ph = ph.shape[0]
     ns = n_ph // 2
     for j in range(rows.shape[0]):
         i = rows[j]
@@ -441,9 +442,9 @@ def _reset_fill_py(rows, z, rad, ph, cp, sp, x0_ref, scale, X, K, A_prev, phase,
         A_prev[0, i] = 0.0
         A_prev[1, i] = 0.0
         for c in range(n_ph):
-            phase[i, c // ns, c % ns] = ph[j, c]
-            G[c, i] = cp[j, c]
-            G[n_ph + c, i] = sp[j, c]
+            phase[i, c // ns, c % ns] = ph[c, j]
+            G[c, i] = cp[c, j]
+            G[n_ph + c, i] = sp[c, j]
 
 
 if AVAILABLE:
@@ -484,8 +485,8 @@ else:  # pragma: no cover
 
 
 def draw_resets(addrs: np.ndarray, n_normal: int, n_uniform: int, lo: float, span: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(z (m, n_normal), w (m, n_uniform))`` drawn from the generators at ``addrs``, ``w[:, 0]`` as
-    the radius' exponent and ``w[:, 1:]`` as phases (see :func:`_draw_py`)."""
-    z, w = np.empty((len(addrs), n_normal)), np.empty((len(addrs), n_uniform))
+    """``(z (m, n_normal), w (n_uniform, m))`` drawn from the generators at ``addrs``, ``w[0]`` as the
+    radius' exponent and ``w[1:]`` as phases (see :func:`_draw_py`)."""
+    z, w = np.empty((len(addrs), n_normal)), np.empty((n_uniform, len(addrs)))
     _draw_jit(addrs, z, w, lo, span)
     return z, w

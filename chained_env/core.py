@@ -558,8 +558,8 @@ class TrackingCore:
         draw_resets, reset_fill = self._reset_kernels
         lo, hi = self._log_e0_norm
         z, w = draw_resets(addrs, 4, 1 + self._n_phase_draws, lo, hi - lo)
-        rad = np.exp(w[:, 0])  # (= self._radius of the uniforms: the kernel has made them exponents)
-        ph = w[:, 1:]
+        rad = np.exp(w[0])  # (= self._radius of the uniforms: the kernel has made them exponents)
+        ph = w[1:]
         if self._n_phase_draws:
             cp, sp = np.cos(ph), np.sin(ph)
             phase, G = self._phase, self._G

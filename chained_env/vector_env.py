@@ -30,6 +30,7 @@ from .params import PRESETS, EnvParams
 __all__ = ["ChainedTrackingVectorEnv"]
 
 _INFO_KEYS = ("t", "x", "x_ref", "e", "u", "d", "termination_reason")
+_INFO_KEY_SET = frozenset(_INFO_KEYS)
 
 
 class ChainedTrackingVectorEnv(VectorEnv):
@@ -165,7 +166,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         return obs, reward, terminated, truncated, self._with_masks(info)
 
     def _with_masks(self, info: dict[str, Any], present: np.ndarray | None = None) -> dict[str, Any]:
-        keys = [k for k in _INFO_KEYS if k in info]
+        keys = _INFO_KEYS if info.keys() >= _INFO_KEY_SET else [k for k in _INFO_KEYS if k in info]
         # One allocation: a row per key (separate memory, so the masks are independent arrays).
         masks = np.ones((len(keys), self.num_envs), dtype=bool) if present is None else np.tile(present, (len(keys), 1))
         for k, m in zip(keys, masks):

@@ -113,7 +113,7 @@ def test_reset_draws_equal_the_generators_own_calls():
         for j, r in enumerate(twins):
             np.testing.assert_array_equal(z[j], r.standard_normal(4))
             u = r.random(3)
-            np.testing.assert_array_equal(w[j], [lo + span * u[0], *(2.0 * np.pi * u[1:])])
+            np.testing.assert_array_equal(w[:, j], [lo + span * u[0], *(2.0 * np.pi * u[1:])])
     # 2e5 normals from one generator reach the ziggurat's rare branches (tail and wedges) many times.
     z, _ = _fused.draw_resets(addrs[:1], 200_000, 0, lo, span)
     np.testing.assert_array_equal(z[0], twins[0].standard_normal(200_000))
