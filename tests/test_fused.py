@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -16,6 +18,7 @@ CONFIGS = [
     {"disturbance": "zero"},  # fixed table
     {"disturbance": "paper_x2"},  # fixed table of a scaled signal
     {"disturbance": "sines_other"},  # two sinusoids per channel: the bilinear P terms
+    {"disturbance": "sines_other", "substeps": 5},  # substeps x sinusoids > 8: the generic kernel
 ]
 
 
@@ -148,7 +151,7 @@ def test_reseeding_replaces_the_generators_and_their_addresses():
     np.testing.assert_array_equal(core.observe_rows([1], rngs)[0][0], o)
 
 
-@pytest.mark.parametrize("config", CONFIGS[:3] + CONFIGS[5:], ids=["default", "paper", "substeps3", "sines_other"])
+@pytest.mark.parametrize("config", CONFIGS[:3] + CONFIGS[5:], ids=["default", "paper", "substeps3", "sines_other", "sines_other,substeps5"])
 def test_scalar_env_numba_equals_numpy(config):
     envs = [ChainedTrackingEnv(backend=b, **config) for b in ("numba", "numpy")]
     assert envs[0]._core.backend == "numba" and envs[1]._core.backend == "numpy"
@@ -277,3 +280,22 @@ def test_huge_errors_end_with_clipped_observations(u_max, reason):
     assert list(out[0][2]) == [True, True, False, True]
     assert set(out[0][4]["termination_reason"][[0, 1, 3]]) == {reason}
     np.testing.assert_array_equal(np.abs(out[0][0][[0, 1, 3], 1]), np.float32(1e30))  # e2 at the bound
+
+
+def test_kernel_choice_and_vectorisation():
+    """Configs up to 8 substeps x sinusoids get a kernel with them fixed, others the generic one; the
+    default config's arithmetic loop compiles to packed (SIMD) divisions on x86-64 (a branch or an
+    env-major store in that loop would make LLVM give up vectorising it, silently: about 2x slower)."""
+    import platform
+
+    assert _fused.vector_kernel(1, 1, 1) is _fused.vector_kernel(1, 1, 1)  # made once
+    assert _fused.vector_kernel(1, 5, 2) is _fused._step_jit
+    env = ChainedTrackingVectorEnv(8, backend="numba")
+    env.reset(seed=0)
+    env.step(np.zeros((8, 2)))
+    kernel = env._core._fused[9]
+    assert kernel is _fused.vector_kernel(1, 1, 1)
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("the packed-division check reads x86-64 assembly")
+    asm = kernel.inspect_asm(kernel.signatures[0])
+    assert re.search(r"\bv?divpd\b", asm), "the vector step's arithmetic loop is no longer vectorised"
