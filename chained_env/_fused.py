@@ -11,6 +11,13 @@ the table lookups and the sum-of-sines recombination of
 operations in the same order, so all paths give bitwise the same numbers (tests/test_fused.py).
 numba compiles without ``fastmath``: no reassociation, no fused multiply-add.
 
+The vector step is shaped so that LLVM vectorises its arithmetic loop (SIMD lanes do the same IEEE
+operations, so the numbers do not change; tests/test_fused.py checks the packed divisions are
+there): the gathers at each env's own time index run in a loop of their own, every choice in the
+arithmetic loop is a two-way one (a select, not a branch), its outputs are component-major rows
+(as the numpy path's), the trip counts and the table mode are compile-time constants of a kernel
+made per configuration (:func:`vector_kernel`), and its array arguments are marked ``noalias``.
+
 Import never fails: without numba, :data:`AVAILABLE` is false and everything runs on numpy.
 ``backend="numpy"`` on an env, or ``CHAINED_ENV_BACKEND=numpy`` in the environment, forces the
 numpy path (for comparisons and debugging).
@@ -277,13 +284,18 @@ if AVAILABLE:
     _jit = numba.njit(cache=False, nogil=True, error_model="numpy")
     _inline = numba.njit(nogil=True, error_model="numpy", inline="always")
 
+    _noalias_cache = []
+
     def _noalias_jit():
-        """``njit`` that marks the array arguments ``noalias`` (numba's own flag, which its parallel
+        """(Made at the first kernel's creation, not at import: the probe compiles, and a numpy-backend
+        process should not start LLVM.) ``njit`` that marks the array arguments ``noalias`` (numba's own flag, which its parallel
         gufuncs set; this numba does not list it among the ``jit`` options, so it is mapped here).
-        Without it, LLVM must check at run time that none of the step's 30 arrays overlap, and with
+        Without it, LLVM must check at run time that none of the step's 28 arrays overlap, and with
         that many pairs it gives up on vectorising. The step's arrays never overlap: all but the
         (read-only) actions are the core's own, and the ones written are fresh or scratch. Falls
         back to plain ``njit`` (slower, same numbers) if numba's internals differ."""
+        if _noalias_cache:
+            return _noalias_cache[0]
         try:
             from numba.core import cpu, options
 
@@ -291,9 +303,10 @@ if AVAILABLE:
                 cpu.CPUTargetOptions.noalias = options.TargetOptions.Mapping("noalias")
             jit = numba.njit(cache=False, nogil=True, error_model="numpy", noalias=True)
             jit(lambda a: a)(np.zeros(1))  # (the options are checked when compiling)
-            return jit
         except Exception:  # pragma: no cover - depends on numba's internals
-            return _jit
+            jit = _jit
+        _noalias_cache.append(jit)
+        return jit
 
     def compile_with(fn, inline: bool = False, jit=None, **kernels):
         """``fn`` compiled (by ``jit``, default plain ``njit``) with the global names in ``kernels``
@@ -313,22 +326,22 @@ if AVAILABLE:
         "zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments,
         "_observed_error": _inline(_observed_error),
     }
-    _noalias = _noalias_jit()
-    _step_jit = compile_with(_step_py, jit=_noalias, **_kernels)
     _step_kernels = {}
 
     def _vector_kernel(mode: int, S: int, ns: int):
+        """The kernel with ``(mode, S, ns)`` fixed; ``(-1, 0, 0)``: the generic one (made once each)."""
         kern = _step_kernels.get((mode, S, ns))
         if kern is None:
-            mom = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py), _NS=ns, _MODE=mode)
+            consts = {} if mode < 0 else {"_S": S, "_NS": ns, "_MODE": mode}
+            mom = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py), **consts)
             kern = _step_kernels[(mode, S, ns)] = compile_with(
-                _step_py, jit=_noalias, **{**_kernels, "_moments": mom, "_S": S, "_NS": ns, "_MODE": mode}
+                _step_py, jit=_noalias_jit(), **{**_kernels, "_moments": mom, **consts}
             )
         return kern
 
     scalar_step = compile_with(_scalar_step_py, **_kernels)
 else:  # pragma: no cover
-    _step_jit = scalar_step = compile_with = inline_jit = None
+    _vector_kernel = scalar_step = compile_with = inline_jit = None
 
 
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a config gets its own kernel
@@ -336,7 +349,7 @@ _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a config gets it
 
 def vector_step(*args):
     """Run the compiled step (see :func:`_step_py` for the arguments), the generic kernel."""
-    return _step_jit(*args)
+    return _vector_kernel(-1, 0, 0)(*args)
 
 
 def vector_kernel(mode: int, S: int, ns: int):
@@ -346,7 +359,7 @@ def vector_kernel(mode: int, S: int, ns: int):
     the generic kernel. The same source and the same numbers either way."""
     if S * ns <= _MAX_UNROLL:
         return _vector_kernel(int(mode), int(S), int(ns))
-    return _step_jit
+    return _vector_kernel(-1, 0, 0)
 
 
 def moment_chunk(mode, T, r0, length, G, alpha, beta, Q) -> np.ndarray:

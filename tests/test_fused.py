@@ -289,7 +289,7 @@ def test_kernel_choice_and_vectorisation():
     import platform
 
     assert _fused.vector_kernel(1, 1, 1) is _fused.vector_kernel(1, 1, 1)  # made once
-    assert _fused.vector_kernel(1, 5, 2) is _fused._step_jit
+    assert _fused.vector_kernel(1, 5, 2) is _fused.vector_kernel(0, 9, 1)  # both beyond: the generic one
     env = ChainedTrackingVectorEnv(8, backend="numba")
     env.reset(seed=0)
     env.step(np.zeros((8, 2)))
