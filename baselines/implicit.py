@@ -80,6 +80,36 @@ def surface_exact(a: np.ndarray, b: np.ndarray, alpha1: float, beta1: float) -> 
     return b + _sig_half(b * np.abs(b) + a * (alpha1 + beta1 * a * a))
 
 
+def _where(cond, a, b):
+    """``a`` where ``cond`` else ``b`` (numpy; the compiled solvers bind a scalar version)."""
+    return np.where(cond, a, b)
+
+
+def _clip(x, lo, hi):
+    """``np.clip`` (the compiled solvers bind ``minimum(maximum(x, lo), hi)`` on floats)."""
+    return np.clip(x, lo, hi)
+
+
+def _target_prelude(s, K, dt: float, alpha2: float, beta2: float):
+    """``(r, pos, z0)`` of :func:`implicit_sign_target`: ``r = |s| - 2 K dt`` (0 where not positive),
+    where it is positive, and Newton's start, the smallest of three upper bounds. numpy on both
+    backends (its ``cbrt``, whose last bit may depend on the CPU's numpy build, is computed once)."""
+    r = np.abs(s) - 2.0 * K * dt
+    pos = r > 0.0
+    r = np.where(pos, r, 0.0)
+    sa, sb = math.sqrt(alpha2), math.sqrt(beta2)
+    return r, pos, np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), np.cbrt(r / (dt * sb)))
+
+
+def _target_step(z, r, dt, alpha2, beta2):
+    """One Newton step of :func:`implicit_sign_target` (arrays or floats)."""
+    z2 = z * z
+    z4b = beta2 * (z2 * z2)
+    q = np.sqrt(alpha2 + z4b)
+    # F'(z) >= dt sqrt(alpha2) > 0: no guard needed; the max keeps z >= 0 under round-off.
+    return np.maximum(z - (z2 + dt * z * q - r) / (2.0 * z + dt * (q + 2.0 * z4b / q)), 0.0)
+
+
 def implicit_sign_target(
     s: np.ndarray, K: np.ndarray, dt: float, alpha2: float, beta2: float, iters: int = TARGET_ITERS
 ) -> np.ndarray:
@@ -98,18 +128,10 @@ def implicit_sign_target(
     :param beta2: gain > 0.
     :param iters: Newton iterations, >= 1.
     """
-    r = np.abs(s) - 2.0 * K * dt
-    pos = r > 0.0
-    r = np.where(pos, r, 0.0)
-    sa, sb = math.sqrt(alpha2), math.sqrt(beta2)
-    z = np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), np.cbrt(r / (dt * sb)))
+    r, pos, z = _target_prelude(s, K, dt, alpha2, beta2)
     done = ~pos
     for _ in range(iters):
-        z2 = z * z
-        z4b = beta2 * (z2 * z2)
-        q = np.sqrt(alpha2 + z4b)
-        # F'(z) >= dt sqrt(alpha2) > 0: no guard needed; the max keeps z >= 0 under round-off.
-        z_next = np.maximum(z - (z2 + dt * z * q - r) / (2.0 * z + dt * (q + 2.0 * z4b / q)), 0.0)
+        z_next = _target_step(z, r, dt, alpha2, beta2)
         done = _converged(z_next, z, done)  # rows at round-off keep their value (see solve_surface)
         z = np.where(done, z, z_next)
         if done.all():
@@ -117,33 +139,89 @@ def implicit_sign_target(
     return np.where(pos, np.sign(s) * (z * z), 0.0)
 
 
-def _converged(new: np.ndarray, old: np.ndarray, done: np.ndarray) -> np.ndarray:
-    """Rows already done, or whose iterate moved by at most 4 ulps (Newton at round-off)."""
-    return done | (np.abs(new - old) <= 8.9e-16 * np.abs(old))
+def _at_roundoff(new, old):
+    """Whether an iterate moved by at most 4 ulps (Newton at round-off); arrays or floats."""
+    return np.abs(new - old) <= 8.9e-16 * np.abs(old)
 
 
-def _closed_form_b(c: np.ndarray, k: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+def _converged(new, old, done):
+    """Rows already done, or at round-off (:func:`_at_roundoff`)."""
+    return done | _at_roundoff(new, old)
+
+
+def _closed_form_b(c, k, sigma):
     """Root of the piecewise quadratic ``b|b| + (b - sigma)|b - sigma| + k b + c = 0``, ``k >= 0``.
 
     With ``c = h(A)`` and ``k = rho h'(A)`` it is ``G`` with ``h`` linearised at ``A``: exact for
     ``rho = 0`` and accurate near the surface, where Newton then needs a step or two. Quadratic
-    roots are taken in their cancellation-free form.
+    roots are taken in their cancellation-free form. Arrays (callers silence numpy's warnings) or
+    floats.
     """
-    sg = np.where(sigma < 0.0, -1.0, 1.0)
+    sg = _where(sigma < 0.0, -1.0, 1.0)
     m, cc = sigma * sg, c * sg  # the odd symmetry (b, sigma, c) -> -(b, sigma, c) reduces to sigma >= 0
     m2 = m * m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # b >= sigma: 2 b^2 + B b + C = 0, larger root (C <= -k sigma <= 0 there).
-        B, C = k - 2.0 * m, m2 + cc
-        q = np.sqrt(np.maximum(B * B - 8.0 * C, 0.0))
-        above = np.where(B >= 0.0, -2.0 * C / (B + q), 0.25 * (q - B))
-        # b <= 0: 2 b^2 - B' b + C' = 0, smaller root (C' <= 0 there).
-        Bp, Cp = 2.0 * m + k, m2 - cc
-        below = 2.0 * Cp / (Bp + np.sqrt(np.maximum(Bp * Bp - 8.0 * Cp, 0.0)))
-        # 0 <= b <= sigma: linear.
-        middle = (m2 - cc) / (2.0 * m + k)
-    b = np.where(m2 + k * m + cc <= 0.0, above, np.where(cc >= m2, below, middle))
-    return sg * np.where(np.isfinite(b), b, 0.0)
+    # b >= sigma: 2 b^2 + B b + C = 0, larger root (C <= -k sigma <= 0 there).
+    B, C = k - 2.0 * m, m2 + cc
+    q = np.sqrt(np.maximum(B * B - 8.0 * C, 0.0))
+    above = _where(B >= 0.0, -2.0 * C / (B + q), 0.25 * (q - B))
+    # b <= 0: 2 b^2 - B' b + C' = 0, smaller root (C' <= 0 there).
+    Bp, Cp = 2.0 * m + k, m2 - cc
+    below = 2.0 * Cp / (Bp + np.sqrt(np.maximum(Bp * Bp - 8.0 * Cp, 0.0)))
+    # 0 <= b <= sigma: linear.
+    middle = (m2 - cc) / (2.0 * m + k)
+    b = _where(m2 + k * m + cc <= 0.0, above, _where(cc >= m2, below, middle))
+    return sg * _where(np.isfinite(b), b, 0.0)
+
+
+def _h(a, alpha1, beta1):
+    """``h(a) = alpha1 a + beta1 a^3`` as :func:`solve_surface` evaluates it."""
+    return a * (alpha1 + beta1 * a * a)
+
+
+def _surface_cbrt(A, rho, sigma, beta1):
+    """``cbrt`` of :func:`solve_surface`'s second start (numpy on both backends, as in
+    :func:`_target_prelude`): ``a = A + rho b`` small, ``a = -cbrt(P(b)/beta1)`` at ``b = -A/rho``."""
+    b0 = np.where(rho > 0.0, -A / rho, 0.0)
+    d0 = b0 - sigma
+    return np.cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1)
+
+
+def _surface_start(A, rho, sigma, cb, alpha1, beta1):
+    """``(b, lo, hi)``: :func:`solve_surface`'s bracket and its better start (arrays or floats)."""
+    m_lo, m_hi = np.minimum(sigma, 0.0), np.maximum(sigma, 0.0)
+    lo = m_lo - np.sqrt(np.maximum(_h(A + rho * m_lo, alpha1, beta1), 0.0))
+    hi = m_hi + np.sqrt(np.maximum(-_h(A + rho * m_hi, alpha1, beta1), 0.0))
+    # Two starts: the root with h linearised at A (exact for rho = 0) and the one where the cubic
+    # dominates (cb). Both evaluations shrink the bracket; Newton starts from the one with the smaller |G|.
+    c1 = _clip(_closed_form_b(_h(A, alpha1, beta1), rho * (alpha1 + 3.0 * beta1 * A * A), sigma), lo, hi)
+    c2 = _where(rho > 0.0, (-cb - A) / rho, c1)
+    c2 = _clip(_where(np.isfinite(c2), c2, c1), lo, hi)
+    d = c1 - sigma
+    g1 = c1 * np.abs(c1) + d * np.abs(d) + _h(A + rho * c1, alpha1, beta1)
+    lo = _where(g1 < 0.0, np.maximum(lo, c1), lo)
+    hi = _where(g1 > 0.0, np.minimum(hi, c1), hi)
+    d = c2 - sigma
+    g2 = c2 * np.abs(c2) + d * np.abs(d) + _h(A + rho * c2, alpha1, beta1)
+    lo = _where(g2 < 0.0, np.maximum(lo, c2), lo)
+    hi = _where(g2 > 0.0, np.minimum(hi, c2), hi)
+    return _where(np.abs(g2) < np.abs(g1), c2, c1), lo, hi
+
+
+def _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1):
+    """One safeguarded Newton step of :func:`solve_surface`: ``(b_next, lo, hi)`` (arrays or floats)."""
+    a = rho * b + A
+    d = b - sigma
+    ab, ad = np.abs(b), np.abs(d)
+    a2 = a * a
+    g = b * ab + d * ad + a * (alpha1 + beta1 * a2)
+    dg = 2.0 * (ab + ad) + rho * (alpha1 + 3.0 * beta1 * a2)
+    neg = g < 0.0
+    lo = _where(neg, b, lo)
+    hi = _where(neg, hi, b)
+    # A Newton step that leaves the bracket (or is NaN: dg = 0 at a double root at 0) falls back
+    # to bisection; at a root, g = 0 and the step stays put.
+    step = b - g / dg
+    return _where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi)), lo, hi
 
 
 def solve_surface(
@@ -169,56 +247,106 @@ def solve_surface(
     shape = np.broadcast_shapes(A.shape, rho.shape, sigma.shape)
     if A.shape != shape:  # the iterates take the shape of A by broadcasting
         A = A + np.zeros(shape)
-
-    def h(a):
-        return a * (alpha1 + beta1 * a * a)
-
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        m_lo, m_hi = np.minimum(sigma, 0.0), np.maximum(sigma, 0.0)
-        lo = m_lo - np.sqrt(np.maximum(h(A + rho * m_lo), 0.0))
-        hi = m_hi + np.sqrt(np.maximum(-h(A + rho * m_hi), 0.0))
-        # Two starts: the root with h linearised at A (exact for rho = 0) and the one where the cubic dominates
-        # (a = A + rho b small: a = -cbrt(P(b)/beta1) at b = -A/rho). Both evaluations shrink the
-        # bracket; Newton starts from the one with the smaller |G|.
-        c1 = np.clip(_closed_form_b(h(A), rho * (alpha1 + 3.0 * beta1 * A * A), sigma), lo, hi)
-        b0 = np.where(rho > 0.0, -A / rho, 0.0)
-        d0 = b0 - sigma
-        c2 = np.where(rho > 0.0, (-np.cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1) - A) / rho, c1)
-        c2 = np.clip(np.where(np.isfinite(c2), c2, c1), lo, hi)
-        best = None
-        for c in (c1, c2):
-            d = c - sigma
-            g = c * np.abs(c) + d * np.abs(d) + h(A + rho * c)
-            lo = np.where(g < 0.0, np.maximum(lo, c), lo)
-            hi = np.where(g > 0.0, np.minimum(hi, c), hi)
-            best = (
-                (c, np.abs(g))
-                if best is None
-                else (np.where(np.abs(g) < best[1], c, best[0]), np.minimum(np.abs(g), best[1]))
-            )
-        b = best[0]
+        b, lo, hi = _surface_start(A, rho, sigma, _surface_cbrt(A, rho, sigma, beta1), alpha1, beta1)
         done = np.zeros(b.shape, dtype=bool)
         for _ in range(iters):
-            a = rho * b + A
-            d = b - sigma
-            ab, ad = np.abs(b), np.abs(d)
-            a2 = a * a
-            g = b * ab + d * ad + a * (alpha1 + beta1 * a2)
-            dg = 2.0 * (ab + ad) + rho * (alpha1 + 3.0 * beta1 * a2)
-            neg = g < 0.0
-            lo = np.where(neg, b, lo)
-            hi = np.where(neg, hi, b)
-            # A Newton step that leaves the bracket (or is NaN: dg = 0 at a double root at 0)
-            # falls back to bisection; at a root, g = 0 and the step stays put.
-            step = b - g / dg
-            b_next = np.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+            b_next, lo, hi = _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1)
             # A row whose Newton step has reached round-off is frozen; the loop stops when all are.
-            # Each row's result depends on its own iterates only, so batched and single solves agree.
+            # Each row's result depends on its own iterates only, so batched and single solves agree
+            # (and the compiled solver, which runs row by row, agrees bitwise).
             done = _converged(b_next, b, done)
             b = np.where(done, b, b_next)
             if done.all():
                 break
     return b
+
+
+# -- compiled solvers (numba; the same step functions, row by row) -----------------------------------
+def _target_rows_py(s, r, pos, z0, dt, alpha2, beta2, iters, out):
+    """:func:`implicit_sign_target` after its prelude, one row at a time (each row stops where the
+    batched loop would freeze it)."""
+    for i in range(out.shape[0]):
+        if not pos[i]:
+            out[i] = 0.0
+            continue
+        z = z0[i]
+        for _ in range(iters):
+            z_next = _target_step(z, r[i], dt, alpha2, beta2)
+            if _at_roundoff(z_next, z):
+                break
+            z = z_next
+        out[i] = np.sign(s[i]) * (z * z)
+
+
+def _surface_rows_py(A, rho, sigma, cb, alpha1, beta1, iters, out):
+    """:func:`solve_surface` after its ``cbrt``, one row at a time."""
+    for i in range(out.shape[0]):
+        a, p, sg = A[i], rho[i], sigma[i]
+        b, lo, hi = _surface_start(a, p, sg, cb[i], alpha1, beta1)
+        for _ in range(iters):
+            b_next, lo, hi = _surface_step(b, lo, hi, a, p, sg, alpha1, beta1)
+            if _at_roundoff(b_next, b):
+                break
+            b = b_next
+        out[i] = b
+
+
+def _scalar_where(cond, a, b):
+    return a if cond else b
+
+
+def _scalar_clip(x, lo, hi):
+    return np.minimum(np.maximum(x, lo), hi)
+
+
+_SOLVERS = None
+
+
+def _compiled_solvers():
+    """``(target_rows, surface_rows)`` compiled from the step functions above (built on first use;
+    ``None`` without numba)."""
+    global _SOLVERS
+    if _SOLVERS is None:
+        from chained_env import _fused
+
+        if not _fused.AVAILABLE:
+            return None
+        jit, compile_with = _fused.inline_jit, _fused.compile_with
+        where_c, clip_c = jit(_scalar_where), jit(_scalar_clip)
+        step_t = compile_with(_target_step, inline=True)
+        closed = compile_with(_closed_form_b, inline=True, _where=where_c)
+        h_c, at_c = jit(_h), jit(_at_roundoff)
+        start_s = compile_with(_surface_start, inline=True, _where=where_c, _clip=clip_c, _closed_form_b=closed, _h=h_c)
+        step_s = compile_with(_surface_step, inline=True, _where=where_c)
+        _SOLVERS = (
+            compile_with(_target_rows_py, _target_step=step_t, _at_roundoff=at_c),
+            compile_with(_surface_rows_py, _surface_start=start_s, _surface_step=step_s, _at_roundoff=at_c),
+        )
+    return _SOLVERS
+
+
+def _solve_target(solvers, s, K, dt, alpha2, beta2):
+    """:func:`implicit_sign_target` on 1-D rows, compiled when ``solvers`` (bitwise the same)."""
+    if solvers is None:
+        return implicit_sign_target(s, K, dt, alpha2, beta2)
+    s = np.ascontiguousarray(s, dtype=np.float64)
+    r, pos, z0 = _target_prelude(s, K, dt, alpha2, beta2)
+    out = np.empty(s.shape)
+    solvers[0](s, np.ascontiguousarray(r), np.ascontiguousarray(pos), np.ascontiguousarray(z0), dt, alpha2, beta2, TARGET_ITERS, out)
+    return out
+
+
+def _solve_surface(solvers, A, rho, sigma, alpha1, beta1):
+    """:func:`solve_surface` on 1-D rows, compiled when ``solvers`` (bitwise the same)."""
+    if solvers is None:
+        return solve_surface(A, rho, sigma, alpha1, beta1)
+    A, rho, sigma = (np.ascontiguousarray(v) for v in np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (A, rho, sigma))))
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        cb = _surface_cbrt(A, rho, sigma, beta1)
+    out = np.empty(A.shape)
+    solvers[1](A, rho, sigma, cb, alpha1, beta1, SURFACE_ITERS, out)
+    return out
 
 
 class ImplicitFixedTimeExpert(FixedTimeBase):
@@ -257,6 +385,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
     :param snap_time: the observed ``t`` is float32; snap it to the nearest multiple of ``dt`` when
         within ``0.1 dt`` (the env's clock is ``k dt``), recovering the float64 time for the
         reference.
+    :param backend: ``"auto"`` (numba when installed), ``"numba"`` or ``"numpy"``: how the two
+        Newton solves run (row by row, compiled, or as numpy passes); bitwise the same actions.
     """
 
     def __init__(
@@ -278,6 +408,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         u2_first: float | None = None,
         Ts: float | None = None,
         snap_time: bool = True,
+        backend: str = "auto",
     ):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0 < dt <= 1):
             raise ValueError(f"`dt` must be a number in (0, 1] s, got {dt!r}")
@@ -292,6 +423,10 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         self.saturation_aware = bool(saturation_aware)
         self.cancel_first_stage = bool(cancel_first_stage)
         self.snap_time = bool(snap_time)
+        from chained_env._fused import resolve_backend
+
+        self.backend = resolve_backend(backend)
+        self._solvers = _compiled_solvers() if self.backend == "numba" else None
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
@@ -369,9 +504,9 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             # Sigma1: (a, b) = (e1+, e2+), a = A1 + (dt/2) b.
             s1 = surface_exact(e1, e2, a1, b1)
             K1 = 0.5 * (a1 + 3.0 * b1 * e1 * e1) + self.d1max
-            sigma1 = implicit_sign_target(s1, K1, dt, a2, b2)
+            sigma1 = _solve_target(self._solvers, s1, K1, dt, a2, b2)
             A1 = e1 + 0.5 * (e2 + R2) * dt - J1
-            b1_ = solve_surface(A1, 0.5 * dt, sigma1, a1, b1)
+            b1_ = _solve_surface(self._solvers, A1, 0.5 * dt, sigma1, a1, b1)
             u1 = (b1_ - e2 + R2) / dt - d1_hat
             if self.saturation_aware:
                 u1 = np.clip(u1, -self.u_max[0], self.u_max[0])
@@ -387,8 +522,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
                 A2 = e3 + (e4 * x2 + x4r * e2) * dt + (0.5 * dt * dt) * x4 * w1 - J3 + (R4 - e4) * q
                 s2 = surface_exact(e3, e4 * x2r, a1, b1)
                 K2 = 0.5 * (a1 + 3.0 * b1 * e3 * e3) + self.d2max * np.abs(x2r)
-                sigma2 = implicit_sign_target(s2, K2, dt, a2, b2)
-                b2_ = solve_surface(A2, rho2, sigma2, a1, b1)
+                sigma2 = _solve_target(self._solvers, s2, K2, dt, a2, b2)
+                b2_ = _solve_surface(self._solvers, A2, rho2, sigma2, a1, b1)
                 u2_late = (b2_ / x2r_next - e4 + R4) / dt - d2_hat
         else:
             u2_late = 0.0

@@ -17,7 +17,9 @@ the machine) and the ratio of the bests. Nothing here asserts a timing.
    episodes: the step itself).
 3. Closed loops, expert ``predict`` on the whole batch plus the env step, against CartPole's
    vector env with random actions: :class:`baselines.FixedTimeExpert` and, where it exists,
-   :class:`baselines.ImplicitFixedTimeExpert`.
+   :class:`baselines.ImplicitFixedTimeExpert`. Timed after ``CLOSED_LOOP_WARMUP`` untimed steps
+   (3 s of env time), past the experts' switching time ``Ts`` = 2.53 s, so that both subsystems'
+   laws run (the implicit expert skips Sigma2's solve before ``Ts``).
 4. Physics accuracy at the default ``dt``: the relative one-step state error of the env's own step
    (tables included) against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-12, atol 1e-14).
 5. Memory: peak RSS of a fresh process running the vector env at ``N = 65536``, and traced
@@ -94,9 +96,16 @@ def _vector_rate(env, actions) -> float:
     return len(actions) * env.num_envs / (time.perf_counter() - t)
 
 
-def _closed_loop_rate(env, policy, steps: int) -> float:
+CLOSED_LOOP_WARMUP = 300  # untimed steps (3 s at dt = 0.01) before a closed loop is timed
+
+
+def _closed_loop_rate(env, policy, steps: int, warmup: int = CLOSED_LOOP_WARMUP) -> float:
     obs, _ = env.reset(seed=0)
     state, start = None, np.ones(env.num_envs, dtype=bool)
+    for _ in range(warmup):
+        a, state = policy.predict(obs, state, start, True)
+        obs, _, term, trunc, _ = env.step(a)
+        start = term | trunc
     t = time.perf_counter()
     for _ in range(steps):
         a, state = policy.predict(obs, state, start, True)
@@ -187,6 +196,9 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
         }
         if ImplicitFixedTimeExpert is not None:
             fns["implicit"] = lambda e=ours, s=steps: _closed_loop_rate(e, ImplicitFixedTimeExpert.for_env(e), s)
+            fns["implicit_numpy"] = lambda e=slow, s=steps: _closed_loop_rate(
+                e, ImplicitFixedTimeExpert.for_env(e, backend="numpy"), s
+            )
         best = _best_interleaved(fns, repeats)
         sec, peer_name, backend = f"vector env, N = {n}", "CartPole vector env", ours.unwrapped._core.backend
         res.rows.append(Row(sec, f"random actions ({backend})", best["random"], best["peer"], peer_name))
@@ -198,9 +210,15 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
             Row(sec, "FixedTimeExpert closed loop (backend='numpy')", best["fixed_time_numpy"], best["peer"], peer_name)
         )
         if "implicit" in best:
-            res.rows.append(Row(sec, "ImplicitFixedTimeExpert closed loop", best["implicit"], best["peer"], peer_name))
-        # The policy alone, to tell its share of a closed loop.
+            res.rows.append(Row(sec, f"ImplicitFixedTimeExpert closed loop ({backend})", best["implicit"], best["peer"], peer_name))
+            res.rows.append(
+                Row(sec, "ImplicitFixedTimeExpert closed loop (backend='numpy')", best["implicit_numpy"], best["peer"], peer_name)
+            )
+        # The policy alone, to tell its share of a closed loop (on observations past Ts, as above).
         obs, _ = ours.reset(seed=0)
+        driver = FixedTimeExpert.for_env(ours)
+        for _ in range(CLOSED_LOOP_WARMUP):
+            obs = ours.step(driver.predict(obs)[0])[0]
         for name, cls in (("FixedTimeExpert", FixedTimeExpert), ("ImplicitFixedTimeExpert", ImplicitFixedTimeExpert)):
             if cls is None:
                 continue
@@ -455,8 +473,11 @@ def summary_markdown(res: Results, sizes) -> str:
         f"| `FixedTimeExpert` + vector env closed loop, N = {max(sizes)} | **{_ratio(res, big, 'FixedTimeExpert closed loop (numba')}** "
         f"| {_ratio(res, big, 'FixedTimeExpert closed loop (backend')} |"
     )
-    lines.append(f"| `ImplicitFixedTimeExpert` (numpy) + vector env closed loop, N = {max(sizes)} | "
-                 f"{_ratio(res, big, 'ImplicitFixedTimeExpert closed loop')} | |")
+    lines.append(
+        f"| `ImplicitFixedTimeExpert` + vector env closed loop, N = {max(sizes)} "
+        f"| **{_ratio(res, big, 'ImplicitFixedTimeExpert closed loop (numba')}** "
+        f"| {_ratio(res, big, 'ImplicitFixedTimeExpert closed loop (backend')} |"
+    )
     acc = " / ".join(f"{v['max']:.1e}" for v in res.accuracy.values())
     dts = " / ".join(f"{v['dt']:g}" for v in res.accuracy.values())
     lines.append(f"| physics: max relative one-step error vs `solve_ivp` DOP853 (rtol 1e-12), dt = {dts} | {acc} | |")

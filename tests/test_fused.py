@@ -299,3 +299,53 @@ def test_kernel_choice_and_vectorisation():
         pytest.skip("the packed-division check reads x86-64 assembly")
     asm = kernel.inspect_asm(kernel.signatures[0])
     assert re.search(r"\bv?divpd\b", asm), "the vector step's arithmetic loop is no longer vectorised"
+
+
+def _same_bits(a, b):
+    """Equal values, equal signs of zero, NaN where NaN."""
+    return bool(np.all(((a == b) & (np.signbit(a) == np.signbit(b))) | (np.isnan(a) & np.isnan(b))))
+
+
+def test_implicit_solvers_numba_equal_numpy():
+    """The compiled Newton solves (row by row) give the batched numpy ones' results bitwise, over
+    twelve decades of scale, zero targets, ``rho = 0`` and ``K = 0`` rows, NaN and inf inputs."""
+    from baselines import implicit as imp
+
+    solvers = imp._compiled_solvers()
+    rng = np.random.default_rng(1)
+    n = 4000
+    for trial in range(12):
+        scale = 10.0 ** rng.uniform(-8.0, 4.0, n)
+        s = rng.standard_normal(n) * scale * rng.choice([0.0, 1.0], n, p=[0.05, 0.95])
+        K = np.abs(rng.standard_normal(n)) * rng.choice([0.0, 1.0, 100.0], n)
+        A = rng.standard_normal(n) * scale
+        rho = np.abs(rng.standard_normal(n)) * rng.choice([0.0, 1e-3, 1.0], n)
+        sigma = rng.standard_normal(n) * scale * rng.choice([0.0, 1.0], n)
+        s[:2], A[2:4], sigma[4] = (np.nan, np.inf), (np.inf, np.nan), -np.inf
+        dt = (1e-2, 1e-3, 5e-2)[trial % 3]
+        with np.errstate(all="ignore"):
+            assert _same_bits(imp._solve_target(solvers, s, K, dt, 10.0, 10.0), imp.implicit_sign_target(s, K, dt, 10.0, 10.0))
+            for r in (rho, 0.5 * dt):
+                assert _same_bits(imp._solve_surface(solvers, A, r, sigma, 20.0, 20.0), imp.solve_surface(A, r, sigma, 20.0, 20.0))
+
+
+def test_implicit_expert_closed_loop_numba_equals_numpy():
+    """The implicit expert on the vector env (random resets, past Ts so both subsystems solve): the
+    same actions and observations with either backend, and its memory alike."""
+    from baselines import ImplicitFixedTimeExpert
+
+    n, runs = 32, []
+    for backend in ("numba", "numpy"):
+        env = ChainedTrackingVectorEnv(n, backend="numba")
+        policy = ImplicitFixedTimeExpert.for_env(env, backend=backend)
+        assert policy.backend == backend
+        obs, _ = env.reset(seed=3)
+        state, start, trace = None, np.ones(n, dtype=bool), []
+        for _ in range(320):  # 3.2 s > Ts = 2.53 s
+            a, state = policy.predict(obs, state, start, True)
+            obs, _, term, trunc, _ = env.step(a)
+            start = term | trunc
+            trace.append((a, obs, state))
+        runs.append(trace)
+    for (a, o, m), (a2, o2, m2) in zip(*runs):
+        assert _same_bits(a, a2) and _same_bits(o, o2) and _same_bits(m, m2)
