@@ -157,3 +157,10 @@ def test_a_model_folder_is_loaded_through_its_config(tmp_path, tiny_zip, monkeyp
     # Shipped models are found under ./models.
     monkeypatch.chdir(tmp_path)
     assert any(p.name == "tiny_direct" for p in compare.shipped_models())
+
+
+def test_help_prints(capsys):
+    """``--help`` works (argparse formats help strings with %: a field docstring's "95%" broke it)."""
+    with pytest.raises(SystemExit) as ex:
+        compare.parse_args(["--help"])
+    assert ex.value.code == 0 and "95%" in capsys.readouterr().out

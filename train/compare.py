@@ -117,7 +117,7 @@ def parse_args(argv: list[str] | None = None) -> Args:
     )
     docs = _field_docs(Args)
     for f in dataclasses.fields(Args):
-        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, ""), "dest": f.name}
+        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, "").replace("%", "%%"), "dest": f.name}
         flag = "--" + f.name.replace("_", "-")
         if f.type in ("bool", bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)

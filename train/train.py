@@ -122,7 +122,7 @@ def parse_args(argv: list[str] | None = None, cls=Args) -> Args:
     docs = _field_docs(cls)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
-        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, ""), "dest": f.name}
+        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, "").replace("%", "%%"), "dest": f.name}
         ftype = f.type if not isinstance(f.type, str) else eval(f.type, {"tuple": tuple})
         if ftype is bool:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
