@@ -341,7 +341,10 @@ def _solve_surface(solvers, A, rho, sigma, alpha1, beta1):
     """:func:`solve_surface` on 1-D rows, compiled when ``solvers`` (bitwise the same)."""
     if solvers is None:
         return solve_surface(A, rho, sigma, alpha1, beta1)
-    A, rho, sigma = (np.ascontiguousarray(v) for v in np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (A, rho, sigma))))
+    A, rho, sigma = (np.asarray(v, dtype=np.float64) for v in (A, rho, sigma))
+    shape = np.broadcast_shapes(A.shape, rho.shape, sigma.shape)
+    # Own, writeable, contiguous rows (a broadcast view would be none of these).
+    A, rho, sigma = (np.ascontiguousarray(v) if v.shape == shape else np.broadcast_to(v, shape).copy() for v in (A, rho, sigma))
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         cb = _surface_cbrt(A, rho, sigma, beta1)
     out = np.empty(A.shape)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import warnings
 
 import numpy as np
 import pytest
@@ -327,6 +328,16 @@ def test_implicit_solvers_numba_equal_numpy():
             assert _same_bits(imp._solve_target(solvers, s, K, dt, 10.0, 10.0), imp.implicit_sign_target(s, K, dt, 10.0, 10.0))
             for r in (rho, 0.5 * dt):
                 assert _same_bits(imp._solve_surface(solvers, A, r, sigma, 20.0, 20.0), imp.solve_surface(A, r, sigma, 20.0, 20.0))
+    # One row with a scalar rho (a scalar env's call): the rows handed to numba are the solver's own
+    # (a broadcast view made numba warn, reading its `writeable` flag, at its first call in a process).
+    def spy(*args):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert all(a.flags.writeable for a in args if isinstance(a, np.ndarray))
+        return solvers[1](*args)
+
+    one = imp._solve_surface((solvers[0], spy), A[5:6], 0.005, sigma[5:6], 20.0, 20.0)
+    assert _same_bits(one, imp.solve_surface(A[5:6], 0.005, sigma[5:6], 20.0, 20.0))
 
 
 def test_implicit_expert_closed_loop_numba_equals_numpy():
