@@ -102,12 +102,9 @@ CLOSED_LOOP_WARMUP = 300  # untimed steps (3 s at dt = 0.01) before a closed loo
 def _closed_loop_rate(env, policy, steps: int, warmup: int = CLOSED_LOOP_WARMUP) -> float:
     obs, _ = env.reset(seed=0)
     state, start = None, np.ones(env.num_envs, dtype=bool)
-    for _ in range(warmup):
-        a, state = policy.predict(obs, state, start, True)
-        obs, _, term, trunc, _ = env.step(a)
-        start = term | trunc
-    t = time.perf_counter()
-    for _ in range(steps):
+    for k in range(warmup + steps):
+        if k == warmup:  # the clock starts after the untimed steps
+            t = time.perf_counter()
         a, state = policy.predict(obs, state, start, True)
         obs, _, term, trunc, _ = env.step(a)
         start = term | trunc

@@ -29,12 +29,14 @@ import os
 
 import numpy as np
 
-from .core import _TWO_PI, _cost, _error_terms, _errors, _observed_error, _outcome, _sq_norm4, _start
+from .core import (
+    _TWO_PI, _cost, _error_terms, _errors, _observed_error, _outcome, _radius_exponent, _sq_norm4, _start,
+)
 from .dynamics import zoh_update
 
 __all__ = [
     "AVAILABLE", "BACKENDS", "compile_with", "draw_resets", "moment_chunk", "reset_fill", "resolve_backend",
-    "scalar_step", "state_addresses", "vector_kernel", "vector_step",
+    "scalar_step", "state_addresses", "vector_kernel",
 ]
 
 BACKENDS = ("auto", "numba", "numpy")
@@ -347,11 +349,6 @@ else:  # pragma: no cover
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a config gets its own kernel
 
 
-def vector_step(*args):
-    """Run the compiled step (see :func:`_step_py` for the arguments), the generic kernel."""
-    return _vector_kernel(-1, 0, 0)(*args)
-
-
 def vector_kernel(mode: int, S: int, ns: int):
     """The compiled step for table ``mode``, ``S`` substeps and ``ns`` sinusoids per channel: up to
     ``S * ns = 8``, a kernel with these fixed at compile time (its inner loops unroll and its loop
@@ -429,7 +426,7 @@ def _draw_py(addrs, z, w, lo, span):
             z[j, c] = _normal(st)
         for c in range(w.shape[0]):
             u = _next_double(st)
-            w[c, j] = lo + span * u if c == 0 else _TWO_PI * u
+            w[c, j] = _radius_exponent(lo, span, u) if c == 0 else _TWO_PI * u
 
 
 def _prefetch(addr, level):
@@ -491,7 +488,7 @@ if AVAILABLE:
             return None
         return _types.void(_types.int64, level), codegen
 
-    _draw_jit = compile_with(_draw_py, _normal=_normal, _prefetch=_prefetch_c)
+    _draw_jit = compile_with(_draw_py, _normal=_normal, _prefetch=_prefetch_c, _radius_exponent=_inline(_radius_exponent))
     reset_fill = compile_with(_reset_fill_py, _sq_norm4=_inline(_sq_norm4), _start=_inline(_start))
 else:  # pragma: no cover
     reset_fill = None

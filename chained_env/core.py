@@ -338,6 +338,12 @@ def _sq_norm4(z0, z1, z2, z3):
     return ((z0 * z0 + z1 * z1) + z2 * z2) + z3 * z3
 
 
+def _radius_exponent(lo, span, u):
+    """``log r = lo + span u`` of a log-uniform radius from a uniform ``u`` (floats or arrays; the
+    compiled reset draws call it too)."""
+    return lo + span * u
+
+
 def _start(x0_ref, z, norm, r, scale):
     """Random initial state ``x0_ref + r (z / |z|) e0_scale``: floats or broadcastable arrays."""
     return x0_ref + r * (z / norm) * scale
@@ -484,7 +490,7 @@ class TrackingCore:
     def _radius(self, u):
         """Log-uniform radius in ``e0_norm`` from uniforms ``u`` (as ``exp(rng.uniform(log lo, log hi))``)."""
         lo, hi = self._log_e0_norm
-        return np.exp(lo + (hi - lo) * u)
+        return np.exp(_radius_exponent(lo, hi - lo, u))
 
     def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None) -> np.ndarray:
         """Draw (or read from ``options``) one env's initial plant state; validates the options."""
@@ -672,30 +678,36 @@ class TrackingCore:
         d = dist.value(t0).T
         return zoh_step(X.T, U.T, t0, p.dt, dist, S, p.integrator).T, d
 
-    def _fused_constants(self) -> tuple:
+    def _table_constants(self) -> tuple:
+        """``(mode, G, alpha, beta, Q, costc)`` of the compiled steps (vector and scalar)."""
         d = self._dist
         if d.mode == "fixed":
             mode, G, alpha, beta, Q = 0, np.zeros((1, 1)), np.zeros((2, 1, 4, 1)), np.zeros((2, 1, 4, 1)), np.zeros((1, 1, 4))
         else:
             mode, G, alpha, beta, Q = 1, None, d.alpha, d.beta, d.Q
-        p = self.params
         scales, w_e, w_u, w_r = self._costc
         costc = (tuple(float(v) for v in scales), tuple(float(v) for v in w_e), float(w_u), float(w_r))
+        return mode, G, alpha, beta, Q, costc
+
+    def _fused_constants(self) -> tuple:
+        """What :meth:`_step_fused` passes besides the state: the table constants, the kernel for this
+        configuration, its scratch and the tables row-major."""
         from ._fused import vector_kernel
 
-        vector_step = vector_kernel(mode, p.substeps, alpha.shape[1])
+        mode, G, alpha, beta, Q, costc = self._table_constants()
+        p, d = self.params, self._dist
         ones = np.ones(self._n, dtype=np.uint8)
         Tg = np.empty((d.T.shape[0], p.substeps * self._n))  # the kernel's scratch (each env's table columns)
         # The tables row-major for the kernel's gathers (an env reads a record, not a column of rows).
         Tr = np.ascontiguousarray(d.T.T)
         Rr = np.ascontiguousarray(np.concatenate([self._ref.R[:4], self._ref.RO.astype(np.float64)]).T)
         return (
-            mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max), vector_step, (self._e_lo, self._e_hi),
-            Tg, Tr, Rr,
+            mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max),
+            vector_kernel(mode, p.substeps, alpha.shape[1]), (self._e_lo, self._e_hi), Tg, Tr, Rr,
         )
 
     def _step_fused(self, action, active):
-        """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_step`); ``None`` when
+        """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_kernel`); ``None`` when
         it does not apply (action not a float array of the right shape, times past the tables)."""
         if not (type(action) is np.ndarray and action.dtype.kind == "f" and action.shape == (self._n, 2)):
             return None
@@ -836,10 +848,10 @@ class FastScalarCore(TrackingCore):
             self._chunk = _fused.moment_chunk
             if self._noise is None:
                 self._sstep = _fused.scalar_step
-                mode, G, alpha, beta, Q, costc, _, _, e_max, _, _, _, _, _ = self._fused_constants()
+                mode, G, alpha, beta, Q, costc = self._table_constants()
                 self._gcol = G  # a placeholder for a fixed table (its combine ignores it); sines: set below
                 self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
-                fc = np.array([*self._hc, *(float(v) for v in p.u_max), e_max])
+                fc = np.array([*self._hc, *(float(v) for v in p.u_max), float(p.e_max)])
                 self._s_consts = (fc, self.n_steps, costc)
                 # Steps from k < _s_klimit stay inside the tables (x_ref at k + 1, moments up to (k + 1) S).
                 self._s_klimit = min(self._ref.n_rows - 1, d.n_rows // p.substeps)
