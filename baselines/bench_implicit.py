@@ -101,8 +101,10 @@ def _rl_default_report(n: int, seed: int = 0) -> list[Target]:
     out = []
     variants = {
         "explicit (FixedTimeExpert)": lambda env: FixedTimeExpert.for_env(env),
-        "implicit (default)": lambda env: ImplicitFixedTimeExpert.for_env(env),
-        "implicit, cancel_first_stage=True": lambda env: ImplicitFixedTimeExpert.for_env(env, cancel_first_stage=True),
+        "implicit (default: first_stage='closed')": lambda env: ImplicitFixedTimeExpert.for_env(env),
+        "implicit, first_stage='cancel'": lambda env: ImplicitFixedTimeExpert.for_env(env, first_stage="cancel"),
+        "implicit, first_stage='literal' (the paper's, default before issue 13)": lambda env: ImplicitFixedTimeExpert.for_env(
+            env, first_stage="literal"),
     }
     for name, make in variants.items():
         env = ChainedTrackingVectorEnv(n, autoreset_mode="Disabled")

@@ -58,7 +58,25 @@ from chained_env.references import Reference
 from .fixed_time import PAPER_GAINS, FixedTimeBase
 from .policy import EnvFacts, unpack_obs
 
-__all__ = ["MEMORY_FIELDS", "ImplicitFixedTimeExpert", "implicit_sign_target", "solve_surface"]
+__all__ = [
+    "DEFAULT_FIRST_STAGE", "FIRST_STAGES", "KALMAN_FIELDS", "LEGACY_OPTIONS", "MEMORY_FIELDS", "OBSERVERS",
+    "ImplicitFixedTimeExpert", "implicit_sign_target", "solve_surface",
+]
+
+#: ``u2`` before ``Ts``: ``"literal"`` (the paper: ``u2_first``, open loop), ``"cancel"`` (``u2_first``
+#: minus the estimated disturbance, open loop), ``"closed"`` (Sigma2's implicit law from t = 0).
+FIRST_STAGES = ("literal", "cancel", "closed")
+#: The default first stage (issue 13: the literal one is terminated by in-bound slow disturbances).
+DEFAULT_FIRST_STAGE = "closed"
+#: The disturbance estimators: ``"one_step"`` (the previous period's mean, read from the measured
+#: velocities), ``"kalman"`` (:func:`_kalman_gains`), ``"auto"`` (Kalman when the declared
+#: ``obs_noise`` is not zero, else one-step).
+OBSERVERS = ("auto", "one_step", "kalman")
+#: The options that rebuild the expert as it was before issue 13 (the shipped residual models were
+#: trained on it): the paper's literal first stage, the one-step estimate whatever the noise.
+LEGACY_OPTIONS = {"first_stage": "literal", "observer": "one_step"}
+#: The Kalman observer's default bandwidth (rad/s): the disturbance model's jerk is ``dmax w^2``.
+OBSERVER_BANDWIDTH = 20.0
 
 #: Columns of the memory row: samples seen (0, 1, 2 = capped), previous plant x2 and x4, the
 #: control applied over the previous period, and the previous (clipped) mean of d2.
@@ -352,6 +370,124 @@ def _solve_surface(solvers, A, rho, sigma, alpha1, beta1):
     return out
 
 
+# -- the Kalman observer (disturbance as a state, steady-state gains) --------------------------------
+#: Columns of the Kalman observer's memory row: samples seen, then the *predicted* (a priori) state
+#: for the coming sample, in error coordinates: Sigma1 ``(e1, e2, d1, d1')``, Sigma2 ``(e3, e4, d2, d2')``.
+KALMAN_FIELDS = ("n_seen", "e1", "e2", "d1", "d1_rate", "e3", "e4", "d2", "d2_rate")
+
+
+def _riccati_gain(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray, iters: int = 20000) -> np.ndarray:
+    """Steady-state Kalman gain (filter form, ``x = x- + K (y - H x-)``) by iterating the Riccati equation."""
+    P = Q.copy()
+    K = np.zeros((F.shape[0], H.shape[0]))
+    for _ in range(iters):
+        Pm = F @ P @ F.T + Q
+        S = H @ Pm @ H.T + R
+        K_new = Pm @ H.T @ np.linalg.inv(S)
+        P = (np.eye(F.shape[0]) - K_new @ H) @ Pm
+        P = 0.5 * (P + P.T)
+        if np.allclose(K_new, K, rtol=1e-13, atol=0.0):
+            K = K_new
+            break
+        K = K_new
+    return K, P
+
+
+def _kalman_gains(dt: float, noise: np.ndarray, d1max: float, d2max: float, bandwidth: float) -> np.ndarray:
+    """The observer's constant gains, one flat float64 array (see :func:`_observer_correct`).
+
+    Sigma1: state ``(e1, e2, d1, d1')``, measured ``(e1, e2)``; Sigma2: ``(e4, d2, d2')``, measured
+    ``e4``. The disturbance is a doubly integrated white jerk of intensity ``dmax bandwidth^2`` per
+    channel (a sine of amplitude ``dmax`` at ``bandwidth`` rad/s has that second derivative),
+    piecewise constant over a period; the measurement noise is the declared ``obs_noise`` (floored
+    at 1e-9 so that a zero never makes the innovation covariance singular). ``e3`` gets the scalar
+    gain of a random walk whose per-period step is the ``e3`` prediction's own uncertainty, ``x2``
+    (at a typical speed of 10) times the ``e4`` estimate's standard deviation times ``dt``.
+    """
+    r = np.maximum(np.asarray(noise, dtype=np.float64), 1e-9) ** 2
+    F1 = np.array([[1.0, dt, dt**2 / 2, dt**3 / 6], [0, 1, dt, dt**2 / 2], [0, 0, 1, dt], [0, 0, 0, 1]])
+    g1 = np.array([dt**4 / 24, dt**3 / 6, dt**2 / 2, dt])
+    K1, _ = _riccati_gain(F1, np.eye(2, 4), (d1max * bandwidth**2) ** 2 * np.outer(g1, g1) + 1e-30 * np.eye(4),
+                          np.diag(r[:2]))
+    F2 = np.array([[1.0, dt, dt**2 / 2], [0, 1, dt], [0, 0, 1]])
+    g2 = np.array([dt**3 / 6, dt**2 / 2, dt])
+    K2, P2 = _riccati_gain(F2, np.eye(1, 3), (d2max * bandwidth**2) ** 2 * np.outer(g2, g2) + 1e-30 * np.eye(3),
+                           np.array([[r[3]]]))
+    q3 = (10.0 * math.sqrt(P2[0, 0]) * dt) ** 2 + 1e-30
+    p3 = 0.5 * (q3 + math.sqrt(q3 * q3 + 4.0 * q3 * r[2]))  # a priori variance of the scalar random walk
+    L3 = p3 / (p3 + r[2])
+    return np.concatenate([K1.reshape(-1), K2.reshape(-1), [L3]])
+
+
+def _observer_correct(Z, Y, K, out):
+    """Measurement update of the observer: ``out = Z + K (Y - H Z)``, field by field.
+
+    ``Z (8, ...)``: the a priori state (:data:`KALMAN_FIELDS` without ``n_seen``); ``Y (4, ...)``:
+    the measured errors; ``K``: :func:`_kalman_gains`. Columns (numpy) or one env (compiled rows)."""
+    n1 = Y[0] - Z[0]
+    n2 = Y[1] - Z[1]
+    for j in range(4):
+        out[j] = Z[j] + (K[2 * j] * n1 + K[2 * j + 1] * n2)
+    out[4] = Z[4] + K[11] * (Y[2] - Z[4])
+    n4 = Y[3] - Z[5]
+    for j in range(3):
+        out[5 + j] = Z[5 + j] + K[8 + j] * n4
+
+
+def _observer_predict(Z, U, P, dt, out):
+    """Time update: the a priori state at the next sample from the corrected ``Z (8, ...)``, the
+    applied controls ``U (2, ...)`` and the reference terms ``P = (x2_ref, x4_ref, R2, R4, J1, J3)``
+    of the period (as in the law's prediction; the disturbance held at its estimated mean over it)."""
+    e1, e2, d1, v1, e3, e4, d2, v2 = Z[0], Z[1], Z[2], Z[3], Z[4], Z[5], Z[6], Z[7]
+    x2r, x4r, R2, R4, J1, J3 = P[0], P[1], P[2], P[3], P[4], P[5]
+    dt2 = dt * dt
+    w1 = U[0] + (d1 + v1 * (0.5 * dt))
+    w2 = U[1] + (d2 + v2 * (0.5 * dt))
+    x2, x4 = e2 + x2r, e4 + x4r
+    out[0] = e1 + e2 * dt + (U[0] + d1) * (0.5 * dt2) + v1 * (dt2 * dt / 6.0) - J1
+    out[1] = e2 + (U[0] + d1) * dt + v1 * (0.5 * dt2) - R2
+    out[2] = d1 + v1 * dt
+    out[3] = v1
+    out[4] = e3 + (e4 * x2 + x4r * e2) * dt + (x4 * w1 + x2 * w2) * (0.5 * dt2) + w1 * w2 * (dt2 * dt / 3.0) - J3
+    out[5] = e4 + (U[1] + d2) * dt + v2 * (0.5 * dt2) - R4
+    out[6] = d2 + v2 * dt
+    out[7] = v2
+
+
+def _observer_rows_py(Z, Y, K, out):
+    """:func:`_observer_correct` one env (column) at a time: the compiled twin of the numpy pass."""
+    for i in range(Z.shape[1]):
+        _observer_correct(Z[:, i], Y[:, i], K, out[:, i])
+
+
+def _observer_predict_rows_py(Z, U, P, dt, out):
+    """:func:`_observer_predict` one env (column) at a time."""
+    for i in range(Z.shape[1]):
+        _observer_predict(Z[:, i], U[:, i], P[:, i], dt, out[:, i])
+
+
+_OBSERVER = None
+
+
+def _compiled_observer():
+    """``(correct_rows, predict_rows)`` compiled from :func:`_observer_correct` and
+    :func:`_observer_predict` (``None`` without numba)."""
+    global _OBSERVER
+    if _OBSERVER is None:
+        from chained_env import _fused
+
+        if not _fused.AVAILABLE:
+            return None
+        compile_with = _fused.compile_with
+        corr = compile_with(_observer_correct, inline=True)
+        pred = compile_with(_observer_predict, inline=True)
+        _OBSERVER = (
+            compile_with(_observer_rows_py, _observer_correct=corr),
+            compile_with(_observer_predict_rows_py, _observer_predict=pred),
+        )
+    return _OBSERVER
+
+
 class ImplicitFixedTimeExpert(FixedTimeBase):
     """Theorem 1's law (corrected), discretised implicitly; see the module docstring for the scheme.
 
@@ -407,7 +543,11 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         estimate: bool = True,
         extrapolate_d2: bool = True,
         saturation_aware: bool = True,
-        cancel_first_stage: bool = False,
+        cancel_first_stage: bool | None = None,
+        first_stage: str | None = None,
+        observer: str = "auto",
+        obs_noise: float | tuple[float, float, float, float] = 0.0,
+        observer_bandwidth: float = OBSERVER_BANDWIDTH,
         u2_first: float | None = None,
         Ts: float | None = None,
         snap_time: bool = True,
@@ -424,29 +564,62 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         self.estimate = bool(estimate)
         self.extrapolate_d2 = bool(extrapolate_d2)
         self.saturation_aware = bool(saturation_aware)
-        self.cancel_first_stage = bool(cancel_first_stage)
+        if first_stage is None:
+            first_stage = "cancel" if cancel_first_stage else ("literal" if cancel_first_stage is False else DEFAULT_FIRST_STAGE)
+        elif cancel_first_stage is not None and (first_stage == "cancel") != bool(cancel_first_stage):
+            raise ValueError(
+                f"`cancel_first_stage={cancel_first_stage!r}` contradicts `first_stage={first_stage!r}` (give one of them)"
+            )
+        if first_stage not in FIRST_STAGES:
+            raise ValueError(f"`first_stage` must be one of {FIRST_STAGES}, got {first_stage!r}")
+        self.first_stage = first_stage
+        self.cancel_first_stage = first_stage == "cancel"
+        if observer not in OBSERVERS:
+            raise ValueError(f"`observer` must be one of {OBSERVERS}, got {observer!r}")
+        try:
+            noise = np.broadcast_to(np.asarray(obs_noise, dtype=np.float64).reshape(-1), (4,)).copy()
+        except ValueError:
+            raise ValueError(f"`obs_noise` must be a number or 4 numbers >= 0, got {obs_noise!r}") from None
+        if not (np.all(np.isfinite(noise)) and np.all(noise >= 0)):
+            raise ValueError(f"`obs_noise` must be a number or 4 finite numbers >= 0, got {obs_noise!r}")
+        if not (isinstance(observer_bandwidth, (int, float)) and math.isfinite(observer_bandwidth) and observer_bandwidth > 0):
+            raise ValueError(f"`observer_bandwidth` must be a finite number > 0 (rad/s), got {observer_bandwidth!r}")
+        self.obs_noise = tuple(float(v) for v in noise)
+        self.observer_bandwidth = float(observer_bandwidth)
+        if observer == "auto":
+            observer = "kalman" if np.any(noise > 0) else "one_step"
+        self.observer = observer if self.estimate else "none"
+        self._kalman = _kalman_gains(self.dt, noise, self.d1max, self.d2max, self.observer_bandwidth) if self.observer == "kalman" else None
         self.snap_time = bool(snap_time)
         from chained_env._fused import resolve_backend
 
         self.backend = resolve_backend(backend)
         self._solvers = _compiled_solvers() if self.backend == "numba" else None
+        self._observer_rows = _compiled_observer() if self.backend == "numba" and self._kalman is not None else None
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
-        return {**super()._from_facts(facts), "dt": facts.dt, "reference": facts.reference}
+        return {**super()._from_facts(facts), "dt": facts.dt, "reference": facts.reference, "obs_noise": facts.obs_noise}
+
+    @property
+    def memory_fields(self) -> tuple[str, ...]:
+        """Columns of this policy's memory row: :data:`MEMORY_FIELDS` (one-step estimate) or
+        :data:`KALMAN_FIELDS` (Kalman observer)."""
+        return KALMAN_FIELDS if self.observer == "kalman" else MEMORY_FIELDS
 
     # -- memory ----------------------------------------------------------------------------------
     def initial_state(self, n: int) -> np.ndarray:
         """A fresh memory for ``n`` envs (what ``state=None`` means)."""
-        return np.zeros((n, len(MEMORY_FIELDS)))
+        return np.zeros((n, len(self.memory_fields)))
 
     def _memory(self, state, episode_start, n: int) -> np.ndarray:
         if state is None:
             return self.initial_state(n)
         mem = np.asarray(state, dtype=np.float64)
-        if mem.shape != (n, len(MEMORY_FIELDS)):
+        width = len(self.memory_fields)
+        if mem.shape != (n, width):
             raise ValueError(
-                f"`state` must be None or the array this policy returned, shape ({n}, {len(MEMORY_FIELDS)}) "
+                f"`state` must be None or the array this policy returned, shape ({n}, {width}) "
                 f"for {n} observation(s), got shape {mem.shape}"
             )
         if episode_start is not None:
@@ -489,7 +662,22 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         x2, x4 = e2 + x2r, e4 + x4r
 
         mem = self._memory(state, episode_start, n) if self.estimate else None
-        if self.estimate:
+        if self.observer == "kalman":
+            # Correct the stored prediction with the measurement (the first sample initialises it:
+            # errors as measured, no disturbance), then act on the estimates.
+            Y = np.stack([e1, e2, e3, e4])
+            Z = np.where(mem[:, 0] >= 1, mem[:, 1:].T, np.concatenate([Y[:2], np.zeros((2, n)), Y[2:], np.zeros((2, n))]))
+            Z = np.ascontiguousarray(Z)
+            Zc = np.empty_like(Z)
+            if self._observer_rows is None:
+                _observer_correct(Z, Y, self._kalman, Zc)
+            else:
+                self._observer_rows[0](Z, np.ascontiguousarray(Y), self._kalman, Zc)
+            e1, e2, e3, e4 = Zc[0], Zc[1], Zc[4], Zc[5]
+            x2, x4 = e2 + x2r, e4 + x4r
+            d1_hat = np.clip(Zc[2] + Zc[3] * (0.5 * dt), -self.d1max, self.d1max)
+            d2_hat = np.clip(Zc[6] + Zc[7] * (0.5 * dt), -self.d2max, self.d2max)
+        elif self.estimate:
             seen = mem[:, 0]
             m1 = np.clip((x2 - mem[:, 1] - mem[:, 3] * dt) / dt, -self.d1max, self.d1max)
             m2 = np.clip((x4 - mem[:, 2] - mem[:, 4] * dt) / dt, -self.d2max, self.d2max)
@@ -514,7 +702,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             if self.saturation_aware:
                 u1 = np.clip(u1, -self.u_max[0], self.u_max[0])
 
-        late = t >= self._Ts
+        late = t >= self._Ts if self.first_stage != "closed" else np.ones(n, dtype=bool)
         if np.any(late):  # before Ts (all rows), Sigma2 is open loop: skip its solve
             # Sigma2: (a, b) = (e3+, zeta4+), a = A2 + rho2 b, with the applied u1.
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -541,5 +729,14 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         if not self.estimate:
             return u, None
         applied = np.clip(u, -self.u_max, self.u_max)
+        if self.observer == "kalman":
+            U = np.ascontiguousarray(applied.T)
+            Pr = np.ascontiguousarray(np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3)))
+            Zp = np.empty_like(Zc)
+            if self._observer_rows is None:
+                _observer_predict(Zc, U, Pr, dt, Zp)
+            else:
+                self._observer_rows[1](Zc, U, Pr, dt, Zp)
+            return u, np.concatenate([np.minimum(mem[:, :1] + 1.0, 2.0), Zp.T], axis=1)
         new = np.stack([np.minimum(mem[:, 0] + 1.0, 2.0), x2, x4, applied[:, 0], applied[:, 1], m2], axis=-1)
         return u, new

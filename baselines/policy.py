@@ -56,6 +56,8 @@ class EnvFacts:
     u_max: tuple[float, float]
     disturbance_bounds: tuple[float, float]
     reference: Reference | None = None
+    #: std of the sensor's noise on the observed errors (the env's declared ``obs_noise``).
+    obs_noise: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
 def env_facts(env: Any) -> EnvFacts:
@@ -74,7 +76,7 @@ def env_facts(env: Any) -> EnvFacts:
             reference = env.get_attr("reference", [0])[0]
         else:
             params, bounds, reference = base.params, base.disturbance_bounds, base.reference
-    return EnvFacts(float(params.dt), tuple(params.u_max), tuple(bounds), reference)
+    return EnvFacts(float(params.dt), tuple(params.u_max), tuple(bounds), reference, tuple(params.obs_noise))
 
 
 def bounded_facts(facts: EnvFacts) -> dict[str, Any]:

@@ -287,6 +287,8 @@ class _DisturbanceTable:
             return None
         if type(spec) is SumOfSines and not spec.batch_shape:  # random phases, or fixed ones
             return "phases"
+        if spec.batch_shape:  # one parameter row per env, given up front: evaluated per env (generic)
+            return None
         return "fixed" if _is_deterministic(spec) else None
 
     def coefficients(self, phase: np.ndarray) -> np.ndarray:

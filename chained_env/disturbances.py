@@ -661,3 +661,151 @@ DISTURBANCES.update(
     }
 )
 __all__ += ["ScaledDisturbance", "SquareWave", "Chirp", "OrnsteinUhlenbeck", "other_sines_disturbance"]
+
+
+# -- In-bound families, parametrised for the worst-case search (baselines.worst_case) ---------------
+#: The families of :class:`InBoundDisturbance`, in the order of their index (the selector).
+INBOUND_FAMILIES = ("constant", "step", "sines", "bang_bang", "drift")
+#: Parameters per channel: the family selector, then five numbers in [0, 1] (each family reads the
+#: first few; see :class:`InBoundDisturbance`).
+INBOUND_PARAMS = 6
+
+
+def _inbound_unit(u: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The unit-bounded signal of parameters ``u (..., 6)`` at times ``t (...)``: values in [-1, 1]."""
+    kind = np.clip(np.floor(u[..., 0] * len(INBOUND_FAMILIES)), 0, len(INBOUND_FAMILIES) - 1)
+    p = [u[..., j] for j in range(1, INBOUND_PARAMS)]
+    const = 2.0 * p[0] - 1.0
+    step = np.where(t < 10.0 * p[2], 2.0 * p[0] - 1.0, 2.0 * p[1] - 1.0)
+    a = p[0]
+    w_lo = 0.05 * 40.0 ** p[1]  # 0.05 .. 2 rad/s
+    w_hi = 2.0 * 30.0 ** p[2]  # 2 .. 60 rad/s
+    sines = a * np.sin(w_lo * t + 2.0 * np.pi * p[3]) + (1.0 - a) * np.sin(w_hi * t + 2.0 * np.pi * p[4])
+    period = 0.05 * 200.0 ** p[0]  # 0.05 .. 10 s
+    frac = np.mod(t / period + p[2], 1.0)
+    bang = np.where(frac < p[1], 1.0, -1.0)
+    drift = np.clip(2.0 * p[0] - 1.0 + (2.0 * p[1] - 1.0) * 0.5 * np.maximum(t - 10.0 * p[2], 0.0), -1.0, 1.0)
+    return np.select([kind == 0, kind == 1, kind == 2, kind == 3], [const, step, sines, bang], drift)
+
+
+def _family_selector(family: str) -> float:
+    """The selector value (first parameter) of a named family: the middle of its interval."""
+    return (INBOUND_FAMILIES.index(family) + 0.5) / len(INBOUND_FAMILIES)
+
+
+@dataclass(frozen=True)
+class InBoundDisturbance(Disturbance):
+    """A disturbance that stays inside its declared bounds by construction: ``|d_i(t)| <= dmax_i``.
+
+    Each channel is ``dmax_i * f(t; u_i)`` with ``u_i`` six numbers in [0, 1]: ``u_i[0]`` selects
+    the family (:data:`INBOUND_FAMILIES`, five equal intervals), the others shape it (``c(x) = 2x - 1``):
+
+    - ``constant``: ``c(u1)``;
+    - ``step``: ``c(u1)`` until ``t = 10 u3`` s, then ``c(u2)``;
+    - ``sines``: ``u1 sin(w_lo t + 2 pi u4) + (1 - u1) sin(w_hi t + 2 pi u5)``, ``w_lo = 0.05 * 40^u2``
+      (0.05 to 2 rad/s), ``w_hi = 2 * 30^u3`` (2 to 60 rad/s);
+    - ``bang_bang``: ``+1`` for the fraction ``u2`` of each period ``P = 0.05 * 200^u1`` s (0.05 to
+      10 s), ``-1`` for the rest, phase ``u3`` of a period;
+    - ``drift``: a slowly drifting bias ``clip(c(u1) + c(u2) (t - 10 u3)_+ / 2, -1, 1)`` (rates up
+      to half the range per second, starting at ``10 u3`` s).
+
+    The steps and switches are integrated by the base class's quadrature (a switch inside a control
+    period is smoothed over it; the signal stays in its bounds).
+
+    :param params: ``u``, shape ``(2, 6)`` or ``batch + (2, 6)`` (one row per env of a vector env),
+        entries in [0, 1]; ``None``: drawn uniformly from the env's RNG at every reset (random
+        in-bound disturbances, any family).
+    :param dmax: the declared bounds ``(d1max, d2max)``, >= 0 (the RL default's).
+    :param family: with ``params=None``: draw within this family only (a name of
+        :data:`INBOUND_FAMILIES`), or ``None`` for any.
+    """
+
+    params: tuple | np.ndarray | None = None
+    dmax: tuple[float, float] = (1.0, 10.0)
+    family: str | None = None
+    batch_shape: tuple[int, ...] = field(default=(), compare=False)
+
+    def __post_init__(self):
+        dm = np.asarray(self.dmax, dtype=float)
+        if dm.shape != (2,) or not np.all(np.isfinite(dm)) or np.any(dm < 0):
+            raise ValueError(f"InBoundDisturbance `dmax` must be two finite numbers >= 0, got {self.dmax!r}")
+        object.__setattr__(self, "dmax", (float(dm[0]), float(dm[1])))
+        if self.family is not None and self.family not in INBOUND_FAMILIES:
+            raise ValueError(f"InBoundDisturbance `family` must be None or one of {INBOUND_FAMILIES}, got {self.family!r}")
+        if self.params is not None:
+            u = np.asarray(self.params, dtype=float)
+            want = tuple(self.batch_shape) + (2, INBOUND_PARAMS)
+            if u.shape != want or not np.all(np.isfinite(u)) or np.any(u < 0) or np.any(u > 1):
+                raise ValueError(f"InBoundDisturbance `params` must have shape {want} with entries in [0, 1], got shape {u.shape}")
+            object.__setattr__(self, "_u", u)
+
+    @property
+    def bounds(self):
+        return self.dmax
+
+    def _draw(self, rng) -> np.ndarray:
+        u = rng.random((2, INBOUND_PARAMS))
+        if self.family is not None:
+            u[:, 0] = _family_selector(self.family)
+        return u
+
+    def realize(self, rng, batch_shape=()):
+        if self.params is not None:
+            return self
+        shape = tuple(batch_shape)
+        u = np.stack([self._draw(rng) for _ in range(int(np.prod(shape)))]).reshape(shape + (2, INBOUND_PARAMS))
+        return InBoundDisturbance(u, self.dmax, self.family, shape)
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        if self.params is not None:
+            return self
+        cur = None if current is None else current._u
+        u = _stack_param(cur, rows, [r._u for r in realized], batch_shape, (2, INBOUND_PARAMS))
+        return InBoundDisturbance(u, self.dmax, self.family, tuple(batch_shape))
+
+    def value(self, t):
+        if self.params is None:
+            raise RuntimeError("InBoundDisturbance with random parameters must be realised with `realize(rng)` first")
+        t = np.asarray(t, dtype=float)
+        u = self._batched(self._u, t, 2)  # batch + (1,)* extra + (2, 6)
+        f = _inbound_unit(u, t[..., None])
+        return np.asarray(self.dmax) * f
+
+
+@dataclass(frozen=True)
+class CasesDisturbance(Disturbance):
+    """One of a fixed list of in-bound disturbances per episode, drawn uniformly at reset.
+
+    :param cases: parameter arrays ``(2, 6)`` of :class:`InBoundDisturbance` (e.g. the worst cases
+        of ``baselines.worst_case``).
+    :param dmax: their declared bounds.
+    """
+
+    cases: tuple = ()
+    dmax: tuple[float, float] = (1.0, 10.0)
+
+    def __post_init__(self):
+        if len(self.cases) == 0:
+            raise ValueError("CasesDisturbance needs at least one case")
+        object.__setattr__(self, "_cases", [InBoundDisturbance(np.asarray(c, dtype=float), self.dmax) for c in self.cases])
+
+    @property
+    def bounds(self):
+        return self._cases[0].bounds
+
+    def realize(self, rng, batch_shape=()):
+        if batch_shape:
+            raise ValueError("CasesDisturbance realises one episode at a time (the env stacks them)")
+        return self._cases[int(rng.integers(len(self._cases)))]
+
+    def stack_rows(self, current, rows, realized, batch_shape):
+        cur = None if current is None else current._u
+        u = _stack_param(cur, rows, [r._u for r in realized], batch_shape, (2, INBOUND_PARAMS))
+        return InBoundDisturbance(u, self.dmax, None, tuple(batch_shape))
+
+    def value(self, t):
+        raise RuntimeError("CasesDisturbance must be realised with `realize(rng)` first")
+
+
+DISTURBANCES["inbound_random"] = InBoundDisturbance
+__all__ += ["INBOUND_FAMILIES", "INBOUND_PARAMS", "InBoundDisturbance", "CasesDisturbance"]
