@@ -101,8 +101,8 @@ def _rl_default_report(n: int, seed: int = 0) -> list[Target]:
     out = []
     variants = {
         "explicit (FixedTimeExpert)": lambda env: FixedTimeExpert.for_env(env),
-        "implicit (default: first_stage='closed')": lambda env: ImplicitFixedTimeExpert.for_env(env),
-        "implicit, first_stage='cancel'": lambda env: ImplicitFixedTimeExpert.for_env(env, first_stage="cancel"),
+        "implicit (default: first_stage='cancel')": lambda env: ImplicitFixedTimeExpert.for_env(env),
+        "implicit, first_stage='closed'": lambda env: ImplicitFixedTimeExpert.for_env(env, first_stage="closed"),
         "implicit, first_stage='literal' (the paper's, default before issue 13)": lambda env: ImplicitFixedTimeExpert.for_env(
             env, first_stage="literal"),
     }

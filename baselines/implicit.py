@@ -67,7 +67,7 @@ __all__ = [
 #: minus the estimated disturbance, open loop), ``"closed"`` (Sigma2's implicit law from t = 0).
 FIRST_STAGES = ("literal", "cancel", "closed")
 #: The default first stage (issue 13: the literal one is terminated by in-bound slow disturbances).
-DEFAULT_FIRST_STAGE = "closed"
+DEFAULT_FIRST_STAGE = "cancel"
 #: The disturbance estimators: ``"one_step"`` (the previous period's mean, read from the measured
 #: velocities), ``"kalman"`` (:func:`_kalman_gains`), ``"auto"`` (Kalman when the declared
 #: ``obs_noise`` is not zero, else one-step).

@@ -807,5 +807,27 @@ class CasesDisturbance(Disturbance):
         raise RuntimeError("CasesDisturbance must be realised with `realize(rng)` first")
 
 
+#: The worst cases that ``python -m baselines.worst_case --save`` wrote, shipped with the package:
+#: version -> file in ``chained_env/data``. A new search is a new version (the suite names it).
+WORST_CASE_FILES = {"v1": "worst_cases_v1.json"}
+
+
+def worst_case_data(version: str = "v1") -> dict:
+    """The shipped worst-case search result ``version`` (JSON: parameters, policy, costs, command)."""
+    import json
+    from importlib import resources
+
+    if version not in WORST_CASE_FILES:
+        raise ValueError(f"worst-case `version` must be one of {sorted(WORST_CASE_FILES)}, got {version!r}")
+    return json.loads(resources.files("chained_env").joinpath("data", WORST_CASE_FILES[version]).read_text())
+
+
+def worst_case_disturbance(version: str = "v1") -> CasesDisturbance:
+    """One of the shipped worst cases ``version`` per episode (drawn at reset)."""
+    return CasesDisturbance(tuple(np.asarray(c["params"]) for c in worst_case_data(version)["cases"]))
+
+
 DISTURBANCES["inbound_random"] = InBoundDisturbance
-__all__ += ["INBOUND_FAMILIES", "INBOUND_PARAMS", "InBoundDisturbance", "CasesDisturbance"]
+DISTURBANCES["worst_case_v1"] = lambda: worst_case_disturbance("v1")
+__all__ += ["INBOUND_FAMILIES", "INBOUND_PARAMS", "InBoundDisturbance", "CasesDisturbance", "WORST_CASE_FILES",
+            "worst_case_data", "worst_case_disturbance"]

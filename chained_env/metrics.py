@@ -55,7 +55,12 @@ __all__ = [
     "settling_time",
     "first_entry_time",
     "summarize",
+    "cvar",
+    "CVAR_ALPHA",
 ]
+
+#: The tail of :func:`cvar` the suite reports: the worst 10% of episodes.
+CVAR_ALPHA = 0.1
 
 #: Band half-widths for e1..e4 at ``dt <= DT_BASE``.
 EPS_BASE = (1e-2, 5e-2, 5e-2, 1e-1)
@@ -289,3 +294,27 @@ def summarize(
         saturation_ratio=sat,
         episode_return=ret,
     )
+
+
+def cvar(values, alpha: float = CVAR_ALPHA, higher_is_better: bool = False) -> float:
+    """Conditional value at risk: the mean of the worst ``alpha`` fraction of ``values`` (at least one).
+
+    The worst-case companion of a mean over seeds and disturbances (as safe-control-gym reports
+    it): for an episode cost (``higher_is_better=False``), the mean of the largest
+    ``ceil(alpha n)`` values; for a score (``True``), of the smallest. NaN are dropped; NaN if
+    none is left.
+
+    :param values: one number per episode.
+    :param alpha: tail fraction in (0, 1].
+    :param higher_is_better: the direction of ``values``.
+    """
+    if not (isinstance(alpha, (int, float)) and 0 < alpha <= 1):
+        raise ValueError(f"`alpha` must be in (0, 1], got {alpha!r}")
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    v = v[~np.isnan(v)]
+    if v.size == 0:
+        return math.nan
+    k = max(1, int(math.ceil(alpha * v.size - 1e-9)))
+    v = np.sort(v)
+    tail = v[:k] if higher_is_better else v[::-1][:k]
+    return float(np.mean(tail))

@@ -19,6 +19,10 @@ always names the suite that produced it. Families (SPEC section 7):
 - ``saturation``: actions bounded at a fifth of the RL default, ``u_max = (10, 500)``.
 - ``dt_2e-3``, ``dt_2e-2``, ``dt_5e-2``: other control periods (the explicit law diverges from about
   0.018 s).
+- ``inbound_worst``, ``inbound_random`` (family "in-bound worst case", suite v1): disturbances inside
+  the declared bounds, one per episode: the worst cases that ``python -m baselines.worst_case`` found
+  for the implicit expert (shipped as ``chained_env/data/worst_cases_v1.json``), and random members of
+  the same families (constants, steps, low + high frequency sines, bang-bang, drifting biases).
 
 Every scenario runs 10 s. ``gym.make(scenario.env_id, **scenario.kwargs)`` builds its env;
 :meth:`Scenario.make_vec` the batched one (env ``i`` seeded with ``seeds[i]``, as scalar envs).
@@ -35,7 +39,7 @@ from typing import Any
 
 __all__ = ["Scenario", "SUITE", "SUITE_VERSION", "QUICK", "get_scenarios", "suite_fingerprint"]
 
-SUITE_VERSION = "v0"
+SUITE_VERSION = "v1"  # v1: the "in-bound worst case" family (issue 13)
 DEFAULT_SEEDS = tuple(range(10))
 
 
@@ -141,11 +145,16 @@ SUITE: dict[str, Scenario] = _suite(
     Scenario("dt_2e-3", "control period 2e-3 s", {"dt": 2e-3}, family="control period"),
     Scenario("dt_2e-2", "control period 2e-2 s", {"dt": 2e-2}, family="control period"),
     Scenario("dt_5e-2", "control period 5e-2 s", {"dt": 5e-2}, family="control period"),
+    Scenario("inbound_worst", "in-bound worst cases found by baselines.worst_case (v1), one per episode",
+             {"disturbance": "worst_case_v1"}, seeds=tuple(range(20)), family="in-bound worst case"),
+    Scenario("inbound_random", "random in-bound disturbances: constants, steps, sines, bang-bang, drifts",
+             {"disturbance": "inbound_random"}, seeds=tuple(range(20)), family="in-bound worst case"),
 )
 
 #: The ``--quick`` subset: one scenario per family, all at dt <= 1e-2 except the dt family's.
 QUICK: tuple[str, ...] = (
     "paper", "nominal", "e0_large", "dist_x5", "square", "obs_noise", "ref_circle", "saturation", "dt_5e-2",
+    "inbound_worst",
 )
 
 

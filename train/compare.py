@@ -67,6 +67,7 @@ HEADLINE = (
     ("chatter_u2", "chatter u2"),
     ("saturation_ratio", "saturated"),
     ("episode_return", "return"),
+    ("episode_return:cvar_cost", "CVaR10 cost"),  # mean episode cost (-return) of the worst 10% of episodes
 )
 BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
 
@@ -372,7 +373,10 @@ def table_rows(summary, policies: list[str], scenarios: list[str], sep: str = " 
     for s in scenarios:
         for p in policies:
             n = idx[(p, s, "success")]["n"]
-            rows.append([s, p, str(n)] + [cell(idx[(p, s, m)], sep) for m, _ in HEADLINE])
+            rows.append([s, p, str(n)] + [
+                fmt(-idx[(p, s, m.split(":")[0])]["cvar"]) if m.endswith(":cvar_cost") else cell(idx[(p, s, m)], sep)
+                for m, _ in HEADLINE
+            ])
     return rows
 
 

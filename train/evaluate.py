@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from chained_env.metrics import METRICS, RolloutMetrics, summarize
+from chained_env.metrics import CVAR_ALPHA, METRICS, RolloutMetrics, cvar, summarize
 from chained_env.rollout import run_episodes
 from chained_env.scenarios import Scenario
 
@@ -130,7 +130,9 @@ def bootstrap_ci(x: np.ndarray, n_boot: int = 2000, level: float = 0.95, seed: i
 
 
 def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any]]:
-    """Per (policy, scenario, metric): ``mean``, 95% bootstrap ``ci_lo``/``ci_hi``, ``iqm``, ``n``.
+    """Per (policy, scenario, metric): ``mean``, 95% bootstrap ``ci_lo``/``ci_hi``, ``iqm``, ``n``, and
+    ``cvar``: the mean of the worst 10% of episodes (:func:`chained_env.metrics.cvar`, in the
+    metric's worse direction; for ``episode_return`` that is minus the CVaR of the episode cost).
 
     Booleans become rates. Times that never happened (``inf``) are censored at the episode horizon,
     and ``n_censored`` counts them. Other non-finite values are dropped (``n`` counts the rest).
@@ -153,5 +155,6 @@ def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any
                 "policy": pol, "scenario": scen, "metric": metric,
                 "mean": float(np.mean(v)) if v.size else math.nan, "ci_lo": lo, "ci_hi": hi,
                 "iqm": iqm(v) if v.size else math.nan, "n": int(v.size), "n_censored": censored,
+                "cvar": cvar(v, CVAR_ALPHA, higher_is_better=METRICS[metric][1] == "higher") if v.size else math.nan,
             })
     return out

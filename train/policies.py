@@ -59,7 +59,9 @@ __all__ = [
     "BASE_POLICIES",
     "SCHEMA",
     "LoadedPolicy",
+    "BASE_DEFAULTS",
     "aggregate",
+    "base_kwargs_of",
     "default_base_policy",
     "evaluate_control",
     "expert_times",
@@ -209,6 +211,25 @@ class LoadedPolicy:
         return (act[0] if single else act), state
 
 
+#: The ``residual["base_defaults"]`` that ``train.train`` writes: the base expert's defaults it trained on.
+BASE_DEFAULTS = "v2"
+
+
+def base_kwargs_of(residual: dict) -> dict:
+    """The base expert's keywords of a config's ``residual`` block, with the defaults it was trained on.
+
+    Configs without ``base_defaults`` (written before issue 13) trained on the implicit expert's
+    old defaults (the paper's literal first stage, the one-step estimate): those are pinned
+    (:data:`baselines.implicit.LEGACY_OPTIONS`) under the keywords the config gives, so the policy
+    behaves as it did in training."""
+    kwargs = dict(residual.get("base_kwargs", {}))
+    if residual.get("base_defaults") is None and residual.get("base_policy") in ("implicit", "auto"):
+        from baselines.implicit import LEGACY_OPTIONS
+
+        kwargs = {**LEGACY_OPTIONS, **kwargs}
+    return kwargs
+
+
 def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
@@ -238,7 +259,7 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
     base = None
     res = config.get("residual")
     if config["mode"] == "residual":
-        base = make_base_policy(res["base_policy"], env, **res.get("base_kwargs", {}))
+        base = make_base_policy(res["base_policy"], env, **base_kwargs_of(res))
     from baselines.policy import env_facts
 
     u_max_env = env_facts(env).u_max

@@ -284,7 +284,7 @@ def make_env(args: Args, seed: int):
 def model_config(args: Args, run_name: str, u_max, obs_high, normalize: bool) -> dict[str, Any]:
     """The ``config.json`` of :mod:`train.policies` (without the timing fields)."""
     from chained_env.wrappers import MULTISCALE_SCALES
-    from train.policies import SCHEMA
+    from train.policies import BASE_DEFAULTS, SCHEMA
 
     residual = None
     if args.mode == "residual":
@@ -296,6 +296,7 @@ def model_config(args: Args, run_name: str, u_max, obs_high, normalize: bool) ->
         residual = {
             "base_policy": base_name(args),
             "base_kwargs": {},
+            "base_defaults": BASE_DEFAULTS,
             "scale": list(args.residual_scale),
             "t_off": t_off_value(args, make_base_policy(base_name(args), env)),
             "t_fade": args.residual_t_fade,
