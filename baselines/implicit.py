@@ -76,7 +76,7 @@ OBSERVERS = ("auto", "one_step", "kalman")
 #: trained on it): the paper's literal first stage, the one-step estimate whatever the noise.
 LEGACY_OPTIONS = {"first_stage": "literal", "observer": "one_step"}
 #: The Kalman observer's default bandwidth (rad/s): the disturbance model's jerk is ``dmax w^2``.
-OBSERVER_BANDWIDTH = 20.0
+OBSERVER_BANDWIDTH = 12.0
 
 #: Columns of the memory row: samples seen (0, 1, 2 = capped), previous plant x2 and x4, the
 #: control applied over the previous period, and the previous (clipped) mean of d2.

@@ -1,7 +1,8 @@
 """Worst-case disturbances inside the declared bounds: a search, and the scenarios it saves.
 
-``python -m baselines.worst_case [--policy implicit] [--policy-kwargs JSON] [--trials 96] [--popsize 16]
-[--seeds 2] [--families constant step sines bang_bang drift] [--sampler cmaes|de] [--save PATH] [--quick]``
+``python -m baselines.worst_case [--policy implicit] [--policy-kwargs JSON] [--env-kwargs JSON] [--trials 96]
+[--popsize 16] [--seeds 2] [--families constant step sines bang_bang drift] [--sampler cmaes|de] [--save PATH]
+[--quick] [--report N]``
 
 For each family of :class:`chained_env.disturbances.InBoundDisturbance` (constants, steps at any
 time, sums of a low- and a high-frequency sine with any phases, bang-bang switching, slowly
@@ -19,7 +20,8 @@ settle, then the peak error after T** relative to the band,
 (``eps`` the default band, :func:`chained_env.metrics.default_band`). It prints the worst cases
 and, with ``--save``, writes them as versioned scenario data (JSON: the parameters, the policy, the
 costs, the command) — the package ships ``chained_env/data/worst_cases_v1.json``, which the suite
-family "in-bound worst case" replays (:mod:`chained_env.scenarios`).
+family "in-bound worst case" replays (:mod:`chained_env.scenarios`). ``--report N`` skips the
+search and scores the policy on the shipped worst cases and on ``N`` random in-bound disturbances.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import numpy as np
 
 from chained_env.disturbances import INBOUND_FAMILIES, INBOUND_PARAMS, InBoundDisturbance, _family_selector
 
-__all__ = ["Candidate", "episode_cost", "evaluate_params", "search_family", "main"]
+__all__ = ["Candidate", "episode_cost", "evaluate_params", "report", "search_family", "main"]
 
 #: The declared bounds of ChainedTracking-v0's disturbance (the search stays inside them).
 DMAX = (1.0, 10.0)
@@ -114,7 +116,7 @@ def evaluate_params(make_policy, params: np.ndarray, seeds, env_kwargs: dict | N
     worst = cost.reshape(m, ns).argmax(axis=1)
     pick = np.arange(m) * ns + worst
     return {"cost": cost[pick], "terminated": run.terminated[pick], "success": settled[pick], "peak_ratio": peak[pick],
-            "saturation": sat.reshape(m, ns).mean(axis=1), "all_cost": cost, "all_terminated": run.terminated,
+            "saturation": sat.reshape(m, ns).mean(axis=1), "all_cost": cost, "all_peak": peak, "all_saturation": sat, "all_terminated": run.terminated,
             "all_success": settled}
 
 
@@ -195,6 +197,37 @@ def _distinct(cands: list[Candidate], k: int) -> list[Candidate]:
     return out
 
 
+def report(make_policy, *, n_random: int = 200, seeds=(100, 101, 102, 103), version: str = "v1", env_kwargs=None,
+           seed: int = 0) -> dict[str, dict[str, float]]:
+    """The policy over the shipped worst cases (each with every seed) and ``n_random`` random in-bound
+    disturbances (one seed each): termination, success (settled by T in the default band),
+    saturation (fraction of steps with a saturated input), and the peak ``|e|/eps`` after T
+    (median, max) of the episodes that did not settle."""
+    from chained_env.disturbances import worst_case_data
+
+    cases = np.stack([np.asarray(c["params"]) for c in worst_case_data(version)["cases"]])
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, params, sd in (("worst cases " + version, cases, list(seeds)),
+                             (f"{n_random} random in-bound", rng.random((n_random, 2, INBOUND_PARAMS)), [int(seeds[0])])):
+        r = evaluate_params(make_policy, params, sd, env_kwargs)
+        # a jump (step, bang-bang) in either channel: e moves by up to 2 dmax dt in one period, which
+        # no causal controller undoes (e4: 0.2 at dt = 1e-2, twice the band)
+        kind = np.floor(params[:, :, 0] * len(INBOUND_FAMILIES)).clip(0, len(INBOUND_FAMILIES) - 1)
+        jumps = np.repeat(np.any((kind == 1) | (kind == 3), axis=1), len(sd))
+        peak = r["all_peak"]
+        for label, mask in (("", np.ones_like(jumps)), (" (no jumps)", ~jumps), (" (with jumps)", jumps)):
+            if not mask.any():
+                continue
+            out[name + label] = {
+                "episodes": int(mask.sum()), "terminated": float(np.mean(r["all_terminated"][mask])),
+                "success": float(np.mean(r["all_success"][mask])),
+                "saturation": float(np.mean(r["all_saturation"][mask])),
+                "peak_ratio_max": float(np.max(peak[mask])),
+            }
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict[str, list[Candidate]]:
     parser = argparse.ArgumentParser(prog="python -m baselines.worst_case", description=__doc__.split("\n")[0])
     parser.add_argument("--policy", default="implicit", help="implicit or fixed_time (baselines' experts)")
@@ -208,6 +241,9 @@ def main(argv: list[str] | None = None) -> dict[str, list[Candidate]]:
     parser.add_argument("--keep", type=int, default=2, help="distinct worst cases kept per family")
     parser.add_argument("--save", default=None, help="write the worst cases here (JSON), e.g. chained_env/data/worst_cases_v1.json")
     parser.add_argument("--quick", action="store_true", help="16 candidates per family, popsize 8, one seed (a smoke run)")
+    parser.add_argument("--report", type=int, default=None, metavar="N",
+                        help="no search: evaluate the policy on the shipped worst cases (4 seeds each) and N random in-bound disturbances")
+    parser.add_argument("--env-kwargs", default="{}", help="JSON env keywords on top of ChainedTracking-v0 (e.g. '{\"obs_noise\": [0.001, 0.005, 0.005, 0.01]}')")
     args = parser.parse_args(argv)
     if args.quick:
         args.trials, args.popsize, args.seeds = 16, 8, 1
@@ -222,6 +258,14 @@ def main(argv: list[str] | None = None) -> dict[str, list[Candidate]]:
     def make_policy(env):
         return cls.for_env(env, **kwargs)
 
+    env_kwargs = json.loads(args.env_kwargs)
+    if args.report is not None:
+        res = report(make_policy, n_random=args.report, env_kwargs=env_kwargs, seed=args.seed)
+        print(f"policy {args.policy} {kwargs}, ChainedTracking-v0 {env_kwargs or 'defaults'}")
+        for name, r in res.items():
+            print(f"  {name:40s}: {r['episodes']:3d} episodes, terminated {r['terminated']:.1%}, settled by T {r['success']:.1%}, "
+                  f"steps saturated {r['saturation']:.2%}, max |e|/eps after T {r['peak_ratio_max']:.3g}")
+        return res
     seeds = list(range(args.seed, args.seed + args.seeds))
     results: dict[str, list[Candidate]] = {}
     kept: list[Candidate] = []
@@ -229,7 +273,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[Candidate]]:
           f"{args.trials} candidates x {args.seeds} seed(s) per family")
     for fam in args.families:
         cands = search_family(fam, make_policy, trials=args.trials, popsize=args.popsize, seeds=seeds,
-                              sampler=args.sampler, seed=args.seed)
+                              sampler=args.sampler, seed=args.seed, env_kwargs=env_kwargs)
         results[fam] = cands
         best = _distinct(cands, args.keep)
         kept += best
@@ -247,6 +291,7 @@ def main(argv: list[str] | None = None) -> dict[str, list[Candidate]]:
             "env_id": "ChainedTracking-v0",
             "policy": args.policy,
             "policy_kwargs": kwargs,
+            "env_kwargs": env_kwargs,
             "sampler": args.sampler,
             "command": "python -m baselines.worst_case " + " ".join(argv if argv is not None else sys.argv[1:]),
             "cost": "1000 terminated + 100 (1 - settled) + min(peak |e|/eps after T, 99), worst of the seeds",

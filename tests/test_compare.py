@@ -51,7 +51,7 @@ def test_end_to_end_writes_every_output(full_run, capsys):
     assert len(rows) == 4 * 3
     assert {r["policy"] for r in rows} == {"fixed_time", "zero", "random", "tiny_ppo"}
     res = json.loads((out / "results.json").read_text())
-    assert res["suite"]["version"] == "v0" and len(res["suite"]["scenarios"]) == 2
+    assert res["suite"]["version"] == "v1" and len(res["suite"]["scenarios"]) == 2
     assert res["metrics"]["T"] == pytest.approx(5.06, abs=5e-3)
     assert {p["name"] for p in res["policies"]} == {"fixed_time", "zero", "random", "tiny_ppo"}
     md = (out / "table.md").read_text()

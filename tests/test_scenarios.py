@@ -14,7 +14,7 @@ from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, Scenario, get_sce
 from train.evaluate import aggregate, benchmark_T, bootstrap_ci, iqm, rollout
 
 #: Pinned per suite version: if this fails, a scenario changed; bump SUITE_VERSION and re-pin.
-FINGERPRINTS = {"v0": "db3a281bc13b61fd"}
+FINGERPRINTS = {"v0": "db3a281bc13b61fd", "v1": "a9562f076ff37777"}
 
 
 def test_fingerprint_is_pinned_for_this_version():
