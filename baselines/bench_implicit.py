@@ -308,7 +308,66 @@ def measure_targets(quick: bool = False, seed: int = 0, progress: bool = True) -
     # 9. The RL default env.
     log("ChainedTracking-v0 (u_max = (50, 2500))")
     rows += _rl_default_report(100 if quick else 1000, seed)
+
+    # 10. Issue 13: in-bound disturbances and measurement noise on ChainedTracking-v0.
+    log("ChainedTracking-v0: in-bound worst cases, random in-bound disturbances, obs_noise")
+    rows += _inbound_and_noise_report(50 if quick else 200, seed)
     return rows
+
+
+#: The suite's ``obs_noise`` (std of the noise on the observed e1..e4).
+SUITE_NOISE = (1e-3, 5e-3, 5e-3, 1e-2)
+
+
+def _noise_success(n: int, seed: int, **kw) -> tuple[float, float, np.ndarray]:
+    """Default expert on ChainedTracking-v0 with the suite's obs_noise: (success, terminated, max |e| after T)."""
+    from chained_env.metrics import summarize
+    from chained_env.rollout import run_episodes
+    from chained_env.vector_env import ChainedTrackingVectorEnv
+
+    env = ChainedTrackingVectorEnv(n, autoreset_mode="Disabled", obs_noise=SUITE_NOISE)
+    pol = ImplicitFixedTimeExpert.for_env(env, **kw)
+    run = run_episodes(pol, env, seed=list(range(seed, seed + n)), record=("t", "e", "u"))
+    p = env.params
+    ok = [summarize(*(run.episode(i)[k] for k in ("t", "e", "u")), u_max=p.u_max, dt=p.dt, T=pol.T,
+                    terminated=run.terminated[i]).success for i in range(n)]
+    late = run.t >= pol.T - 1e-9
+    peak = np.nanmax(np.where(late[..., None], np.abs(run.e), np.nan), axis=(0, 1))
+    env.close()
+    return float(np.mean(ok)), float(np.mean(run.terminated)), peak
+
+
+def _inbound_and_noise_report(n: int, seed: int = 0) -> list[Target]:
+    from .worst_case import report
+
+    out = []
+    for label, kw in (("default", {}), ("first_stage='literal'", {"first_stage": "literal"})):
+        r = report(lambda env, kw=kw: ImplicitFixedTimeExpert.for_env(env, **kw), n_random=n, seed=seed)
+        wc, rnd = r["worst cases v1"], r[f"{n} random in-bound"]
+        smooth = [v for k, v in r.items() if k.endswith("(no jumps)")]
+        jumps = [v for k, v in r.items() if k.endswith("(with jumps)")]
+        term = max(wc["terminated"], rnd["terminated"])
+        ok_smooth = min(v["success"] for v in smooth)
+        out.append(Target(
+            f"ChainedTracking-v0, implicit ({label}): shipped worst cases v1 ({wc['episodes']} episodes) and {n} random "
+            "in-bound disturbances",
+            "0 terminations; >= 95% settled by T without jumps (steps, bang-bang: e4 moves by up to 2 d2max dt = 0.2, "
+            "twice its band, in one period)",
+            f"terminated: worst cases {wc['terminated']:.1%}, random {rnd['terminated']:.1%}; settled by T: worst cases "
+            f"{wc['success']:.1%}, random {rnd['success']:.1%}; without jumps {ok_smooth:.1%}; with jumps "
+            f"{min(v['success'] for v in jumps):.1%} (max |e|/eps after T {max(v['peak_ratio_max'] for v in jumps):.2f}, floor 2); "
+            f"steps saturated {max(wc['saturation'], rnd['saturation']):.2%}",
+            bool(term == 0 and ok_smooth >= 0.95) if label == "default" else None,
+        ))
+    for label, kw in (("default (Kalman observer)", {}), ("observer='one_step'", {"observer": "one_step"})):
+        ok, term, peak = _noise_success(n, seed + 1000, **kw)
+        out.append(Target(
+            f"ChainedTracking-v0 with the suite's obs_noise {SUITE_NOISE}, {n} episodes, implicit {label}",
+            ">= 90% settled by T, in the bands to the end (true error)",
+            f"settled {ok:.1%}, terminated {term:.1%}; max |e_i| after T {_fmt(peak)} (bands 0.01, 0.05, 0.05, 0.1)",
+            bool(ok >= 0.9) if label.startswith("default") else None,
+        ))
+    return out
 
 
 def to_markdown(rows: list[Target], command: str) -> str:

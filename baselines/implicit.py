@@ -30,14 +30,22 @@ Efimov & Brogliato 2019). Scheme "I3" of ``IMPLICIT.md``, per control period ``[
 4. ``b`` solves ``s(A + rho b, b) = sigma`` (:func:`solve_surface`), i.e. the strictly increasing
    ``G(b) = b|b| + (b - sigma)|b - sigma| + alpha1 a + beta1 a^3 = 0``; then
    ``u1 = (b1 - e2 + R2)/dt - d1_hat`` and ``u2 = (b2/x2_ref+ - e4 + R4)/dt - d2_hat``.
-   Sigma1 is solved first; Sigma2's prediction uses the (clipped) u1. Before ``Ts``,
-   ``u2 = u2_first`` (``u2_ref`` by default), as in the explicit law.
+   Sigma1 is solved first; Sigma2's prediction uses the (clipped) u1. Before ``Ts`` the first
+   stage (``first_stage``): ``"cancel"`` (default) ``u2 = u2_first - d2_hat``; ``"literal"``
+   ``u2 = u2_first`` (``u2_ref`` by default), as in the paper and the explicit law (the default
+   before issue 13: slow in-bound disturbances drive e3 past the env's bound before Ts);
+   ``"closed"`` Sigma2's law from t = 0 (diverges at large initial errors).
 5. Optional one-step disturbance estimate (``estimate=True``): the previous period's mean
    disturbance read from the measured velocities,
    ``m1 = (x2_k - x2_{k-1} - u1_{k-1} dt)/dt``, ``m2`` likewise from x4 and u2, each clipped to its
    declared bound. Sigma1 uses ``d1_hat = m1``; Sigma2 uses ``d2_hat = 2 m2_k - m2_{k-1}``
    (``extrapolate_d2=True``: the disturbance in zeta4 coordinates, ``d2 x2_ref``, grows with the
    reference speed, and the plain mean lags it), clipped to ``d2max``.
+6. Under measurement noise (``observer="kalman"``, chosen by ``"auto"`` when the declared
+   ``obs_noise`` is not zero) the one-step estimate, which differentiates the noise, is replaced
+   by a steady-state Kalman filter on the exact sampled model in error coordinates, with the
+   disturbance and its rate as states (:func:`_kalman_gains`): the law then acts on the filtered
+   errors and ``d_hat = d + d' dt/2``. The a priori state is the memory (:data:`KALMAN_FIELDS`).
 
 The saturation ``|u_i| <= u_max_i`` is part of the solve (``saturation_aware=True``): ``G`` is
 monotone, so clipping ``u1`` gives the reachable ``s1+`` closest to its target, and Sigma2 and the
@@ -516,9 +524,17 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
     :param saturation_aware: clip each input to ``u_max`` inside the solve (so Sigma2's prediction
         and the memory use the control actually applied). Off: return the unclipped solution (the
         memory still records ``clip(u, -u_max, u_max)``, which is what the env applies).
-    :param cancel_first_stage: before ``Ts``, apply ``u2 = u2_first - d2_hat`` (open loop, but
-        without the estimated disturbance) instead of ``u2_first``. Off by default: the paper's first
-        stage is open loop on ``u2``.
+    :param cancel_first_stage: the older switch of the first stage: ``True`` is
+        ``first_stage="cancel"``, ``False`` is ``"literal"``; ``None`` leaves it to ``first_stage``.
+    :param first_stage: ``u2`` before ``Ts`` (:data:`FIRST_STAGES`): ``"cancel"`` (default when
+        neither is given: ``u2_first - d2_hat``, open loop without the estimated disturbance),
+        ``"literal"`` (the paper's ``u2_first``), ``"closed"`` (Sigma2's implicit law from t = 0).
+    :param observer: the disturbance estimator (:data:`OBSERVERS`): ``"one_step"``, ``"kalman"``,
+        or ``"auto"`` (Kalman when ``obs_noise`` is not zero). Ignored without ``estimate``.
+    :param obs_noise: the sensor's noise std on the observed e1..e4 (number or 4, >= 0; ``for_env``:
+        the env's declared ``obs_noise``): the Kalman filter's measurement covariance.
+    :param observer_bandwidth: rad/s, > 0: the Kalman filter's disturbance model, a white jerk of
+        intensity ``dmax * bandwidth^2`` (see :func:`_kalman_gains`).
     :param u2_first: ``u2`` for ``t < Ts``; ``None`` = ``u2_ref`` (the natural general choice).
     :param Ts: switching time in s, >= 0; ``None`` = eq. (15) (2.530 s with the paper's gains).
     :param snap_time: the observed ``t`` is float32; snap it to the nearest multiple of ``dt`` when

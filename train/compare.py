@@ -7,7 +7,7 @@
     python -m train.compare --help
 
 Policies: the controllers of :mod:`baselines` by name (``fixed_time`` = the paper's law corrected,
-``fixed_time_literal``, ``implicit``, ``implicit_no_estimate``, ``pd``, ``backstepping``, ``smc``,
+``fixed_time_literal``, ``implicit``, ``implicit_literal``, ``implicit_no_estimate``, ``pd``, ``backstepping``, ``smc``,
 ``terminal_smc``), ``zero`` and ``random``, and trained SB3 models: a model folder
 (``models/<name>/`` with ``config.json``, direct or residual, loaded by
 :func:`train.policies.load_policy`) or a bare ``.zip`` (a direct policy on the raw observation,
@@ -147,7 +147,10 @@ class PolicySpec:
 CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
     "fixed_time": ("baselines.fixed_time", "FixedTimeExpert", {}, "the paper's law, corrected, explicit (sampled)"),
     "fixed_time_literal": ("baselines.fixed_time", "FixedTimeExpert", {"paper_literal": True}, "the law as printed, defects included"),
-    "implicit": ("baselines.implicit", "ImplicitFixedTimeExpert", {}, "the law discretised implicitly, with the one-step d estimate"),
+    "implicit": ("baselines.implicit", "ImplicitFixedTimeExpert", {},
+                 "the law discretised implicitly; first stage cancels d_hat; one-step d estimate, Kalman observer under declared noise"),
+    "implicit_literal": ("baselines.implicit", "ImplicitFixedTimeExpert", {"first_stage": "literal", "observer": "one_step"},
+                         "implicit with the paper's literal first stage and the one-step estimate (the default before issue 13)"),
     "implicit_no_estimate": ("baselines.implicit", "ImplicitFixedTimeExpert", {"estimate": False}, "implicit, without the d estimate"),
     "pd": ("baselines.classical", "PDController", {}, "two-stage PD"),
     "backstepping": ("baselines.classical", "BacksteppingController", {}, "smooth backstepping"),
