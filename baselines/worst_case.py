@@ -38,7 +38,7 @@ import numpy as np
 
 from chained_env.disturbances import INBOUND_FAMILIES, INBOUND_PARAMS, InBoundDisturbance, _family_selector
 
-__all__ = ["Candidate", "episode_cost", "evaluate_params", "report", "search_family", "main"]
+__all__ = ["Candidate", "episode_cost", "evaluate_params", "main", "report", "search_family"]
 
 #: The declared bounds of ChainedTracking-v0's disturbance (the search stays inside them).
 DMAX = (1.0, 10.0)

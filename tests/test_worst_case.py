@@ -10,7 +10,11 @@ from baselines import worst_case
 from baselines.implicit import KALMAN_FIELDS, LEGACY_OPTIONS, MEMORY_FIELDS, ImplicitFixedTimeExpert
 from chained_env import ChainedTrackingVectorEnv, _fused
 from chained_env.disturbances import (
-    INBOUND_FAMILIES, CasesDisturbance, InBoundDisturbance, make_disturbance, worst_case_data,
+    INBOUND_FAMILIES,
+    CasesDisturbance,
+    InBoundDisturbance,
+    make_disturbance,
+    worst_case_data,
 )
 from chained_env.metrics import cvar
 
