@@ -51,8 +51,12 @@ def _paper_e0(ref) -> np.ndarray:
     return (PAPER_X0 - ref.state(0.0))[None]
 
 
+#: Keywords of every implicit expert of the issue-3 rows (``--expert-kwargs``; the defaults when empty).
+EXPERT_KWARGS: dict = {}
+
+
 def _implicit(dt, ref, **kw):
-    return ImplicitFixedTimeExpert(dt=dt, u_max=UNSATURATED, reference=ref, **kw)
+    return ImplicitFixedTimeExpert(dt=dt, u_max=UNSATURATED, reference=ref, **{**EXPERT_KWARGS, **kw})
 
 
 def _fmt(v) -> str:
@@ -395,13 +399,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer random runs and shorter timing (not a full check)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random initial errors and phases")
     parser.add_argument("--out", default=os.path.join("docs", "results", "implicit_targets.md"), help="Markdown output")
+    parser.add_argument("--expert-kwargs", default="{}",
+                        help="JSON keywords of the implicit expert in the unsaturated rows, e.g. '{\"first_stage\": \"closed\"}'")
     args = parser.parse_args(argv)
     t0 = time.time()
+    import json
+
+    EXPERT_KWARGS.clear()
+    EXPERT_KWARGS.update(json.loads(args.expert_kwargs))
     rows = measure_targets(quick=args.quick, seed=args.seed)
     for r in rows:
         mark = "  -  " if r.passed is None else ("PASS " if r.passed else "FAIL ")
         print(f"{mark} {r.name}\n        required: {r.required}\n        measured: {r.measured}")
-    command = "python -m baselines.bench_implicit" + (" --quick" if args.quick else "")
+    command = "python -m baselines.bench_implicit" + (" --quick" if args.quick else "") + (
+        f" --expert-kwargs '{args.expert_kwargs}'" if EXPERT_KWARGS else "")
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w", encoding="utf-8") as f:
         f.write(to_markdown(rows, command))

@@ -172,3 +172,21 @@ def test_observer_numba_equals_numpy_bitwise():
         runs.append(trace)
     for (a, m), (a2, m2) in zip(*runs):
         assert a.tobytes() == a2.tobytes() and m.tobytes() == m2.tobytes()
+
+
+def test_shipped_residual_models_keep_the_expert_they_were_trained_on():
+    """Their configs pin the pre-issue-13 options; a config without ``base_defaults`` gets them too."""
+    import json
+    from pathlib import Path
+
+    from train.policies import BASE_DEFAULTS, base_kwargs_of
+
+    root = Path(__file__).resolve().parent.parent / "models"
+    residual = [json.loads(p.read_text())["residual"] for p in root.glob("*/config.json")]
+    residual = [r for r in residual if r]
+    assert residual
+    for r in residual:
+        assert base_kwargs_of(r) == LEGACY_OPTIONS
+    assert base_kwargs_of({"base_policy": "implicit", "base_kwargs": {}}) == LEGACY_OPTIONS
+    assert base_kwargs_of({"base_policy": "implicit", "base_kwargs": {}, "base_defaults": BASE_DEFAULTS}) == {}
+    assert base_kwargs_of({"base_policy": "fixed_time", "base_kwargs": {}}) == {}
