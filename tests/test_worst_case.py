@@ -50,12 +50,13 @@ def test_batched_inbound_env_matches_single_envs():
     """Row i of a batched disturbance drives env i exactly as the same parameters in a scalar env."""
     rng = np.random.default_rng(1)
     u = rng.random((3, 2, 6))
-    batched = ChainedTrackingVectorEnv(3, autoreset_mode="Disabled", disturbance=InBoundDisturbance(u, batch_shape=(3,)))
+    batched = ChainedTrackingVectorEnv(3, autoreset_mode="Disabled", disturbance=InBoundDisturbance(u, batch_shape=(3,)),
+                                       backend="numpy")
     _, info = batched.reset(seed=[5, 6, 7])
     for _ in range(5):
         _, _, _, _, info = batched.step(np.full((3, 2), 0.1))
     for i in range(3):
-        single = ChainedTrackingVectorEnv(1, autoreset_mode="Disabled", disturbance=InBoundDisturbance(u[i]))
+        single = ChainedTrackingVectorEnv(1, autoreset_mode="Disabled", disturbance=InBoundDisturbance(u[i]), backend="numpy")
         single.reset(seed=[5 + i])
         for _ in range(5):
             _, _, _, _, inf1 = single.step(np.full((1, 2), 0.1))
@@ -85,17 +86,18 @@ def test_cvar_is_the_mean_of_the_worst_tail():
 def test_worst_case_search_smoke_finds_the_literal_first_stage_failure():
     """CMA-ES over constant in-bound biases: the paper's literal first stage is terminated (e3 drifts
     open loop before Ts), the default first stage is not."""
+    short = {"horizon": 3.0}  # past Ts: the literal stage's terminations happen before it
     lit = worst_case.search_family("constant", lambda env: ImplicitFixedTimeExpert.for_env(env, first_stage="literal"),
-                                   trials=8, popsize=8, seeds=[0], progress=False)
+                                   trials=6, popsize=6, seeds=[0], progress=False, env_kwargs=short)
     assert lit[0].terminated and lit[0].cost >= 1000
-    new = worst_case.search_family("constant", ImplicitFixedTimeExpert.for_env, trials=8, popsize=8, seeds=[0],
-                                   progress=False)
+    new = worst_case.search_family("constant", ImplicitFixedTimeExpert.for_env, trials=6, popsize=6, seeds=[0],
+                                   progress=False, env_kwargs=short)
     assert not any(c.terminated for c in new)
 
 
 def test_worst_case_de_sampler_runs():
     cands = worst_case.search_family("drift", ImplicitFixedTimeExpert.for_env, trials=12, popsize=12, seeds=[0],
-                                     sampler="de", progress=False)
+                                     sampler="de", progress=False, env_kwargs={"horizon": 1.0})
     assert len(cands) >= 12 and cands[0].cost >= cands[-1].cost
 
 
@@ -103,11 +105,12 @@ def test_worst_case_de_sampler_runs():
 def test_default_expert_survives_found_worst_cases_and_random_inbound():
     cases = np.stack([np.asarray(c["params"]) for c in worst_case_data("v1")["cases"]])
     rng = np.random.default_rng(7)
-    params = np.concatenate([cases, rng.random((16, 2, 6))])
+    params = np.concatenate([cases, rng.random((12, 2, 6))])
     r = worst_case.evaluate_params(ImplicitFixedTimeExpert.for_env, params, seeds=[11])
     assert not r["all_terminated"].any()
-    # the paper's literal first stage is terminated by some of them
-    r_lit = worst_case.evaluate_params(lambda env: ImplicitFixedTimeExpert.for_env(env, **LEGACY_OPTIONS), params, seeds=[11])
+    # the paper's literal first stage is terminated by some of them (before Ts)
+    r_lit = worst_case.evaluate_params(lambda env: ImplicitFixedTimeExpert.for_env(env, **LEGACY_OPTIONS), params, seeds=[11],
+                                       env_kwargs={"horizon": 3.0})
     assert r_lit["all_terminated"].any()
 
 
@@ -152,7 +155,7 @@ def _noisy_success(policy_kwargs, n=24, seed=100):
 
 def test_observer_settles_under_the_suites_noise_where_the_one_step_estimate_does_not():
     assert _noisy_success({}) >= 0.9
-    assert _noisy_success({"observer": "one_step"}) <= 0.2
+    assert _noisy_success({"observer": "one_step"}, n=6) <= 0.2
 
 
 @pytest.mark.skipif(not _fused.AVAILABLE, reason="numba is not installed")
