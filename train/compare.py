@@ -53,6 +53,8 @@ from chained_env.metrics import DT_BASE, EPS_BASE, METRICS
 from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, suite_fingerprint
 
 from .evaluate import Episode, aggregate, benchmark_T, rollout
+from .report import compute_verdicts, policy_role, styles, terminal_report
+from .verdict import verdict_markdown
 
 REPO = Path(__file__).resolve().parent.parent
 DOCS_FIGURES = ("errors_paper", "controls_paper", "paths_ref_circle", "bars_success", "bars_settling_time", "bars_rms_after_T")
@@ -97,6 +99,8 @@ class Args:
     """Processes evaluating (policy, scenario) pairs in parallel; 0: min(2, CPU count). Results do not depend on it."""
     list: bool = False
     """Print the scenarios and policy names, then exit."""
+    full: bool = False
+    """Also print the full table (every policy, scenario and headline metric with its CI); it is always in table.md."""
 
 
 # -- command line from the dataclass (field docstrings are the help) ---------------------------------
@@ -223,14 +227,20 @@ class _DirectZipPolicy:
     """
 
     def __init__(self, model, vecnormalize, u_max_train, u_max_env):
+        from train.inference import numpy_actor
+
         self.model, self.vecnormalize = model, vecnormalize
+        self._actor = numpy_actor(model)  # float64 numpy actions (train.inference); None: model.predict
         self.ratio = np.asarray(u_max_train, dtype=np.float64) / np.asarray(u_max_env, dtype=np.float64)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = np.asarray(observation, dtype=np.float32)
         if self.vecnormalize is not None:
             obs = self.vecnormalize.normalize_obs(obs)
-        a, _ = self.model.predict(obs, deterministic=deterministic)
+        if self._actor is not None and deterministic:
+            a = self._actor(obs)
+        else:
+            a, _ = self.model.predict(obs, deterministic=deterministic)
         a = np.asarray(a, dtype=np.float64).reshape(np.shape(observation)[:-1] + (2,))
         return np.clip(np.clip(a, -1.0, 1.0) * self.ratio, -1.0, 1.0), state
 
@@ -366,35 +376,39 @@ def _index(summary: list[dict[str, Any]]) -> dict[tuple[str, str, str], dict[str
     return {(r["policy"], r["scenario"], r["metric"]): r for r in summary}
 
 
-def table_rows(summary, policies: list[str], scenarios: list[str], sep: str = " ") -> list[list[str]]:
+def table_rows(summary, policies: list[str], scenarios: list[str], sep: str = " ",
+               roles: dict[str, str] | None = None) -> list[list[str]]:
+    """One row per (scenario, policy): scenario, policy, [role,] n, then the HEADLINE cells."""
     idx = _index(summary)
     rows = []
     for s in scenarios:
         for p in policies:
             n = idx[(p, s, "success")]["n"]
-            rows.append([s, p, str(n)] + [cell(idx[(p, s, m)], sep) for m, _ in HEADLINE])
+            role = [] if roles is None else [roles.get(p, "")]
+            rows.append([s, p, *role, str(n)] + [cell(idx[(p, s, m)], sep) for m, _ in HEADLINE])
     return rows
 
 
-def markdown_table(summary, policies: list[str], scenarios: list[str]) -> str:
-    head = ["scenario", "policy", "n"] + [h for _, h in HEADLINE]
+def markdown_table(summary, policies: list[str], scenarios: list[str], roles: dict[str, str] | None = None) -> str:
+    head = ["scenario", "policy", *([] if roles is None else ["role"]), "n"] + [h for _, h in HEADLINE]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in table_rows(summary, policies, scenarios)]
+    lines += ["| " + " | ".join(r) + " |" for r in table_rows(summary, policies, scenarios, roles=roles)]
     return "\n".join(lines)
 
 
-def print_table(summary, policies: list[str], scenarios: list[str], title: str) -> None:
+def print_table(summary, policies: list[str], scenarios: list[str], title: str, roles: dict[str, str] | None = None) -> None:
     try:
         from rich.console import Console
         from rich.table import Table
     except ImportError:
         print(title)
-        print(markdown_table(summary, policies, scenarios))
+        print(markdown_table(summary, policies, scenarios, roles))
         return
     table = Table(title=title, show_lines=False)
-    for h in ["scenario", "policy", "n"] + [h for _, h in HEADLINE]:
-        table.add_column(h, justify="left" if h in ("scenario", "policy") else "right", no_wrap=h in ("scenario", "policy"))
-    rows = table_rows(summary, policies, scenarios, sep="\n")
+    for h in ["scenario", "policy", *([] if roles is None else ["role"]), "n"] + [h for _, h in HEADLINE]:
+        table.add_column(h, justify="left" if h in ("scenario", "policy", "role") else "right",
+                         no_wrap=h in ("scenario", "policy", "role"))
+    rows = table_rows(summary, policies, scenarios, sep="\n", roles=roles)
     for i, r in enumerate(rows):
         last_of_scenario = i + 1 == len(rows) or rows[i + 1][0] != r[0]
         table.add_row(*([r[0] if i == 0 or rows[i - 1][0] != r[0] else ""] + r[1:]), end_section=last_of_scenario)
@@ -417,8 +431,33 @@ def _first_episodes(episodes: list[Episode], scenario: str, policies: list[str])
     return [first[p] for p in policies if p in first]
 
 
-def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -> list[Path]:
-    """The PNG figures (see the module docstring); returns their paths."""
+def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = 1500) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` thinned for drawing: above ``max_points`` samples, each bin keeps its min and max
+    (in time order), so chattering keeps its envelope and a 10,000-step episode draws as fast as a
+    1,000-step one."""
+    n = y.shape[0]
+    if n <= max_points:
+        return t, y
+    k = math.ceil(n / (max_points // 2))
+    m = (n // k) * k
+    tb, yb = t[:m].reshape(-1, k), y[:m].reshape(-1, k)
+    lo, hi = np.argmin(yb, axis=1), np.argmax(yb, axis=1)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    rows = np.arange(tb.shape[0])
+    tt = np.stack([tb[rows, first], tb[rows, second]], axis=1).reshape(-1)
+    yy = np.stack([yb[rows, first], yb[rows, second]], axis=1).reshape(-1)
+    return np.concatenate([tt, t[m:]]), np.concatenate([yy, y[m:]])
+
+
+def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, roles: dict[str, str] | None = None,
+                  seeds_desc: str = "") -> list[Path]:
+    """The PNG figures (see the module docstring); returns their paths.
+
+    Experts are black (the reference ``implicit`` solid, on top), classical controllers grey and
+    dotted, learned policies in a 10-colour palette (solid: residual, dash-dot: direct); each
+    legend names the role and sits outside the axes; every figure has a caption line with the
+    scenario(s) and seeds.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -426,8 +465,20 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
 
     from chained_env.metrics import default_band
 
-    colors = _colors(policies)
+    roles = roles or {p: "classical" for p in policies}
+    sty = styles(policies, roles)
     written = []
+
+    def line_kw(p):
+        st = sty[p]
+        return {"color": st["color"], "ls": st["ls"], "lw": st["lw"], "zorder": st["zorder"], "label": st["label"]}
+
+    def legend(fig, ax):
+        handles, labels = ax.get_legend_handles_labels()
+        fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.745, 0.5), fontsize=7, frameon=False)
+
+    def caption(fig, text):
+        fig.text(0.01, 0.005, text, fontsize=7, color="0.25", ha="left", va="bottom")
 
     def save(fig, name):
         path = out / f"{name}.png"
@@ -440,39 +491,44 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         if not eps:
             continue
         scen = SUITE[s]
+        seed_note = f"scenario {s} (suite {SUITE_VERSION}), seed {eps[0].seed} (first of {seeds_desc or 'its seeds'})"
         dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
         band = default_band(float(dt))
-        fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+        fig, axes = plt.subplots(4, 1, figsize=(10.5, 8), sharex=True)
         for i, ax in enumerate(axes):
             for ep in eps:
-                ax.semilogy(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9), color=colors[ep.policy], lw=0.8, label=ep.policy)
-            ax.axhline(band[i], color="k", ls="--", lw=0.7)
+                ax.semilogy(*_envelope(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9)), **line_kw(ep.policy))
+            ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
             ax.axvline(T, color="gray", ls=":", lw=0.8)
             ax.set_ylabel(f"|e{i + 1}|")
-        axes[0].set_title(f"{s}: {scen.description}\n(seed {eps[0].seed}; dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
-        axes[0].legend(fontsize=7, ncol=min(4, len(eps)), loc="upper right")
+        axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
+        legend(fig, axes[0])
         axes[-1].set_xlabel("t [s]")
-        fig.subplots_adjust(left=0.1, right=0.98, top=0.93, bottom=0.07, hspace=0.12)
+        fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
+        caption(fig, seed_note)
         save(fig, f"errors_{s}")
 
-        fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+        fig, axes = plt.subplots(2, 1, figsize=(10.5, 5), sharex=True)
         for j, ax in enumerate(axes):
             for ep in eps:
-                ax.step(ep.t[:-1], ep.u[:, j], where="post", color=colors[ep.policy], lw=0.7, label=ep.policy)
+                tu, uu = _envelope(ep.t[:-1], ep.u[:, j])
+                ax.step(tu, uu, where="post", **line_kw(ep.policy))
             ax.set_yscale("symlog", linthresh=1.0)
             ax.set_ylabel(f"u{j + 1}")
-        axes[0].set_title(f"{s}: controls (seed {eps[0].seed})", fontsize=9)
-        axes[0].legend(fontsize=7, ncol=min(4, len(eps)), loc="upper right")
+        axes[0].set_title(f"{s}: controls", fontsize=9)
+        legend(fig, axes[0])
         axes[-1].set_xlabel("t [s]")
-        fig.subplots_adjust(left=0.1, right=0.98, top=0.92, bottom=0.11, hspace=0.12)
+        fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
+        caption(fig, seed_note)
         save(fig, f"controls_{s}")
 
-        fig, ax = plt.subplots(figsize=(7, 5))
+        fig, ax = plt.subplots(figsize=(9.5, 5))
         ref = eps[0].x_ref
-        ax.plot(ref[:, 0], ref[:, 2], "k--", lw=1.2, label="reference")
+        ax.plot(ref[:, 0], ref[:, 2], color="0.6", ls="--", lw=2.5, label="reference", zorder=1)
         for ep in eps:
-            ax.plot(ep.x[:, 0], ep.x[:, 2], color=colors[ep.policy], lw=0.9, label=ep.policy)
-            ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=colors[ep.policy], ms=3)
+            step = max(1, ep.x.shape[0] // 2000)
+            ax.plot(ep.x[::step, 0], ep.x[::step, 2], **line_kw(ep.policy))
+            ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=sty[ep.policy]["color"], ms=3)
         # Frame the reference (with a margin): a diverged path must not shrink it to a dot.
         lo, hi = ref[:, [0, 2]].min(axis=0), ref[:, [0, 2]].max(axis=0)
         pad = 0.2 * (hi - lo) + 1.0
@@ -480,16 +536,17 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
         ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
         ax.set_xlabel("x1")
         ax.set_ylabel("x3")
-        ax.set_title(f"{s}: plane path (x1, x3) (seed {eps[0].seed})", fontsize=9)
-        ax.legend(fontsize=7)
-        fig.subplots_adjust(left=0.1, right=0.97, top=0.93, bottom=0.1)
+        ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9)
+        legend(fig, ax)
+        fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
+        caption(fig, seed_note)
         save(fig, f"paths_{s}")
 
     idx = _index(summary)
     width = 0.8 / max(1, len(policies))
     x = np.arange(len(scenarios))
     for metric in BAR_METRICS:
-        fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(scenarios) + 3), 4))
+        fig, ax = plt.subplots(figsize=(max(10, 0.9 * len(scenarios) + 6), 4.2))
         means_all = []
         for k, p in enumerate(policies):
             rows = [idx.get((p, s, metric)) for s in scenarios]
@@ -497,17 +554,33 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float) -
             lo = np.array([r["ci_lo"] if r else np.nan for r in rows])
             hi = np.array([r["ci_hi"] if r else np.nan for r in rows])
             err = np.vstack([np.maximum(m - lo, 0), np.maximum(hi - m, 0)])
-            ax.bar(x + (k - (len(policies) - 1) / 2) * width, m, width, yerr=err, capsize=2, color=colors[p], label=p)
+            st = sty[p]
+            xs = x + (k - (len(policies) - 1) / 2) * width
+            second_expert = roles.get(p) == "expert" and st["ls"] != "-"
+            ax.bar(xs, m, width, yerr=err, capsize=2, color="white" if second_expert else st["color"],
+                   label=st["label"], edgecolor="black" if roles.get(p) == "expert" else st["color"], linewidth=1.0,
+                   hatch="xxx" if second_expert else None)
+            zero = np.isfinite(m) & (m == 0)
+            # A 0 bar has no height: mark it, so it reads as 0, not as a missing bar.
+            ax.plot(xs[zero], np.zeros(int(zero.sum())), marker="_", ls="none", ms=max(4, 300 * width / max(1, len(scenarios)) ** 0.5),
+                    mew=2.5, color="black" if second_expert else st["color"], zorder=6, clip_on=False)
             means_all.append(m)
         vals = np.concatenate(means_all)
         vals = vals[np.isfinite(vals)]
         if vals.size and np.all(vals > 0) and vals.max() / vals.min() > 100:
             ax.set_yscale("log")
+        elif vals.size and np.all(vals >= 0):
+            top = float(vals.max()) if vals.max() > 0 else 1.0
+            ax.set_ylim(-0.03 * top, None)
+        if metric == "success":
+            ax.set_ylim(-0.04, 1.08)
         ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
         desc, better = METRICS[metric]
-        ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds)", fontsize=9)
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-        fig.subplots_adjust(left=0.07, right=0.83, top=0.86, bottom=0.25)
+        ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds; "
+                     f"a bar at 0 is drawn as a short dash)", fontsize=9)
+        legend(fig, ax)
+        fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
+        caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
         save(fig, f"bars_{metric}")
     return written
 
@@ -581,21 +654,35 @@ def replace_between(path: Path, tag: str, body: str) -> bool:
     return True
 
 
-def update_docs(title: str, table_md: str, command: str, seeds_note: str, seconds: float, figures: list[Path]) -> None:
-    """``docs/results/compare_quick.md``, ``docs/figures/compare_*.png``, and the marked blocks of
-    ``docs/comparison.md`` and ``README.md`` (``compare-table``, ``compare-scenarios``), where present."""
+def update_docs(title: str, table_md: str, command: str, seeds_note: str, seconds: float, figures: list[Path],
+                verdict_md: str = "", results: dict | None = None) -> None:
+    """``docs/results/compare_quick.md`` (verdict and table), ``docs/results/compare_quick.json`` (every
+    episode's metrics and the summary, which tests/test_reproducible.py recomputes), ``docs/figures/compare_*.png``,
+    and the marked blocks of ``docs/comparison.md`` and ``README.md`` (``compare-verdict``,
+    ``compare-table``, ``compare-scenarios``), where present.
+
+    Nothing machine-dependent goes into the docs except the one wall-time figure of this run; the
+    rest is a function of the code, the models and the command.
+    """
     (REPO / "docs/results").mkdir(parents=True, exist_ok=True)
     (REPO / "docs/figures").mkdir(parents=True, exist_ok=True)
-    block = (
-        f"{title}. Wall time {seconds:.0f} s on this machine. Regenerate (tables, figures and this block) with:\n\n"
-        f"```bash\n{command}\n```\n\n{table_md}"
-    )
-    (REPO / "docs/results/compare_quick.md").write_text(f"# Comparison ({seeds_note})\n\n{block}\n")
+    regen = f"Regenerate (verdict, tables, figures and these blocks) with:\n\n```bash\n{command}\n```"
+    block = f"{title}. {regen}\n\n{table_md}"
+    verdict_block = f"{regen}\n\n{verdict_md}" if verdict_md else ""
+    (REPO / "docs/results/compare_quick.md").write_text(
+        f"# Comparison ({seeds_note})\n\nWall time of this run: {seconds:.0f} s.\n\n## Verdict\n\n{verdict_block}\n\n"
+        f"## Full table\n\n{block}\n")
+    if results is not None:
+        keep = {k: results[k] for k in ("command", "suite", "policies", "metrics", "episodes", "summary", "verdict")
+                if k in results}
+        (REPO / "docs/results/compare_quick.json").write_text(json.dumps(_jsonable(keep), indent=0, sort_keys=True) + "\n")
     for f in figures:
         if f.stem in DOCS_FIGURES:
             shutil.copyfile(f, REPO / "docs/figures" / f"compare_{f.name}")
     for doc in (REPO / "docs/comparison.md", REPO / "README.md"):
         replace_between(doc, "compare-table", block)
+        if verdict_block:
+            replace_between(doc, "compare-verdict", verdict_block)
         replace_between(doc, "compare-scenarios", scenarios_markdown())
 
 
@@ -630,24 +717,23 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     """
     import os
 
-    from tqdm.auto import tqdm
+    from .report import Progress
 
     pairs = [(p, s) for p in policies for s in scenarios]
     workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
     workers = max(1, min(workers, len(pairs)))
     results: list[list[Episode]] = [[] for _ in pairs]
     timings: dict[str, float] = {}
-    bar = tqdm(total=len(pairs), desc="compare", unit="run", file=sys.stderr, dynamic_ncols=True)
+    bar = Progress(len(pairs), "compare")
     with bar:
         if workers == 1:
             if any(p.source != "builtin" for p in policies):
                 _set_torch_threads(args.torch_threads)
             for i, (pol, scen) in enumerate(pairs):
-                bar.set_postfix_str(f"{pol.name} / {scen.name}")
                 t0 = time.perf_counter()
                 results[i] = rollout(pol.make, scen, scen.seeds_for(n_seeds), pol.name, T)
                 timings[f"{pol.name}/{scen.name}"] = time.perf_counter() - t0
-                bar.update()
+                bar.update(f"{pol.name} / {scen.name}")
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -664,12 +750,31 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
                     results[i], seconds = fut.result()
                     pol, scen = pairs[i]
                     timings[f"{pol.name}/{scen.name}"] = seconds
-                    bar.set_postfix_str(f"{pol.name} / {scen.name}")
-                    bar.update()
+                    bar.update(f"{pol.name} / {scen.name}")
     return [ep for eps in results for ep in eps], timings
 
 
 # -- main --------------------------------------------------------------------------------------------
+def roles_of(policies: list[PolicySpec]) -> dict[str, str]:
+    """Every policy's role (``train.report.policy_role``): expert, classical, learned direct or residual."""
+    return {p.name: policy_role(p.name, p.source, p.key, EXPERTS) for p in policies}
+
+
+def seeds_description(scenarios, n_seeds: int | None) -> str:
+    """``"seeds 0-2 (paper: 0)"``: the seeds every scenario ran, the deterministic ones apart."""
+    def rng(seeds):
+        seeds = list(seeds)
+        return str(seeds[0]) if len(seeds) == 1 else (
+            f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else ",".join(map(str, seeds)))
+
+    groups: dict[str, list[str]] = {}
+    for s in scenarios:
+        groups.setdefault(rng(s.seeds_for(n_seeds)), []).append(s.name)
+    main_key = max(groups, key=lambda k: len(groups[k]))
+    rest = [f"{', '.join(v)}: {k}" for k, v in groups.items() if k != main_key]
+    return f"seeds {main_key}" + (f" ({'; '.join(rest)})" if rest else "")
+
+
 @dataclass(frozen=True)
 class Plan:
     """What a run evaluates, resolved and validated from :class:`Args`."""
@@ -706,19 +811,28 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
     eval_time = time.perf_counter() - start
 
     pnames, snames = [p.name for p in policies], [s.name for s in scenarios]
+    roles = roles_of(policies)
     summary = aggregate(episodes, args.bootstrap)
-    rows = [ep.row() for ep in episodes]
+    rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1]} for ep in episodes]
     _write_csv(out / "episodes.csv", rows)
-    _write_csv(out / "summary.csv", summary)
+    _write_csv(out / "summary.csv", [{**r, "role": roles[r["policy"]]} for r in summary])
     counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
     seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
     title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
              f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
-    print_table(summary, pnames, snames, title)
-    table_md = markdown_table(summary, pnames, snames)
+    ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap)
+    seeds_desc = seeds_description(scenarios, n_seeds)
+    for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
+        print(line)
+    table_md = markdown_table(summary, pnames, snames, roles)
+    verdict_md = verdict_markdown(pairs, ref) if ref is not None else "No expert among the policies: no verdict."
     (out / "table.md").write_text(f"# {title}\n\n{table_md}\n")
+    (out / "verdict.md").write_text(f"# Verdict ({seeds_desc})\n\n{verdict_md}\n")
+    if args.full:
+        print()
+        print_table(summary, pnames, snames, title, roles)
 
-    figures = write_figures(episodes, summary, pnames, snames, out, T) if args.figures else []
+    figures = write_figures(episodes, summary, pnames, snames, out, T, roles, seeds_desc) if args.figures else []
     total = time.perf_counter() - start
     timings.update(evaluation=eval_time, total=total)
     results = {
@@ -726,7 +840,9 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         "args": dataclasses.asdict(args),
         "suite": {"version": SUITE_VERSION, "fingerprint": suite_fingerprint(),
                   "scenarios": [s.to_dict() for s in scenarios]},
-        "policies": [{"name": p.name, "description": p.description, "source": p.source} for p in policies],
+        "policies": [{"name": p.name, "role": roles[p.name], "description": p.description, "source": p.source}
+                     for p in policies],
+        "verdict": {"reference": ref, "pairs": [v.to_dict() for v in pairs]},
         "metrics": {"T": T, "band_at_dt_base": list(EPS_BASE), "dt_base": DT_BASE,
                     "definitions": {k: {"description": d, "better": b} for k, (d, b) in METRICS.items()}},
         "episodes": rows,
@@ -737,9 +853,14 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
     }
     (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
     if args.update_docs:
-        update_docs(title, table_md, docs_command(argv), seeds_note, total, figures)
-    print(f"wrote {out}/ (episodes.csv, summary.csv, results.json, table.md, {len(figures)} figures) "
-          f"in {total:.1f} s", file=sys.stderr)
+        update_docs(title, table_md, docs_command(argv), seeds_note, total, figures,
+                    verdict_md=verdict_md, results=results)
+    print()
+    print(f"Full table (all policies and headline metrics, 95% CIs): {out / 'table.md'}"
+          f"{'' if args.full else ' (or rerun with --full)'}")
+    print(f"Verdict with its intervals: {out / 'verdict.md'}; also episodes.csv, summary.csv, results.json, "
+          f"{len(figures)} figures")
+    print(f"Took {total:.1f} s wall ({timings['evaluation']:.1f} s evaluating the policies)")
     return out
 
 

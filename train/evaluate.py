@@ -53,6 +53,8 @@ class Episode:
     termination_reason: str | None
     metrics: RolloutMetrics
     horizon: float = field(default=math.nan)
+    u_max: tuple[float, float] = (math.nan, math.nan)
+    """The env's action bounds (physical units)."""
 
     def row(self) -> dict[str, Any]:
         """A flat record: policy, scenario, seed, termination reason and every metric."""
@@ -100,7 +102,8 @@ def rollout(
         )
         episodes.append(
             Episode(policy_name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
-                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon))
+                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
+                    (float(p.u_max[0]), float(p.u_max[1])))
         )
     return episodes
 

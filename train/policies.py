@@ -157,10 +157,23 @@ class LoadedPolicy:
     ``predict`` takes the env's raw observations ``(9,)`` or ``(N, 9)`` and returns normalised env
     actions (float64) for the env it was built for, like :meth:`baselines.ChainedPolicy.predict`.
     ``state`` is the base controller's memory (residual mode) and ``episode_start`` resets it.
+
+    ``inference="float64"`` (default) computes deterministic actions with the network's weights in
+    float64 numpy (:mod:`train.inference`: machine- and thread-independent to far below the printed
+    digits, and 5x faster than SB3's call); ``"sb3"`` (or a policy it does not support, or
+    ``deterministic=False``) uses ``model.predict`` (float32 torch).
     """
 
-    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None):
+    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None, inference: str = "float64"):
+        if inference not in ("float64", "sb3"):
+            raise ValueError(f"`inference` must be 'float64' or 'sb3', got {inference!r}")
         self.model = model
+        self.inference = inference
+        self._actor = None
+        if inference == "float64":
+            from train.inference import numpy_actor
+
+            self._actor = numpy_actor(model)
         self.config = config
         self.base_policy = base_policy
         self.vecnormalize = vecnormalize
@@ -198,7 +211,11 @@ class LoadedPolicy:
         u_base = None
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
-        a, _ = self.model.predict(self._features(obs, u_base), deterministic=deterministic)
+        x = self._features(obs, u_base)
+        if self._actor is not None and deterministic:
+            a = self._actor(x)
+        else:
+            a, _ = self.model.predict(x, deterministic=deterministic)
         a = np.asarray(a, dtype=np.float64).reshape(n, 2)
         if self.mode == "residual":
             r = self.residual
@@ -209,7 +226,7 @@ class LoadedPolicy:
         return (act[0] if single else act), state
 
 
-def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> LoadedPolicy:
+def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, inference: str = "float64") -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
     :param path: the model folder.
@@ -217,6 +234,8 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
         declared facts and to map actions to *its* ``u_max``; ``None``: the training env
         (``gym.make(config["env_id"], **config["env_kwargs"])``).
     :param device: torch device for the model.
+    :param inference: ``"float64"`` (deterministic actions in float64 numpy, the default) or ``"sb3"``
+        (``model.predict``); see :class:`LoadedPolicy`.
     """
     import gymnasium as gym
 
@@ -244,7 +263,7 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
     u_max_env = env_facts(env).u_max
     if own_env:
         env.close()
-    return LoadedPolicy(model, config, base, vecnorm, u_max_env)
+    return LoadedPolicy(model, config, base, vecnorm, u_max_env, inference=inference)
 
 
 # -- evaluation --------------------------------------------------------------------------------------

@@ -1,0 +1,362 @@
+"""The verdict of a comparison: each learned policy against the reference expert, per scenario.
+
+:func:`verdicts` pairs every learned policy's episodes with the reference expert's on the *same*
+seeds of the same scenario and bootstraps over those seed pairs (one resample of seed indices
+serves both policies: a paired bootstrap). For each deciding metric it gives the learned/expert
+ratio of the means (for ``success``, the difference of the rates in percentage points) with a 95%
+percentile interval, and a label:
+
+- ``better`` / ``worse``: the whole interval is on that side, beyond a 5% practical margin
+  (ratio below 0.95 or above 1.05; for success, the whole interval above or below 0);
+- ``same`` (printed "no clear difference"): otherwise.
+
+A scenario with one seed is deterministic (fixed x0, deterministic disturbance, no noise): its one
+episode is exact, the interval is the point, and the label is the margin test alone.
+
+The overall label of a (policy, scenario) pair: the success label when success differs; otherwise
+``better`` if some metric is better and none worse, ``worse`` in the mirror case, ``mixed`` if some
+are better and some worse (a trade-off: the cells say which), ``same`` if none differs.
+
+Roles (every table and figure carries one): ``expert`` (the fixed-time laws), ``classical``
+(the other built-in controllers and the trivial ``zero``/``random`` floors), ``learned direct``
+and ``learned residual`` (SB3 models, from their ``config.json``'s ``mode``; a bare zip is direct).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DECIDING",
+    "LABELS",
+    "MARGIN",
+    "ROLES",
+    "MetricVerdict",
+    "PairVerdict",
+    "display_name",
+    "format_verdict",
+    "in_words",
+    "paired_bootstrap",
+    "verdict_markdown",
+    "verdicts",
+]
+
+ROLES = ("expert", "classical", "learned direct", "learned residual")
+LABELS = {"better": "better", "worse": "worse", "mixed": "mixed", "same": "no clear difference"}
+MARGIN = 0.05
+"""Practical margin of the ratio metrics: a ratio inside [1 - MARGIN, 1 + MARGIN] is never a difference."""
+
+#: Deciding metrics: (key, header, how it is compared). ``chatter`` and ``peak_u`` are derived per
+#: episode (see :func:`episode_values`); the others are fields of ``RolloutMetrics``.
+DECIDING: tuple[tuple[str, str, str], ...] = (
+    ("success", "success", "difference"),
+    ("iae", "IAE", "ratio"),
+    ("rms_after_T", "RMS>T", "ratio"),
+    ("chatter", "chatter>T", "ratio"),
+    ("peak_u", "peak|u|", "ratio"),
+)
+DEFINITIONS = {
+    "success": "success rate, learned minus expert, in percentage points",
+    "iae": "IAE = int |e| dt, learned / expert (lower is better)",
+    "rms_after_T": "RMS of |e| for t >= T, learned / expert",
+    "chatter": "chattering after T: mean |du_j| per step, summed over j in units of u_max_j, learned / expert",
+    "peak_u": "peak |u|: max_j max_t |u_j| / u_max_j, learned / expert",
+}
+
+
+def episode_values(metrics: Any, u_max: Sequence[float]) -> dict[str, float]:
+    """The deciding metrics of one episode (``metrics``: a ``RolloutMetrics`` or its dict)."""
+    m = metrics if isinstance(metrics, dict) else metrics.as_dict()
+    u1, u2 = float(u_max[0]), float(u_max[1])
+    return {
+        "success": float(bool(m["success"])),
+        "iae": float(m["iae"]),
+        "rms_after_T": float(m["rms_after_T"]),
+        "chatter": float(m["chatter_u1"]) / u1 + float(m["chatter_u2"]) / u2,
+        "peak_u": max(float(m["peak_u1"]) / u1, float(m["peak_u2"]) / u2),
+    }
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """``num / den`` with 0/0 = 1 and x/0 = inf (x > 0)."""
+    num, den = np.asarray(num, dtype=np.float64), np.asarray(den, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = num / den
+    r = np.where((den == 0) & (num == 0), 1.0, r)
+    return np.where((den == 0) & (num > 0), math.inf, r)
+
+
+def paired_bootstrap(
+    learned: np.ndarray, expert: np.ndarray, kind: str, n_boot: int = 2000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float, float]:
+    """Point value and percentile CI of ``mean(learned)/mean(expert)`` (``kind="ratio"``) or of
+    ``mean(learned) - mean(expert)`` (``"difference"``), resampling the seed *pairs* together."""
+    if kind not in ("ratio", "difference"):
+        raise ValueError(f"`kind` must be 'ratio' or 'difference', got {kind!r}")
+    a, b = np.asarray(learned, dtype=np.float64), np.asarray(expert, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"`learned` and `expert` must be 1-D of the same length, got {a.shape} and {b.shape}")
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    if a.size == 0:
+        return (math.nan, math.nan, math.nan)
+    stat = (lambda x, y: _ratio(x.mean(axis=-1), y.mean(axis=-1))) if kind == "ratio" else (
+        lambda x, y: x.mean(axis=-1) - y.mean(axis=-1))
+    point = float(stat(a, b))
+    if a.size == 1:
+        return (point, point, point)
+    idx = np.random.default_rng(seed).integers(0, a.size, size=(n_boot, a.size))
+    s = stat(a[idx], b[idx])
+    alpha = (1.0 - level) / 2.0
+    if np.all(np.isinf(s)):
+        return (point, math.inf, math.inf)
+    lo, hi = np.quantile(s, [alpha, 1.0 - alpha], method="linear")
+    return (point, float(lo), float(hi))
+
+
+def _label(kind: str, better: str, point: float, lo: float, hi: float) -> str:
+    if not math.isfinite(point) and not math.isinf(point):
+        return "same"
+    if kind == "difference":
+        if lo > 0:
+            return "better" if better == "higher" else "worse"
+        if hi < 0:
+            return "worse" if better == "higher" else "better"
+        return "same"
+    if hi < 1.0 - MARGIN:
+        return "better"
+    if lo > 1.0 + MARGIN:
+        return "worse"
+    return "same"
+
+
+@dataclass(frozen=True)
+class MetricVerdict:
+    metric: str
+    point: float
+    lo: float
+    hi: float
+    label: str
+    expert_mean: float
+    learned_mean: float
+
+
+@dataclass(frozen=True)
+class PairVerdict:
+    """One learned policy against the reference expert on one scenario."""
+
+    scenario: str
+    policy: str
+    role: str
+    n: int
+    metrics: dict[str, MetricVerdict] = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        s = self.metrics["success"].label
+        if s != "same":
+            return s
+        labels = {v.label for k, v in self.metrics.items() if k != "success"}
+        if "better" in labels and "worse" in labels:
+            return "mixed"
+        return "better" if "better" in labels else "worse" if "worse" in labels else "same"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario, "policy": self.policy, "role": self.role, "n": self.n, "label": self.label,
+            **{f"{k}_{f}": getattr(v, f) for k, v in self.metrics.items()
+               for f in ("point", "lo", "hi", "label", "expert_mean", "learned_mean")},
+        }
+
+
+def verdicts(
+    values: dict[tuple[str, str], dict[int, dict[str, float]]],
+    reference: str,
+    learned: Iterable[tuple[str, str]],
+    scenarios: Iterable[str],
+    n_boot: int = 2000,
+) -> list[PairVerdict]:
+    """Paired verdicts of every learned policy against ``reference`` on every scenario.
+
+    :param values: ``(policy, scenario) -> {seed: episode_values(...)}``.
+    :param reference: the reference expert's policy name.
+    :param learned: ``(name, role)`` of the policies to judge.
+    :param scenarios: scenario names, in order.
+    """
+    learned = list(learned)
+    out = []
+    better_of = {"success": "higher"}
+    for s in scenarios:
+        ref = values.get((reference, s))
+        if not ref:
+            continue
+        for name, role in learned:
+            mine = values.get((name, s))
+            if not mine:
+                continue
+            seeds = sorted(set(ref) & set(mine))
+            mv = {}
+            for key, _, kind in DECIDING:
+                a = np.array([mine[k][key] for k in seeds])
+                b = np.array([ref[k][key] for k in seeds])
+                point, lo, hi = paired_bootstrap(a, b, kind, n_boot)
+                mv[key] = MetricVerdict(key, point, lo, hi, _label(kind, better_of.get(key, "lower"), point, lo, hi),
+                                        float(np.mean(b)), float(np.mean(a)))
+            out.append(PairVerdict(s, name, role, len(seeds), mv))
+    return out
+
+
+# -- formatting --------------------------------------------------------------------------------------
+_MARK = {"better": "+", "worse": "-", "same": " ", "mixed": "~"}
+
+
+def _num(x: float) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    if math.isinf(x):
+        return "inf"
+    if x == 0 or 1e-2 <= abs(x) < 1e4:
+        return f"{x:.3g}"
+    return f"{x:.1e}"
+
+
+def _cell(v: MetricVerdict) -> str:
+    if v.metric == "success":
+        return f"{v.point * 100:+.0f}pp{_MARK[v.label]}" if math.isfinite(v.point) else "-"
+    if math.isinf(v.point):
+        return f"inf{_MARK[v.label]}"
+    if not math.isfinite(v.point):
+        return "-"
+    r = f"{v.point:.2f}x" if 0.01 <= v.point < 100 else f"{v.point:.0e}x".replace("e+0", "e").replace("e-0", "e-")
+    return f"{r}{_MARK[v.label]}"
+
+
+def _expert_cells(v: dict[str, MetricVerdict]) -> list[str]:
+    return [f"{v['success'].expert_mean:.0%}"] + [_num(v[k].expert_mean) for k, _, _ in DECIDING[1:]]
+
+
+def display_name(name: str, role: str) -> str:
+    """``implicit`` -> ``implicit expert``; other names unchanged."""
+    return f"{name} expert" if role == "expert" and not name.endswith("expert") else name
+
+
+_SHORT_ROLE = {"learned direct": "direct", "learned residual": "residual", "expert": "expert", "classical": "classical"}
+
+
+def format_verdict(pairs: list[PairVerdict], reference: str, seeds_note: str, width: int = 120) -> list[str]:
+    """The terminal's Verdict section (plain text, at most ``width`` columns)."""
+    ref_name = display_name(reference, "expert")
+    lines = [
+        f"Verdict: each learned policy against the {ref_name} (the reference), per scenario; {seeds_note}",
+        "  expert rows: its means (chatter>T and peak|u| in units of u_max); learned rows: learned/expert ratio of the",
+        "  means (success: difference in percentage points). + better, - worse, blank: no clear difference (paired",
+        f"  bootstrap over the same seeds, 95%, {MARGIN:.0%} margin). mixed: better on some metrics, worse on others.",
+    ]
+    if not pairs:
+        return lines + ["  (no learned policy, or no reference expert, in this run: nothing to judge)"]
+    heads = [h for _, h, _ in DECIDING]
+    pw = max(len(ref_name), max(len(p.policy) for p in pairs))
+    sw = max(8, max(len(p.scenario) for p in pairs))
+    rw = 9
+    cw = 10
+    head = f"{'scenario':<{sw}} {'policy':<{pw}} {'role':<{rw}} " + "".join(f"{h:>{cw}}" for h in heads) + "  verdict"
+    lines += ["", head[:width], "-" * min(width, len(head))]
+    last = None
+    for p in pairs:
+        if p.scenario != last:
+            note = " (1 ep.)" if p.n == 1 else ""
+            ex = _expert_cells(p.metrics)
+            lines.append(f"{p.scenario:<{sw}} {ref_name:<{pw}} {'expert':<{rw}} "
+                         + "".join(f"{c:>{cw}}" for c in ex) + f"  reference{note}")
+            last = p.scenario
+        cells = [_cell(p.metrics[k]) for k, _, _ in DECIDING]
+        lines.append(f"{'':<{sw}} {p.policy:<{pw}} {_SHORT_ROLE.get(p.role, p.role):<{rw}} "
+                     + "".join(f"{c:>{cw}}" for c in cells) + f"  {LABELS[p.label]}")
+    lines += ["", *wrap("In words: " + in_words(pairs, reference), width)]
+    return [line[:width].rstrip() for line in lines]
+
+
+def wrap(text: str, width: int) -> list[str]:
+    import textwrap
+
+    return textwrap.wrap(text, width=width, subsequent_indent="  ")
+
+
+def _join(items: list[str]) -> str:
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def in_words(pairs: list[PairVerdict], reference: str) -> str:
+    """Plain words, one sentence per learned role: how often it beats the reference, on which metrics
+    it wins and loses, and in which scenarios it is worse."""
+    ref_name = display_name(reference, "expert")
+    heads = {k: h for k, h, _ in DECIDING}
+    parts = []
+    for role in ("learned residual", "learned direct"):
+        mine = [p for p in pairs if p.role == role]
+        if not mine:
+            continue
+        n_pol = len({p.policy for p in mine})
+        count = {lab: sum(p.label == lab for p in mine) for lab in LABELS}
+        s = (f"the {role.split()[1]} policies ({n_pol}) are better than the {ref_name} in {count['better']} of "
+             f"{len(mine)} (policy, scenario) runs, worse in {count['worse']}, mixed in {count['mixed']}")
+        wins, losses = [], []
+        for key, _, _ in DECIDING:
+            b = [p for p in mine if p.metrics[key].label == "better"]
+            w = [p for p in mine if p.metrics[key].label == "worse"]
+            if len(b) * 2 > len(mine):
+                best = min(p.metrics[key].point for p in b)
+                wins.append(f"{heads[key]} ({len(b)}/{len(mine)}"
+                            + (f", down to {best:.2g}x" if key != "success" else "") + ")")
+            if len(w) * 2 > len(mine):
+                losses.append(f"{heads[key]} ({len(w)}/{len(mine)})")
+        if wins:
+            s += f"; they win on {_join(wins)}"
+        if losses:
+            s += f"; they lose on {_join(losses)}"
+        scen = list(dict.fromkeys(p.scenario for p in mine))
+        worse_s = [sc for sc in scen if any(p.scenario == sc and p.label == "worse" for p in mine)]
+        if worse_s and len(worse_s) < len(scen):
+            s += f"; worse somewhere on {_join(worse_s)}"
+        fails = {}
+        for p in mine:
+            if p.metrics["success"].label == "worse":
+                fails[p.policy] = fails.get(p.policy, 0) + 1
+        if fails:
+            s += "; fewer successes than the expert: " + _join(
+                [f"{k} in {v} of {len(scen)} scenarios" for k, v in fails.items()])
+        parts.append(s)
+    return ". ".join(p[0].upper() + p[1:] for p in parts) + "." if parts else "nothing to judge."
+
+
+def verdict_markdown(pairs: list[PairVerdict], reference: str) -> str:
+    """The verdict as a markdown table (every cell with its interval), then the sentence."""
+    ref_name = display_name(reference, "expert")
+    head = ["scenario", "policy", "role", "n"] + [h for _, h, _ in DECIDING] + ["verdict"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    last = None
+    for p in pairs:
+        if p.scenario != last:
+            lines.append(f"| {p.scenario} | **{ref_name}** (reference) | expert | {p.n} | "
+                         + " | ".join(_expert_cells(p.metrics)) + " | reference |")
+            last = p.scenario
+        cells = []
+        for k, _, kind in DECIDING:
+            v = p.metrics[k]
+            c = _cell(v).rstrip("+- ~")
+            if v.lo != v.hi and math.isfinite(v.lo):
+                c += (f" [{v.lo * 100:+.0f}, {v.hi * 100:+.0f}]" if kind == "difference"
+                      else f" [{_num(v.lo)}, {_num(v.hi)}]")
+            cells.append(f"**{c}**" if v.label == "better" else f"*{c}*" if v.label == "worse" else c)
+        lines.append(f"| {p.scenario} | {p.policy} | {p.role} | {p.n} | " + " | ".join(cells) + f" | {LABELS[p.label]} |")
+    defs = "; ".join(f"{h}: {DEFINITIONS[k]}" for k, h, _ in DECIDING)
+    return "\n".join(lines) + (
+        f"\n\nBold: better than the {ref_name}, italic: worse (paired bootstrap over the same seeds, 95% interval in "
+        f"brackets, {MARGIN:.0%} margin on ratios; one episode of a deterministic scenario is exact). {defs}.\n\n"
+        f"In words: {in_words(pairs, reference)}"
+    )
