@@ -52,7 +52,7 @@ import numpy as np
 from chained_env.metrics import DT_BASE, EPS_BASE, METRICS
 from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, suite_fingerprint
 
-from .evaluate import Episode, aggregate, benchmark_T, rollout
+from .evaluate import Episode, aggregate, benchmark_T, rollout, rollout_group
 from .report import compute_verdicts, policy_role, styles, terminal_report
 from .verdict import verdict_markdown
 
@@ -96,7 +96,7 @@ class Args:
     torch_threads: int = 1
     """Torch CPU threads per process (a batch of a few observations per step runs fastest on one)."""
     workers: int = 0
-    """Processes evaluating (policy, scenario) pairs in parallel; 0: min(2, CPU count). Results do not depend on it."""
+    """Processes evaluating scenarios (all policies of one in lockstep) in parallel; 0: min(2, CPU count). Results do not depend on it."""
     list: bool = False
     """Print the scenarios and policy names, then exit."""
     full: bool = False
@@ -709,31 +709,46 @@ def _evaluate_pair(key: str, name: str, device: str, torch_threads: int, scenari
     return episodes, time.perf_counter() - t0
 
 
-def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Args):
-    """Every (policy, scenario) pair, with a progress bar; in ``args.workers`` processes if > 1.
+def _evaluate_scenario(keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int, scenario: str,
+                       seeds, T: float):
+    """Worker: every policy on one scenario in lockstep (:func:`train.evaluate.rollout_group`)."""
+    specs = [_worker_spec(k, device, torch_threads) for k in keys]
+    t0 = time.perf_counter()
+    episodes = rollout_group([s.make for s in specs], SUITE[scenario], seeds, list(names), T)
+    return episodes, time.perf_counter() - t0
 
-    Each pair is deterministic and independent, so the episodes (returned in pair order) do not
-    depend on the number of workers.
+
+def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Args):
+    """Every (policy, scenario) pair, with progress; in ``args.workers`` processes if > 1.
+
+    All policies of one scenario run in lockstep on one vector env (``train.evaluate.rollout_group``:
+    one env step per control period for all of them, and one call of the implicit expert's law for
+    itself and every residual on it); each episode equals its separate rollout bitwise. Scenarios are
+    the units of work, the longest first, so the episodes (returned in (policy, scenario) order) do
+    not depend on the number of workers. ``timings`` has one entry per scenario.
     """
     import os
 
     from .report import Progress
 
-    pairs = [(p, s) for p in policies for s in scenarios]
     workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
-    workers = max(1, min(workers, len(pairs)))
-    results: list[list[Episode]] = [[] for _ in pairs]
+    workers = max(1, min(workers, len(scenarios)))
+    order = sorted(range(len(scenarios)), key=lambda j: -_scenario_cost(scenarios[j], n_seeds))
+    per_scenario: dict[int, list[list[Episode]]] = {}
     timings: dict[str, float] = {}
-    bar = Progress(len(pairs), "compare")
+    keys = tuple(p.key for p in policies)
+    names = tuple(p.name for p in policies)
+    bar = Progress(len(scenarios), "compare", unit="scenario")
     with bar:
         if workers == 1:
             if any(p.source != "builtin" for p in policies):
                 _set_torch_threads(args.torch_threads)
-            for i, (pol, scen) in enumerate(pairs):
+            for j in order:
+                scen = scenarios[j]
                 t0 = time.perf_counter()
-                results[i] = rollout(pol.make, scen, scen.seeds_for(n_seeds), pol.name, T)
-                timings[f"{pol.name}/{scen.name}"] = time.perf_counter() - t0
-                bar.update(f"{pol.name} / {scen.name}")
+                per_scenario[j] = rollout_group([p.make for p in policies], scen, scen.seeds_for(n_seeds), list(names), T)
+                timings[scen.name] = time.perf_counter() - t0
+                bar.update(scen.name)
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -741,17 +756,24 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
             # spawn, not fork: torch and BLAS threads do not survive a fork reliably.
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
                 futures = {
-                    pool.submit(_evaluate_pair, pol.key, pol.name, args.device, args.torch_threads, scen.name,
-                                scen.seeds_for(n_seeds), T): i
-                    for i, (pol, scen) in enumerate(pairs)
+                    pool.submit(_evaluate_scenario, keys, names, args.device, args.torch_threads, scenarios[j].name,
+                                scenarios[j].seeds_for(n_seeds), T): j
+                    for j in order
                 }
                 for fut in as_completed(futures):
-                    i = futures[fut]
-                    results[i], seconds = fut.result()
-                    pol, scen = pairs[i]
-                    timings[f"{pol.name}/{scen.name}"] = seconds
-                    bar.update(f"{pol.name} / {scen.name}")
-    return [ep for eps in results for ep in eps], timings
+                    j = futures[fut]
+                    per_scenario[j], seconds = fut.result()
+                    timings[scenarios[j].name] = seconds
+                    bar.update(scenarios[j].name)
+    episodes = [ep for i in range(len(policies)) for j in range(len(scenarios)) for ep in per_scenario[j][i]]
+    return episodes, timings
+
+
+def _scenario_cost(scen, n_seeds: int | None) -> float:
+    """Steps x seeds of a scenario (its horizon over its dt): to start the longest first."""
+    kw = dict(scen.kwargs)
+    dt = float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
+    return len(scen.seeds_for(n_seeds)) * 10.0 / dt
 
 
 # -- main --------------------------------------------------------------------------------------------

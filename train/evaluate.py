@@ -23,7 +23,8 @@ from chained_env.metrics import METRICS, RolloutMetrics, summarize
 from chained_env.rollout import run_episodes
 from chained_env.scenarios import Scenario
 
-__all__ = ["Episode", "benchmark_T", "rollout", "aggregate", "bootstrap_ci", "iqm", "TIME_METRICS"]
+__all__ = ["Episode", "PolicyGroup", "benchmark_T", "rollout", "rollout_group", "aggregate", "bootstrap_ci", "iqm",
+           "TIME_METRICS"]
 
 #: Metrics in seconds that are ``inf`` when the event never happens; aggregated censored at the horizon.
 TIME_METRICS = ("settling_time", "settling_time_sigma1", "first_entry_time")
@@ -157,4 +158,131 @@ def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any
                 "mean": float(np.mean(v)) if v.size else math.nan, "ci_lo": lo, "ci_hi": hi,
                 "iqm": iqm(v) if v.size else math.nan, "n": int(v.size), "n_censored": censored,
             })
+    return out
+
+
+# -- several policies in lockstep on one scenario -------------------------------------------------------
+def _share_key(expert: Any) -> str | None:
+    """What makes two base experts interchangeable: their class and every parameter (``None``: never shared)."""
+    try:
+        from baselines.implicit import ImplicitFixedTimeExpert
+    except ImportError:  # pragma: no cover - baselines is part of the repository
+        return None
+    if type(expert) is not ImplicitFixedTimeExpert:
+        return None
+    items = []
+    for k, v in sorted(vars(expert).items()):
+        if k == "_solvers":
+            continue
+        r = repr(v)
+        if " at 0x" in r:  # an object without a value repr: compare its own fields
+            r = repr(sorted((a, repr(b)) for a, b in vars(v).items())) if hasattr(v, "__dict__") else None
+            if r is None or " at 0x" in r:
+                return None
+        items.append((k, r))
+    return repr(items)
+
+
+def _base_of(policy: Any) -> Any:
+    """The implicit expert whose ``control`` a policy's ``predict`` calls once per step: the policy
+    itself (an expert) or a residual's base (``train.policies.LoadedPolicy``); ``None`` otherwise."""
+    if _share_key(policy) is not None:
+        return policy
+    base = getattr(policy, "base_policy", None)
+    if getattr(policy, "mode", None) == "residual" and _share_key(base) is not None:
+        return base
+    return None
+
+
+class PolicyGroup:
+    """Several policies as one batched policy over ``len(policies) * n`` envs: policy ``i`` acts on
+    rows ``[i n, (i + 1) n)``, with its own memory. Policies whose expert (their own, or the base of
+    a residual) has the same parameters share one ``control`` call per step on all their rows: the
+    expert's law is row-wise (elementwise arithmetic and row-by-row solves), so each row gets the
+    bits it would get alone (``tests/test_compare.py`` checks it against separate rollouts)."""
+
+    def __init__(self, policies: list[Any], n: int):
+        self.policies, self.n = list(policies), int(n)
+        groups: dict[str, list[int]] = {}
+        self.bases = [_base_of(p) for p in self.policies]  # (found once: the key is a repr of every parameter)
+        for i, base in enumerate(self.bases):
+            if base is not None:
+                groups.setdefault(_share_key(base), []).append(i)
+        self.shared = [members for members in groups.values() if len(members) > 1]
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        n, k = self.n, len(self.policies)
+        obs = np.asarray(observation)
+        starts = np.ones(n * k, bool) if episode_start is None else np.asarray(episode_start, bool)
+        states = [None] * k if state is None else list(state)
+        for members in self.shared:
+            base0 = self.bases[members[0]]
+            rows = np.concatenate([np.arange(i * n, (i + 1) * n) for i in members])
+            mem = np.concatenate([base0.initial_state(n) if states[i] is None else np.asarray(states[i], np.float64)
+                                  for i in members])
+            u, new = base0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
+            for j, i in enumerate(members):
+                sl = slice(j * n, (j + 1) * n)
+                self.bases[i].control = _Cached(u[sl], None if new is None else new[sl])
+        actions, out_states = [], []
+        try:
+            for i, p in enumerate(self.policies):
+                sl = slice(i * n, (i + 1) * n)
+                a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
+                actions.append(np.asarray(a, dtype=np.float64).reshape(n, 2))
+                out_states.append(s)
+        finally:
+            for members in self.shared:
+                for i in members:
+                    vars(self.bases[i]).pop("control", None)
+        return np.concatenate(actions), out_states
+
+
+class _Cached:
+    """A one-step stand-in for an expert's ``control``: the rows the group computed for it."""
+
+    def __init__(self, u, state):
+        self.u, self.state = u, state
+
+    def __call__(self, obs, state=None, episode_start=None):
+        if obs.shape[0] != self.u.shape[0]:
+            raise RuntimeError("PolicyGroup: a shared expert was called on rows it was not computed for")
+        return self.u, self.state
+
+
+def rollout_group(
+    makers: list[Callable[[Any], Any]],
+    scenario: Scenario,
+    seeds,
+    names: list[str],
+    T: float | None = None,
+    deterministic: bool = True,
+) -> list[list[Episode]]:
+    """:func:`rollout` of several policies at once: one vector env of ``len(makers) * len(seeds)``
+    envs (each policy's block seeded with ``seeds``), stepped in lockstep (:class:`PolicyGroup`).
+    Returns the episodes per policy, in order; each equals what :func:`rollout` gives it alone."""
+    seeds = [int(s) for s in seeds]
+    n, k = len(seeds), len(makers)
+    T = benchmark_T() if T is None else float(T)
+    env = scenario.make_vec(n * k)
+    try:
+        group = PolicyGroup([make(env) for make in makers], n)
+        p = env.unwrapped.params
+        run = run_episodes(group, env, seed=seeds * k, deterministic=deterministic)
+        bounds = tuple(env.unwrapped.disturbance_bounds)
+    finally:
+        env.close()
+    out = []
+    for j, name in enumerate(names):
+        eps = []
+        for i, s in enumerate(seeds):
+            ep = run.episode(j * n + i)
+            metrics = summarize(
+                ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
+                disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
+            )
+            eps.append(Episode(name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
+                               ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
+                               (float(p.u_max[0]), float(p.u_max[1]))))
+        out.append(eps)
     return out

@@ -144,7 +144,11 @@ def card(folder: str | Path) -> str:
         f"env = gym.make({cfg['env_id']!r})",
         f"policy = load_policy({rel!r}, env)        # or load_policy(path) for the training env",
         "obs, _ = env.reset(seed=1000)",
-        "action, state = policy.predict(obs, deterministic=True)   # normalised env action, (2,)",
+        "state, start, done = None, True, False",
+        "while not done:  # state: the base expert's memory; episode_start=True resets it",
+        "    action, state = policy.predict(obs, state, episode_start=start, deterministic=True)",
+        "    obs, reward, terminated, truncated, info = env.step(action)",
+        "    start, done = False, terminated or truncated",
         "```", "",
         "With plain SB3, rebuild the same wrappers (SB3's float32 torch inference: closed-loop metrics can "
         "differ from the table below by up to a few percent, because the loop amplifies last-bit differences; "

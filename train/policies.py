@@ -368,7 +368,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("policies", nargs="+", help="base controller names or model folders")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(1000, 1020)), help="reset seeds")
     parser.add_argument("--env-id", default="ChainedTracking-v0")
-    parser.add_argument("--write-eval", action="store_true", help="store the rows in each model's eval.json")
+    parser.add_argument("--write-eval", action="store_true",
+                        help="store the rows in each model's eval.json and rewrite its model card (README.md)")
+    parser.add_argument("--update-readme", action="store_true",
+                        help="rewrite the table between <!-- policies-test:begin/end --> in the repository's README.md")
     args = parser.parse_args(argv)
     env = gym.make(args.env_id)
     table = {}
@@ -381,12 +384,57 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             data = json.loads(path.read_text())
             data["test"] = {"seeds": args.seeds, "env_id": args.env_id, **table[name]}
             path.write_text(json.dumps(data, indent=2) + "\n")
+            from train.model_card import card
+
+            Path(name, "README.md").write_text(card(name))
+    md = test_table(table)
     print(f"{args.env_id}, {len(args.seeds)} test seeds ({args.seeds[0]}..{args.seeds[-1]})\n")
-    print("| policy | " + " | ".join(h for _, h, _ in TABLE) + " |")
-    print("|---" * (len(TABLE) + 1) + "|")
-    for name, m in table.items():
-        print(f"| {Path(name).name} | " + " | ".join(fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+    print(md)
+    if args.update_readme:
+        seeds = args.seeds
+        seed_arg = (f"$(seq {seeds[0]} {seeds[-1]})" if seeds == list(range(seeds[0], seeds[-1] + 1))
+                    else " ".join(map(str, seeds)))
+        names = " ".join("models/*" if n == "models/*" else n for n in _collapse_models(args.policies))
+        command = f"python -m train.policies {names} --seeds {seed_arg} --write-eval --update-readme"
+        from train.compare import replace_between
+
+        readme = Path(__file__).resolve().parent.parent / "README.md"
+        ok = replace_between(readme, "policies-test", f"Regenerate this table (and each model's eval.json "
+                             f"\"test\" and model card) with:\n\n```bash\n{command}\n```\n\n{md}")
+        print(f"{'updated' if ok else 'no policies-test block in'} {readme}")
     return table
+
+
+def _collapse_models(names: list[str]) -> list[str]:
+    """The command-line names, with every model folder under ``models/`` written as ``models/*`` once."""
+    out: list[str] = []
+    for n in names:
+        if Path(n).parent.name == "models" and (Path(n) / "config.json").is_file():
+            if "models/*" not in out:
+                out.append("models/*")
+        else:
+            out.append(n)
+    return out
+
+
+def _role(name: str) -> str:
+    if name in BASE_POLICIES:
+        return "expert"
+    try:
+        mode = json.loads(Path(name, "config.json").read_text()).get("mode", "direct")
+    except (OSError, json.JSONDecodeError):
+        return "?"
+    return f"learned {mode}"
+
+
+def test_table(table: dict[str, dict[str, float]]) -> str:
+    """The markdown table of :func:`main` (policy, role, then :data:`TABLE`'s columns)."""
+    lines = ["| policy | role | " + " | ".join(h for _, h, _ in TABLE) + " |", "|---" * (len(TABLE) + 2) + "|"]
+    for name, m in table.items():
+        label = f"{name} expert" if name in BASE_POLICIES else Path(name).name
+        lines.append(f"| {label} | {_role(name)} | " + " | ".join(
+            "never" if k == "settling_time" and m[k] == float("inf") else fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

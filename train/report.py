@@ -119,8 +119,8 @@ def terminal_report(title: str, ref: str | None, pairs: list[PairVerdict], summa
 class Progress:
     """``update(label)`` per finished item: a tqdm bar on a terminal, else a line every ~10%."""
 
-    def __init__(self, total: int, desc: str = "compare", stream=None):
-        self.total, self.desc, self.n = total, desc, 0
+    def __init__(self, total: int, desc: str = "compare", stream=None, unit: str = "run"):
+        self.total, self.desc, self.n, self.unit = total, desc, 0, unit
         self.stream = sys.stderr if stream is None else stream
         self.t0 = time.perf_counter()
         self.bar = None
@@ -129,7 +129,7 @@ class Progress:
         if isatty is not None and isatty():
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=total, desc=desc, unit="run", file=self.stream, dynamic_ncols=True)
+            self.bar = tqdm(total=total, desc=desc, unit=unit, file=self.stream, dynamic_ncols=True)
 
     def update(self, label: str = "") -> None:
         self.n += 1
@@ -137,7 +137,7 @@ class Progress:
             self.bar.set_postfix_str(label)
             self.bar.update()
         elif self.n % self.every == 0 or self.n == self.total:
-            print(f"{self.desc}: {self.n}/{self.total} runs, {time.perf_counter() - self.t0:.0f} s"
+            print(f"{self.desc}: {self.n}/{self.total} {self.unit}s, {time.perf_counter() - self.t0:.0f} s"
                   + (f" (last: {label})" if label else ""), file=self.stream, flush=True)
 
     def close(self) -> None:
