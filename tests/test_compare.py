@@ -55,7 +55,37 @@ def test_end_to_end_writes_every_output(full_run, capsys):
     assert res["metrics"]["T"] == pytest.approx(5.06, abs=5e-3)
     assert {p["name"] for p in res["policies"]} == {"fixed_time", "zero", "random", "tiny_ppo"}
     md = (out / "table.md").read_text()
-    assert "| dt_5e-2 | fixed_time | 2 |" in md
+    assert "| dt_5e-2 | fixed_time | expert | 2 |" in md and "| dt_5e-2 | tiny_ppo | learned direct | 2 |" in md
+    assert {p["name"]: p["role"] for p in res["policies"]} == {
+        "fixed_time": "expert", "zero": "classical", "random": "classical", "tiny_ppo": "learned direct"}
+    # fixed_time is the only expert here, so it is the reference of the verdict
+    assert res["verdict"]["reference"] == "fixed_time" and {v["policy"] for v in res["verdict"]["pairs"]} == {"tiny_ppo"}
+    assert (out / "verdict.md").read_text().count("| tiny_ppo |") == 2
+
+
+def test_terminal_opens_with_the_verdict_and_stays_short(tmp_path, tiny_zip, capsys):
+    rc = compare.main(TINY + ["--policies", "implicit", "fixed_time", str(tiny_zip), "--out", str(tmp_path),
+                              "--workers", "1", "--no-figures"])
+    assert rc == 0
+    lines = capsys.readouterr().out.splitlines()
+    first = next(i for i, line in enumerate(lines) if line.startswith("Verdict"))
+    assert first < 40 and "implicit expert" in lines[first]
+    assert len(lines) <= 60 and max(len(line) for line in lines if str(tmp_path) not in line) <= 120
+    assert any(line.startswith("In words:") for line in lines)
+    assert not any("[" in line and "]" in line and "|" in line for line in lines)  # no full table without --full
+
+
+def test_lockstep_group_equals_separate_rollouts(tiny_zip):
+    from chained_env.scenarios import SUITE
+    from train.evaluate import rollout, rollout_group
+
+    specs = compare.resolve_policies(["implicit", "fixed_time", "zero", str(tiny_zip)])
+    scen = SUITE["dt_5e-2"]
+    grouped = rollout_group([s.make for s in specs], scen, (0, 1), [s.name for s in specs])
+    for spec, eps in zip(specs, grouped):
+        alone = rollout(spec.make, scen, (0, 1), spec.name)
+        for a, b in zip(alone, eps):
+            assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
 
 
 def test_identical_seeds_give_identical_results(full_run, tmp_path, tiny_zip):
@@ -100,10 +130,12 @@ def test_update_docs_writes_the_fragment_and_figures(tmp_path, monkeypatch):
                        "--update-docs", "--workers", "1"])
     assert rc == 0
     frag = (tmp_path / "docs/results/compare_quick.md").read_text()
-    assert "python -m train.compare --scenarios dt_5e-2" in frag and "--update-docs" in frag and "| dt_5e-2 | zero |" in frag
+    assert "python -m train.compare --scenarios dt_5e-2" in frag and "--update-docs" in frag
+    assert "| dt_5e-2 | zero | classical |" in frag
     assert str(tmp_path / "o") not in frag
     text = doc.read_text()
-    assert text.startswith("intro\n") and text.count("outro") == 1 and "old" not in text and "| dt_5e-2 | zero |" in text
+    assert text.startswith("intro\n") and text.count("outro") == 1 and "old" not in text
+    assert "| dt_5e-2 | zero | classical |" in text
     assert "| ref_circle | reference |" in text
     assert (tmp_path / "docs/figures/compare_errors_dt_5e-2.png").is_file()
     assert (tmp_path / "docs/figures/compare_bars_success.png").is_file()

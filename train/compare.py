@@ -878,10 +878,9 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         update_docs(title, table_md, docs_command(argv), seeds_note, total, figures,
                     verdict_md=verdict_md, results=results)
     print()
-    print(f"Full table (all policies and headline metrics, 95% CIs): {out / 'table.md'}"
-          f"{'' if args.full else ' (or rerun with --full)'}")
-    print(f"Verdict with its intervals: {out / 'verdict.md'}; also episodes.csv, summary.csv, results.json, "
-          f"{len(figures)} figures")
+    print(f"Written to {out}/:")
+    print(f"  table.md (the full table: every policy and headline metric with its 95% CI{'' if args.full else '; or --full'}),")
+    print(f"  verdict.md (the verdict with its intervals), episodes.csv, summary.csv, results.json, {len(figures)} figures")
     print(f"Took {total:.1f} s wall ({timings['evaluation']:.1f} s evaluating the policies)")
     return out
 
