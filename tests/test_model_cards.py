@@ -34,6 +34,7 @@ def test_cards_say_what_the_network_takes():
 
 def test_readme_shows_load_policy_and_it_runs(monkeypatch):
     monkeypatch.chdir(REPO)
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")  # no numba compiles for one episode
     readme = (REPO / "README.md").read_text()
     code = next(b for b in _blocks(readme) if "load_policy(" in b)
     ns: dict = {}
@@ -44,6 +45,7 @@ def test_readme_shows_load_policy_and_it_runs(monkeypatch):
 @pytest.mark.parametrize("name", ["sac_residual_s0", "ppo_direct_s0"])
 def test_plain_sb3_code_of_a_card_runs(name, monkeypatch):
     monkeypatch.chdir(REPO)
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
     code = _blocks((REPO / "models" / name / "README.md").read_text())[1]
     assert ".load(" in code
     ns: dict = {}

@@ -18,7 +18,7 @@ import pytest
 
 from chained_env.scenarios import SUITE
 from train import compare
-from train.evaluate import benchmark_T, rollout
+from train.evaluate import benchmark_T, rollout_group
 
 REPO = Path(__file__).resolve().parent.parent
 COMMITTED = REPO / "docs/results/compare_quick.json"
@@ -41,19 +41,23 @@ def _num(v):
     return math.nan if v is None else v
 
 
-def test_a_fresh_computation_equals_the_committed_numbers(committed):
+def test_a_fresh_computation_equals_the_committed_numbers(committed, monkeypatch):
+    # numpy backend: no numba compiles (the backends are bitwise equal, tests/test_fused.py), and the
+    # lockstep group (bitwise equal to separate rollouts, tests/test_compare.py): a fast recomputation.
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
     rows = {(r["policy"], r["scenario"], r["seed"]): r for r in committed["episodes"]}
     T = benchmark_T()
     specs = compare.resolve_policies([str(REPO / p) if p.startswith("models/") else p for p in SUBSET_POLICIES])
     checked = 0
-    for spec in specs:
-        exact = spec.source == "builtin"
-        for s in SUBSET_SCENARIOS:
-            scen = SUITE[s]
-            for ep in rollout(spec.make, scen, scen.seeds_for(3), spec.name, T):
+    for s in SUBSET_SCENARIOS:
+        scen = SUITE[s]
+        grouped = rollout_group([p.make for p in specs], scen, scen.seeds_for(3), [p.name for p in specs], T)
+        for spec, eps in zip(specs, grouped):
+            exact = spec.source == "builtin"
+            for ep in eps:
                 want = rows[(spec.name, s, ep.seed)]
                 for k, v in ep.metrics.as_dict().items():
-                    w = _num(want[k])
+                    w = float(_num(want[k]))
                     v = float(v)
                     if exact or not math.isfinite(v):
                         assert (v == w) or (math.isnan(v) and math.isnan(w)), (spec.name, s, ep.seed, k, v, w)

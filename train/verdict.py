@@ -337,7 +337,7 @@ def in_words(pairs: list[PairVerdict], reference: str) -> str:
 def verdict_markdown(pairs: list[PairVerdict], reference: str) -> str:
     """The verdict as a markdown table (every cell with its interval), then the sentence."""
     ref_name = display_name(reference, "expert")
-    head = ["scenario", "policy", "role", "n"] + [h for _, h, _ in DECIDING] + ["verdict"]
+    head = ["scenario", "policy", "role", "n"] + [h.replace("|", "\\|") for _, h, _ in DECIDING] + ["verdict"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
     last = None
     for p in pairs:
