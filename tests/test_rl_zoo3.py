@@ -55,6 +55,7 @@ def test_zoo_train_then_enjoy_and_record_offline(tmp_path):
     res = _run(["rl_zoo3.enjoy", *common, "-f", "logs", "--exp-id", "1", "-n", "120", "--no-render", "--deterministic"],
                tmp_path)
     assert "Loading running average" in res.stdout
-    _run(["rl_zoo3.record_video", *common, "-f", "logs", "--exp-id", "1", "-n", "20", "--deterministic",
-          "-o", str(tmp_path / "videos")], tmp_path)
+    # record_video has no --gym-packages: train.zoo registers the ids, then runs it
+    _run(["train.zoo", "record_video", "--algo", "ppo", "--env", "ChainedTracking-v0", "-f", "logs", "--exp-id", "1",
+          "-n", "20", "--deterministic", "-o", str(tmp_path / "videos")], tmp_path)
     assert list((tmp_path / "videos").glob("*.mp4"))
