@@ -14,7 +14,7 @@ MODELS = sorted(p.parent for p in (REPO / "models").glob("*/config.json"))
 
 
 def _blocks(text: str, lang: str = "python") -> list[str]:
-    return re.findall(rf"```{lang}\n(.*?)```", text, flags=re.S)
+    return re.findall(rf"```{lang}\n(.*?)```", text, flags=re.DOTALL)
 
 
 def test_every_model_has_a_current_card():
@@ -38,7 +38,7 @@ def test_readme_shows_load_policy_and_it_runs(monkeypatch):
     readme = (REPO / "README.md").read_text()
     code = next(b for b in _blocks(readme) if "load_policy(" in b)
     ns: dict = {}
-    exec(compile(code, "README", "exec"), ns)
+    exec(compile(code, "README", "exec"), ns)  # noqa: S102 (the README's own code)
     assert ns["done"] and ns["action"].shape == (2,)
 
 
@@ -49,5 +49,5 @@ def test_plain_sb3_code_of_a_card_runs(name, monkeypatch):
     code = _blocks((REPO / "models" / name / "README.md").read_text())[1]
     assert ".load(" in code
     ns: dict = {}
-    exec(compile(code, name, "exec"), ns)
+    exec(compile(code, name, "exec"), ns)  # noqa: S102 (the card's own code)
     assert ns["done"]

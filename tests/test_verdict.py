@@ -35,7 +35,7 @@ def test_pairing_matters_where_unpaired_means_would_not_decide():
     # paired, that is a clear win; the unpaired spread of either policy is far wider than 20%.
     expert = np.array([1.0, 10.0, 100.0, 1000.0, 5.0])
     learned = 0.8 * expert
-    point, lo, hi = paired_bootstrap(learned, expert, "ratio")
+    point, _, hi = paired_bootstrap(learned, expert, "ratio")
     assert hi < 1 - verdict.MARGIN and point == pytest.approx(0.8)
 
 

@@ -14,14 +14,20 @@ Policies: the controllers of :mod:`baselines` by name (``fixed_time`` = the pape
 with a ``vecnormalize.pkl`` beside it if there is one). Default: the experts (``fixed_time``,
 ``implicit``) and every model folder under ``models/`` (the shipped policies).
 
-Every (policy, scenario) pair is one batch over the scenario's seeds on the native vector env
-(:func:`train.evaluate.rollout`). The output folder (``--out``, default ``runs/compare/<time>``)
-receives ``episodes.csv`` (one row per episode), ``summary.csv`` (mean, 95% bootstrap CI, IQM per
+The terminal opens with the Verdict (:mod:`train.verdict`): per scenario, the implicit expert
+against each learned policy on success, IAE, RMS after T, chattering after T and peak |u|, labelled
+from a paired bootstrap over the seeds, and a paragraph of plain words; then the success rate of
+every policy (with its role, :func:`train.report.policy_role`) per scenario; ``--full`` adds the
+full table. All policies of a scenario run in lockstep on one vector env
+(:func:`train.evaluate.rollout_group`, bitwise equal to one :func:`train.evaluate.rollout` per
+policy). The output folder (``--out``, default ``runs/compare/<time>``)
+receives ``verdict.md``, ``episodes.csv`` (one row per episode), ``summary.csv`` (mean, 95% bootstrap CI, IQM per
 policy, scenario and metric), ``results.json`` (all of it plus the suite, the arguments, versions
 and timings), ``table.md`` and PNG figures: ``errors_<scenario>.png`` (|e_i| over time, policies
 overlaid, first seed), ``controls_<scenario>.png``, ``paths_<scenario>.png`` (the (x1, x3) plane
 against the reference) and ``bars_<metric>.png`` (per-scenario means with CIs).
-``--update-docs`` also refreshes ``docs/results/compare_quick.md`` and ``docs/figures/compare_*.png``.
+``--update-docs`` also refreshes ``docs/results/compare_quick.md`` and ``.json``, ``docs/figures/compare_*.png`` and
+the marked blocks (``compare-verdict``, ``compare-table``, ``compare-scenarios``) of README.md and docs/comparison.md.
 """
 
 from __future__ import annotations

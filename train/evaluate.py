@@ -23,8 +23,17 @@ from chained_env.metrics import METRICS, RolloutMetrics, summarize
 from chained_env.rollout import run_episodes
 from chained_env.scenarios import Scenario
 
-__all__ = ["Episode", "PolicyGroup", "benchmark_T", "rollout", "rollout_group", "aggregate", "bootstrap_ci", "iqm",
-           "TIME_METRICS"]
+__all__ = [
+    "TIME_METRICS",
+    "Episode",
+    "PolicyGroup",
+    "aggregate",
+    "benchmark_T",
+    "bootstrap_ci",
+    "iqm",
+    "rollout",
+    "rollout_group",
+]
 
 #: Metrics in seconds that are ``inf`` when the event never happens; aggregated censored at the horizon.
 TIME_METRICS = ("settling_time", "settling_time_sigma1", "first_entry_time")

@@ -26,7 +26,7 @@ __all__ = ["NumpyActor", "numpy_actor"]
 
 
 def _activation(module) -> tuple[str, float] | None:
-    import torch.nn as nn
+    from torch import nn
 
     if isinstance(module, nn.ReLU):
         return ("relu", 0.0)
@@ -43,7 +43,7 @@ def _activation(module) -> tuple[str, float] | None:
 
 def _layers(modules) -> list[tuple] | None:
     """``[("linear", W, b) | (activation, param)]`` for a chain of torch modules; ``None`` if unsupported."""
-    import torch.nn as nn
+    from torch import nn
 
     out: list[tuple] = []
     for m in modules:
@@ -103,9 +103,9 @@ class NumpyActor:
 def numpy_actor(model: Any) -> NumpyActor | None:
     """The float64 actor of an SB3 model's deterministic action, or ``None`` if its policy is not supported."""
     try:
-        import torch.nn as nn
         from gymnasium import spaces
         from stable_baselines3.common.torch_layers import FlattenExtractor
+        from torch import nn
     except ImportError:  # pragma: no cover - torch and SB3 come together
         return None
     policy = getattr(model, "policy", None)
