@@ -57,6 +57,7 @@ def test_a_fresh_computation_equals_the_committed_numbers(committed, monkeypatch
             for ep in eps:
                 want = rows[(spec.name, s, ep.seed)]
                 for k, v in ep.metrics.as_dict().items():
+                    assert k in want, f"metric {k!r} is not in {COMMITTED.name}: rerun python -m train.compare --quick --update-docs"
                     w = float(_num(want[k]))
                     v = float(v)
                     if exact or not math.isfinite(v):
