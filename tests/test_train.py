@@ -115,7 +115,11 @@ def test_entry_point_smoke_and_round_trip(tmp_path, algo, mode, extra):
         np.testing.assert_allclose(a, np.clip(a_model, -1, 1), rtol=1e-6, atol=1e-7)
     else:
         _, _, _, _, info = wrapped.step(a_model)
-        np.testing.assert_allclose(a * env.unwrapped.u_max, info["u"], rtol=1e-9, atol=1e-9)
+        # load_policy's float64 actor against SB3's float32 predict: equal to float32 precision ...
+        np.testing.assert_allclose(a * env.unwrapped.u_max, info["u"], rtol=1e-6, atol=1e-6)
+        # ... and with inference="sb3" (SB3's own predict inside), equal to float64 rounding.
+        a_sb3, _ = load_policy(out, env, inference="sb3").predict(obs, None, np.array([True]))
+        np.testing.assert_allclose(a_sb3 * env.unwrapped.u_max, info["u"], rtol=1e-9, atol=1e-9)
 
 
 def test_residual_starts_near_the_expert(tmp_path):
