@@ -159,10 +159,23 @@ class LoadedPolicy:
     ``predict`` takes the env's raw observations ``(9,)`` or ``(N, 9)`` and returns normalised env
     actions (float64) for the env it was built for, like :meth:`baselines.ChainedPolicy.predict`.
     ``state`` is the base controller's memory (residual mode) and ``episode_start`` resets it.
+
+    ``inference="float64"`` (default) computes deterministic actions with the network's weights in
+    float64 numpy (:mod:`train.inference`: machine- and thread-independent to far below the printed
+    digits, and 5x faster than SB3's call); ``"sb3"`` (or a policy it does not support, or
+    ``deterministic=False``) uses ``model.predict`` (float32 torch).
     """
 
-    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None):
+    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None, inference: str = "float64"):
+        if inference not in ("float64", "sb3"):
+            raise ValueError(f"`inference` must be 'float64' or 'sb3', got {inference!r}")
         self.model = model
+        self.inference = inference
+        self._actor = None
+        if inference == "float64":
+            from train.inference import numpy_actor
+
+            self._actor = numpy_actor(model)
         self.config = config
         self.base_policy = base_policy
         self.vecnormalize = vecnormalize
@@ -200,7 +213,11 @@ class LoadedPolicy:
         u_base = None
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
-        a, _ = self.model.predict(self._features(obs, u_base), deterministic=deterministic)
+        x = self._features(obs, u_base)
+        if self._actor is not None and deterministic:
+            a = self._actor(x)
+        else:
+            a, _ = self.model.predict(x, deterministic=deterministic)
         a = np.asarray(a, dtype=np.float64).reshape(n, 2)
         if self.mode == "residual":
             r = self.residual
@@ -230,7 +247,7 @@ def base_kwargs_of(residual: dict) -> dict:
     return kwargs
 
 
-def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> LoadedPolicy:
+def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, inference: str = "float64") -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
     :param path: the model folder.
@@ -238,6 +255,8 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
         declared facts and to map actions to *its* ``u_max``; ``None``: the training env
         (``gym.make(config["env_id"], **config["env_kwargs"])``).
     :param device: torch device for the model.
+    :param inference: ``"float64"`` (deterministic actions in float64 numpy, the default) or ``"sb3"``
+        (``model.predict``); see :class:`LoadedPolicy`.
     """
     import gymnasium as gym
 
@@ -265,7 +284,7 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
     u_max_env = env_facts(env).u_max
     if own_env:
         env.close()
-    return LoadedPolicy(model, config, base, vecnorm, u_max_env)
+    return LoadedPolicy(model, config, base, vecnorm, u_max_env, inference=inference)
 
 
 # -- evaluation --------------------------------------------------------------------------------------
@@ -370,7 +389,10 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     parser.add_argument("policies", nargs="+", help="base controller names or model folders")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(1000, 1020)), help="reset seeds")
     parser.add_argument("--env-id", default="ChainedTracking-v0")
-    parser.add_argument("--write-eval", action="store_true", help="store the rows in each model's eval.json")
+    parser.add_argument("--write-eval", action="store_true",
+                        help="store the rows in each model's eval.json and rewrite its model card (README.md)")
+    parser.add_argument("--update-readme", action="store_true",
+                        help="rewrite the table between <!-- policies-test:begin/end --> in the repository's README.md")
     args = parser.parse_args(argv)
     env = gym.make(args.env_id)
     table = {}
@@ -383,12 +405,57 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             data = json.loads(path.read_text())
             data["test"] = {"seeds": args.seeds, "env_id": args.env_id, **table[name]}
             path.write_text(json.dumps(data, indent=2) + "\n")
+            from train.model_card import card
+
+            Path(name, "README.md").write_text(card(name))
+    md = test_table(table)
     print(f"{args.env_id}, {len(args.seeds)} test seeds ({args.seeds[0]}..{args.seeds[-1]})\n")
-    print("| policy | " + " | ".join(h for _, h, _ in TABLE) + " |")
-    print("|---" * (len(TABLE) + 1) + "|")
-    for name, m in table.items():
-        print(f"| {Path(name).name} | " + " | ".join(fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+    print(md)
+    if args.update_readme:
+        seeds = args.seeds
+        seed_arg = (f"$(seq {seeds[0]} {seeds[-1]})" if seeds == list(range(seeds[0], seeds[-1] + 1))
+                    else " ".join(map(str, seeds)))
+        names = " ".join("models/*" if n == "models/*" else n for n in _collapse_models(args.policies))
+        command = f"python -m train.policies {names} --seeds {seed_arg} --write-eval --update-readme"
+        from train.compare import replace_between
+
+        readme = Path(__file__).resolve().parent.parent / "README.md"
+        ok = replace_between(readme, "policies-test", f"Regenerate this table (and each model's eval.json "
+                             f"\"test\" and model card) with:\n\n```bash\n{command}\n```\n\n{md}")
+        print(f"{'updated' if ok else 'no policies-test block in'} {readme}")
     return table
+
+
+def _collapse_models(names: list[str]) -> list[str]:
+    """The command-line names, with every model folder under ``models/`` written as ``models/*`` once."""
+    out: list[str] = []
+    for n in names:
+        if Path(n).parent.name == "models" and (Path(n) / "config.json").is_file():
+            if "models/*" not in out:
+                out.append("models/*")
+        else:
+            out.append(n)
+    return out
+
+
+def _role(name: str) -> str:
+    if name in BASE_POLICIES:
+        return "expert"
+    try:
+        mode = json.loads(Path(name, "config.json").read_text()).get("mode", "direct")
+    except (OSError, json.JSONDecodeError):
+        return "?"
+    return f"learned {mode}"
+
+
+def test_table(table: dict[str, dict[str, float]]) -> str:
+    """The markdown table of :func:`main` (policy, role, then :data:`TABLE`'s columns)."""
+    lines = ["| policy | role | " + " | ".join(h for _, h, _ in TABLE) + " |", "|---" * (len(TABLE) + 2) + "|"]
+    for name, m in table.items():
+        label = f"{name} expert" if name in BASE_POLICIES else Path(name).name
+        lines.append(f"| {label} | {_role(name)} | " + " | ".join(
+            "never" if k == "settling_time" and m[k] == float("inf") else fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
