@@ -7,8 +7,10 @@ Every controller has ``predict(obs, state, episode_start, deterministic)`` and
 from .fixed_time import FixedTimeExpert, settling_times
 from .policy import ChainedPolicy, EnvFacts, env_facts, sig
 from .implicit import ImplicitFixedTimeExpert
+from .nmpc import NonlinearMPC
 from .classical import BacksteppingController, PDController, SlidingModeController, TerminalSlidingModeController
 
 __all__ = ["ChainedPolicy", "EnvFacts", "env_facts", "sig", "FixedTimeExpert", "settling_times"]
 __all__ += ["ImplicitFixedTimeExpert", "PDController", "BacksteppingController", "SlidingModeController"]
 __all__ += ["TerminalSlidingModeController"]
+__all__ += ["NonlinearMPC"]
