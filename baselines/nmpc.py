@@ -58,7 +58,7 @@ from chained_env.references import Reference
 
 from .policy import ChainedPolicy, EnvFacts, bounded_facts, unpack_obs
 
-__all__ = ["NonlinearMPC", "SOLVERS", "DISTURBANCE_MODES", "import_casadi"]
+__all__ = ["DISTURBANCE_MODES", "NonlinearMPC", "OUTCOMES", "SOLVERS", "import_casadi", "solve_time_summary"]
 
 #: Solvers (names of this module, each a CasADi plugin shipped in the wheel).
 SOLVERS = ("sqp_qrqp", "ipopt", "fatrop")
@@ -67,6 +67,8 @@ DISTURBANCE_MODES = ("nominal", "estimate")
 #: mean of d2, whether a solution is stored, how many times it has been shifted since it was solved.
 HEAD_FIELDS = ("n_seen", "x2", "x4", "u1", "u2", "m2", "has_solution", "shifts")
 COUNTERS = ("steps", "solves", "failures", "fallback_shifted", "fallback_expert", "fallback_feedforward")
+#: What each row did in a control period (codes of :attr:`NonlinearMPC.outcomes`).
+OUTCOMES = ("solved", "shifted", "expert", "feedforward")
 
 INSTALL_HINT = 'NonlinearMPC needs CasADi: pip install "chained-env[mpc]" (or pip install "casadi>=3.6")'
 
@@ -196,6 +198,8 @@ class NonlinearMPC(ChainedPolicy):
         self.counters = dict.fromkeys(COUNTERS, 0)
         #: one ``(n,)`` array per ``predict`` call: wall time (s) of each row's solver call (NaN: no solve).
         self.solve_times: list[np.ndarray] = []
+        #: one ``(n,)`` int array per ``predict`` call: the index in :data:`OUTCOMES` of what each row applied.
+        self.outcomes: list[np.ndarray] = []
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
@@ -353,14 +357,16 @@ class NonlinearMPC(ChainedPolicy):
 
         u = np.empty((n, 2))
         times = np.full(n, np.nan)
+        codes = np.zeros(n, dtype=np.int8)
         new = np.empty_like(mem)
         for i in range(n):
             row = {k: float(v[i]) for k, v in o.items()}
-            u[i], new[i], times[i] = self._control_row(obs[i], row, float(t[i]), e[i], d_hat[i], mem[i])
+            u[i], new[i], times[i], codes[i] = self._control_row(obs[i], row, float(t[i]), e[i], d_hat[i], mem[i])
         applied = np.clip(u, -self.u_max, self.u_max)
         head = np.stack([np.minimum(seen + 1.0, 2.0), x2, x4, applied[:, 0], applied[:, 1], m2], axis=-1)
         new[:, :6] = np.where(np.isfinite(head), head, 0.0)
         self.solve_times.append(times)
+        self.outcomes.append(codes)
         self.counters["steps"] += n
         return u, new
 
@@ -389,7 +395,7 @@ class NonlinearMPC(ChainedPolicy):
         return shifted
 
     def _control_row(self, obs_row, row, t, e, d_hat, mem):
-        """``(u, new memory row, solve time)`` of one env."""
+        """``(u, new memory row, solve time, outcome code)`` of one env."""
         N, nh, nz, ng = self.horizon, len(HEAD_FIELDS), self.nz, self.ng
         new = mem.copy()
         has_sol, shifts = mem[6] > 0, mem[7]
@@ -401,7 +407,7 @@ class NonlinearMPC(ChainedPolicy):
         if not (np.all(np.isfinite(obs_row)) and math.isfinite(t)):
             self.counters["fallback_feedforward"] += 1
             new[6] = 0.0
-            return (np.where(np.isfinite(feedforward), feedforward, 0.0), new, math.nan)
+            return np.where(np.isfinite(feedforward), feedforward, 0.0), new, math.nan, 3
         xr, ur = self._reference_row(row, t)
         x0 = e + xr[0]
         u_prev = mem[3:5] if mem[0] >= 1 else u_ref0
@@ -424,7 +430,7 @@ class NonlinearMPC(ChainedPolicy):
         if ok:
             new[6], new[7] = 1.0, 0.0
             new[nh : nh + nz], new[nh + nz : nh + 2 * nz], new[nh + 2 * nz :] = z, lam_x, lam_g
-            return z[4:6].copy(), new, elapsed
+            return z[4:6].copy(), new, elapsed, 0
         self.counters["failures"] += 1
         if has_sol and shifts + 1 < N:
             # The previous solution's next input; keep it, shifted, for the next failure.
@@ -434,21 +440,29 @@ class NonlinearMPC(ChainedPolicy):
             new[nh + nz : nh + 2 * nz] = np.concatenate([self._shift(lx_prev[: 6 * N], 6, 0), lx_prev[6 * N :]])
             new[nh + 2 * nz :] = np.concatenate([lg_prev[4:], lg_prev[-4:]])
             new[7] = shifts + 1
-            return np.clip(z_prev[10:12], -self.u_max, self.u_max), new, elapsed
+            return np.clip(z_prev[10:12], -self.u_max, self.u_max), new, elapsed, 1
         new[6], new[7] = 0.0, 0.0
         with np.errstate(all="ignore"):
             u_exp, _ = self._fallback.control(obs_row[None])
         u_exp = np.clip(u_exp[0], -self.u_max, self.u_max)
         if np.all(np.isfinite(u_exp)):
             self.counters["fallback_expert"] += 1
-            return u_exp, new, elapsed
+            return u_exp, new, elapsed, 2
         self.counters["fallback_feedforward"] += 1
-        return feedforward, new, elapsed
+        return feedforward, new, elapsed, 3
 
     # -- statistics ------------------------------------------------------------------------------
     def row_solve_times(self, i: int) -> np.ndarray:
         """Solve times (s) of env row ``i`` over every ``predict`` so far (NaN where it did not solve)."""
         return np.array([ts[i] for ts in self.solve_times if ts.shape[0] > i])
+
+    def episode_stats(self, i: int) -> dict[str, Any]:
+        """Row ``i``'s record for a comparison: ``solve_times`` (s, one per control period, NaN where it
+        did not solve), ``dt``, ``outcomes`` (per period, the index in :data:`OUTCOMES`), and
+        ``fallbacks``: how many periods each fallback was applied."""
+        codes = np.array([c[i] for c in self.outcomes if c.shape[0] > i], dtype=np.int8)
+        return {"solve_times": self.row_solve_times(i), "dt": self.dt, "outcomes": codes,
+                "fallbacks": {name: int(np.sum(codes == k)) for k, name in enumerate(OUTCOMES) if k > 0}}
 
     def solve_time_summary(self) -> dict[str, float]:
         """Solve time per control step over every row and call: ``mean``, ``p50``, ``p99``, ``max`` (s),
@@ -460,6 +474,7 @@ class NonlinearMPC(ChainedPolicy):
     def reset_statistics(self) -> None:
         self.counters = dict.fromkeys(COUNTERS, 0)
         self.solve_times = []
+        self.outcomes = []
 
 
 def solve_time_summary(times: np.ndarray, dt: float, counters: dict[str, int] | None = None) -> dict[str, Any]:

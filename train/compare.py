@@ -152,6 +152,11 @@ CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
     "backstepping": ("baselines.classical", "BacksteppingController", {}, "smooth backstepping"),
     "smc": ("baselines.classical", "SlidingModeController", {}, "first-order sliding mode"),
     "terminal_smc": ("baselines.classical", "TerminalSlidingModeController", {}, "nonsingular terminal sliding mode"),
+    # Nonlinear MPC (CasADi, the `mpc` extra): slow (a solve per env and step), so not in the defaults.
+    "nmpc": ("baselines.nmpc", "NonlinearMPC", {}, "nonlinear MPC (CasADi), with the implicit expert's d estimate"),
+    "nmpc_nominal": ("baselines.nmpc", "NonlinearMPC", {"disturbance": "nominal"}, "nonlinear MPC, nominal prediction (d = 0)"),
+    "nmpc_long": ("baselines.nmpc", "NonlinearMPC", {"horizon": 40}, "nonlinear MPC, horizon 40 periods"),
+    "nmpc_ipopt": ("baselines.nmpc", "NonlinearMPC", {"solver": "ipopt"}, "nonlinear MPC solved by IPOPT"),
 }
 EXPERTS = ("fixed_time", "implicit")
 
@@ -399,6 +404,44 @@ def print_table(summary, policies: list[str], scenarios: list[str], title: str) 
         last_of_scenario = i + 1 == len(rows) or rows[i + 1][0] != r[0]
         table.add_row(*([r[0] if i == 0 or rows[i - 1][0] != r[0] else ""] + r[1:]), end_section=last_of_scenario)
     Console(width=max(160, shutil.get_terminal_size().columns)).print(table)
+
+
+# -- solve time (policies that report it: baselines.NonlinearMPC) -----------------------------------
+def solve_time_rows(episodes: list[Episode]) -> list[dict[str, Any]]:
+    """Per (policy, scenario) whose episodes carry ``policy_stats["solve_times"]``: the pooled solve
+    time per control step (mean, p99, max, in ms) against ``dt``, the fraction of steps over ``dt``,
+    ``realtime`` (p99 < dt) and the fallback count."""
+    groups: dict[tuple[str, str], list[Episode]] = {}
+    for ep in episodes:
+        if ep.policy_stats and "solve_times" in ep.policy_stats:
+            groups.setdefault((ep.policy, ep.scenario), []).append(ep)
+    rows = []
+    for (pol, scen), eps in groups.items():
+        # A row's solves after its episode ended (the batch runs until every episode has) are not counted.
+        times = np.concatenate([ep.policy_stats["solve_times"][: ep.u.shape[0]] for ep in eps])
+        times = times[np.isfinite(times)]
+        dt = float(eps[0].policy_stats["dt"])
+        fallbacks = sum(int(np.sum(np.asarray(ep.policy_stats.get("outcomes", []))[: ep.u.shape[0]] > 0)) for ep in eps)
+        ok = times.size > 0
+        rows.append({
+            "policy": pol, "scenario": scen, "n_solves": int(times.size), "dt_ms": 1e3 * dt,
+            "mean_ms": 1e3 * float(times.mean()) if ok else math.nan,
+            "p99_ms": 1e3 * float(np.quantile(times, 0.99)) if ok else math.nan,
+            "max_ms": 1e3 * float(times.max()) if ok else math.nan,
+            "over_dt": float(np.mean(times > dt)) if ok else math.nan,
+            "realtime": bool(ok and np.quantile(times, 0.99) < dt), "fallbacks": fallbacks,
+        })
+    return rows
+
+
+def solve_time_markdown(rows: list[dict[str, Any]]) -> str:
+    head = ["scenario", "policy", "solves", "mean [ms]", "p99 [ms]", "max [ms]", "dt [ms]", "steps > dt", "real time (p99 < dt)", "fallbacks"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | {r['policy']} | {r['n_solves']} | {fmt(r['mean_ms'])} | {fmt(r['p99_ms'])} | "
+                     f"{fmt(r['max_ms'])} | {fmt(r['dt_ms'])} | {_pct(r['over_dt']) if r['n_solves'] else '-'} | "
+                     f"{'yes' if r['realtime'] else 'NO'} | {r['fallbacks']} |")
+    return "\n".join(lines)
 
 
 # -- figures -----------------------------------------------------------------------------------------
@@ -716,7 +759,11 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
              f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
     print_table(summary, pnames, snames, title)
     table_md = markdown_table(summary, pnames, snames)
-    (out / "table.md").write_text(f"# {title}\n\n{table_md}\n")
+    solve_rows = solve_time_rows(episodes)
+    solve_md = f"\n\n## Solve time per control step\n\n{solve_time_markdown(solve_rows)}\n" if solve_rows else ""
+    if solve_rows:
+        print(solve_time_markdown(solve_rows))
+    (out / "table.md").write_text(f"# {title}\n\n{table_md}\n{solve_md}")
 
     figures = write_figures(episodes, summary, pnames, snames, out, T) if args.figures else []
     total = time.perf_counter() - start
@@ -731,6 +778,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
                     "definitions": {k: {"description": d, "better": b} for k, (d, b) in METRICS.items()}},
         "episodes": rows,
         "summary": summary,
+        "solve_time": solve_rows,
         "figures": [f.name for f in figures],
         "timings_s": timings,
         "versions": versions(),

@@ -53,6 +53,9 @@ class Episode:
     termination_reason: str | None
     metrics: RolloutMetrics
     horizon: float = field(default=math.nan)
+    policy_stats: dict[str, Any] | None = None
+    """What the policy reports about this episode (``policy.episode_stats(i)`` where it has one, e.g.
+    :class:`baselines.NonlinearMPC`'s solve times and fallback counts); not part of :meth:`row`."""
 
     def row(self) -> dict[str, Any]:
         """A flat record: policy, scenario, seed, termination reason and every metric."""
@@ -89,6 +92,7 @@ def rollout(
         p = env.unwrapped.params
         run = run_episodes(policy, env, seed=seeds, deterministic=deterministic)
         bounds = tuple(env.unwrapped.disturbance_bounds)
+        stats_of = getattr(policy, "episode_stats", None)
     finally:
         env.close()
     episodes = []
@@ -100,7 +104,8 @@ def rollout(
         )
         episodes.append(
             Episode(policy_name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
-                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon))
+                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
+                    stats_of(i) if callable(stats_of) else None)
         )
     return episodes
 
