@@ -7,7 +7,10 @@
   (:class:`ImplicitFixedTimeExpert`, with and without the disturbance estimate) at
   ``dt`` in ``DTS`` = {1e-4, 1e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1} s;
 - the classical controllers of :mod:`baselines.classical` at ``dt = 1e-2``;
-- every controller at ``dt = 1e-2`` with the action saturated at ``|u_i| <= 50, 200, 1000``.
+- every controller at ``dt = 1e-2`` with the action saturated at ``|u_i| <= 50, 200, 1000``;
+- with ``--nmpc RUNS``: :class:`baselines.NonlinearMPC` at ``dt = 1e-2`` and ``5e-2`` and saturated
+  at 50 (``NMPC_ROWS``), ``RUNS`` runs per decade (a solve per run and step is slow), merged into
+  the existing CSV (the other rows are kept as they are).
 
 Columns: the initial error norm ``|e0|`` by decades from 1e-2 to 1e3 (log-uniform within a
 decade, direction uniform on the sphere of R^4), on the paper reference with the paper's
@@ -286,6 +289,13 @@ def _classical(cls_name, **kw):
     return make
 
 
+def _nmpc(dt, u_max, reference, bounds):
+    from .nmpc import NonlinearMPC
+
+    # "Unsaturated" rows have u_max = 1e300: keep the effort weights relative to the RL default's bounds.
+    return NonlinearMPC(dt=dt, u_max=u_max, u_scale=(50.0, 2500.0), reference=reference, d1max=bounds[0], d2max=bounds[1])
+
+
 CONTROLLERS: dict[str, tuple[str, Any]] = {
     "explicit": ("explicit expert", _explicit),
     "implicit": ("implicit expert", _implicit(True)),
@@ -295,9 +305,12 @@ CONTROLLERS: dict[str, tuple[str, Any]] = {
     "smc": ("SMC (sign)", _classical("SlidingModeController")),
     "smc_bl": ("SMC, boundary layer", _classical("SlidingModeController", phi1=0.5, phi2=5.0)),
     "ntsmc": ("terminal SMC", _classical("TerminalSlidingModeController")),
+    "nmpc": ("nonlinear MPC", _nmpc),
 }
 EXPERTS = ("explicit", "implicit", "implicit_noest")
 CLASSICAL = ("pd", "backstepping", "smc", "smc_bl", "ntsmc")
+#: NMPC rows (``--nmpc RUNS``): a solve per run and step, so fewer runs per cell, added to an existing map.
+NMPC_ROWS = (("nmpc", 1e-2, math.inf), ("nmpc", 5e-2, math.inf), ("nmpc", 1e-2, 50.0))
 
 
 def make_controller(
@@ -343,6 +356,7 @@ def run_map(
     saturations=SATURATIONS,
     seed: int = 0,
     progress: bool = True,
+    rows: list[MapRow] | None = None,
 ) -> list[dict]:
     """Run every row of the map over the ``|e0|`` decades; one record (dict) per cell.
 
@@ -357,7 +371,7 @@ def run_map(
     n = e0.shape[0]
     dist = random_phase_disturbance().realize(rng, (n,))
     decade = np.repeat(np.arange(len(DECADES)), n_per_decade)
-    rows = map_rows(dts, saturations)
+    rows = map_rows(dts, saturations) if rows is None else rows
     try:
         from tqdm import tqdm
     except ImportError:  # tqdm comes with the train extra; the map runs without it
@@ -538,7 +552,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--png", default=os.path.join("docs", "figures", "dt_map.png"))
     parser.add_argument("--csv", default=os.path.join("docs", "results", "dt_map.csv"))
     parser.add_argument("--plot-only", action="store_true", help="redraw the PNG from an existing CSV")
+    parser.add_argument(
+        "--nmpc", type=int, default=0, metavar="RUNS",
+        help="only (re)run the nonlinear-MPC rows with RUNS runs per decade, and merge them into the existing CSV",
+    )
     args = parser.parse_args(argv)
+    if args.nmpc:
+        if args.nmpc < 1:
+            raise ValueError(f"`--nmpc` must be >= 1, got {args.nmpc}")
+        old = [r for r in read_csv(args.csv) if r["controller"] != "nmpc"] if os.path.isfile(args.csv) else []
+        horizon = old[0]["horizon"] if old else 10.0
+        rows = [MapRow("nmpc", c, dt, u) for c, dt, u in NMPC_ROWS]
+        new = run_map(n_per_decade=args.nmpc, horizon=horizon, seed=args.seed, rows=rows)
+        for r in new:
+            r["label"] += f" ({args.nmpc} runs/cell)"
+        records = old + new
+        write_csv(records, args.csv)
+        plot_map(records, args.png, _title(records, args.quick))
+        print(f"wrote {args.png} and {args.csv} (NMPC rows: {args.nmpc} runs per decade)")
+        return 0
     if args.plot_only:
         records = read_csv(args.csv)
         plot_map(records, args.png, _title(records, args.quick))

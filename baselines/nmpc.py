@@ -4,7 +4,7 @@ A peer baseline for the fixed-time experts: at every control period, from the me
 ``x = e + x_ref(t)``, solve
 
     min   sum_{k=1..N} sum_i q_i ((X_k - X_ref,k)_i / eps_i)^2
-        + sum_{k=0..N-1} sum_j [ r_j ((U_k - U_ref,k)_j / u_max_j)^2 + r_rate_j ((U_k - U_{k-1})_j / u_max_j)^2 ]
+        + sum_{k=0..N-1} sum_j [ r_j ((U_k - U_ref,k)_j / u_scale_j)^2 + r_rate_j ((U_k - U_{k-1})_j / u_scale_j)^2 ]
         + (q_terminal - 1) sum_i q_i ((X_N - X_ref,N)_i / eps_i)^2
     s.t.  X_0 = x,   X_{k+1} = F(X_k, U_k + d_hat),   |U_k,j| <= u_max_j
 
@@ -19,8 +19,9 @@ zero-order hold over ``dt`` that :mod:`chained_env.dynamics` integrates, with th
 exact for x1, x2, x4 and exact for x3 as well (x3' = x4 x2 is a polynomial in s over the period:
 no quadrature error, the env's ``"exact"`` step with ``d = 0`` agrees to round-off).
 
-- ``eps`` are the success bands of :func:`chained_env.metrics.default_band` at ``dt`` (the errors
-  are weighted relative to what "settled" means); ``U_ref`` is the reference's feedforward
+- ``u_scale`` is ``u_max`` unless given; ``eps`` are the success bands of
+  :func:`chained_env.metrics.default_band` at ``dt`` (the errors are weighted relative to what
+  "settled" means); ``U_ref`` is the reference's feedforward
   ``u_ref(t + k dt)`` (input effort is the deviation from it), ``X_ref`` the reference states.
 - Disturbance (``disturbance=``): ``"nominal"`` predicts with ``d_hat = 0``; ``"estimate"`` uses
   the one-step estimate of :class:`baselines.implicit.ImplicitFixedTimeExpert` (the previous
@@ -61,7 +62,7 @@ from .policy import ChainedPolicy, EnvFacts, bounded_facts, unpack_obs
 __all__ = ["DISTURBANCE_MODES", "NonlinearMPC", "OUTCOMES", "SOLVERS", "import_casadi", "solve_time_summary"]
 
 #: Solvers (names of this module, each a CasADi plugin shipped in the wheel).
-SOLVERS = ("sqp_qrqp", "ipopt", "fatrop")
+SOLVERS = ("fatrop", "sqp_qrqp", "ipopt")
 DISTURBANCE_MODES = ("nominal", "estimate")
 #: Memory columns before the warm start: samples seen, previous x2, x4, applied u1, u2, previous
 #: mean of d2, whether a solution is stored, how many times it has been shifted since it was solved.
@@ -114,8 +115,10 @@ class NonlinearMPC(ChainedPolicy):
     :param q_terminal: the terminal stage's error weight is ``q_terminal * q``, >= 0.
     :param disturbance: ``"nominal"`` (predict with ``d = 0``) or ``"estimate"`` (the implicit
         expert's one-step estimate, held over the horizon).
-    :param solver: ``"sqp_qrqp"`` (CasADi's SQP with its active-set QP solver qrqp), ``"ipopt"``
-        or ``"fatrop"`` (structure-exploiting interior point).
+    :param solver: ``"fatrop"`` (structure-exploiting interior point for optimal control, the
+        default: fastest worst case, no failures in the measurements of ``docs/nmpc.md``),
+        ``"sqp_qrqp"`` (CasADi's SQP with its active-set QP solver qrqp: the fastest mean at short
+        horizons, but slow and failing with many active input bounds at long ones) or ``"ipopt"``.
     :param max_iter: solver iterations per control period, an int >= 1 (a solve that runs out is a
         failure and falls back).
     :param tol: solver tolerance (> 0).
@@ -126,6 +129,8 @@ class NonlinearMPC(ChainedPolicy):
     :param reference: the env's :class:`~chained_env.references.Reference` (``for_env`` hands it);
         ``None``: predict the reference with the observed ``u_ref`` held over the horizon.
     :param band: the error scales ``eps (4,)`` of the cost; ``None``: ``default_band(dt)``.
+    :param u_scale: the input scales of the cost (number or 2, > 0); ``None``: ``u_max`` (give it when
+        ``u_max`` is huge, "unsaturated", so that the effort weights keep their meaning).
     :param snap_time: snap the float32 observed ``t`` to the nearest multiple of ``dt`` (within
         ``0.1 dt``), as the implicit expert does.
     :param solver_options: extra CasADi options merged into the solver's (advanced).
@@ -140,7 +145,7 @@ class NonlinearMPC(ChainedPolicy):
         r_rate: float | tuple[float, float] = 0.0,
         q_terminal: float = 1.0,
         disturbance: str = "estimate",
-        solver: str = "sqp_qrqp",
+        solver: str = "fatrop",
         max_iter: int = 50,
         tol: float = 1e-8,
         dt: float = 1e-2,
@@ -149,6 +154,7 @@ class NonlinearMPC(ChainedPolicy):
         d2max: float = 10.0,
         reference: Reference | None = None,
         band: tuple[float, float, float, float] | None = None,
+        u_scale: float | tuple[float, float] | None = None,
         snap_time: bool = True,
         solver_options: dict[str, Any] | None = None,
     ):
@@ -186,6 +192,12 @@ class NonlinearMPC(ChainedPolicy):
             self.band = _weights("band", band, 4)
             if np.any(self.band <= 0):
                 raise ValueError(f"`band` must be 4 numbers > 0, got {band!r}")
+        if u_scale is None:
+            self.u_scale = self.u_max.copy()
+        else:
+            self.u_scale = _weights("u_scale", u_scale, 2)
+            if np.any(self.u_scale <= 0):
+                raise ValueError(f"`u_scale` must be a number or 2 numbers > 0, got {u_scale!r}")
         self.snap_time = bool(snap_time)
         self.solver_options = dict(solver_options or {})
         self._build()
@@ -232,8 +244,8 @@ class NonlinearMPC(ChainedPolicy):
         X = [ca.SX.sym(f"X{k}", 4) for k in range(N + 1)]
         U = [ca.SX.sym(f"U{k}", 2) for k in range(N)]
         wq = self.q / self.band**2
-        wr = self.r / self.u_max**2
-        wrr = self.r_rate / self.u_max**2
+        wr = self.r / self.u_scale**2
+        wrr = self.r_rate / self.u_scale**2
         J = 0
         g = [X[0] - p_x0]
         z = []
@@ -280,7 +292,7 @@ class NonlinearMPC(ChainedPolicy):
             return "fatrop", {
                 **quiet, "structure_detection": "auto", "equality": [True] * self.ng,
                 "fatrop.print_level": 0, "fatrop.max_iter": self.max_iter, "fatrop.tol": self.tol,
-                "fatrop.mu_init": 1e-3, "fatrop.warm_start_init_point": True,
+                "fatrop.mu_init": 1e-3,
             }
         return "sqpmethod", {
             **quiet, "qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
