@@ -155,7 +155,7 @@ CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
     # Nonlinear MPC (CasADi, the `mpc` extra): slow (a solve per env and step), so not in the defaults.
     "nmpc": ("baselines.nmpc", "NonlinearMPC", {}, "nonlinear MPC (CasADi), with the implicit expert's d estimate"),
     "nmpc_nominal": ("baselines.nmpc", "NonlinearMPC", {"disturbance": "nominal"}, "nonlinear MPC, nominal prediction (d = 0)"),
-    "nmpc_long": ("baselines.nmpc", "NonlinearMPC", {"horizon": 40}, "nonlinear MPC, horizon 40 periods"),
+    "nmpc_long": ("baselines.nmpc", "NonlinearMPC", {"horizon": 40, "max_iter": 200}, "nonlinear MPC, horizon 40 periods"),
     "nmpc_ipopt": ("baselines.nmpc", "NonlinearMPC", {"solver": "ipopt"}, "nonlinear MPC solved by IPOPT"),
 }
 EXPERTS = ("fixed_time", "implicit")

@@ -1,6 +1,7 @@
 """Measurements behind :class:`baselines.NonlinearMPC`'s defaults, and its comparison with the experts.
 
     python -m train.nmpc_report --part tune        # horizon, weights, disturbance mode, solver (docs/nmpc.md)
+    python -m train.nmpc_report --part solvers     # fatrop, sqp_qrqp, ipopt in lockstep on the same loops
     python -m train.nmpc_report --part compare     # implicit, fixed_time, nmpc variants on several scenarios
     python -m train.nmpc_report --update-docs      # both, then rewrite the marked blocks of docs/nmpc.md and README.md
 
@@ -144,6 +145,54 @@ def part_tune(seeds: int, repeats: int, T: float, bar) -> tuple[str, dict]:
     return md, record
 
 
+def part_solvers(seeds: int, T: float, bar) -> tuple[str, dict]:
+    """The solvers in lockstep on the same closed loops (so the shared machine's load hits them alike).
+
+    For each horizon, one batch of ``3 * 2 * seeds`` rows: each solver (its own ``NonlinearMPC``)
+    runs ``seeds`` initial errors from ``nominal``'s range (|e0| in [0.01, 0.5]) and ``seeds`` from
+    ``e0_large``'s ([1, 10]), paper reference and disturbance, dt = 1e-2, u_max = (50, 2500), 6 s;
+    every control period calls the solvers one after the other (``baselines.dt_map.RowStack``).
+    """
+    from baselines.dt_map import RowStack, random_initial_errors
+    from baselines.dt_map import rollout as map_rollout
+    from baselines.nmpc import SOLVERS, NonlinearMPC
+    from chained_env.disturbances import paper_disturbance
+    from chained_env.references import PaperReference
+
+    ref = PaperReference()
+    rng = np.random.default_rng(0)
+    e0 = np.concatenate([random_initial_errors(rng, seeds, 0.01, 0.5), random_initial_errors(rng, seeds, 1.0, 10.0)])
+    groups = ("|e0| in [0.01, 0.5]", "|e0| in [1, 10]")
+    head = ["horizon N", "solver", "initial errors", "solve mean / p50 / p99 / max [ms]", "steps > dt", "failures",
+            "settled by T", "max |e_i| / band after T"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
+    record = {}
+    band = np.array([1e-2, 5e-2, 5e-2, 0.1])
+    for N in (10, 40):
+        bar.set_postfix_str(f"solvers, N={N}")
+        pols = [NonlinearMPC(solver=name, horizon=N, dt=1e-2, u_max=(50.0, 2500.0), reference=ref) for name in SOLVERS]
+        k = e0.shape[0]
+        r = map_rollout(RowStack(pols, rows_each=k), np.tile(e0, (len(pols), 1)), 1e-2, 6.0, paper_disturbance(), ref,
+                        u_max=(50.0, 2500.0), t_res=T)
+        for j, (name, pol) in enumerate(zip(SOLVERS, pols)):
+            times = np.stack(pol.solve_times)  # (steps, k)
+            codes = np.stack(pol.outcomes)
+            for g, label in enumerate(groups):
+                cols = slice(g * seeds, (g + 1) * seeds)
+                rows = slice(j * k + g * seeds, j * k + (g + 1) * seeds)
+                tt = times[:, cols].ravel()
+                tt = tt[np.isfinite(tt)]
+                q = 1e3 * np.array([tt.mean(), np.median(tt), np.quantile(tt, 0.99), tt.max()])
+                fails = int(np.sum(codes[:, cols] > 0))
+                settled = float(np.mean(r.t_settle[rows] <= T))
+                worst = float(np.max(r.residual[rows] / band))
+                lines.append(f"| {N} | {name} | {label} | {' / '.join(fmt(v) for v in q)} | {_pct(float(np.mean(tt > 0.01)))} | "
+                             f"{fails} | {_pct(settled)} | {fmt(worst)} |")
+                record[f"N={N}/{name}/{label}"] = {"ms": q.tolist(), "failures": fails, "settled": settled}
+        bar.update()
+    return "\n".join(lines), record
+
+
 def part_compare(seeds: int, T: float, bar) -> tuple[str, dict]:
     episodes, record = [], {}
     for name in COMPARE_POLICIES:
@@ -159,7 +208,7 @@ def part_compare(seeds: int, T: float, bar) -> tuple[str, dict]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m train.nmpc_report", description=__doc__.split("\n")[0])
-    parser.add_argument("--part", choices=("tune", "compare", "all"), default="all")
+    parser.add_argument("--part", choices=("tune", "solvers", "compare", "all"), default="all")
     parser.add_argument("--seeds", type=int, default=3, help="episodes per scenario (its first N seeds)")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats of the default configuration")
     parser.add_argument("--update-docs", action="store_true", help="rewrite the marked blocks of docs/nmpc.md and README.md")
@@ -172,15 +221,20 @@ def main(argv: list[str] | None = None) -> int:
     T = benchmark_T()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    parts = ("tune", "compare") if args.part == "all" else (args.part,)
+    parts = ("tune", "solvers", "compare") if args.part == "all" else (args.part,)
     total = (len(TUNE_CONFIGS) * len(TUNE_SCENARIOS) + args.repeats if "tune" in parts else 0) + (
-        len(COMPARE_POLICIES) * len(COMPARE_SCENARIOS) if "compare" in parts else 0)
+        len(COMPARE_POLICIES) * len(COMPARE_SCENARIOS) if "compare" in parts else 0) + (2 if "solvers" in parts else 0)
     cmd = "python -m train.nmpc_report " + " ".join(sys.argv[1:] if argv is None else argv)
     results: dict[str, Any] = {"command": cmd}
     with tqdm(total=total, desc="nmpc", unit="run", file=sys.stderr, dynamic_ncols=True) as bar:
         for part in parts:
             t0 = time.perf_counter()
-            md, rec = part_tune(args.seeds, args.repeats, T, bar) if part == "tune" else part_compare(args.seeds, T, bar)
+            if part == "tune":
+                md, rec = part_tune(args.seeds, args.repeats, T, bar)
+            elif part == "solvers":
+                md, rec = part_solvers(args.seeds, T, bar)
+            else:
+                md, rec = part_compare(args.seeds, T, bar)
             wall = time.perf_counter() - t0
             block = (f"{args.seeds} seed(s) per scenario, means; wall time {wall:.0f} s on this (shared, 2-core) machine. "
                      f"Regenerate with:\n\n```bash\n{cmd}\n```\n\n{md}")
