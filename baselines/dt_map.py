@@ -8,9 +8,10 @@
   ``dt`` in ``DTS`` = {1e-4, 1e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1} s;
 - the classical controllers of :mod:`baselines.classical` at ``dt = 1e-2``;
 - every controller at ``dt = 1e-2`` with the action saturated at ``|u_i| <= 50, 200, 1000``;
-- with ``--nmpc RUNS``: :class:`baselines.NonlinearMPC` at ``dt = 1e-2`` and ``5e-2`` and saturated
-  at 50 (``NMPC_ROWS``), ``RUNS`` runs per decade (a solve per run and step is slow), merged into
-  the existing CSV (the other rows are kept as they are).
+- with ``--nmpc RUNS`` (instead of the map): :class:`baselines.NonlinearMPC` at ``dt = 1e-2`` and
+  ``5e-2`` and saturated at 50 (``NMPC_ROWS``), ``RUNS`` runs per decade (a solve per run and step
+  is slow), written to ``docs/results/dt_map_nmpc.csv`` and ``docs/figures/dt_map_nmpc.png`` (each
+  row drawn under the implicit expert's row of the main CSV at the same settings).
 
 Columns: the initial error norm ``|e0|`` by decades from 1e-2 to 1e3 (log-uniform within a
 decade, direction uniform on the sphere of R^4), on the paper reference with the paper's
@@ -540,6 +541,21 @@ def _title(records: list[dict], quick: bool) -> str:
     )
 
 
+NMPC_CSV = os.path.join("docs", "results", "dt_map_nmpc.csv")
+NMPC_PNG = os.path.join("docs", "figures", "dt_map_nmpc.png")
+
+
+def plot_nmpc(nmpc_records: list[dict], main_records: list[dict], path: str) -> None:
+    """The NMPC rows, each under the implicit expert's row of the main map at the same dt and saturation."""
+    records = []
+    for _, dt, u in NMPC_ROWS:
+        records += [r for r in main_records if r["controller"] == "implicit" and r["dt"] == dt and r["u_max"] == u]
+        records += [r for r in nmpc_records if r["dt"] == dt and r["u_max"] == u]
+    runs = sorted({r["n_runs"] for r in nmpc_records})
+    plot_map(records, path, f"Nonlinear MPC ({'/'.join(map(str, runs))} runs per |e0| decade) under the implicit "
+             f"expert's row of the main map; `python -m baselines.dt_map --nmpc {runs[0] if runs else 8}`")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m baselines.dt_map", description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -554,22 +570,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--plot-only", action="store_true", help="redraw the PNG from an existing CSV")
     parser.add_argument(
         "--nmpc", type=int, default=0, metavar="RUNS",
-        help="only (re)run the nonlinear-MPC rows with RUNS runs per decade, and merge them into the existing CSV",
+        help="run only the nonlinear-MPC rows (RUNS runs per decade) into dt_map_nmpc.csv/.png",
     )
     args = parser.parse_args(argv)
     if args.nmpc:
         if args.nmpc < 1:
             raise ValueError(f"`--nmpc` must be >= 1, got {args.nmpc}")
-        old = [r for r in read_csv(args.csv) if r["controller"] != "nmpc"] if os.path.isfile(args.csv) else []
-        horizon = old[0]["horizon"] if old else 10.0
+        # Own files (the main map is not rerun nor rewritten); the implicit expert's rows of the
+        # main CSV at the same settings are drawn beside them for comparison.
+        main_rows = read_csv(args.csv) if os.path.isfile(args.csv) else []
+        horizon = main_rows[0]["horizon"] if main_rows else 10.0
         rows = [MapRow("nmpc", c, dt, u) for c, dt, u in NMPC_ROWS]
         new = run_map(n_per_decade=args.nmpc, horizon=horizon, seed=args.seed, rows=rows)
         for r in new:
             r["label"] += f" ({args.nmpc} runs/cell)"
-        records = old + new
-        write_csv(records, args.csv)
-        plot_map(records, args.png, _title(records, args.quick))
-        print(f"wrote {args.png} and {args.csv} (NMPC rows: {args.nmpc} runs per decade)")
+        write_csv(new, NMPC_CSV)
+        plot_nmpc(new, main_rows, NMPC_PNG)
+        print(f"wrote {NMPC_PNG} and {NMPC_CSV} (NMPC rows: {args.nmpc} runs per decade)")
         return 0
     if args.plot_only:
         records = read_csv(args.csv)

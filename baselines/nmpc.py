@@ -59,7 +59,7 @@ from chained_env.references import Reference
 
 from .policy import ChainedPolicy, EnvFacts, bounded_facts, unpack_obs
 
-__all__ = ["DISTURBANCE_MODES", "NonlinearMPC", "OUTCOMES", "SOLVERS", "import_casadi", "solve_time_summary"]
+__all__ = ["DISTURBANCE_MODES", "OUTCOMES", "SOLVERS", "NonlinearMPC", "import_casadi", "solve_time_summary"]
 
 #: Solvers (names of this module, each a CasADi plugin shipped in the wheel).
 SOLVERS = ("fatrop", "sqp_qrqp", "ipopt")
@@ -273,9 +273,12 @@ class NonlinearMPC(ChainedPolicy):
         # Input bounds on the U blocks of Z, free states.
         lbz = np.full(self.nz, -np.inf)
         ubz = np.full(self.nz, np.inf)
+        # A huge u_max ("unsaturated", e.g. 1e300) is no bound at all: as a finite bound it wrecks
+        # the interior-point barrier (FATROP then never returns).
+        bound = np.where(self.u_max >= 1e19, np.inf, self.u_max)
         for k in range(N):
             i = 6 * k + 4
-            lbz[i : i + 2], ubz[i : i + 2] = -self.u_max, self.u_max
+            lbz[i : i + 2], ubz[i : i + 2] = -bound, bound
         self._lbz, self._ubz = lbz, ubz
         self._zero_g = np.zeros(self.ng)
         self.memory_width = len(HEAD_FIELDS) + 2 * self.nz + self.ng

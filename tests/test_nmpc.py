@@ -162,3 +162,27 @@ def test_compare_registers_nmpc_and_reports_solve_times():
     assert 0 < row["mean_ms"] <= row["p99_ms"] <= row["max_ms"]
     assert "| short | nmpc | 200 |" in solve_time_markdown([row])
     assert set(OUTCOMES) == {"solved", "shifted", "expert", "feedforward"}
+    from train.nmpc_report import table
+
+    md = table(eps, ["nmpc"], ["short"])
+    assert "| short | nmpc | 2 |" in md and "solve mean / p99 / max [ms]" in md
+
+
+def test_dt_map_builds_the_nmpc_row():
+    from baselines.dt_map import UNSATURATED, make_controller
+
+    pol = make_controller("nmpc", 5e-2, UNSATURATED)
+    assert isinstance(pol, NonlinearMPC) and pol.dt == 5e-2
+    np.testing.assert_array_equal(pol.u_scale, [50.0, 2500.0])
+    with pytest.raises(ValueError, match="`u_scale`"):
+        NonlinearMPC(u_scale=0.0)
+
+
+def test_a_huge_u_max_is_no_bound():
+    # A finite 1e300 bound wrecked FATROP's barrier (the solve never returned); it must be dropped.
+    pol = NonlinearMPC(horizon=3, u_max=1e300, u_scale=(50.0, 2500.0))
+    assert np.all(np.isinf(pol._ubz[4:6])) and np.all(np.isinf(pol._lbz[4:6]))
+    obs = np.array([20.0, -5.0, 10.0, 3.0, 2.0, 0.0, 2.0, 1.0, 0.0])
+    _, state = pol.predict(obs)
+    pol.predict(obs, state)
+    assert pol.counters["failures"] == 0
