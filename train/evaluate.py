@@ -65,6 +65,10 @@ class Episode:
     horizon: float = field(default=math.nan)
     u_max: tuple[float, float] = (math.nan, math.nan)
     """The env's action bounds (physical units)."""
+    policy_stats: dict[str, Any] | None = None
+    """What the policy reports about this episode (``policy.episode_stats(i)`` where it has one, e.g.
+    :class:`baselines.NonlinearMPC`'s solve times and fallback counts); not part of :meth:`row`."""
+>>>>>>> issue15
 
     def row(self) -> dict[str, Any]:
         """A flat record: policy, scenario, seed, termination reason and every metric."""
@@ -101,6 +105,7 @@ def rollout(
         p = env.unwrapped.params
         run = run_episodes(policy, env, seed=seeds, deterministic=deterministic)
         bounds = tuple(env.unwrapped.disturbance_bounds)
+        stats_of = getattr(policy, "episode_stats", None)
     finally:
         env.close()
     episodes = []
@@ -113,7 +118,7 @@ def rollout(
         episodes.append(
             Episode(policy_name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
                     ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
-                    (float(p.u_max[0]), float(p.u_max[1])))
+                    (float(p.u_max[0]), float(p.u_max[1])), stats_of(i) if callable(stats_of) else None)
         )
     return episodes
 
@@ -287,6 +292,7 @@ def rollout_group(
     out = []
     for j, name in enumerate(names):
         eps = []
+        stats_of = getattr(group.policies[j], "episode_stats", None)  # rows of policy j's own block
         for i, s in enumerate(seeds):
             ep = run.episode(j * n + i)
             metrics = summarize(
@@ -295,6 +301,7 @@ def rollout_group(
             )
             eps.append(Episode(name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
                                ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
-                               (float(p.u_max[0]), float(p.u_max[1]))))
+                               (float(p.u_max[0]), float(p.u_max[1])),
+                               stats_of(i) if callable(stats_of) else None))
         out.append(eps)
     return out
