@@ -68,7 +68,6 @@ class Episode:
     policy_stats: dict[str, Any] | None = None
     """What the policy reports about this episode (``policy.episode_stats(i)`` where it has one, e.g.
     :class:`baselines.NonlinearMPC`'s solve times and fallback counts); not part of :meth:`row`."""
->>>>>>> issue15
 
     def row(self) -> dict[str, Any]:
         """A flat record: policy, scenario, seed, termination reason and every metric."""
