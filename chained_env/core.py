@@ -54,6 +54,10 @@ __all__ = [
     "observation_bounds",
     "observe",
     "step_cost",
+    "check_action",
+    "post_end_outputs",
+    "POST_END_REWARD",
+    "POST_END_WARNING",
     "TABLE_ROWS_MAX",
 ]
 
@@ -174,14 +178,66 @@ def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
     return np.asarray(_cost(f[0], f[1], f[2], f[3], r[0], r[1], da[0], da[1], w_e, w_u, w_r))
 
 
+#: Reward of a step taken after the episode ended (terminated or truncated) without ``reset()``:
+#: cost 1, the worst, so that ignoring the end never pays (:func:`post_end_outputs`).
+POST_END_REWARD = -1.0
+POST_END_WARNING = (
+    "step() called after the episode ended (terminated or truncated) without reset(): the env does "
+    "not advance; it returns the terminal observation, flags and info again (u = 0) with reward -1 "
+    "(cost 1) on every such step. Call reset() when terminated or truncated is True."
+)
+
+
+def post_end_outputs(final: tuple, out: tuple | None = None, rows: np.ndarray | None = None) -> tuple:
+    """The outputs of a step taken after the episode ended without ``reset()``: the one rule of
+    both envs (the scalar env on its own, the vector env's ``Disabled`` autoreset per env).
+
+    The env does not advance. It returns the observation, ``terminated``, ``truncated`` and ``info``
+    of the step that ended the episode (``final = (obs, terminated, truncated, info)``), with
+    ``info["u"] = 0`` (no control is applied) and reward :data:`POST_END_REWARD` (cost 1).
+
+    ``out is None``: a fresh ``(obs, reward, terminated, truncated, info)`` from ``final`` (one env,
+    Python scalars). Else ``out`` is a batched step's outputs, whose entries at the env indices
+    ``rows`` are overwritten from the batched ``final``; returns ``out``.
+    """
+    obs, terminated, truncated, info = final
+    if out is None:
+        info = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in info.items()}
+        info["u"] = np.zeros_like(info["u"])
+        return obs.copy(), POST_END_REWARD, terminated, truncated, info
+    o, reward, term, trunc, inf = out
+    o[rows] = obs[rows]
+    reward[rows] = POST_END_REWARD
+    term[rows] = terminated[rows]
+    trunc[rows] = truncated[rows]
+    for k, v in info.items():
+        inf[k][rows] = v[rows]
+    inf["u"][rows] = 0.0
+    return out
+
+
+#: The action dtypes the compiled and float fast paths take as they are (native float32/float64;
+#: compared by identity). Every other real dtype goes through :func:`check_action` (to float64).
+_F32, _F64 = np.dtype(np.float32), np.dtype(np.float64)
+_REAL_KINDS = frozenset("fiu")  # float, signed and unsigned int
+
+
 def check_action(action, batch_shape: tuple[int, ...]) -> np.ndarray:
-    """Validate and clip normalised actions to [-1, 1] in float64 (``ValueError`` otherwise)."""
-    a = np.asarray(action)
+    """Validate and clip normalised actions to [-1, 1] in float64.
+
+    Any real dtype is accepted (float16/32/64, longdouble, signed and unsigned ints, lists of
+    numbers); complex, bool, string and object arrays raise ``TypeError``; a wrong shape or a
+    non-finite entry raises ``ValueError``. Every message names the action.
+    """
+    a = action if type(action) is np.ndarray else _as_array(action)
+    if a.dtype.kind not in _REAL_KINDS:
+        raise TypeError(
+            f"action must hold real numbers (a float or int array, or a list of numbers), got dtype {a.dtype}"
+            + (" (the imaginary part would be dropped)" if a.dtype.kind == "c" else "")
+        )
     want = tuple(batch_shape) + (2,)
     if a.shape != want:
         raise ValueError(f"action must have shape {want} (normalised u1, u2 in [-1, 1]), got shape {a.shape}")
-    if not np.issubdtype(a.dtype, np.number):
-        raise ValueError(f"action must be numeric, got dtype {a.dtype}")
     a = a.astype(np.float64)
     # min/max propagate NaN, so two reductions decide both "finite" and "needs clipping".
     lo, hi = (a.min(), a.max()) if a.size else (0.0, 0.0)
@@ -189,6 +245,20 @@ def check_action(action, batch_shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"action must be finite, got {a.tolist() if a.size <= 8 else 'non-finite entries'}")
     if lo < -1.0 or hi > 1.0:
         np.clip(a, -1.0, 1.0, out=a)
+    return a
+
+
+def _as_array(action) -> np.ndarray:
+    """``np.asarray(action)``, with the failures of odd inputs turned into the action's own errors."""
+    try:
+        a = np.asarray(action)
+    except (TypeError, ValueError) as exc:  # ragged lists, objects numpy cannot read
+        raise ValueError(f"action must be an array of shape (..., 2) of real numbers, got {action!r:.80} ({exc})") from None
+    if a.dtype.kind == "O":  # e.g. Python ints beyond int64, Fractions: fine if they are real numbers
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            pass
     return a
 
 
@@ -656,10 +726,16 @@ class TrackingCore:
         return D[:, 0].copy() if self._single else D.T
 
     # -- step ------------------------------------------------------------------------------------
-    def _advance(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(X_next (4, n), d (2, n))``: one control period with ``U (2, n)`` held, ``d`` at its start."""
+    def _advance(self, U: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(X_next (4, n), d (2, n))``: one control period with ``U (2, n)`` held, ``d`` at its start.
+
+        Envs where ``active`` is false are computed from time 0 (their result is discarded), so a
+        held env past the tables (ended at the horizon) does not send the others off them.
+        """
         p = self.params
         S, k0, X = p.substeps, self._k, self.X
+        if active is not None:
+            k0 = np.where(active, k0, 0)
         if self._dist.mode is not None and (int(k0.max()) + 1) * S <= self._dist.n_rows:
             h, h2_2, h3_3 = self._hc
             x1, x2, x3, x4 = X
@@ -749,13 +825,15 @@ class TrackingCore:
         info = {"t": t, "x": x.T, "x_ref": x_ref.T, "e": e.T, "u": u.T, "d": dd.T, "termination_reason": reason}
         return O.T, reward, terminated, truncated, info
 
-    def step(self, action, rngs=None, active=None):
+    def step(self, action, rngs=None, active=None, noise_rows=None):
         """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info``.
 
         ``info`` has ``t, x, x_ref, e, u, d`` and ``termination_reason`` (object: ``None``,
         ``"error_bound"`` or ``"non_finite"``). Envs where the boolean array ``active`` is false keep
         their state and time (the vector env resets them just before, for a NextStep autoreset):
         their outputs are the reset observation, reward 0, no flags, ``u = 0`` and no reason.
+        With observation noise, only the envs in ``noise_rows`` (indices; default all) draw it (the
+        vector env's held, ended envs draw none: their outputs are replaced).
         """
         if self._fused is not None:
             out = self._step_fused(action, active)
@@ -767,7 +845,7 @@ class TrackingCore:
         A = np.ascontiguousarray(a.reshape(n, 2).T)
         U = A * self._umax_col
         with np.errstate(all="ignore"):
-            Xn, D = self._advance(U)
+            Xn, D = self._advance(U, active)
             if active is None:
                 kn = self._k + 1
             else:
@@ -778,7 +856,7 @@ class TrackingCore:
             *e, ok, reward = _outcome(*Xn, *x_ref, A[0], A[1], self.A_prev[0], self.A_prev[1], p.e_max, self._costc)
             E = np.stack(e)
             all_ok = bool(ok.all())
-        noise = self._draw_noise(rngs, np.arange(n), range(n))
+        noise = self._draw_noise(rngs, np.arange(n), range(n) if noise_rows is None else noise_rows)
         if noise is None:
             with np.errstate(over="ignore"):  # rows beyond the bound overflow float32 here; redone below
                 O[:4] = E
@@ -993,7 +1071,9 @@ class FastScalarCore(TrackingCore):
     def _step_compiled(self, action):
         """:meth:`step` through :func:`chained_env._fused.scalar_step`; ``None`` when it does not apply."""
         k = self._kk
-        if k >= self._s_klimit or not (type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f"):
+        if k >= self._s_klimit or not (
+            type(action) is np.ndarray and action.shape == (2,) and (action.dtype is _F32 or action.dtype is _F64)
+        ):
             return None
         x1, x2, x3, x4 = self._xs
         mode, S, T, alpha, beta, Q, R, RO = self._s_tables
@@ -1020,12 +1100,12 @@ class FastScalarCore(TrackingCore):
         self._xs, self._kk, self._ap = (vals[0], vals[1], vals[2], vals[3]), k, (vals[22], vals[23])
         return obs, vals[21], terminated, truncated, info
 
-    def step(self, action, rngs=None, active=None):
+    def step(self, action, rngs=None, active=None, noise_rows=None):
         if self._sstep is not None:
             out = self._step_compiled(action)
             if out is not None:
                 return out
-        if type(action) is np.ndarray and action.shape == (2,) and action.dtype.kind == "f":
+        if type(action) is np.ndarray and action.shape == (2,) and (action.dtype is _F32 or action.dtype is _F64):
             a1, a2 = action.tolist()
             if not (math.isfinite(a1) and math.isfinite(a2)):
                 check_action(action, ())  # raises, with the usual message

@@ -14,7 +14,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .core import OBS_INDEX, OBS_NAMES, RESET_OPTIONS, make_core, observation_bounds, observe, step_cost
+from .core import (
+    OBS_INDEX, OBS_NAMES, POST_END_WARNING, RESET_OPTIONS, check_action, make_core, observation_bounds, observe,
+    post_end_outputs, step_cost,
+)
 from .params import PRESETS, EnvParams
 
 __all__ = ["ChainedTrackingEnv", "OBS_NAMES", "OBS_INDEX", "RESET_OPTIONS", "observation_bounds", "observe", "step_cost"]
@@ -134,27 +137,46 @@ class ChainedTrackingEnv(gym.Env):
         self.observation_space = spaces.Box(core.obs_low, core.obs_high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._started = False
+        self._live = False  # reset and not ended: step() advances (the one flag the hot path reads)
+        self._final = None  # (obs, terminated, truncated, info) of the step that ended the episode
+        self._warned_post_end = False
         self._renderer = None
 
     # -- Gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self._core.reset_rows(None, self.np_random, options)
-        self._started = True
+        self._started = self._live = True
+        self._final = None
         obs, info = self._core.observe(self.np_random)
         info.update(u=np.zeros(2), d=self._core.disturbance_now(), termination_reason=None)
         self._trail_reset()
         return obs, info
 
     def step(self, action):
-        if not self._started:
-            raise gym.error.ResetNeeded("Call reset() before step().")
+        if not self._live:
+            return self._step_not_live(action)
         obs, reward, terminated, truncated, info = self._core.step(action, self.np_random)
+        if terminated or truncated:
+            self._live = False
+            self._final = (obs.copy(), terminated, truncated, _copy_info(info))
         if self.render_mode is not None:
             self._trail_append(info)
             if self.render_mode == "human":
                 self.render()
         return obs, reward, terminated, truncated, info
+
+    def _step_not_live(self, action):
+        """``step()`` before ``reset()`` (``ResetNeeded``) or after the episode ended: then the env
+        does not advance (:func:`chained_env.core.post_end_outputs`: the terminal outputs again,
+        reward -1), warning once per env. The action is still validated."""
+        if not self._started:
+            raise gym.error.ResetNeeded("Call reset() before step().")
+        check_action(action, ())
+        if not self._warned_post_end:
+            self._warned_post_end = True
+            gym.logger.warn(POST_END_WARNING)
+        return post_end_outputs(self._final)
 
     def render(self):
         if self.render_mode is None:
@@ -204,3 +226,7 @@ class ChainedTrackingEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.append(info)
 
+
+def _copy_info(info: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a step's ``info`` that the caller's edits of the returned one do not reach."""
+    return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in info.items()}

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,10 +22,39 @@ from .references import REFERENCES, Reference
 __all__ = ["EnvParams", "PRESETS"]
 
 
+def _real(value) -> float | None:
+    """``value`` as a Python float if it is one real number (Python or numpy scalar, or a 0-d real
+    array; not a bool), else ``None``. numpy scalars are normalised so that no float32 or int
+    arithmetic reaches the env."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, numbers.Real):
+        return float(value)
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "fiu":
+        return float(value)
+    return None
+
+
+def _floats(value) -> np.ndarray:
+    """``value`` as a float64 array if it holds real numbers only (no bools, strings, complex or
+    other objects); ``ValueError`` otherwise (the caller names the parameter)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a ragged or complex input is an error, not a warning
+        try:
+            arr = np.asarray(value)
+            if arr.dtype.kind == "O":
+                arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError, Warning):
+            raise ValueError from None
+    if arr.dtype.kind not in "fiu":
+        raise ValueError
+    return arr.astype(np.float64)
+
+
 def _vector(name: str, value, n: int, positive: bool) -> tuple[float, ...]:
     """Validate a number or ``n`` numbers; return ``n`` floats."""
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        arr = _floats(value)
         if arr.ndim > 1 or arr.size not in (1, n):
             raise ValueError
         arr = np.broadcast_to(arr.reshape(-1), (n,))
@@ -83,37 +114,57 @@ class EnvParams:
 
     def __post_init__(self):
         set_ = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 (frozen dataclass)
-        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and 0 < self.dt <= 1):
+        dt, horizon = _real(self.dt), _real(self.horizon)
+        if dt is None or not (math.isfinite(dt) and 0 < dt <= 1):
             raise ValueError(f"`dt` must be a number in (0, 1] s, got {self.dt!r}")
-        if not (isinstance(self.horizon, (int, float)) and math.isfinite(self.horizon) and self.horizon >= self.dt):
-            raise ValueError(f"`horizon` must be finite and >= dt = {self.dt} s, got {self.horizon!r}")
+        set_("dt", dt)
+        if horizon is None or not (math.isfinite(horizon) and horizon >= dt):
+            raise ValueError(f"`horizon` must be finite and >= dt = {dt} s, got {self.horizon!r}")
+        set_("horizon", horizon)
         set_("u_max", _vector("u_max", self.u_max, 2, positive=True))
-        if not (isinstance(self.e_max, (int, float)) and math.isfinite(self.e_max) and 0 < self.e_max <= 1e30):
+        e_max = _real(self.e_max)
+        if e_max is None or not (math.isfinite(e_max) and 0 < e_max <= 1e30):
             raise ValueError(f"`e_max` must be a number in (0, 1e30] (a float32 observation bound), got {self.e_max!r}")
-        if not isinstance(self.reference, Reference) and self.reference not in REFERENCES:
+        set_("e_max", e_max)
+        if not isinstance(self.reference, Reference) and not (
+            isinstance(self.reference, str) and self.reference in REFERENCES
+        ):
             raise ValueError(
                 f"`reference` must be a Reference or one of {sorted(REFERENCES)}, got {self.reference!r}"
             )
-        if not isinstance(self.disturbance, Disturbance) and self.disturbance not in DISTURBANCES:
+        if not isinstance(self.disturbance, Disturbance) and not (
+            isinstance(self.disturbance, str) and self.disturbance in DISTURBANCES
+        ):
             raise ValueError(
                 f"`disturbance` must be a Disturbance or one of {sorted(DISTURBANCES)}, got {self.disturbance!r}"
             )
         if self.x0 is not None:
-            x0 = np.asarray(self.x0, dtype=np.float64)
-            if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+            try:
+                x0 = _floats(self.x0)
+            except ValueError:
+                x0 = None
+            if x0 is None or x0.shape != (4,) or not np.all(np.isfinite(x0)):
                 raise ValueError(f"`x0` must be None or 4 finite numbers, got {self.x0!r}")
             set_("x0", tuple(float(v) for v in x0))
         set_("e0_scale", _vector("e0_scale", self.e0_scale, 4, positive=True))
-        lo_hi = np.asarray(self.e0_norm, dtype=np.float64)
+        try:
+            lo_hi = _floats(self.e0_norm)
+        except ValueError:
+            lo_hi = np.zeros(0)
         if lo_hi.shape != (2,) or not np.all(np.isfinite(lo_hi)) or not (0 < lo_hi[0] <= lo_hi[1]):
             raise ValueError(f"`e0_norm` must be (lo, hi) with 0 < lo <= hi, got {self.e0_norm!r}")
         set_("e0_norm", (float(lo_hi[0]), float(lo_hi[1])))
-        if self.integrator not in INTEGRATORS:
+        if not isinstance(self.integrator, str) or self.integrator not in INTEGRATORS:
             raise ValueError(f"`integrator` must be one of {INTEGRATORS}, got {self.integrator!r}")
+        set_("integrator", str(self.integrator))
         if not (isinstance(self.substeps, (int, np.integer)) and not isinstance(self.substeps, bool) and self.substeps >= 1):
             raise ValueError(f"`substeps` must be an int >= 1, got {self.substeps!r}")
+        set_("substeps", int(self.substeps))
         set_("obs_noise", _vector("obs_noise", self.obs_noise, 4, positive=False))
-        scales = np.atleast_1d(np.asarray(self.error_scales, dtype=np.float64))
+        try:
+            scales = np.atleast_1d(_floats(self.error_scales))
+        except ValueError:
+            scales = np.zeros(0)
         if scales.ndim != 1 or scales.size == 0 or not np.all(np.isfinite(scales)) or np.any(scales <= 0):
             raise ValueError(f"`error_scales` must be one or more finite numbers > 0, got {self.error_scales!r}")
         set_("error_scales", tuple(float(v) for v in scales))
@@ -121,13 +172,16 @@ class EnvParams:
         if sum(self.error_weights) == 0:
             raise ValueError("`error_weights` must not all be 0")
         for name in ("w_error", "w_control", "w_rate"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"`{name}` must be a finite number >= 0, got {v!r}")
+            v = _real(getattr(self, name))
+            if v is None or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be a finite number >= 0, got {getattr(self, name)!r}")
+            set_(name, v)
         if self.w_error + self.w_control + self.w_rate == 0:
             raise ValueError("`w_error`, `w_control` and `w_rate` must not all be 0")
-        if not (isinstance(self.x2_ref_min, (int, float)) and math.isfinite(self.x2_ref_min) and self.x2_ref_min > 0):
+        x2_ref_min = _real(self.x2_ref_min)
+        if x2_ref_min is None or not (math.isfinite(x2_ref_min) and x2_ref_min > 0):
             raise ValueError(f"`x2_ref_min` must be a finite number > 0, got {self.x2_ref_min!r}")
+        set_("x2_ref_min", x2_ref_min)
 
     @property
     def n_steps(self) -> int:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from typing import Any
 
@@ -93,10 +94,27 @@ def stage_label(t: float, switch_time: float | None) -> str | None:
     return f"stage 2 (t >= Ts = {switch_time:.3f} s)"
 
 
+def headless_sdl_defaults(environ=os.environ, platform: str = sys.platform) -> bool:
+    """On a Linux/BSD machine without a display (no ``DISPLAY``, no ``WAYLAND_DISPLAY``), make SDL
+    use its dummy video and audio drivers, unless ``SDL_VIDEODRIVER``/``SDL_AUDIODRIVER`` are set
+    (a user's explicit choice is kept). Without it SDL prints ``error: XDG_RUNTIME_DIR is invalid
+    or not set`` when the human mode (e.g. in ``gymnasium.utils.env_checker.check_env``) opens its
+    window. Called before pygame's display is initialised; returns whether it set anything."""
+    if platform.startswith(("win", "darwin", "emscripten")) or environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY"):
+        return False
+    changed = False
+    for key in ("SDL_VIDEODRIVER", "SDL_AUDIODRIVER"):
+        if key not in environ:
+            environ[key] = "dummy"
+            changed = True
+    return changed
+
+
 def _import_pygame():
     # Looked up on every new renderer (not cached at module level) so that removing pygame from
     # sys.modules, as the tests do, is seen.
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    headless_sdl_defaults()
     try:
         import pygame
         from pygame import gfxdraw

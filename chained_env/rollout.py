@@ -10,6 +10,7 @@ has ended, and returns the trajectories as NaN-padded arrays. Any object with SB
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,11 +84,19 @@ def run_episodes(
     obs, info = env.reset(seed=seed, options=options)
     for name in set(record) & {"t", "x", "x_ref", "e"}:
         rec[name][:, 0] = info[name]
+    state, starts = None, np.ones(n, dtype=bool)
+    with warnings.catch_warnings():
+        # Ended envs are held until all have ended (chained_env.core.post_end_outputs); their outputs
+        # are masked below, so the env's warning about stepping them is not for this loop's caller.
+        warnings.filterwarnings("ignore", message=r".*step\(\) called after the episode ended")
+        return _run(policy, env, n, steps, obs, rec, state, starts, deterministic)
+
+
+def _run(policy, env, n, steps, obs, rec, state, starts, deterministic) -> Episodes:
     length = np.full(n, steps)
     alive = np.ones(n, dtype=bool)
     terminated = np.zeros(n, dtype=bool)
     reason = np.full(n, None, dtype=object)
-    state, starts = None, np.ones(n, dtype=bool)
     for k in range(steps):
         action, state = policy.predict(obs, state, starts, deterministic)
         starts = np.zeros(n, dtype=bool)

@@ -13,6 +13,11 @@ Autoreset (``autoreset_mode``): ``"NextStep"`` (Gymnasium's default; the step af
 resets that env and returns reward 0, ``terminated = truncated = False``), ``"SameStep"`` (the
 reset observation is returned in the ending step itself, with ``info["final_obs"]`` and
 ``info["final_info"]``), or ``"Disabled"`` (reset through ``reset(options={"reset_mask": mask})``).
+
+Misuse: ``step()`` before every env has been reset raises ``gymnasium.error.ResetNeeded``. With
+``Disabled``, an env stepped after its episode ended (and not reset) does not advance: it returns
+its terminal observation, flags and info again with reward -1 (cost 1), as the scalar env does
+(:func:`chained_env.core.post_end_outputs`), with one warning per vector env.
 """
 
 from __future__ import annotations
@@ -20,11 +25,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
+from gymnasium import logger, spaces
+from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .core import TrackingCore
+from .core import POST_END_WARNING, TrackingCore, check_action, post_end_outputs
 from .params import PRESETS, EnvParams
 
 __all__ = ["ChainedTrackingVectorEnv"]
@@ -86,6 +92,12 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self._rngs: tuple[np.random.Generator, ...] | None = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)  # NextStep: the envs this step resets
         self._reset_next = np.zeros(0, dtype=np.int64)  # (their indices)
+        self._never_reset = np.ones(self.num_envs, dtype=bool)
+        self._started = False  # every env reset at least once: step() may run
+        self._ended = np.zeros(self.num_envs, dtype=bool)  # Disabled: envs whose episode ended, not reset
+        self._any_ended = False
+        self._final = None  # Disabled: (obs, terminated, truncated, info) of each env's ending step
+        self._warned_post_end = False
 
     def _seed(self, seed) -> None:
         if seed is None:
@@ -130,6 +142,10 @@ class ChainedTrackingVectorEnv(VectorEnv):
             self._core.reset_rows(rows, rngs, options or None)
         self._autoreset[rows] = False
         self._reset_next = np.flatnonzero(self._autoreset)
+        self._never_reset[rows] = False
+        self._started = not self._never_reset.any()
+        self._ended[rows] = False
+        self._any_ended = bool(self._ended.any())
         obs, info = self._core.observe(rngs)
         info.update(
             u=np.zeros((self.num_envs, 2)),
@@ -139,7 +155,14 @@ class ChainedTrackingVectorEnv(VectorEnv):
         return obs, self._with_masks(info)
 
     def step(self, actions):
+        if not self._started:
+            raise ResetNeeded(
+                "Call reset() before step()"
+                + (f" (envs {np.flatnonzero(self._never_reset).tolist()} have never been reset)" if self._rngs else "")
+            )
         core, rngs = self._core, self.np_random_generators
+        if self._any_ended:
+            return self._step_post_end(actions)
         if self._mode == AutoresetMode.NEXT_STEP and len(self._reset_next):
             # Envs that ended last step are reset by this step instead of advanced (as SyncVectorEnv):
             # reset them first, then one batched step that holds them (active = False) observes them.
@@ -163,6 +186,36 @@ class ChainedTrackingVectorEnv(VectorEnv):
             for k in ("t", "x", "x_ref", "e"):
                 info[k][ended] = r_info[k]
             info.update(final_obs=final_obs, _final_obs=done.copy(), final_info=final_info, _final_info=done.copy())
+        elif self._mode == AutoresetMode.DISABLED and done.any():
+            self._record_ends(done, (obs, terminated, truncated, info))
+        return obs, reward, terminated, truncated, self._with_masks(info)
+
+    def _record_ends(self, new: np.ndarray, out: tuple) -> None:
+        """Disabled autoreset: keep the outputs of the envs ``new`` (a mask) whose episode just ended."""
+        obs, terminated, truncated, info = out
+        if self._final is None:
+            self._final = (obs.copy(), terminated.copy(), truncated.copy(), {k: v.copy() for k, v in info.items()})
+        else:
+            f_obs, f_term, f_trunc, f_info = self._final
+            f_obs[new], f_term[new], f_trunc[new] = obs[new], terminated[new], truncated[new]
+            for k, v in info.items():
+                f_info[k][new] = v[new]
+        self._ended |= new
+        self._any_ended = True
+
+    def _step_post_end(self, actions):
+        """Disabled autoreset with some envs ended and not reset: those are held (no advance, no
+        draw) and report their terminal outputs with reward -1 (:func:`chained_env.core.post_end_outputs`)."""
+        check_action(actions, (self.num_envs,))
+        if not self._warned_post_end:
+            self._warned_post_end = True
+            logger.warn(POST_END_WARNING)
+        ended, rngs = self._ended, self.np_random_generators
+        out = self._core.step(actions, rngs, active=~ended, noise_rows=np.flatnonzero(~ended))
+        obs, reward, terminated, truncated, info = post_end_outputs(self._final, out, np.flatnonzero(ended))
+        new = (terminated | truncated) & ~ended
+        if new.any():
+            self._record_ends(new, (obs, terminated, truncated, info))
         return obs, reward, terminated, truncated, self._with_masks(info)
 
     def _with_masks(self, info: dict[str, Any], present: np.ndarray | None = None) -> dict[str, Any]:

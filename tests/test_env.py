@@ -85,13 +85,14 @@ def test_out_of_range_action_is_clipped():
 @pytest.mark.parametrize(
     "action, match",
     [(np.zeros(3), r"shape \(2,\)"), (np.zeros((1, 2)), r"shape \(2,\)"), (np.array([np.nan, 0.0]), "finite"),
-     (np.array([np.inf, 0.0]), "finite"), (np.array(["a", "b"]), "numeric")],
+     (np.array([np.inf, 0.0]), "finite")],
 )
 def test_bad_actions(action, match):
     env = ChainedTrackingEnv()
     env.reset(seed=0)
     with pytest.raises(ValueError, match=match):
         env.step(action)
+    # (non-real dtypes raise TypeError: tests/test_misuse.py)
 
 
 @pytest.mark.parametrize(

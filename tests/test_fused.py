@@ -239,8 +239,9 @@ def test_sig_uses_exact_operations_for_the_laws_powers():
 
 
 def test_stepping_past_the_tables_and_mixed_action_types():
-    """Past the horizon (autoreset disabled) the compiled step hands over to numpy, and actions that
-    are not float arrays (lists) take the numpy path; both backends agree throughout."""
+    """Past the horizon the compiled step hands over to numpy, and actions that are not float arrays
+    (lists) take the numpy path; both backends agree throughout. (The envs no longer step past the
+    end, tests/test_misuse.py: the cores are stepped directly there.)"""
     n = 5
     kw = {"horizon": 0.3, "autoreset_mode": "Disabled"}
     envs = [ChainedTrackingVectorEnv(n, backend=b, **kw) for b in ("numba", "numpy")]
@@ -251,7 +252,7 @@ def test_stepping_past_the_tables_and_mixed_action_types():
     for k in range(steps + 6):
         a = rng.uniform(-0.1, 0.1, (n, 2))
         a = a.tolist() if k % 4 == 1 else a
-        out = [env.step(a) for env in envs]
+        out = [env._core.step(a, env.np_random_generators) if k >= steps else env.step(a) for env in envs]
         _assert_same(out[0], out[1], f"step {k}")
     assert envs[0]._core.k.max() == steps + 6
     obs, _ = envs[0].reset(seed=2)
