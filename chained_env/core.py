@@ -34,6 +34,7 @@ disturbance's own ``integrals``/``value`` through :func:`chained_env.dynamics.zo
 from __future__ import annotations
 
 import math
+import numbers
 import operator
 from typing import Any
 
@@ -254,11 +255,10 @@ def _as_array(action) -> np.ndarray:
         a = np.asarray(action)
     except (TypeError, ValueError) as exc:  # ragged lists, objects numpy cannot read
         raise ValueError(f"action must be an array of shape (..., 2) of real numbers, got {action!r:.80} ({exc})") from None
-    if a.dtype.kind == "O":  # e.g. Python ints beyond int64, Fractions: fine if they are real numbers
-        try:
-            a = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError):
-            pass
+    if a.dtype.kind == "O":  # e.g. Python ints beyond int64, Fractions: fine if all are real numbers
+        flat = a.reshape(-1).tolist()
+        if all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in flat):
+            a = np.array([float(v) for v in flat]).reshape(a.shape)
     return a
 
 

@@ -28,9 +28,13 @@ def _real(value) -> float | None:
     arithmetic reaches the env."""
     if isinstance(value, (bool, np.bool_)):
         return None
-    if isinstance(value, numbers.Real):
-        return float(value)
     if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "fiu":
+        value = value[()]
+    if isinstance(value, np.floating) and value.dtype.itemsize < 8:
+        # float16/float32: the shortest decimal that rounds to it (np.float32(0.01) is read as 0.01,
+        # not 0.009999999776, which would add a step to a 5 s horizon)
+        return float(str(value)) if np.isfinite(value) else float(value)
+    if isinstance(value, numbers.Real):
         return float(value)
     return None
 
