@@ -31,7 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from .policy import OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, sig, unpack_obs
+from .policy import (
+    OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, check_actions_finite, check_episode_start, sig, unpack_obs,
+)
 
 __all__ = ["FixedTimeBase", "FixedTimeExpert", "fixed_time_law", "phi", "settling_times", "surface"]
 
@@ -167,12 +169,16 @@ class FixedTimeExpert(FixedTimeBase):
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation
-        if self._compiled is not None and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM:
-            if obs.dtype not in (np.float32, np.float64):
-                obs = obs.astype(np.float64)
+        if (
+            self._compiled is not None and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM
+            and obs.dtype in (np.float32, np.float64)  # (other dtypes: validated and converted by the base class)
+        ):
             batch = obs.reshape(-1, obs.shape[-1])
             a = np.empty((batch.shape[0], 2))
             self._compiled(batch, self._law_args, self.u_max, a, True)  # the law and the clip in one pass
+            check_actions_finite(a, obs)
+            if episode_start is not None:
+                check_episode_start(episode_start, batch.shape[0])
             return (a[0] if obs.ndim == 1 else a), None
         return super().predict(observation, state, episode_start, deterministic)
 

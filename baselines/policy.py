@@ -18,7 +18,10 @@ import numpy as np
 from chained_env import OBS_INDEX, OBS_NAMES
 from chained_env.references import Reference
 
-__all__ = ["ChainedPolicy", "EnvFacts", "bounded_facts", "env_facts", "sig", "unpack_obs"]
+__all__ = [
+    "ChainedPolicy", "EnvFacts", "as_observation", "bounded_facts", "check_actions_finite", "check_episode_start",
+    "env_facts", "sig", "unpack_obs",
+]
 
 OBS_DIM = len(OBS_NAMES)
 
@@ -41,6 +44,49 @@ def sig(z: np.ndarray, p: float) -> np.ndarray:
     else:
         m = a**p
     return np.sign(z) * m
+
+
+def as_observation(observation) -> np.ndarray:
+    """``observation`` as float64 ``(9+,)`` or ``(N, 9+)``; ``TypeError`` for non-real dtypes
+    (complex, bool, str, object), ``ValueError`` for other shapes. Messages name the observation."""
+    try:
+        obs = np.asarray(observation)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"observation must be an array of real numbers, got {type(observation).__name__} ({exc})") from None
+    if obs.dtype.kind not in "fiu":
+        raise TypeError(f"observation must hold real numbers (a float or int array), got dtype {obs.dtype}")
+    if obs.ndim not in (1, 2) or obs.shape[-1] < OBS_DIM:
+        raise ValueError(
+            f"observation must have shape ({OBS_DIM},) or (N, {OBS_DIM}) (extra trailing features "
+            f"are ignored), got {obs.shape}"
+        )
+    return obs.astype(np.float64, copy=False)
+
+
+def check_episode_start(episode_start, n: int) -> np.ndarray | None:
+    """``episode_start`` as ``(n,)`` or ``(1,)`` booleans (``None`` passes); ``ValueError`` naming it otherwise."""
+    if episode_start is None:
+        return None
+    try:
+        start = np.atleast_1d(np.asarray(episode_start, dtype=bool))
+    except (TypeError, ValueError):
+        start = None
+    if start is None or start.ndim != 1 or start.shape[0] not in (1, n):
+        raise ValueError(
+            f"`episode_start` must be None or {n} booleans (one per observation), got {episode_start!r:.80}"
+        )
+    return start
+
+
+def check_actions_finite(a: np.ndarray, observation) -> None:
+    """``ValueError`` naming the observation when a (clipped) action is NaN: the env never returns
+    a non-finite observation, so a NaN one (or one far outside the observation box) is the caller's."""
+    if np.isnan(a.sum()):
+        rows = np.flatnonzero(np.isnan(a.reshape(-1, 2)).any(axis=1))
+        raise ValueError(
+            f"observation row(s) {rows[:8].tolist()} give a non-finite action: observations must be finite "
+            "(and inside the env's observation box); got non-finite or overflowing entries"
+        )
 
 
 def unpack_obs(obs: np.ndarray) -> dict[str, np.ndarray]:
@@ -115,19 +161,14 @@ class ChainedPolicy:
         :param episode_start: ``(N,)`` booleans; where true, memory is reset.
         :param deterministic: ignored (the controllers are deterministic).
         """
-        obs = np.asarray(observation, dtype=np.float64)
+        obs = as_observation(observation)
         single = obs.ndim == 1
         if single:
             obs = obs[None]
-        if obs.ndim != 2 or obs.shape[-1] < OBS_DIM:
-            raise ValueError(
-                f"observation must have shape ({OBS_DIM},) or (N, {OBS_DIM}) (extra trailing features "
-                f"are ignored), got {np.shape(observation)}"
-            )
-        if episode_start is not None:
-            episode_start = np.atleast_1d(np.asarray(episode_start, dtype=bool))
+        episode_start = check_episode_start(episode_start, obs.shape[0])
         u, state = self.control(obs, state, episode_start)
         a = np.clip(u / self.u_max, -1.0, 1.0)
+        check_actions_finite(a, observation)
         return (a[0] if single else a), state
 
     @classmethod

@@ -5,7 +5,7 @@ The numpy path of :meth:`chained_env.core.TrackingCore.step` runs every operatio
 over ``n`` envs (about fifty of them). Here the same step is one compiled loop that calls the
 *same* kernel functions, compiled from their own source: :func:`chained_env.dynamics.zoh_update`
 (the exact zero-order-hold step) and ``chained_env.core._outcome`` (the errors, the error-bound
-test and the reward, through ``_error_terms`` and ``_cost``). What is written here is the loop,
+test and the reward, through ``_error_terms`` (as ``_error_terms_indexed``, the same operations) and ``_cost``). What is written here is the loop,
 the table lookups and the sum-of-sines recombination of
 ``chained_env.core._DisturbanceTable.combine`` for one env and one row, with the same IEEE
 operations in the same order, so all paths give bitwise the same numbers (tests/test_fused.py).
@@ -30,7 +30,7 @@ import os
 import numpy as np
 
 from .core import (
-    _TWO_PI, _cost, _error_terms, _errors, _observed_error, _outcome, _radius_exponent, _sq_norm4, _start,
+    _TWO_PI, _cost, _error_terms_indexed, _errors, _observed_error, _outcome, _radius_exponent, _sq_norm4, _start,
 )
 from .dynamics import zoh_update
 
@@ -322,7 +322,8 @@ if AVAILABLE:
     _moments = compile_with(_moments_py, inline=True, _sin_cos=_inline(_sin_cos_py))
     _chunk_jit = compile_with(_chunk_py, _moments=_moments)
     _outcome_c = compile_with(
-        _outcome, inline=True, _errors=_inline(_errors), _error_terms=_inline(_error_terms), _cost=_inline(_cost)
+        _outcome, inline=True, _errors=_inline(_errors), _error_terms=_inline(_error_terms_indexed),
+        _cost=_inline(_cost),
     )
     _kernels = {
         "zoh_update": _inline(zoh_update), "_outcome": _outcome_c, "_moments": _moments,

@@ -127,6 +127,23 @@ def _error_terms(ae, scales):
     return f
 
 
+def _error_terms_indexed(ae, scales):
+    """:func:`_error_terms` for the compiled kernels: the same operations in the same order (so the
+    same bits), the four scales read by index. numba types ``s0, s1, s2, s3 = scales`` for the
+    tuple's real length even in the branch that does not run, so with one, three or five
+    ``error_scales`` the kernels failed to compile (found by tests/test_fuzz.py)."""
+    if len(scales) == 4:
+        k = len(scales) - 4  # (a variable index: typed for any tuple length)
+        s0, s1, s2, s3 = scales[k], scales[k + 1], scales[k + 2], scales[k + 3]
+        b0, b1, b2, b3 = ae + s0, ae + s1, ae + s2, ae + s3
+        b01, b23 = b0 * b1, b2 * b3
+        return ae * ((b0 + b1) * b23 + (b2 + b3) * b01) / (b01 * b23)
+    f = ae / (ae + scales[0])
+    for i in range(1, len(scales)):
+        f = f + ae / (ae + scales[i])
+    return f
+
+
 def _cost(f1, f2, f3, f4, r1, r2, da1, da2, w_e, w_u, w_r):
     """The per-step cost from the error terms ``f_i``, the ratios ``r = u/u_max`` and ``da = a - a_prev``."""
     c = f1 * w_e[0] + f2 * w_e[1] + f3 * w_e[2] + f4 * w_e[3] + (r1 * r1 + r2 * r2) * w_u
@@ -532,10 +549,12 @@ class TrackingCore:
     # -- reset -----------------------------------------------------------------------------------
     def _resolve_start(self, options: dict[str, Any] | None) -> np.ndarray | None:
         """Validate reset options; the initial plant state they set, or ``None``."""
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"reset `options` must be a dict or None, got {type(options).__name__}")
         if not options:
             return None
         options = dict(options)
-        unknown = sorted(set(options) - set(RESET_OPTIONS))
+        unknown = sorted(set(options) - set(RESET_OPTIONS), key=repr)
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; valid: {list(RESET_OPTIONS)}")
         if "x0" in options and "e0" in options:

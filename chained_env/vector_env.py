@@ -128,13 +128,31 @@ class ChainedTrackingVectorEnv(VectorEnv):
 
         ``x0``/``e0`` may be given per env as arrays of shape ``(num_envs, 4)``.
         """
-        self._seed(seed)
+        n = self.num_envs
+        if options is not None and not isinstance(options, dict):
+            raise TypeError(f"reset `options` must be a dict or None, got {type(options).__name__}")
         options = {} if options is None else dict(options)
         mask = options.pop("reset_mask", None)
-        rows = np.arange(self.num_envs) if mask is None else np.flatnonzero(np.asarray(mask, dtype=bool))
-        per_env = {k: np.asarray(v, dtype=np.float64) for k, v in options.items() if np.ndim(v) == 2}
+        if mask is not None:
+            m = np.asarray(mask)
+            if m.shape != (n,) or m.dtype.kind not in "bui":
+                raise ValueError(f"reset option `reset_mask` must be {n} booleans (one per env), got {mask!r:.80}")
+            mask = m.astype(bool)
+        rows = np.arange(n) if mask is None else np.flatnonzero(mask)
+        per_env = {}
+        for k, v in options.items():
+            if np.ndim(v) == 2:
+                try:
+                    per_env[k] = np.asarray(v, dtype=np.float64)
+                except (TypeError, ValueError):
+                    per_env[k] = None
+                if per_env[k] is None or per_env[k].shape != (n, 4):
+                    raise ValueError(f"reset option `{k}` given per env must have shape ({n}, 4), got {v!r:.80}")
+        self._seed(seed)
         rngs = self.np_random_generators
-        if per_env:
+        if not len(rows):
+            pass  # (an all-false reset_mask: nothing to reset)
+        elif per_env:
             for i in rows:
                 opts = {**options, **{k: v[i] for k, v in per_env.items()}}
                 self._core.reset_rows([i], rngs, opts)

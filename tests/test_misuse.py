@@ -267,3 +267,33 @@ def test_headless_check_env_is_silent():
     assert res.returncode == 0, res.stderr
     assert res.stderr == "", res.stderr
     assert res.stdout.strip() == "warnings: []"
+
+
+@pytest.mark.parametrize("scales", [(1.0,), (0.1, 1.0, 10.0), (0.01, 0.1, 1.0, 10.0), (1, 2, 3, 4, 5)])
+def test_any_number_of_error_scales_on_both_backends(scales):
+    """Found by tests/test_fuzz.py: the compiled kernels failed to compile unless there were four."""
+    rewards = []
+    for backend in BACKENDS:
+        env = ChainedTrackingEnv(error_scales=scales, backend=backend)
+        env.reset(seed=0)
+        rewards.append(env.step(np.full(2, 0.1))[1])
+        venv = ChainedTrackingVectorEnv(2, error_scales=scales, backend=backend)
+        venv.reset(seed=0)
+        rewards.extend(venv.step(np.full((2, 2), 0.1))[1].tolist())
+    assert len(set(rewards)) == 1 and -1 <= rewards[0] <= 0
+
+
+def test_vector_reset_masks_and_per_env_options_are_validated():
+    venv = ChainedTrackingVectorEnv(3)
+    venv.reset(seed=0)
+    obs, _ = venv.reset(options={"reset_mask": np.zeros(3, bool)})  # found by the fuzz: crashed
+    assert obs.shape == (3, 9)
+    for bad, name in (({"reset_mask": [True]}, "reset_mask"), ({"reset_mask": np.ones(4, bool)}, "reset_mask"),
+                      ({"e0": np.zeros((2, 4))}, "e0"), ({"x0": np.zeros((4, 4))}, "x0")):
+        with pytest.raises(ValueError, match=name):
+            venv.reset(options=bad)
+    with pytest.raises(TypeError, match="options"):
+        venv.reset(options=[("e0", [0, 0, 0, 0])])
+    env = ChainedTrackingEnv()
+    with pytest.raises(TypeError, match="options"):
+        env.reset(options=[("e0", [0, 0, 0, 0])])
