@@ -44,7 +44,7 @@ _COMMON = {
     "database": None,
     "suppress_health_check": [HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much],
 }
-REDUCED = settings(max_examples=25, derandomize=True, **_COMMON)
+REDUCED = settings(max_examples=int(os.environ.get("FUZZ_REDUCED", "12")), derandomize=True, **_COMMON)
 SCALE = settings(max_examples=AT_SCALE, **_COMMON)
 
 ALLOWED_ERRORS = (ValueError, TypeError, gym.error.Error)
@@ -60,6 +60,15 @@ def _as(kind, x):
     if kind in (np.int64, np.int32):
         return kind(x) if float(x).is_integer() and abs(x) < 2**31 else float(x)
     return kind(x)
+
+
+_SCALE_RUN: list[bool] = [False]
+
+
+def _light() -> bool:
+    """The reduced run draws fewer distinct compiled-kernel configurations (numba compiles one per
+    number of error scales, substeps and table mode, seconds each); the at-scale run draws all."""
+    return not _SCALE_RUN[0]
 
 
 @st.composite
@@ -78,7 +87,7 @@ def valid_params(draw, vector_numba: bool = False):
     if not vector_numba:
         kw["reference"] = draw(st.sampled_from(sorted(REFERENCES)))
         kw["disturbance"] = draw(st.sampled_from(sorted(DISTURBANCES)))
-        kw["substeps"] = draw(st.sampled_from([1, 2, 3, np.int64(2)]))
+        kw["substeps"] = draw(st.sampled_from([1, np.int64(1)] if _light() else [1, 2, 3, np.int64(2)]))
         kw["integrator"] = draw(st.sampled_from(["exact", "rk4"]))
     else:
         kw["disturbance"] = draw(st.sampled_from(["random_phase", "zero", "ou", "paper"]))
@@ -92,7 +101,9 @@ def valid_params(draw, vector_numba: bool = False):
     if draw(st.booleans()):
         kw["obs_noise"] = draw(st.one_of(st.just(0.0), st.floats(0, 0.1), st.lists(st.floats(0, 0.1), min_size=4, max_size=4)))
     if draw(st.booleans()):
-        kw["error_scales"] = tuple(draw(st.lists(st.floats(1e-3, 100), min_size=1, max_size=5)))
+        # (numba compiles the kernels once per number of scales: the reduced run keeps four)
+        size = {"min_size": 4, "max_size": 4} if _light() else {"min_size": 1, "max_size": 5}
+        kw["error_scales"] = tuple(draw(st.lists(st.floats(1e-3, 100), **size)))
     if draw(st.booleans()):
         kw["error_weights"] = draw(st.lists(st.floats(0, 5), min_size=4, max_size=4).filter(lambda w: sum(w) > 0))
     for name in ("w_error", "w_control", "w_rate"):
@@ -222,9 +233,46 @@ def _in_box(obs, space) -> None:
     assert space.contains(obs), (obs, space.low, space.high)
 
 
-def _bits(out) -> bytes:
-    """The outputs of a call as bytes: compared for 'same seed = same bits'."""
-    return pickle.dumps(out)
+def _canon(x):
+    """Outputs with arrays as (dtype, shape, bytes): memory layout aside, the same bits."""
+    if isinstance(x, np.ndarray):
+        if x.dtype == object:
+            return ("O", x.shape, [_canon(v) for v in x.reshape(-1).tolist()])
+        return (x.dtype.str, x.shape, np.ascontiguousarray(x).tobytes())
+    if isinstance(x, dict):
+        return {k: _canon(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_canon(v) for v in x)
+    if isinstance(x, float):
+        return ("f", x.hex())
+    return x
+
+
+def _first_difference(x, y, path="out"):
+    """Where two canonical outputs differ first (for the assertion message)."""
+    if type(x) is not type(y):
+        return f"{path}: {type(x).__name__} != {type(y).__name__}"
+    if isinstance(x, (list, tuple)):
+        if len(x) != len(y):
+            return f"{path}: length {len(x)} != {len(y)}"
+        for i, (u, v) in enumerate(zip(x, y)):
+            d = _first_difference(u, v, f"{path}[{i}]")
+            if d:
+                return d
+        return None
+    if isinstance(x, dict):
+        for k in x:
+            d = _first_difference(x[k], y.get(k), f"{path}.{k}")
+            if d:
+                return d
+        return None
+    return None if x == y else f"{path}: {x!r:.200} != {y!r:.200}"
+
+
+def _assert_same_bits(a, b, what):
+    ca, cb = _canon(a), _canon(b)
+    assert ca == cb, f"{what}: {_first_difference(ca, cb)}"  # (values: pickle bytes also differ by object identity)
+
 
 
 # -- construction -----------------------------------------------------------------------------------
@@ -341,8 +389,8 @@ def _prop_scalar_calls(kw, ops):
         a = _scalar_run(kw, "numba", ops)
         b = _scalar_run(kw, "numba", ops)
         c = _scalar_run(kw, "numpy", ops)
-    assert _bits(a) == _bits(b), "same seed and calls, different bits"
-    assert _bits(a) == _bits(c), "numba and numpy backends differ"
+    _assert_same_bits(a, b, "same seed and calls, different bits")
+    _assert_same_bits(a, c, "numba and numpy backends differ")
 
 
 # -- call orders on the vector env ----------------------------------------------------------------------
@@ -426,8 +474,8 @@ def _prop_vector_calls(kw, mode, n, data):
         a = _vector_run(kw, "numba", mode, n, ops)
         b = _vector_run(kw, "numba", mode, n, ops)
         c = _vector_run(kw, "numpy", mode, n, ops)
-    assert _bits(a) == _bits(b), "same seed and calls, different bits"
-    assert _bits(a) == _bits(c), "numba and numpy backends differ"
+    _assert_same_bits(a, b, "same seed and calls, different bits")
+    _assert_same_bits(a, c, "numba and numpy backends differ")
 
 
 # -- the experts' predict -------------------------------------------------------------------------------
@@ -517,8 +565,18 @@ def _prop_predict(name, data):
 # -- the tests: reduced (default suite) and at scale (--runslow) -------------------------------------------
 def _both(prop, *strategies, **named):
     """``(reduced, at_scale)`` hypothesis tests of ``prop``."""
-    base = given(*strategies, **named)(prop)
-    return REDUCED(base), pytest.mark.slow(SCALE(given(*strategies, **named)(prop)))
+    reduced = REDUCED(given(*strategies, **named)(prop))
+    scaled = SCALE(given(*strategies, **named)(prop))
+
+    def at_scale():
+        _SCALE_RUN[0] = True
+        try:
+            scaled()
+        finally:
+            _SCALE_RUN[0] = False
+
+    at_scale.__doc__ = f"{prop.__name__} at scale ({AT_SCALE} examples)."
+    return reduced, pytest.mark.slow(at_scale)
 
 
 test_construct_valid, test_construct_valid_at_scale = _both(_prop_construct, valid_params(), st.sampled_from(["numba", "numpy"]))

@@ -269,7 +269,10 @@ def test_headless_check_env_is_silent():
     assert res.stdout.strip() == "warnings: []"
 
 
-@pytest.mark.parametrize("scales", [(1.0,), (0.1, 1.0, 10.0), (0.01, 0.1, 1.0, 10.0), (1, 2, 3, 4, 5)])
+@pytest.mark.parametrize(
+    "scales",
+    [(1.0,), pytest.param((0.1, 1.0, 10.0), marks=pytest.mark.slow), pytest.param((1, 2, 3, 4, 5), marks=pytest.mark.slow)],
+)  # (numba compiles the kernels once per number of scales: the others run with --runslow)
 def test_any_number_of_error_scales_on_both_backends(scales):
     """Found by tests/test_fuzz.py: the compiled kernels failed to compile unless there were four."""
     rewards = []
@@ -279,7 +282,7 @@ def test_any_number_of_error_scales_on_both_backends(scales):
         rewards.append(env.step(np.full(2, 0.1))[1])
         venv = ChainedTrackingVectorEnv(2, error_scales=scales, backend=backend)
         venv.reset(seed=0)
-        rewards.extend(venv.step(np.full((2, 2), 0.1))[1].tolist())
+        rewards.append(float(venv.step(np.full((2, 2), 0.1))[1][0]))  # (env 0: seeded as the scalar env)
     assert len(set(rewards)) == 1 and -1 <= rewards[0] <= 0
 
 
