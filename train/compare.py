@@ -12,7 +12,9 @@ Policies: the controllers of :mod:`baselines` by name (``fixed_time`` = the pape
 (``models/<name>/`` with ``config.json``, direct or residual, loaded by
 :func:`train.policies.load_policy`) or a bare ``.zip`` (a direct policy on the raw observation,
 with a ``vecnormalize.pkl`` beside it if there is one). Default: the experts (``fixed_time``,
-``implicit``) and every model folder under ``models/`` (the shipped policies).
+``implicit``) and every model folder under ``models/`` (the shipped policies). A folder whose
+``config.json`` or files do not match the schema, or a ``.zip`` that is not an SB3 save, is refused
+with a ``ValueError``; SB3 zips and ``vecnormalize.pkl`` are pickles: load only files you trust.
 
 Every (policy, scenario) pair is one batch over the scenario's seeds on the native vector env
 (:func:`train.evaluate.rollout`). The output folder (``--out``, default ``runs/compare/<time>``)
@@ -289,12 +291,12 @@ def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
     while name in taken:
         name, k = f"{base}_{k}", k + 1
     if cfg_file.is_file():
-        cfg = json.loads(cfg_file.read_text())
-        desc = f"{cfg.get('algo', '?')} {cfg.get('mode', '?')} model ({folder})"
-        try:
-            from train.policies import load_policy
+        try:  # (a folder is checked against the config schema before anything is unpickled)
+            from train.policies import check_model_folder, load_policy
         except ImportError:
-            load_policy = None
+            check_model_folder = load_policy = None
+        cfg = check_model_folder(folder) if check_model_folder is not None else json.loads(cfg_file.read_text())
+        desc = f"{cfg.get('algo', '?')} {cfg.get('mode', '?')} model ({folder})"
         if load_policy is not None:
             return PolicySpec(name, desc, lambda env: load_policy(folder, env, device=device), str(folder))
         if cfg.get("mode", "direct") != "direct":
@@ -303,7 +305,24 @@ def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
         return PolicySpec(name, desc, lambda env: _load_zip(zip_path, env, device), str(zip_path))
     if path.suffix != ".zip" or not path.is_file():
         raise ValueError(f"{path}: not a model folder (no config.json) nor a .zip file")
+    _check_zip(path)
     return PolicySpec(name, f"SB3 zip, direct ({path})", lambda env: _load_zip(path, env, device), str(path))
+
+
+def _check_zip(path: Path) -> None:
+    """A bare ``.zip`` must be an SB3 save (``ValueError`` otherwise). It is a pickle, as is a
+    ``vecnormalize.pkl`` beside it: load only files you trust."""
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a zip archive (an SB3 model is saved as one by model.save)")
+    with zipfile.ZipFile(path) as z:
+        if "data" not in z.namelist():
+            raise ValueError(f"{path}: a zip archive but not an SB3 save (it has no 'data' entry)")
+    try:
+        _zip_algo(path)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: its SB3 'data' entry is not valid JSON ({exc})") from None
 
 
 def _ignore_env(cls):

@@ -59,6 +59,8 @@ __all__ = [
     "BASE_POLICIES",
     "SCHEMA",
     "LoadedPolicy",
+    "check_model_folder",
+    "check_sb3_zip",
     "aggregate",
     "default_base_policy",
     "evaluate_control",
@@ -209,8 +211,100 @@ class LoadedPolicy:
         return (act[0] if single else act), state
 
 
+_ALGOS = ("a2c", "ddpg", "ppo", "sac", "td3", "tqc")
+
+
+def check_sb3_zip(path: str | Path) -> Path:
+    """``path`` if it is an SB3 save (a zip archive with SB3's ``data`` entry), else ``ValueError``.
+
+    Only the archive's structure is checked: loading it still unpickles parts of it, so load only
+    files you trust.
+    """
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such model file")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a zip archive (an SB3 model is saved as one by model.save)")
+    with zipfile.ZipFile(path) as z:
+        if "data" not in z.namelist():
+            raise ValueError(f"{path}: a zip archive but not an SB3 save (it has no 'data' entry)")
+    return path
+
+
+def _plain_name(folder: Path, value: Any, key: str) -> Path:
+    if not (isinstance(value, str) and value and Path(value).name == value and value not in (".", "..")):
+        raise ValueError(f"{folder / 'config.json'}: `{key}` must be a file name inside the folder, got {value!r}")
+    return folder / value
+
+
+def check_model_folder(path: str | Path) -> dict[str, Any]:
+    """The ``config.json`` of a model folder, after checking that it and the folder's files match
+    the schema :data:`SCHEMA` (``ValueError`` naming the folder, the key and what was expected).
+
+    Checked: the folder and its ``config.json`` exist and parse; ``schema``; the keys the loader
+    reads and their types (``name``, ``env_id``, ``env_kwargs``, ``algo``, ``mode``,
+    ``model_file``, ``u_max``, ``obs_high``, ``observation``, ``normalize``, ``residual``); that
+    ``model_file`` is an SB3 zip (:func:`check_sb3_zip`) and ``normalize.file`` exists, both inside
+    the folder. SB3 zips and ``vecnormalize.pkl`` are pickles: load only folders you trust.
+    """
+    folder = Path(path)
+    cfg_file = folder / "config.json"
+    if not folder.is_dir():
+        raise ValueError(f"{folder}: not a model folder (a directory with config.json and the model file)")
+    if not cfg_file.is_file():
+        raise ValueError(f"{folder}: no config.json (a model folder is what train.train writes)")
+    try:
+        config = json.loads(cfg_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{cfg_file}: not valid JSON ({exc})") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"{cfg_file}: expected a JSON object, got {type(config).__name__}")
+    if config.get("schema") != SCHEMA:
+        raise ValueError(f"{cfg_file}: expected schema {SCHEMA!r}, got {config.get('schema')!r}")
+
+    def need(key, ok, what):
+        if key not in config or not ok(config[key]):
+            got = repr(config[key])[:80] if key in config else "nothing"
+            raise ValueError(f"{cfg_file}: `{key}` must be {what}, got {got}")
+
+    def numbers(n):
+        return lambda v: isinstance(v, list) and len(v) == n and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x) for x in v
+        )
+
+    need("name", lambda v: isinstance(v, str), "a string")
+    need("env_id", lambda v: isinstance(v, str), "a Gymnasium id (a string)")
+    if "env_kwargs" in config:
+        need("env_kwargs", lambda v: isinstance(v, dict), "an object of env keywords")
+    need("algo", lambda v: v in _ALGOS, f"one of {list(_ALGOS)}")
+    need("mode", lambda v: v in ("direct", "residual"), "'direct' or 'residual'")
+    need("u_max", numbers(2), "2 finite numbers")
+    need("obs_high", numbers(len(OBS_INDEX)), f"{len(OBS_INDEX)} finite numbers")
+    need("observation", lambda v: isinstance(v, dict) and v.get("wrapper") in ("raw", "multiscale")
+         and isinstance(v.get("scales", []), (list, type(None))), "{'wrapper': 'raw' or 'multiscale', 'scales': [...]}")
+    if "action" in config:
+        need("action", lambda v: isinstance(v, dict) and isinstance(v.get("power", 1.0), (int, float)), "{'power': a number}")
+    need("normalize", lambda v: isinstance(v, dict) and isinstance(v.get("obs"), bool), "{'obs': true/false, 'file': ...}")
+    if config["mode"] == "residual":
+        need("residual", lambda v: isinstance(v, dict) and {"base_policy", "scale", "t_off", "t_fade",
+                                                             "append_base_action"} <= set(v),
+             "an object with base_policy, scale, t_off, t_fade and append_base_action (a residual model)")
+    check_sb3_zip(_plain_name(folder, config.get("model_file"), "model_file"))
+    if config["normalize"]["obs"]:
+        stats = _plain_name(folder, config["normalize"].get("file"), "normalize.file")
+        if not stats.is_file():
+            raise ValueError(f"{cfg_file}: `normalize.file` names {stats.name}, which is not in the folder")
+    return config
+
+
 def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
+
+    The folder is checked first (:func:`check_model_folder`: a ``ValueError`` names what does not
+    match the schema). **SB3 zips and ``vecnormalize.pkl`` are pickles**: loading one can run
+    arbitrary code, so load only model folders you trust.
 
     :param path: the model folder.
     :param env: the env (or vector env) it will act in, to build the base controller from *its*
@@ -223,9 +317,7 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
     import chained_env  # noqa: F401  (registers the ids)
 
     path = Path(path)
-    config = json.loads((path / "config.json").read_text())
-    if config.get("schema") != SCHEMA:
-        raise ValueError(f"{path / 'config.json'}: expected schema {SCHEMA!r}, got {config.get('schema')!r}")
+    config = check_model_folder(path)
     model = _algo_class(config["algo"]).load(path / config["model_file"], device=device)
     vecnorm = None
     if config["normalize"]["obs"]:
