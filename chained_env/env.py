@@ -43,7 +43,8 @@ class ChainedTrackingEnv(gym.Env):
 
     ``Box(-1, 1, (2,), float32)``; the physical control is ``u = u_max * a``, computed in float64
     (a float64 action keeps full precision). Finite actions outside [-1, 1] are clipped; a
-    non-finite action or one of the wrong shape raises ``ValueError``.
+    non-finite action or one of the wrong shape raises ``ValueError``. Any real dtype works, with
+    the same numbers on both backends; complex, bool, string and object actions raise ``TypeError``.
 
     | Num | Action | Min | Max | Physical         | Unit                     |
     |-----|--------|-----|-----|------------------|--------------------------|
@@ -89,6 +90,9 @@ class ChainedTrackingEnv(gym.Env):
       ``ceil(horizon/dt)`` steps itself, and no ``max_episode_steps`` is registered.
     - Termination when any ``|e_i| > e_max`` (``info["termination_reason"] = "error_bound"``) or the
       state is not finite (``"non_finite"``). No NaN observation is ever returned.
+    - After the end, without ``reset()``: the env does not advance; each ``step`` returns the
+      terminal observation, flags and info again (``u = 0``) with reward -1 (cost 1) and warns once
+      (:func:`chained_env.core.post_end_outputs`). ``step`` before ``reset`` raises ``ResetNeeded``.
 
     ## Info
 
