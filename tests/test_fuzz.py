@@ -22,7 +22,6 @@ from __future__ import annotations
 import math
 import os
 import pickle
-import re
 import warnings
 
 import gymnasium as gym
@@ -30,13 +29,13 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from hypothesis.extra import numpy as hnp  # noqa: E402
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
-from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, EnvParams  # noqa: E402
-from chained_env.disturbances import DISTURBANCES  # noqa: E402
-from chained_env.references import REFERENCES  # noqa: E402
+from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, EnvParams
+from chained_env.disturbances import DISTURBANCES
+from chained_env.references import REFERENCES
 
 AT_SCALE = int(os.environ.get("FUZZ_EXAMPLES", "2000"))
 _COMMON = {
@@ -278,7 +277,7 @@ def _assert_same_bits(a, b, what):
 # -- construction -----------------------------------------------------------------------------------
 def _construct_valid(kw, backend):
     env = ChainedTrackingEnv(backend=backend, **kw)
-    obs, info = env.reset(seed=0)
+    obs, _ = env.reset(seed=0)
     _in_box(obs, env.observation_space)
     out = env.step(np.zeros(2, np.float32))
     _in_box(out[0], env.observation_space)

@@ -48,7 +48,7 @@ def _run_to_end(env, action):
 @pytest.mark.parametrize("action, ending", [(np.zeros(2), "truncated"), (np.ones(2), "terminated")])
 def test_scalar_env_after_the_end_holds_and_pays_minus_one(backend, action, ending):
     env = ChainedTrackingEnv(backend=backend, horizon=0.1, e_max=1.0, e0_norm=(0.01, 0.05))
-    obs, r, term, trunc, info, total = _run_to_end(env, action)
+    obs, _, term, trunc, info, total = _run_to_end(env, action)
     assert (term if ending == "terminated" else trunc) and not (term and trunc)
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
@@ -262,7 +262,7 @@ def test_headless_check_env_is_silent():
         "    check_env(gym.make('ChainedTracking-v0').unwrapped)\n"
         "print('warnings:', [str(x.message) for x in w])\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120,
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, check=False,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert res.returncode == 0, res.stderr
     assert res.stderr == "", res.stderr

@@ -10,8 +10,8 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
-from train import compare  # noqa: E402
-from train.policies import SCHEMA, check_model_folder, check_sb3_zip, load_policy  # noqa: E402
+from train import compare
+from train.policies import SCHEMA, check_model_folder, check_sb3_zip, load_policy
 
 HIGH = [100.0] * 4 + [30.8, 13.5, 4.75, 2.25, 10.01]
 

@@ -59,9 +59,9 @@ __all__ = [
     "BASE_POLICIES",
     "SCHEMA",
     "LoadedPolicy",
+    "aggregate",
     "check_model_folder",
     "check_sb3_zip",
-    "aggregate",
     "default_base_policy",
     "evaluate_control",
     "expert_times",
@@ -260,7 +260,7 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{cfg_file}: not valid JSON ({exc})") from None
     if not isinstance(config, dict):
-        raise ValueError(f"{cfg_file}: expected a JSON object, got {type(config).__name__}")
+        raise ValueError(f"{cfg_file}: expected a JSON object, got {type(config).__name__}")  # noqa: TRY004 (a file's content)
     if config.get("schema") != SCHEMA:
         raise ValueError(f"{cfg_file}: expected schema {SCHEMA!r}, got {config.get('schema')!r}")
 
