@@ -509,6 +509,15 @@ class TrackingCore:
             self._reset_kernels = (_fused.draw_resets, _fused.reset_fill)
         self.backend = "numba" if self._fused is not None else "numpy"
 
+    def __getstate__(self) -> dict[str, Any]:
+        # The compiled resets keep the raw memory addresses of the generators' PCG64 states; they
+        # are valid for those objects in this process only. A copy or an unpickled core that kept
+        # them drew from (and advanced) the original's generators, or from freed memory (a
+        # segfault, found by tests/test_fuzz.py): drop them, they are looked up again.
+        state = self.__dict__.copy()
+        state["_addr_keep"] = state["_addrs"] = None
+        return state
+
     # -- public state ----------------------------------------------------------------------------
     @property
     def x(self) -> np.ndarray:

@@ -300,3 +300,21 @@ def test_vector_reset_masks_and_per_env_options_are_validated():
     env = ChainedTrackingEnv()
     with pytest.raises(TypeError, match="options"):
         env.reset(options=[("e0", [0, 0, 0, 0])])
+
+
+@pytest.mark.parametrize("copier", ["pickle", "deepcopy"])
+def test_a_pickled_vector_env_draws_from_its_own_generators(copier):
+    """Found by tests/test_fuzz.py (a segfault): the compiled resets kept the generators' raw state
+    addresses through pickling, so the copy drew from the original's generators (or freed memory)."""
+    import copy
+    import pickle
+
+    v = ChainedTrackingVectorEnv(3, backend="numba", horizon=0.05)
+    v.reset(seed=0)
+    for _ in range(7):  # (NextStep autoresets run the compiled reset)
+        v.step(np.zeros((3, 2)))
+    w = pickle.loads(pickle.dumps(v)) if copier == "pickle" else copy.deepcopy(v)
+    for k in range(12):
+        a, b = v.step(np.zeros((3, 2))), w.step(np.zeros((3, 2)))
+        np.testing.assert_array_equal(a[0], b[0], err_msg=f"step {k}")
+        np.testing.assert_array_equal(a[1], b[1])
