@@ -214,6 +214,12 @@ def test_fixed_time_expert_numba_equals_numpy(kw):
     fast = FixedTimeExpert(backend="numba", u_max=(50.0, 2500.0), **kw)
     slow = FixedTimeExpert(backend="numpy", u_max=(50.0, 2500.0), **kw)
     obs64 = _random_obs(3000)
+    finite = ~np.isnan(slow.control(obs64)[0]).any(axis=1)  # (an infinite u clips to +-1)
+    if not finite.all():  # (x2_ref = 0 rows: predict refuses a NaN action, naming the observation)
+        for pol in (fast, slow):
+            with pytest.raises(ValueError, match="observation"):
+                pol.predict(obs64)
+        obs64 = obs64[finite]
     for obs in (obs64, obs64.astype(np.float32)):
         a_fast, s_fast = fast.predict(obs)
         a_slow, s_slow = slow.predict(obs)
@@ -221,8 +227,9 @@ def test_fixed_time_expert_numba_equals_numpy(kw):
         assert s_fast is None and s_slow is None and a_fast.dtype == a_slow.dtype == np.float64
         for i in (0, 5, 100):  # one observation at a time
             np.testing.assert_array_equal(fast.predict(obs[i])[0], a_slow[i])
+    obs64 = _random_obs(3000)
     u_slow = slow.control(obs64)[0]
-    np.testing.assert_array_equal(fast.control(obs64)[0], u_slow)  # the raw u too
+    np.testing.assert_array_equal(fast.control(obs64)[0], u_slow)  # the raw u too (NaN where x2_ref = 0)
     if not kw.get("exact_zeta4"):  # (which divides by x2, not x2_ref)
         assert not np.isfinite(u_slow[:3, 1]).any()  # the division by x2_ref = 0 was exercised
 
