@@ -270,16 +270,19 @@ def test_headless_check_env_is_silent():
 
 
 @pytest.mark.parametrize(
-    "scales",
-    [(1.0,), pytest.param((0.1, 1.0, 10.0), marks=pytest.mark.slow), pytest.param((1, 2, 3, 4, 5), marks=pytest.mark.slow)],
-)  # (numba compiles the kernels once per number of scales: the others run with --runslow)
-def test_any_number_of_error_scales_on_both_backends(scales):
+    "scales, vector",
+    [((1.0,), False), pytest.param((1.0,), True, marks=pytest.mark.slow),
+     pytest.param((0.1, 1.0, 10.0), True, marks=pytest.mark.slow), pytest.param((1, 2, 3, 4, 5), True, marks=pytest.mark.slow)],
+)  # (numba compiles the kernels once per number of scales, seconds each: the vector ones run with --runslow)
+def test_any_number_of_error_scales_on_both_backends(scales, vector):
     """Found by tests/test_fuzz.py: the compiled kernels failed to compile unless there were four."""
     rewards = []
     for backend in BACKENDS:
         env = ChainedTrackingEnv(error_scales=scales, backend=backend)
         env.reset(seed=0)
         rewards.append(env.step(np.full(2, 0.1))[1])
+        if not vector:
+            continue
         venv = ChainedTrackingVectorEnv(2, error_scales=scales, backend=backend)
         venv.reset(seed=0)
         rewards.append(float(venv.step(np.full((2, 2), 0.1))[1][0]))  # (env 0: seeded as the scalar env)
