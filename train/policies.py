@@ -56,10 +56,10 @@ from chained_env.wrappers import (
 )
 
 __all__ = [
+    "BASE_DEFAULTS",
     "BASE_POLICIES",
     "SCHEMA",
     "LoadedPolicy",
-    "BASE_DEFAULTS",
     "aggregate",
     "base_kwargs_of",
     "check_model_folder",
