@@ -12,3 +12,6 @@ from .classical import BacksteppingController, PDController, SlidingModeControll
 __all__ = ["ChainedPolicy", "EnvFacts", "env_facts", "sig", "FixedTimeExpert", "settling_times"]
 __all__ += ["ImplicitFixedTimeExpert", "PDController", "BacksteppingController", "SlidingModeController"]
 __all__ += ["TerminalSlidingModeController"]
+from .safety import SafetyFilter, TrainingRegion
+
+__all__ += ["SafetyFilter", "TrainingRegion"]

@@ -67,6 +67,7 @@ __all__ = [
     "expert_times",
     "load_policy",
     "make_base_policy",
+    "safety_filter",
     "residual_wrapper",
 ]
 
@@ -161,8 +162,11 @@ class LoadedPolicy:
     ``state`` is the base controller's memory (residual mode) and ``episode_start`` resets it.
     """
 
-    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None):
+    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None, safety=None):
         self.model = model
+        #: the :class:`baselines.safety.SafetyFilter` certifying the actions, or None (off). With
+        #: it, ``state`` is the pair ``(base controller's memory, filter's memory)``.
+        self.safety = safety
         self.config = config
         self.base_policy = base_policy
         self.vecnormalize = vecnormalize
@@ -198,6 +202,9 @@ class LoadedPolicy:
         n = obs.shape[0]
         starts = np.ones(n, bool) if episode_start is None else np.atleast_1d(np.asarray(episode_start, bool))
         u_base = None
+        safety_state = None
+        if self.safety is not None:
+            state, safety_state = (None, None) if state is None else state
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
         a, _ = self.model.predict(self._features(obs, u_base), deterministic=deterministic)
@@ -208,6 +215,9 @@ class LoadedPolicy:
             act = residual_control(u_base, a, np.asarray(r["scale"]), self.u_max, gate)
         else:
             act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
+        if self.safety is not None:
+            act, safety_state = self.safety.certify_action(obs, act, safety_state, starts)
+            state = (state, safety_state)
         return (act[0] if single else act), state
 
 
@@ -230,7 +240,11 @@ def base_kwargs_of(residual: dict) -> dict:
     return kwargs
 
 
-def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> LoadedPolicy:
+#: ``load_policy``'s default ``safety``: the safety net's default options.
+SAFETY_DEFAULT = "default"
+
+
+def load_policy(path: str | Path, env: Any = None, device: str = "cpu", safety: Any = SAFETY_DEFAULT) -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
     :param path: the model folder.
@@ -238,6 +252,10 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
         declared facts and to map actions to *its* ``u_max``; ``None``: the training env
         (``gym.make(config["env_id"], **config["env_kwargs"])``).
     :param device: torch device for the model.
+    :param safety: the safety net of a *residual* model (:class:`baselines.safety.SafetyFilter`,
+        built by :func:`safety_filter` for ``env`` and the model's training env): ``"default"``
+        (on, default options), a dict of :meth:`SafetyFilter.for_env` keywords (on, those options),
+        or ``None`` (off). Direct models never get one.
     """
     import gymnasium as gym
 
@@ -263,9 +281,26 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu") -> Loade
     from baselines.policy import env_facts
 
     u_max_env = env_facts(env).u_max
+    net = safety_filter(config, env, safety) if config["mode"] == "residual" else None
     if own_env:
         env.close()
-    return LoadedPolicy(model, config, base, vecnorm, u_max_env)
+    return LoadedPolicy(model, config, base, vecnorm, u_max_env, safety=net)
+
+
+def safety_filter(config: dict, env: Any, safety: Any = SAFETY_DEFAULT):
+    """The :class:`baselines.safety.SafetyFilter` of a model (``config.json`` as a dict) acting in
+    ``env``, from ``safety`` as :func:`load_policy` takes it (``None``: no filter)."""
+    if safety is None:
+        return None
+    from baselines.safety import SafetyFilter, TrainingRegion
+
+    if isinstance(safety, SafetyFilter):
+        return safety
+    if safety == SAFETY_DEFAULT:
+        safety = {}
+    if not isinstance(safety, dict):
+        raise ValueError(f"`safety` must be 'default', a dict of SafetyFilter.for_env keywords, a SafetyFilter or None, got {safety!r}")
+    return SafetyFilter.for_env(env, TrainingRegion.from_config(config), **safety)
 
 
 # -- evaluation --------------------------------------------------------------------------------------
@@ -284,7 +319,9 @@ def evaluate_control(
     :param policy: anything with SB3's ``predict`` returning normalised env actions.
     :param seeds: the reset seeds (one episode each).
     :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
-    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field.
+    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field,
+        plus ``intervention_rate`` (the fraction of the episode's steps whose action the safety net
+        replaced) for a policy with a ``safety`` filter.
     """
     import gymnasium as gym
 
@@ -299,7 +336,11 @@ def evaluate_control(
     venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
     if T is None:
         T = expert_times(None)[1]
+    safety = getattr(policy, "safety", None)
+    if safety is not None:
+        safety.reset_stats()
     run = run_episodes(policy, venv, seed=seeds, deterministic=deterministic, record=("t", "e", "u", "rewards"))
+    rates = safety.episode_rates(run.length) if safety is not None else None
     p = venv.params
     out = []
     for i, s in enumerate(seeds):
@@ -309,6 +350,8 @@ def evaluate_control(
             disturbance_bounds=venv.disturbance_bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
         )
         out.append({"seed": s, **res.as_dict()})
+        if rates is not None:
+            out[-1]["intervention_rate"] = float(rates[i])
     venv.close()
     return out
 
@@ -346,6 +389,7 @@ TABLE = (
     ("effort_l2_u2", "effort int u2^2", "{:.3g}"),
     ("peak_u2", "peak u2", "{:.3g}"),
     ("episode_return", "return", "{:.1f}"),
+    ("intervention_rate", "safety interventions", "{:.1%}"),
 )
 
 
@@ -387,7 +431,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     print("| policy | " + " | ".join(h for _, h, _ in TABLE) + " |")
     print("|---" * (len(TABLE) + 1) + "|")
     for name, m in table.items():
-        print(f"| {Path(name).name} | " + " | ".join(fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+        print(f"| {Path(name).name} | " + " | ".join(fmt.format(m[k]) if k in m else "-" for k, _, fmt in TABLE) + " |")
     return table
 
 

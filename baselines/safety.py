@@ -1,0 +1,302 @@
+"""A safety net for learned actions: certify each action, or hand the row over to the implicit expert.
+
+In the style of safe-control-gym's safety filters (``certify_action(obs, uncertified_action)``), for
+a policy trained on one env distribution and deployed on another. :class:`SafetyFilter` checks,
+per row of a batch (vector env), two things, and where either fails replaces the learned action by
+the fallback expert's (by default the implicit expert with its default options, built for the env
+the policy acts in):
+
+(a) **Out of the training region.** The policy is only trusted where it was trained:
+
+    - *env facts*: the acting env's declared ``dt``, ``u_max``, disturbance bounds and ``obs_noise``
+      must be the training env's (otherwise every row is out of region);
+    - *start*: at an episode's first observation, the weighted initial error
+      ``|e0 / e0_scale|`` (2-norm) must be at most the training ``e0_norm[1]`` (times
+      ``1 + e0_tol``);
+    - *time*: ``t`` within the training horizon;
+    - *reference features*: the observed ``(x2_ref, x4_ref, u1_ref, u2_ref)`` must be the training
+      reference's at the same ``t`` (the training reference is a fixed function of time), within
+      ``ref_tol`` (relative to the feature's envelope, plus float32 round-off).
+
+    A row found out of region is *latched*: the expert acts for the rest of its episode.
+
+(b) **Predicted error out of the trusted bound.** The exact one-step prediction of the sampled
+    model, as the implicit expert computes it (:func:`baselines.implicit._observer_predict` with the
+    reference increments of :meth:`ImplicitFixedTimeExpert._reference_increments`; the disturbance
+    taken at its mean 0), gives the next errors ``e+`` under the learned action and under the
+    expert's. The learned action is refused on a row when some component would leave the trusted
+    bound: ``|e+_i| > max(e_trust_i, (1 + rel_slack) |e+_expert_i| + abs_slack_i)``; ``e_trust``
+    defaults to ``trust_factor`` times the training start box ``e0_norm[1] * e0_scale``. By default
+    (``latch_predicted=True``) this also latches the row.
+
+The filter's memory (the fallback expert's, plus the latch flag per row) travels through ``state``
+and ``episode_start`` as in SB3's recurrent policies. Statistics: :attr:`SafetyFilter.stats`,
+:attr:`SafetyFilter.intervention_rate` and, per step, :attr:`SafetyFilter.history` (one boolean
+row per call: where the action was replaced).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from chained_env import OBS_INDEX
+from chained_env.params import EnvParams
+from chained_env.references import make_reference
+
+from .implicit import ImplicitFixedTimeExpert, _observer_predict
+from .policy import EnvFacts, env_facts, unpack_obs
+
+__all__ = ["SafetyFilter", "TrainingRegion"]
+
+_REF_FEATURES = ("x2_ref", "x4_ref", "u1_ref", "u2_ref")
+
+
+def _number(name: str, value: Any, lo: float = 0.0, strict: bool = False) -> float:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > lo if strict else value >= lo)
+    if not ok:
+        raise ValueError(f"`{name}` must be a finite number {'>' if strict else '>='} {lo:g}, got {value!r}")
+    return float(value)
+
+
+class TrainingRegion:
+    """The distribution a policy was trained on, read from the training env's parameters.
+
+    :param params: the training env's :class:`~chained_env.params.EnvParams` (e.g.
+        ``EnvParams.from_kwargs(**config["env_kwargs"])``).
+    """
+
+    def __init__(self, params: EnvParams, facts: EnvFacts):
+        if not isinstance(params, EnvParams):
+            raise TypeError(f"`params` must be an EnvParams, got {type(params).__name__}")
+        if not isinstance(facts, EnvFacts):
+            raise TypeError(f"`facts` must be an EnvFacts, got {type(facts).__name__}")
+        self.params = params
+        self.facts = facts
+        self.e0_scale = np.asarray(params.e0_scale, dtype=np.float64)
+        self.e0_norm_max = float(params.e0_norm[1])
+        self.horizon = float(params.horizon)
+        self.dt = float(params.dt)
+        self.reference = make_reference(params.reference)
+        xe, ue = self.reference.envelope(self.horizon)
+        #: the envelope of (x2_ref, x4_ref, u1_ref, u2_ref) over the training horizon.
+        self.ref_envelope = np.array([xe[1], xe[3], ue[0], ue[1]])
+
+    @classmethod
+    def from_env(cls, env: Any) -> "TrainingRegion":
+        """The region of the env a policy was trained in (its params and declared facts)."""
+        base = env.unwrapped if hasattr(env, "unwrapped") else env
+        return cls(base.params, env_facts(env))
+
+    @classmethod
+    def from_config(cls, config: dict) -> "TrainingRegion":
+        """The region of a model's ``config.json``: ``gym.make(config["env_id"], **config["env_kwargs"])``."""
+        import gymnasium as gym
+
+        import chained_env  # noqa: F401  (registers the ids)
+
+        env = gym.make(config["env_id"], **dict(config.get("env_kwargs") or {}))
+        try:
+            return cls.from_env(env)
+        finally:
+            env.close()
+
+    def facts_mismatch(self, env: Any) -> list[str]:
+        """The declared facts of ``env`` that differ from the training env's (empty: same facts)."""
+        acting, train = env_facts(env), self.facts
+        out = []
+        for k in ("dt", "u_max", "disturbance_bounds", "obs_noise"):
+            a, b = np.asarray(getattr(acting, k), float), np.asarray(getattr(train, k), float)
+            if a.shape != b.shape or not np.allclose(a, b, rtol=1e-9, atol=0.0):
+                out.append(k)
+        return out
+
+
+class SafetyFilter:
+    """Certify learned actions; fall back to ``fallback`` out of the training region or when the
+    predicted next error leaves the trusted bound (see the module docstring).
+
+    :param fallback: the expert that takes over, an :class:`~baselines.implicit.ImplicitFixedTimeExpert`
+        built for the *acting* env (its ``dt`` and reference give the one-step prediction).
+    :param region: the training region (:class:`TrainingRegion`).
+    :param facts_ok: whether the acting env declares the training env's facts (``False``: every
+        row is out of region); :meth:`for_env` checks it.
+    :param e0_tol: relative tolerance on the start radius, >= 0.
+    :param ref_tol: tolerance on the reference features, relative to their training envelope, >= 0.
+    :param trust_factor: ``e_trust = trust_factor * e0_norm_max * e0_scale`` when ``e_trust`` is None, > 0.
+    :param e_trust: the trusted bound per error component (number or 4, > 0), or None.
+    :param rel_slack: relative slack over the expert's own predicted error, >= 0.
+    :param abs_slack: absolute slack per component (number or 4), >= 0.
+    :param latch_predicted: a predicted-bound intervention also hands the rest of the episode to the expert.
+    """
+
+    def __init__(
+        self,
+        fallback: ImplicitFixedTimeExpert,
+        region: TrainingRegion,
+        *,
+        facts_ok: bool = True,
+        e0_tol: float = 0.05,
+        ref_tol: float = 1e-3,
+        trust_factor: float = 4.0,
+        e_trust: float | tuple[float, float, float, float] | None = None,
+        rel_slack: float = 0.1,
+        abs_slack: float | tuple[float, float, float, float] = 1e-3,
+        latch_predicted: bool = True,
+    ):
+        if not isinstance(fallback, ImplicitFixedTimeExpert):
+            raise TypeError(f"`fallback` must be an ImplicitFixedTimeExpert, got {type(fallback).__name__}")
+        if not isinstance(region, TrainingRegion):
+            raise TypeError(f"`region` must be a TrainingRegion, got {type(region).__name__}")
+        self.fallback = fallback
+        self.region = region
+        self.facts_ok = bool(facts_ok)
+        self.e0_tol = _number("e0_tol", e0_tol)
+        self.ref_tol = _number("ref_tol", ref_tol)
+        trust_factor = _number("trust_factor", trust_factor, strict=True)
+        if e_trust is None:
+            e_trust = trust_factor * region.e0_norm_max * region.e0_scale
+        self.e_trust = self._vec4("e_trust", e_trust, strict=True)
+        self.rel_slack = _number("rel_slack", rel_slack)
+        self.abs_slack = self._vec4("abs_slack", abs_slack, strict=False)
+        self.latch_predicted = bool(latch_predicted)
+        self.u_max = np.asarray(fallback.u_max, dtype=np.float64)
+        self.reset_stats()
+
+    @staticmethod
+    def _vec4(name, value, strict):
+        try:
+            v = np.broadcast_to(np.asarray(value, dtype=np.float64).reshape(-1), (4,)).copy()
+        except (ValueError, TypeError):
+            raise ValueError(f"`{name}` must be a number or 4 numbers, got {value!r}") from None
+        if not (np.all(np.isfinite(v)) and np.all(v > 0 if strict else v >= 0)):
+            raise ValueError(f"`{name}` must be finite and {'> 0' if strict else '>= 0'}, got {value!r}")
+        return v
+
+    @classmethod
+    def for_env(cls, env: Any, region: TrainingRegion, fallback_kwargs: dict | None = None, **kwargs: Any) -> "SafetyFilter":
+        """The filter for a policy trained in ``region`` and acting in ``env``: the fallback is
+        ``ImplicitFixedTimeExpert.for_env(env, **fallback_kwargs)`` (default options), and the env's
+        declared facts are checked against the training env's."""
+        fallback = ImplicitFixedTimeExpert.for_env(env, **(fallback_kwargs or {}))
+        mismatch = region.facts_mismatch(env)
+        filt = cls(fallback, region, facts_ok=not mismatch, **kwargs)
+        filt.facts_mismatch = mismatch
+        return filt
+
+    # -- statistics ------------------------------------------------------------------------------
+    def reset_stats(self) -> None:
+        """Zero the counters and the per-step history."""
+        self.stats = {"steps": 0, "interventions": 0, "region": 0, "predicted": 0}
+        self.history: list[np.ndarray] = []
+
+    @property
+    def intervention_rate(self) -> float:
+        """Replaced actions / certified actions since :meth:`reset_stats` (0 when none were certified)."""
+        return self.stats["interventions"] / self.stats["steps"] if self.stats["steps"] else 0.0
+
+    def episode_rates(self, lengths) -> np.ndarray:
+        """Per row, the fraction of its first ``lengths[i]`` steps (since :meth:`reset_stats`) that were replaced."""
+        h = np.array(self.history, dtype=bool).reshape(len(self.history), -1)
+        lengths = np.asarray(lengths, dtype=int)
+        return np.array([h[: max(int(m), 1), i].mean() if len(h) else 0.0 for i, m in enumerate(lengths)])
+
+    # -- the checks ------------------------------------------------------------------------------
+    def out_of_region(self, obs: np.ndarray, episode_start: np.ndarray) -> np.ndarray:
+        """Rows of ``obs (N, >= 9)`` outside the training region (``episode_start``: the start test applies)."""
+        n = obs.shape[0]
+        if not self.facts_ok:
+            return np.ones(n, dtype=bool)
+        reg = self.region
+        o = unpack_obs(obs)
+        e = obs[:, :4].astype(np.float64)
+        radius = np.linalg.norm(e / reg.e0_scale, axis=-1)
+        out = episode_start & (radius > reg.e0_norm_max * (1.0 + self.e0_tol))
+        t = o["t"].astype(np.float64)
+        out |= (t < -reg.dt) | (t > reg.horizon + reg.dt) | ~np.all(np.isfinite(obs[:, :9]), axis=-1)
+        tt = np.clip(t, 0.0, reg.horizon)
+        if tt.size > 1 and np.all(tt == tt[0]):
+            tt = tt[:1]
+        xr = np.broadcast_to(reg.reference.state(tt), (n, 4))
+        ur = np.broadcast_to(reg.reference.control(tt), (n, 2))
+        want = np.stack([xr[:, 1], xr[:, 3], ur[:, 0], ur[:, 1]], axis=-1)
+        got = np.stack([o[k] for k in _REF_FEATURES], axis=-1).astype(np.float64)
+        tol = self.ref_tol * (reg.ref_envelope + 1.0) + 1e-6 * np.abs(want)
+        out |= np.any(np.abs(got - want) > tol, axis=-1)
+        return out
+
+    def predict_errors(self, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``e+ (N, 4)``: the errors one control period on, with the physical control ``u (N, 2)``
+        held (clipped to ``u_max``) and no disturbance: the expert's exact sampled model."""
+        o = unpack_obs(obs.astype(np.float64))
+        _, x2r, x4r, R2, R4, J1, J3 = self.fallback._reference_increments(o)
+        n = obs.shape[0]
+        zero = np.zeros(n)
+        Z = np.stack([o["e1"], o["e2"], zero, zero, o["e3"], o["e4"], zero, zero])
+        U = np.clip(np.asarray(u, dtype=np.float64), -self.u_max, self.u_max).T
+        P = np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3))
+        out = np.empty_like(Z)
+        with np.errstate(over="ignore", invalid="ignore"):
+            _observer_predict(Z, U, P, self.fallback.dt, out)
+        return np.stack([out[0], out[1], out[4], out[5]], axis=-1)
+
+    def predicted_violation(self, obs: np.ndarray, u_learned: np.ndarray, u_expert: np.ndarray) -> np.ndarray:
+        """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b))."""
+        e_l = np.abs(self.predict_errors(obs, u_learned))
+        e_x = np.abs(self.predict_errors(obs, u_expert))
+        bound = np.maximum(self.e_trust, (1.0 + self.rel_slack) * e_x + self.abs_slack)
+        return np.any(~(e_l <= bound), axis=-1)  # NaN counts as a violation
+
+    # -- the filter ------------------------------------------------------------------------------
+    def initial_state(self, n: int) -> np.ndarray:
+        """A fresh memory for ``n`` rows: the fallback's memory and the latch flag."""
+        mem = self.fallback.initial_state(n) if self.fallback.estimate else np.zeros((n, 0))
+        return np.concatenate([mem, np.zeros((n, 1))], axis=1)
+
+    def certify_action(self, obs, action, state=None, episode_start=None):
+        """The certified actions and the filter's next memory.
+
+        :param obs: raw env observations ``(9,)`` or ``(N, 9)``.
+        :param action: the learned policy's normalised env actions, ``(2,)`` or ``(N, 2)``.
+        :param state: the memory this method returned last (``None``: fresh).
+        :param episode_start: ``(N,)`` booleans (``None``: every row starts an episode).
+        :returns: ``(certified_action, state)``; ``self.last_info`` holds the masks of the call
+            (``"intervened"``, ``"region"``, ``"predicted"``, ``"latched"``).
+        """
+        obs = np.asarray(obs, dtype=np.float64)
+        single = obs.ndim == 1
+        if single:
+            obs = obs[None]
+        n = obs.shape[0]
+        a = np.asarray(action, dtype=np.float64).reshape(n, 2)
+        starts = np.ones(n, bool) if episode_start is None else np.broadcast_to(np.asarray(episode_start, bool), (n,))
+        if state is None:
+            state = self.initial_state(n)
+        state = np.asarray(state, dtype=np.float64)
+        width = self.initial_state(1).shape[1]
+        if state.shape != (n, width):
+            raise ValueError(f"`state` must be None or the array certify_action returned, shape ({n}, {width}), "
+                             f"got {state.shape}")
+        latched = (state[:, -1] > 0.5) & ~starts
+        mem = state[:, :-1] if self.fallback.estimate else None
+        u_x, mem = self.fallback.control(obs, mem, starts)
+        u_x = np.clip(u_x, -self.u_max, self.u_max)
+        region = self.out_of_region(obs, starts)
+        predicted = self.predicted_violation(obs, a * self.u_max, u_x) & ~region
+        replace = latched | region | predicted
+        new_latch = latched | region | (predicted if self.latch_predicted else False)
+        out = np.where(replace[:, None], u_x / self.u_max, a)
+        if all(starts):
+            self.history = []
+        self.history.append(replace.copy())
+        self.stats["steps"] += n
+        self.stats["interventions"] += int(replace.sum())
+        self.stats["region"] += int((region & ~latched).sum())
+        self.stats["predicted"] += int((predicted & ~latched).sum())
+        self.last_info = {"intervened": replace, "region": region, "predicted": predicted, "latched": new_latch}
+        mem = np.zeros((n, 0)) if mem is None else mem
+        new_state = np.concatenate([mem, new_latch[:, None].astype(np.float64)], axis=1)
+        return (out[0] if single else out), new_state
