@@ -73,11 +73,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenarios", nargs="*", default=None, help="default: the whole suite and the extras")
     parser.add_argument("--models", nargs="*", default=list(DEFAULT_MODELS))
     parser.add_argument("--no-off", action="store_true", help="skip the residuals without the net")
-    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--out", default=None, help="write the rows as JSON here (after every run)")
+    parser.add_argument("--from-json", default=None, help="only print the report of rows written by --out")
     args = parser.parse_args(argv)
+    if args.from_json:
+        data = json.loads(Path(args.from_json).read_text())
+        rows = data["rows"]
+        done = {(r["scenario"], r["policy"]) for r in rows}
+        names = list(dict.fromkeys(r["scenario"] for r in rows))
+        models = [m for m in args.models if any(p == f"{Path(m).name} +net" for _, p in done)]
+        bases = list(dict.fromkeys(r["policy"][5:] for r in rows if r["policy"].startswith("base ")))
+        complete = [n for n in names if all((n, p) in done for p in ["implicit", *(f"base {b}" for b in bases),
+                                                                      *(f"{Path(m).name} +net" for m in models)])]
+        print(report(rows, complete, models, bases, len(data["seeds"])))
+        return 0
     seeds = _seeds(args.seeds)
     every = {**SUITE, **EXTRA}
-    names = args.scenarios or list(every)
+    # Default order: the out-of-training extras, then the suite with its long (small-dt) episodes last.
+    slow = ("dt_2e-3", "paper")
+    names = args.scenarios or [*EXTRA, *(n for n in SUITE if n not in slow), *slow]
     bad = [n for n in names if n not in every]
     if bad:
         raise SystemExit(f"unknown scenarios {bad}; valid: {sorted(every)}")
@@ -102,8 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                 jobs.append((sc, f"{Path(m).name} off", lambda env, m=m: load_policy(m, env, safety=None)))
     for sc, label, make in tqdm(jobs, desc="safety", file=sys.stderr):
         rows.append({"scenario": sc, "policy": label, **evaluate(make, every[sc], seeds)})
-    if args.out:
-        Path(args.out).write_text(json.dumps({"seeds": seeds, "rows": rows}, indent=1) + "\n")
+        if args.out:  # checkpoint after every run
+            Path(args.out).write_text(json.dumps({"seeds": seeds, "rows": rows}, indent=1) + "\n")
     print(report(rows, names, args.models, list(bases), len(seeds)))
     return 0 if all(r["ok"] for r in check(rows, names, args.models, list(bases))) else 1
 

@@ -1,0 +1,180 @@
+"""The safety net for learned actions (baselines.safety, train.policies.load_policy(safety=...))."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import chained_env  # noqa: F401
+from baselines import ImplicitFixedTimeExpert, SafetyFilter, TrainingRegion
+
+ROOT = Path(__file__).resolve().parents[1]
+RESIDUAL = ROOT / "models" / "sac_residual_s0"
+FAST = {"fallback_kwargs": {"backend": "numpy"}}  # no numba compile in the tests (bitwise the same actions)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def numpy_backend():
+    """numpy for the env and the experts in this module: no numba compile (bitwise the same results)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CHAINED_ENV_BACKEND", "numpy")
+        yield
+
+
+@pytest.fixture(scope="module")
+def env(numpy_backend):
+    e = gym.make("ChainedTracking-v0")
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def net(env):
+    return SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
+
+
+def _expert_action(env, obs, start=True):
+    a, _ = ImplicitFixedTimeExpert.for_env(env, backend="numpy").predict(obs, None, np.array([start]))
+    return a
+
+
+def test_nominal_start_is_not_touched(env, net):
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        a = np.array([0.01, -0.02])
+        out, state = net.certify_action(obs, a)
+        assert not net.last_info["intervened"][0]
+        np.testing.assert_array_equal(out, a)
+        assert state.shape == (1, len(net.fallback.memory_fields) + 1) and state[0, -1] == 0
+
+
+def test_out_of_region_start_falls_back_and_latches(env, net):
+    obs, _ = env.reset(seed=0, options={"e0": [1.5, 0.0, -0.5, 0.2]})  # |e0| > 0.5: outside training
+    a = np.array([0.01, -0.001])
+    out, state = net.certify_action(obs, a, None, np.array([True]))
+    assert net.last_info["region"][0] and net.last_info["intervened"][0]
+    np.testing.assert_array_equal(out, _expert_action(env, obs))
+    # Latched: the next step (in region by the start test, which only applies at a start) still falls back.
+    obs2, *_ = env.step(out)
+    out2, state = net.certify_action(obs2, a, state, np.array([False]))
+    assert net.last_info["intervened"][0] and not net.last_info["region"][0] and state[0, -1] == 1
+    # A new episode clears the latch.
+    obs3, _ = env.reset(seed=1)
+    net.certify_action(obs3, a, state, np.array([True]))
+    assert not net.last_info["intervened"][0]
+
+
+def test_other_reference_and_other_env_facts_are_out_of_region(env):
+    region = TrainingRegion.from_env(env)
+    other = gym.make("ChainedTracking-v0", reference="bounded")
+    obs, _ = other.reset(seed=0)
+    net = SafetyFilter.for_env(other, region, **FAST)
+    assert net.facts_ok  # same declared facts, but the reference features differ
+    net.certify_action(obs, np.zeros(2))
+    assert net.last_info["region"][0]
+    fast = gym.make("ChainedTracking-v0", dt=2e-2)
+    net = SafetyFilter.for_env(fast, region, **FAST)
+    assert net.facts_mismatch == ["dt"] and not net.facts_ok
+    obs, _ = fast.reset(seed=0)
+    net.certify_action(obs, np.zeros(2))
+    assert net.last_info["region"][0]
+
+
+def test_predicted_bound_trigger(env, net):
+    obs, _ = env.reset(seed=3)
+    obs = obs.copy()
+    obs[1] = 1.95  # e2 near the trusted bound (4 x 0.5 = 2), mid-episode
+    mid = np.array([False])
+    u_max = np.asarray(env.unwrapped.u_max)
+    # The prediction is the expert's sampled model: e2+ = e2 + u1 dt - R2 (no disturbance).
+    e_next = net.predict_errors(obs[None].astype(np.float64), np.array([[u_max[0], 0.0]]))
+    assert e_next[0, 1] == pytest.approx(1.95 + u_max[0] * 0.01 - (env.unwrapped.reference.state(0.01)[1] - obs[4]), abs=1e-4)
+    out, state = net.certify_action(obs, np.array([1.0, 0.0]), None, mid)  # pushes e2 past 2
+    assert net.last_info["predicted"][0] and not net.last_info["region"][0] and state[0, -1] == 1
+    np.testing.assert_array_equal(out, _expert_action(env, obs, start=False))
+    out, _ = net.certify_action(obs, np.array([-0.2, 0.0]), None, mid)  # pulls e2 back: allowed
+    assert not net.last_info["intervened"][0]
+    np.testing.assert_array_equal(out, [-0.2, 0.0])
+    # Breaking the bound's definition must show: a huge trusted bound lets the push through.
+    loose = SafetyFilter.for_env(env, TrainingRegion.from_env(env), e_trust=50.0, **FAST)
+    loose.certify_action(obs, np.array([1.0, 0.0]), None, mid)
+    assert not loose.last_info["intervened"][0]
+
+
+def test_batched_equals_row_by_row(env, net):
+    rng = np.random.default_rng(0)
+    obs = []
+    for seed in range(6):
+        o, _ = env.reset(seed=seed, options={"e0": rng.normal(0, 0.6, 4)})  # some in, some out of region
+        obs.append(o)
+    obs = np.array(obs)
+    obs[2, 1] = 1.95
+    acts = rng.uniform(-0.05, 0.05, (6, 2))
+    acts[3] = [0.0, 1.0]  # a predicted-bound violation
+    starts = np.array([True, True, False, False, True, False])
+    out_b, st_b = net.certify_action(obs, acts, None, starts)
+    info_b = {k: v.copy() for k, v in net.last_info.items()}
+    assert info_b["intervened"].any() and not info_b["intervened"].all()
+    out_b2, st_b2 = net.certify_action(obs, acts[::-1], st_b, np.zeros(6, bool))
+    for i in range(6):
+        o1, s1 = net.certify_action(obs[i], acts[i], None, starts[i : i + 1])
+        assert net.last_info["intervened"][0] == info_b["intervened"][i]
+        np.testing.assert_array_equal(o1, out_b[i])
+        np.testing.assert_array_equal(s1[0], st_b[i])
+        o2, s2 = net.certify_action(obs[i], acts[::-1][i], s1, np.zeros(1, bool))
+        np.testing.assert_array_equal(o2, out_b2[i])
+        np.testing.assert_array_equal(s2[0], st_b2[i])
+
+
+def test_statistics(env):
+    net = SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
+    obs = np.array([env.reset(seed=s, options={"e0": [0.1 * (s + 1), 0, 0, 0]})[0] for s in range(8)])
+    net.certify_action(obs, np.zeros((8, 2)))  # |e0| = 0.1 .. 0.8: rows 5.. (> 0.525) out
+    assert net.stats == {"steps": 8, "interventions": 3, "region": 3, "predicted": 0}
+    assert net.intervention_rate == pytest.approx(3 / 8)
+    np.testing.assert_allclose(net.episode_rates([1] * 8), [0] * 5 + [1] * 3)
+
+
+def test_bad_options(env):
+    region = TrainingRegion.from_env(env)
+    with pytest.raises(ValueError, match="e_trust"):
+        SafetyFilter.for_env(env, region, e_trust=-1.0)
+    with pytest.raises(ValueError, match="rel_slack"):
+        SafetyFilter.for_env(env, region, rel_slack=float("nan"))
+    with pytest.raises(TypeError, match="fallback"):
+        SafetyFilter(object(), region)
+    net = SafetyFilter.for_env(env, region, **FAST)
+    with pytest.raises(ValueError, match="state"):
+        net.certify_action(np.zeros((2, 9)), np.zeros((2, 2)), np.zeros((3, 2)))
+
+
+@pytest.mark.skipif(not RESIDUAL.exists(), reason="no shipped residual model")
+def test_load_policy_net_on_by_default_and_off_with_none(env):
+    from train.policies import evaluate_control, load_policy
+
+    on = load_policy(RESIDUAL, env)
+    off = load_policy(RESIDUAL, env, safety=None)
+    assert isinstance(on.safety, SafetyFilter) and off.safety is None
+    obs, _ = env.reset(seed=2000)
+    start = np.array([True])
+    a_on, s_on = on.predict(obs, None, start)
+    a_off, s_off = off.predict(obs, None, start)
+    np.testing.assert_array_equal(a_on, a_off)  # nominal start: no intervention
+    assert isinstance(s_on, tuple) and isinstance(s_off, np.ndarray)
+    np.testing.assert_array_equal(s_on[0], s_off)  # the base expert's memory is the same
+    # Out of the training range, the net hands over to the default implicit expert.
+    obs, _ = env.reset(seed=2000, options={"e0": [2.0, -1.0, 1.0, 0.5]})
+    a_on, _ = on.predict(obs, None, start)
+    np.testing.assert_array_equal(a_on, _expert_action(env, obs))
+    assert not np.array_equal(a_on, off.predict(obs, None, start)[0])
+    # Options through a dict; the intervention rate in the evaluation rows.
+    strict = load_policy(RESIDUAL, env, safety={"e0_tol": 0.0})
+    assert strict.safety.e0_tol == 0.0
+    rows = evaluate_control(on, [2000, 2001], env_kwargs={"horizon": 0.3, "e0_norm": (0.01, 2.0)})
+    assert all(0.0 <= r["intervention_rate"] <= 1.0 for r in rows)
+    assert "intervention_rate" not in evaluate_control(off, [2000], env_kwargs={"horizon": 0.3})[0]
+    with pytest.raises(ValueError, match="safety"):
+        load_policy(RESIDUAL, env, safety="on")
