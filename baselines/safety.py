@@ -25,9 +25,20 @@ the policy acts in):
     reference increments of :meth:`ImplicitFixedTimeExpert._reference_increments`; the disturbance
     taken at its mean 0), gives the next errors ``e+`` under the learned action and under the
     expert's. The learned action is refused on a row when some component would leave the trusted
-    bound: ``|e+_i| > max(e_trust_i, (1 + rel_slack) |e+_expert_i| + abs_slack_i)``; ``e_trust``
-    defaults to ``trust_factor`` times the training start box ``e0_norm[1] * e0_scale``. By default
-    (``latch_predicted=True``) this also latches the row.
+    bound: ``|e+_i| > max(e_trust_i(t), (1 + rel_slack) |e+_expert_i| + abs_slack_i)``. The trusted
+    bound follows the expert's fixed-time guarantee: before the expert's ``Ts`` it is ``e_trust``
+    (default ``trust_factor`` times the training start box ``e0_norm[1] * e0_scale``); from ``Ts``
+    on (``t_late``), when the expert's closed loop drives every error into the success band, it is
+    the band itself (``e_trust_late``, default :func:`chained_env.metrics.default_band`). So a
+    learned action may not take an error further out than the expert would, by more than the
+    slack, once it is outside that bound. By default (``latch_predicted=True``) a violation also
+    latches the row (replacing only the offending steps lets a residual that is on after ``Ts``
+    chatter against the expert: ``sac_residual_always_s0`` then fails every nominal episode).
+
+The fallback's memory records the control actually applied (the certified one), so its one-step
+disturbance estimate is not corrupted by the learned actions before a hand-over (with the Kalman
+observer it records its own control: the shipped models were trained without noise, and an env
+with noise is out of their region from the first step, so the expert then acts alone).
 
 The filter's memory (the fallback expert's, plus the latch flag per row) travels through ``state``
 and ``episode_start`` as in SB3's recurrent policies. Statistics: :attr:`SafetyFilter.stats`,
@@ -130,6 +141,8 @@ class SafetyFilter:
     :param e_trust: the trusted bound per error component (number or 4, > 0), or None.
     :param rel_slack: relative slack over the expert's own predicted error, >= 0.
     :param abs_slack: absolute slack per component (number or 4), >= 0.
+    :param e_trust_late: the trusted bound from ``t_late`` on (number or 4, > 0), or None: the success band.
+    :param t_late: when the bound tightens, s >= 0; None: the fallback's ``Ts``.
     :param latch_predicted: a predicted-bound intervention also hands the rest of the episode to the expert.
     """
 
@@ -145,6 +158,8 @@ class SafetyFilter:
         e_trust: float | tuple[float, float, float, float] | None = None,
         rel_slack: float = 0.1,
         abs_slack: float | tuple[float, float, float, float] = 1e-3,
+        e_trust_late: float | tuple[float, float, float, float] | None = None,
+        t_late: float | None = None,
         latch_predicted: bool = True,
     ):
         if not isinstance(fallback, ImplicitFixedTimeExpert):
@@ -160,6 +175,12 @@ class SafetyFilter:
         if e_trust is None:
             e_trust = trust_factor * region.e0_norm_max * region.e0_scale
         self.e_trust = self._vec4("e_trust", e_trust, strict=True)
+        if e_trust_late is None:
+            from chained_env.metrics import default_band
+
+            e_trust_late = default_band(region.dt, tuple(region.facts.disturbance_bounds))
+        self.e_trust_late = self._vec4("e_trust_late", e_trust_late, strict=True)
+        self.t_late = float(fallback.Ts) if t_late is None else _number("t_late", t_late)
         self.rel_slack = _number("rel_slack", rel_slack)
         self.abs_slack = self._vec4("abs_slack", abs_slack, strict=False)
         self.latch_predicted = bool(latch_predicted)
@@ -247,7 +268,9 @@ class SafetyFilter:
         """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b))."""
         e_l = np.abs(self.predict_errors(obs, u_learned))
         e_x = np.abs(self.predict_errors(obs, u_expert))
-        bound = np.maximum(self.e_trust, (1.0 + self.rel_slack) * e_x + self.abs_slack)
+        late = (np.asarray(obs[:, OBS_INDEX["t"]], dtype=np.float64) >= self.t_late - 1e-9)[:, None]
+        trust = np.where(late, self.e_trust_late, self.e_trust)
+        bound = np.maximum(trust, (1.0 + self.rel_slack) * e_x + self.abs_slack)
         return np.any(~(e_l <= bound), axis=-1)  # NaN counts as a violation
 
     # -- the filter ------------------------------------------------------------------------------
@@ -289,6 +312,10 @@ class SafetyFilter:
         replace = latched | region | predicted
         new_latch = latched | region | (predicted if self.latch_predicted else False)
         out = np.where(replace[:, None], u_x / self.u_max, a)
+        if mem is not None and self.fallback.observer == "one_step":
+            # The fallback's one-step estimate reads the disturbance from the control actually applied.
+            mem = mem.copy()
+            mem[:, 3:5] = np.clip(out, -1.0, 1.0) * self.u_max
         if all(starts):
             self.history = []
         self.history.append(replace.copy())

@@ -61,6 +61,7 @@ def evaluate(make, scenario: Scenario, seeds) -> dict:
     return {
         "success": float(np.mean([e.metrics.success for e in eps])),
         "terminated": int(sum(bool(e.terminated) for e in eps)),
+        "ise_median": float(np.median([e.metrics.ise for e in eps])),
         "n": len(eps),
         "intervention_rate": None if net is None else net.intervention_rate,
         "seconds": time.perf_counter() - t0,
