@@ -98,6 +98,19 @@ def test_predicted_bound_trigger(env, net):
     out, _ = net.certify_action(obs, np.array([-0.2, 0.0]), None, mid)  # pulls e2 back: allowed
     assert not net.last_info["intervened"][0]
     np.testing.assert_array_equal(out, [-0.2, 0.0])
+    # From the expert's Ts on, the trusted bound is the success band: a push that takes e2 from
+    # inside the band (0.05) out of it is refused even though it is tiny against the early bound.
+    late = obs.copy()
+    late[:4], late[8] = 0.0, np.float32(net.t_late + 0.01)  # on target: the expert would stay
+    late[4:8] = [*np.asarray(env.unwrapped.reference.state(float(late[8])))[[1, 3]],
+                 *np.asarray(env.unwrapped.reference.control(float(late[8])))]
+    _, st = net.certify_action(late, np.array([0.25, 0.0]), None, mid)  # u1 = 12.5: e2+ = (u1 - u1_ref) dt ~ 0.1
+    assert net.last_info["predicted"][0] and not net.last_info["region"][0]
+    early = late.copy()
+    early[8] = np.float32(1.0)
+    early[4:8] = [*np.asarray(env.unwrapped.reference.state(1.0))[[1, 3]], *np.asarray(env.unwrapped.reference.control(1.0))]
+    net.certify_action(early, np.array([0.25, 0.0]), None, mid)
+    assert not net.last_info["intervened"][0]
     # Breaking the bound's definition must show: a huge trusted bound lets the push through.
     loose = SafetyFilter.for_env(env, TrainingRegion.from_env(env), e_trust=50.0, **FAST)
     loose.certify_action(obs, np.array([1.0, 0.0]), None, mid)
