@@ -97,13 +97,13 @@ class TrainingRegion:
         self.ref_envelope = np.array([xe[1], xe[3], ue[0], ue[1]])
 
     @classmethod
-    def from_env(cls, env: Any) -> "TrainingRegion":
+    def from_env(cls, env: Any) -> TrainingRegion:
         """The region of the env a policy was trained in (its params and declared facts)."""
         base = env.unwrapped if hasattr(env, "unwrapped") else env
         return cls(base.params, env_facts(env))
 
     @classmethod
-    def from_config(cls, config: dict) -> "TrainingRegion":
+    def from_config(cls, config: dict) -> TrainingRegion:
         """The region of a model's ``config.json``: ``gym.make(config["env_id"], **config["env_kwargs"])``."""
         import gymnasium as gym
 
@@ -198,7 +198,7 @@ class SafetyFilter:
         return v
 
     @classmethod
-    def for_env(cls, env: Any, region: TrainingRegion, fallback_kwargs: dict | None = None, **kwargs: Any) -> "SafetyFilter":
+    def for_env(cls, env: Any, region: TrainingRegion, fallback_kwargs: dict | None = None, **kwargs: Any) -> SafetyFilter:
         """The filter for a policy trained in ``region`` and acting in ``env``: the fallback is
         ``ImplicitFixedTimeExpert.for_env(env, **fallback_kwargs)`` (default options), and the env's
         declared facts are checked against the training env's."""

@@ -59,7 +59,7 @@ def test_out_of_region_start_falls_back_and_latches(env, net):
     np.testing.assert_array_equal(out, _expert_action(env, obs))
     # Latched: the next step (in region by the start test, which only applies at a start) still falls back.
     obs2, *_ = env.step(out)
-    out2, state = net.certify_action(obs2, a, state, np.array([False]))
+    _, state = net.certify_action(obs2, a, state, np.array([False]))
     assert net.last_info["intervened"][0] and not net.last_info["region"][0] and state[0, -1] == 1
     # A new episode clears the latch.
     obs3, _ = env.reset(seed=1)
@@ -104,7 +104,7 @@ def test_predicted_bound_trigger(env, net):
     late[:4], late[8] = 0.0, np.float32(net.t_late + 0.01)  # on target: the expert would stay
     late[4:8] = [*np.asarray(env.unwrapped.reference.state(float(late[8])))[[1, 3]],
                  *np.asarray(env.unwrapped.reference.control(float(late[8])))]
-    _, st = net.certify_action(late, np.array([0.25, 0.0]), None, mid)  # u1 = 12.5: e2+ = (u1 - u1_ref) dt ~ 0.1
+    net.certify_action(late, np.array([0.25, 0.0]), None, mid)  # u1 = 12.5: e2+ = (u1 - u1_ref) dt ~ 0.1
     assert net.last_info["predicted"][0] and not net.last_info["region"][0]
     early = late.copy()
     early[8] = np.float32(1.0)
@@ -189,5 +189,5 @@ def test_load_policy_net_on_by_default_and_off_with_none(env):
     rows = evaluate_control(on, [2000, 2001], env_kwargs={"horizon": 0.3, "e0_norm": (0.01, 2.0)})
     assert all(0.0 <= r["intervention_rate"] <= 1.0 for r in rows)
     assert "intervention_rate" not in evaluate_control(off, [2000], env_kwargs={"horizon": 0.3})[0]
-    with pytest.raises(ValueError, match="safety"):
+    with pytest.raises(TypeError, match="safety"):
         load_policy(RESIDUAL, env, safety="on")

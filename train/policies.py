@@ -56,10 +56,10 @@ from chained_env.wrappers import (
 )
 
 __all__ = [
+    "BASE_DEFAULTS",
     "BASE_POLICIES",
     "SCHEMA",
     "LoadedPolicy",
-    "BASE_DEFAULTS",
     "aggregate",
     "base_kwargs_of",
     "default_base_policy",
@@ -67,8 +67,8 @@ __all__ = [
     "expert_times",
     "load_policy",
     "make_base_policy",
-    "safety_filter",
     "residual_wrapper",
+    "safety_filter",
 ]
 
 SCHEMA = "chained-env/model/v1"
@@ -299,7 +299,7 @@ def safety_filter(config: dict, env: Any, safety: Any = SAFETY_DEFAULT):
     if safety == SAFETY_DEFAULT:
         safety = {}
     if not isinstance(safety, dict):
-        raise ValueError(f"`safety` must be 'default', a dict of SafetyFilter.for_env keywords, a SafetyFilter or None, got {safety!r}")
+        raise TypeError(f"`safety` must be 'default', a dict of SafetyFilter.for_env keywords, a SafetyFilter or None, got {safety!r}")
     return SafetyFilter.for_env(env, TrainingRegion.from_config(config), **safety)
 
 

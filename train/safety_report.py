@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", nargs="*", default=list(DEFAULT_MODELS))
     parser.add_argument("--no-off", action="store_true", help="skip the residuals without the net")
     parser.add_argument("--out", default=None, help="write the rows as JSON here (after every run)")
+    parser.add_argument("--resume", action="store_true", help="keep the rows already in --out, run only the others")
     parser.add_argument("--from-json", default=None, help="only print the report of rows written by --out")
     args = parser.parse_args(argv)
     if args.from_json:
@@ -115,6 +116,10 @@ def main(argv: list[str] | None = None) -> int:
             jobs.append((sc, f"{Path(m).name} +net", lambda env, m=m: load_policy(m, env)))
             if not args.no_off:
                 jobs.append((sc, f"{Path(m).name} off", lambda env, m=m: load_policy(m, env, safety=None)))
+    if args.resume and args.out and Path(args.out).exists():
+        rows = json.loads(Path(args.out).read_text())["rows"]
+        done = {(r["scenario"], r["policy"]) for r in rows}
+        jobs = [j for j in jobs if (j[0], j[1]) not in done]
     for sc, label, make in tqdm(jobs, desc="safety", file=sys.stderr):
         rows.append({"scenario": sc, "policy": label, **evaluate(make, every[sc], seeds)})
         if args.out:  # checkpoint after every run
@@ -160,7 +165,7 @@ def report(rows, names, models, bases, n_seeds) -> str:
             cells.append(c)
         lines.append(f"| {sc} | " + " | ".join(cells) + " |")
     fails = [c for c in check(rows, names, models, bases) if not c["ok"]]
-    lines += ["", f"target (net >= every expert in success, <= in terminations): "
+    lines += ["", "target (net >= every expert in success, <= in terminations): "
               + ("met on every scenario" if not fails else "MISSED on " + ", ".join(f["scenario"] + "/" + f["model"] for f in fails))]
     return "\n".join(lines)
 
