@@ -305,17 +305,20 @@ class SafetyFilter:
                              f"got {state.shape}")
         latched = (state[:, -1] > 0.5) & ~starts
         mem = state[:, :-1] if self.fallback.estimate else None
-        u_x, mem = self.fallback.control(obs, mem, starts)
-        u_x = np.clip(u_x, -self.u_max, self.u_max)
+        u_raw, mem = self.fallback.control(obs, mem, starts)
+        a_x = np.clip(u_raw / self.u_max, -1.0, 1.0)  # exactly the expert's predict()
+        u_x = np.clip(u_raw, -self.u_max, self.u_max)
         region = self.out_of_region(obs, starts)
         predicted = self.predicted_violation(obs, a * self.u_max, u_x) & ~region
         replace = latched | region | predicted
         new_latch = latched | region | (predicted if self.latch_predicted else False)
-        out = np.where(replace[:, None], u_x / self.u_max, a)
+        out = np.where(replace[:, None], a_x, a)
         if mem is not None and self.fallback.observer == "one_step":
             # The fallback's one-step estimate reads the disturbance from the control actually applied.
+            # (rows handed over keep the expert's own record, which is what was applied).
             mem = mem.copy()
-            mem[:, 3:5] = np.clip(out, -1.0, 1.0) * self.u_max
+            keep = ~replace
+            mem[keep, 3:5] = np.clip(out[keep], -1.0, 1.0) * self.u_max
         if all(starts):
             self.history = []
         self.history.append(replace.copy())

@@ -191,3 +191,21 @@ def test_load_policy_net_on_by_default_and_off_with_none(env):
     assert "intervention_rate" not in evaluate_control(off, [2000], env_kwargs={"horizon": 0.3})[0]
     with pytest.raises(TypeError, match="safety"):
         load_policy(RESIDUAL, env, safety="on")
+
+
+@pytest.mark.skipif(not RESIDUAL.exists(), reason="no shipped residual model")
+@pytest.mark.parametrize("kwargs", [{"dt": 2e-2}, {"reference": "bounded"}, {"u_max": (10.0, 500.0)}],
+                         ids=["other-dt", "other-reference", "other-u_max"])
+def test_out_of_region_env_is_exactly_the_expert(kwargs):
+    """Where the env is out of the training region from the first step, the net *is* the default
+    implicit expert: the same episodes, bit for bit (so the suite's scenarios with another dt,
+    u_max, noise or reference need no separate measurement of the target)."""
+    from train.policies import evaluate_control, load_policy
+
+    env = gym.make("ChainedTracking-v0", **kwargs)
+    kw = {**kwargs, "horizon": 0.4, "e0_norm": (0.01, 2.0)}
+    net = evaluate_control(load_policy(RESIDUAL, env), [2000, 2001, 2002], env_kwargs=kw)
+    expert = evaluate_control(ImplicitFixedTimeExpert.for_env(env), [2000, 2001, 2002], env_kwargs=kw)
+    assert all(r["intervention_rate"] == 1.0 for r in net)
+    for a, b in zip(net, expert):
+        np.testing.assert_equal({k: v for k, v in a.items() if k != "intervention_rate"}, b)  # NaN == NaN
