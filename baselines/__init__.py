@@ -9,8 +9,10 @@ from .policy import ChainedPolicy, EnvFacts, env_facts, sig
 from .implicit import ImplicitFixedTimeExpert
 from .nmpc import NonlinearMPC
 from .classical import BacksteppingController, PDController, SlidingModeController, TerminalSlidingModeController
+from .safety import SafetyFilter, TrainingRegion
 
 __all__ = ["ChainedPolicy", "EnvFacts", "env_facts", "sig", "FixedTimeExpert", "settling_times"]
 __all__ += ["ImplicitFixedTimeExpert", "PDController", "BacksteppingController", "SlidingModeController"]
 __all__ += ["TerminalSlidingModeController"]
 __all__ += ["NonlinearMPC"]
+__all__ += ["SafetyFilter", "TrainingRegion"]

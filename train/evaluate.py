@@ -234,7 +234,8 @@ class PolicyGroup:
         for members in self.shared:
             base0 = self.bases[members[0]]
             rows = np.concatenate([np.arange(i * n, (i + 1) * n) for i in members])
-            mem = np.concatenate([base0.initial_state(n) if states[i] is None else np.asarray(states[i], np.float64)
+            mem = np.concatenate([base0.initial_state(n) if _base_memory(self.policies[i], states[i]) is None
+                                  else np.asarray(_base_memory(self.policies[i], states[i]), np.float64)
                                   for i in members])
             u, new = base0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
             for j, i in enumerate(members):
@@ -252,6 +253,14 @@ class PolicyGroup:
                 for i in members:
                     vars(self.bases[i]).pop("control", None)
         return np.concatenate(actions), out_states
+
+
+def _base_memory(policy: Any, state: Any) -> Any:
+    """The base expert's memory in a policy's ``state``: the state itself, or its first part for a
+    policy behind a safety net (``train.policies.LoadedPolicy``: ``(base memory, filter memory)``)."""
+    if state is not None and getattr(policy, "safety", None) is not None:
+        return state[0]
+    return state
 
 
 class _Cached:

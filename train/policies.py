@@ -70,6 +70,7 @@ __all__ = [
     "load_policy",
     "make_base_policy",
     "residual_wrapper",
+    "safety_filter",
 ]
 
 SCHEMA = "chained-env/model/v1"
@@ -168,7 +169,8 @@ class LoadedPolicy:
     ``deterministic=False``) uses ``model.predict`` (float32 torch).
     """
 
-    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None, inference: str = "float64"):
+    def __init__(self, model, config: dict, base_policy=None, vecnormalize=None, u_max_env=None, inference: str = "float64",
+                 safety=None):
         if inference not in ("float64", "sb3"):
             raise ValueError(f"`inference` must be 'float64' or 'sb3', got {inference!r}")
         self.model = model
@@ -178,6 +180,9 @@ class LoadedPolicy:
             from train.inference import numpy_actor
 
             self._actor = numpy_actor(model)
+        #: the :class:`baselines.safety.SafetyFilter` certifying the actions, or None (off). With
+        #: it, ``state`` is the pair ``(base controller's memory, filter's memory)``.
+        self.safety = safety
         self.config = config
         self.base_policy = base_policy
         self.vecnormalize = vecnormalize
@@ -213,6 +218,9 @@ class LoadedPolicy:
         n = obs.shape[0]
         starts = np.ones(n, bool) if episode_start is None else np.atleast_1d(np.asarray(episode_start, bool))
         u_base = None
+        safety_state = None
+        if self.safety is not None:
+            state, safety_state = (None, None) if state is None else state
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
         x = self._features(obs, u_base)
@@ -227,6 +235,9 @@ class LoadedPolicy:
             act = residual_control(u_base, a, np.asarray(r["scale"]), self.u_max, gate)
         else:
             act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
+        if self.safety is not None:
+            act, safety_state = self.safety.certify_action(obs, act, safety_state, starts)
+            state = (state, safety_state)
         return (act[0] if single else act), state
 
 
@@ -337,7 +348,12 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
     return config
 
 
-def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, inference: str = "float64") -> LoadedPolicy:
+#: ``load_policy``'s default ``safety``: the safety net's default options.
+SAFETY_DEFAULT = "default"
+
+
+def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safety: Any = SAFETY_DEFAULT,
+                inference: str = "float64") -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
     The folder is checked first (:func:`check_model_folder`: a ``ValueError`` names what does not
@@ -351,6 +367,10 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, infer
     :param device: torch device for the model.
     :param inference: ``"float64"`` (deterministic actions in float64 numpy, the default) or ``"sb3"``
         (``model.predict``); see :class:`LoadedPolicy`.
+    :param safety: the safety net of a *residual* model (:class:`baselines.safety.SafetyFilter`,
+        built by :func:`safety_filter` for ``env`` and the model's training env): ``"default"``
+        (on, default options), a dict of :meth:`SafetyFilter.for_env` keywords (on, those options),
+        or ``None`` (off). Direct models never get one.
     """
     import gymnasium as gym
 
@@ -374,9 +394,26 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, infer
     from baselines.policy import env_facts
 
     u_max_env = env_facts(env).u_max
+    net = safety_filter(config, env, safety) if config["mode"] == "residual" else None
     if own_env:
         env.close()
-    return LoadedPolicy(model, config, base, vecnorm, u_max_env, inference=inference)
+    return LoadedPolicy(model, config, base, vecnorm, u_max_env, inference=inference, safety=net)
+
+
+def safety_filter(config: dict, env: Any, safety: Any = SAFETY_DEFAULT):
+    """The :class:`baselines.safety.SafetyFilter` of a model (``config.json`` as a dict) acting in
+    ``env``, from ``safety`` as :func:`load_policy` takes it (``None``: no filter)."""
+    if safety is None:
+        return None
+    from baselines.safety import SafetyFilter, TrainingRegion
+
+    if isinstance(safety, SafetyFilter):
+        return safety
+    if safety == SAFETY_DEFAULT:
+        safety = {}
+    if not isinstance(safety, dict):
+        raise TypeError(f"`safety` must be 'default', a dict of SafetyFilter.for_env keywords, a SafetyFilter or None, got {safety!r}")
+    return SafetyFilter.for_env(env, TrainingRegion.from_config(config), **safety)
 
 
 # -- evaluation --------------------------------------------------------------------------------------
@@ -395,7 +432,9 @@ def evaluate_control(
     :param policy: anything with SB3's ``predict`` returning normalised env actions.
     :param seeds: the reset seeds (one episode each).
     :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
-    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field.
+    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field,
+        plus ``intervention_rate`` (the fraction of the episode's steps whose action the safety net
+        replaced) for a policy with a ``safety`` filter.
     """
     import gymnasium as gym
 
@@ -410,7 +449,11 @@ def evaluate_control(
     venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
     if T is None:
         T = expert_times(None)[1]
+    safety = getattr(policy, "safety", None)
+    if safety is not None:
+        safety.reset_stats()
     run = run_episodes(policy, venv, seed=seeds, deterministic=deterministic, record=("t", "e", "u", "rewards"))
+    rates = safety.episode_rates(run.length) if safety is not None else None
     p = venv.params
     out = []
     for i, s in enumerate(seeds):
@@ -420,6 +463,8 @@ def evaluate_control(
             disturbance_bounds=venv.disturbance_bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
         )
         out.append({"seed": s, **res.as_dict()})
+        if rates is not None:
+            out[-1]["intervention_rate"] = float(rates[i])
     venv.close()
     return out
 
@@ -457,6 +502,7 @@ TABLE = (
     ("effort_l2_u2", "effort int u2^2", "{:.3g}"),
     ("peak_u2", "peak u2", "{:.3g}"),
     ("episode_return", "return", "{:.1f}"),
+    ("intervention_rate", "safety interventions", "{:.1%}"),
 )
 
 
@@ -546,7 +592,8 @@ def test_table(table: dict[str, dict[str, float]]) -> str:
     for name, m in table.items():
         label = f"{name} expert" if name in BASE_POLICIES else Path(name).name
         lines.append(f"| {label} | {_role(name)} | " + " | ".join(
-            "never" if k == "settling_time" and m[k] == float("inf") else fmt.format(m[k]) for k, _, fmt in TABLE) + " |")
+            "-" if k not in m else "never" if k == "settling_time" and m[k] == float("inf") else fmt.format(m[k])
+            for k, _, fmt in TABLE) + " |")
     return "\n".join(lines)
 
 
