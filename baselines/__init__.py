@@ -4,15 +4,15 @@ Every controller has ``predict(obs, state, episode_start, deterministic)`` and
 ``for_env(env, **overrides)``; see :mod:`baselines.policy`.
 """
 
+from .classical import BacksteppingController, PDController, SlidingModeController, TerminalSlidingModeController
 from .fixed_time import FixedTimeExpert, settling_times
-from .policy import ChainedPolicy, EnvFacts, env_facts, sig
 from .implicit import ImplicitFixedTimeExpert
 from .nmpc import NonlinearMPC
-from .classical import BacksteppingController, PDController, SlidingModeController, TerminalSlidingModeController
+from .policy import ChainedPolicy, EnvFacts, env_facts, sig
 from .safety import SafetyFilter, TrainingRegion
 
-__all__ = ["ChainedPolicy", "EnvFacts", "env_facts", "sig", "FixedTimeExpert", "settling_times"]
-__all__ += ["ImplicitFixedTimeExpert", "PDController", "BacksteppingController", "SlidingModeController"]
+__all__ = ["ChainedPolicy", "EnvFacts", "FixedTimeExpert", "env_facts", "settling_times", "sig"]
+__all__ += ["BacksteppingController", "ImplicitFixedTimeExpert", "PDController", "SlidingModeController"]
 __all__ += ["TerminalSlidingModeController"]
 __all__ += ["NonlinearMPC"]
 __all__ += ["SafetyFilter", "TrainingRegion"]
