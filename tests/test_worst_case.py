@@ -141,16 +141,10 @@ def test_observer_is_chosen_from_the_declared_noise():
 
 
 def _noisy_success(policy_kwargs, n=24, seed=100):
-    from chained_env.metrics import summarize
-    from chained_env.rollout import run_episodes
+    from baselines.bench_implicit import SUITE_NOISE, _noise_success
 
-    env = ChainedTrackingVectorEnv(n, autoreset_mode="Disabled", obs_noise=NOISE)
-    pol = ImplicitFixedTimeExpert.for_env(env, **policy_kwargs)
-    run = run_episodes(pol, env, seed=list(range(seed, seed + n)), record=("t", "e", "u"))
-    p = env.params
-    ok = [summarize(*(run.episode(i)[k] for k in ("t", "e", "u")), u_max=p.u_max, dt=p.dt, T=pol.T,
-                    terminated=run.terminated[i]).success for i in range(n)]
-    return float(np.mean(ok))
+    assert SUITE_NOISE == NOISE
+    return _noise_success(n, seed, **policy_kwargs)[0]
 
 
 def test_observer_settles_under_the_suites_noise_where_the_one_step_estimate_does_not():
