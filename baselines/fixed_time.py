@@ -156,7 +156,7 @@ class FixedTimeExpert(FixedTimeBase):
         self.k2_scales_with_speed = fix if k2_scales_with_speed is None else bool(k2_scales_with_speed)
         self.signed_s2 = fix if signed_s2 is None else bool(signed_s2)
         self.exact_zeta4 = bool(exact_zeta4)
-        from chained_env._fused import resolve_backend
+        from chained_env.jit import resolve_backend
 
         self.backend = resolve_backend(backend)
         self._compiled = _compiled_law_loop() if self.backend == "numba" else None

@@ -607,7 +607,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         self.observer = observer if self.estimate else "none"
         self._kalman = _kalman_gains(self.dt, noise, self.d1max, self.d2max, self.observer_bandwidth) if self.observer == "kalman" else None
         self.snap_time = bool(snap_time)
-        from chained_env._fused import resolve_backend
+        from chained_env.jit import resolve_backend
 
         self.backend = resolve_backend(backend)
         self._solvers = _compiled_solvers() if self.backend == "numba" else None

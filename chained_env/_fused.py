@@ -39,32 +39,12 @@ __all__ = [
     "scalar_step", "state_addresses", "vector_kernel",
 ]
 
-BACKENDS = ("auto", "numba", "numpy")
+from .jit import AVAILABLE, BACKENDS, resolve_backend  # noqa: E402  (the public home of these)
 
-try:  # pragma: no cover - exercised by whichever of the two the environment has
+if AVAILABLE:  # pragma: no cover
     import numba
-
-    AVAILABLE = True
-except ImportError:  # pragma: no cover
+else:  # pragma: no cover
     numba = None
-    AVAILABLE = False
-
-
-def resolve_backend(backend: str | None) -> str:
-    """``"numba"`` or ``"numpy"`` for a requested backend (``None``/``"auto"``: numba when installed,
-    unless the environment variable ``CHAINED_ENV_BACKEND`` says ``numpy``)."""
-    if backend is None:
-        backend = "auto"
-    if backend not in BACKENDS:
-        raise ValueError(f"`backend` must be one of {BACKENDS}, got {backend!r}")
-    if backend == "auto":
-        env = os.environ.get("CHAINED_ENV_BACKEND", "auto")
-        if env not in BACKENDS:
-            raise ValueError(f"environment variable CHAINED_ENV_BACKEND must be one of {BACKENDS}, got {env!r}")
-        backend = env if env != "auto" else ("numba" if AVAILABLE else "numpy")
-    if backend == "numba" and not AVAILABLE:
-        raise ValueError("`backend='numba'` needs numba: pip install 'chained-env[fast]' (or use backend='numpy')")
-    return backend
 
 
 def _sin_cos_py(T, G, r, i, c, q, ns):
