@@ -251,7 +251,7 @@ def _compiled_law_loop():
     """The compiled row loop (built on first use; ``None`` without numba)."""
     global _LAW_LOOP
     if _LAW_LOOP is None:
-        from chained_env import _fused
+        from chained_env import jit as _fused
 
         if not _fused.AVAILABLE:
             return None

@@ -334,7 +334,7 @@ def _compiled_solvers():
     ``None`` without numba)."""
     global _SOLVERS
     if _SOLVERS is None:
-        from chained_env import _fused
+        from chained_env import jit as _fused
 
         if not _fused.AVAILABLE:
             return None
@@ -482,7 +482,7 @@ def _compiled_observer():
     :func:`_observer_predict` (``None`` without numba)."""
     global _OBSERVER
     if _OBSERVER is None:
-        from chained_env import _fused
+        from chained_env import jit as _fused
 
         if not _fused.AVAILABLE:
             return None

@@ -33,21 +33,28 @@ disturbance's own ``integrals``/``value`` through :func:`chained_env.dynamics.zo
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import operator
+import sys
 from typing import Any
 
 import numpy as np
 
+from . import _rng, model
 from .disturbances import Disturbance, SumOfSines, make_disturbance
-from .dynamics import zoh_moments, zoh_step, zoh_update
+from .dynamics import zoh_moments, zoh_step
+from .jit import resolve_backend
+from .model import (
+    OUT_REWARD, OUT_T, REASONS, Consts, Out, State, consts_record, cost, error_terms, finish, sq_norm4, start_state,
+    step_rows, store_rows,
+)
 from .params import EnvParams
 from .references import make_reference
 
 __all__ = [
     "TrackingCore",
-    "FastScalarCore",
     "make_core",
     "RESET_OPTIONS",
     "OBS_NAMES",
@@ -69,8 +76,8 @@ RESET_OPTIONS = ("x0", "e0")
 
 #: Longest time grid that is tabulated (rows = (n_steps + 1) * substeps); beyond it, per-step evaluation.
 TABLE_ROWS_MAX = 1 << 17
-_CHUNK = 64  # grid rows the scalar fast path turns into Python floats at a time
-_REASONS = np.array([None, "error_bound", "non_finite"], dtype=object)  # termination_reason by code
+_MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
+_REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
 _TWO_PI = 2.0 * np.pi
 
 
@@ -98,86 +105,14 @@ def observe(e, x_ref, u_ref, t, low, high, noise=None) -> np.ndarray:
     return np.clip(obs, low, high).astype(np.float32)
 
 
-# -- the reward, written once on components (floats or arrays) ---------------------------------------
+# -- the reward ---------------------------------------------------------------------------------------
 def _cost_constants(params: EnvParams) -> tuple[tuple[float, ...], tuple[float, ...], float, float]:
     """``(scales, w_e, w_u, w_r)`` folding the means and the normalisation of :func:`step_cost`."""
     p = params
     total = p.w_error + p.w_control + p.w_rate
     norm = sum(p.error_weights) * len(p.error_scales)
     w_e = tuple(p.w_error * w / (norm * total) for w in p.error_weights)
-    return tuple(p.error_scales), w_e, p.w_control / (2.0 * total), p.w_rate / (8.0 * total)
-
-
-def _error_terms(ae, scales):
-    """``sum_s ae / (ae + s)`` for ``ae = |e_i|`` (a float, or an array of any shape), in the order of ``scales``.
-
-    With four scales (the default) over one common denominator: one division instead of four (a
-    division costs as much as the rest of a vector step's arithmetic per env). All terms are
-    positive, so nothing cancels: a few ulps from the four-division sum, and no overflow for
-    ``ae <= e_max <= 1e30`` (``EnvParams`` checks the bound).
-    """
-    if len(scales) == 4:
-        s0, s1, s2, s3 = scales
-        b0, b1, b2, b3 = ae + s0, ae + s1, ae + s2, ae + s3
-        b01, b23 = b0 * b1, b2 * b3
-        return ae * ((b0 + b1) * b23 + (b2 + b3) * b01) / (b01 * b23)
-    f = ae / (ae + scales[0])
-    for s in scales[1:]:
-        f = f + ae / (ae + s)
-    return f
-
-
-def _error_terms_indexed(ae, scales):
-    """:func:`_error_terms` for the compiled kernels: the same operations in the same order (so the
-    same bits), the four scales read by index. numba types ``s0, s1, s2, s3 = scales`` for the
-    tuple's real length even in the branch that does not run, so with one, three or five
-    ``error_scales`` the kernels failed to compile (found by tests/test_fuzz.py)."""
-    if len(scales) == 4:
-        k = len(scales) - 4  # (a variable index: typed for any tuple length)
-        s0, s1, s2, s3 = scales[k], scales[k + 1], scales[k + 2], scales[k + 3]
-        b0, b1, b2, b3 = ae + s0, ae + s1, ae + s2, ae + s3
-        b01, b23 = b0 * b1, b2 * b3
-        return ae * ((b0 + b1) * b23 + (b2 + b3) * b01) / (b01 * b23)
-    f = ae / (ae + scales[0])
-    for i in range(1, len(scales)):
-        f = f + ae / (ae + scales[i])
-    return f
-
-
-def _cost(f1, f2, f3, f4, r1, r2, da1, da2, w_e, w_u, w_r):
-    """The per-step cost from the error terms ``f_i``, the ratios ``r = u/u_max`` and ``da = a - a_prev``."""
-    c = f1 * w_e[0] + f2 * w_e[1] + f3 * w_e[2] + f4 * w_e[3] + (r1 * r1 + r2 * r2) * w_u
-    if w_r:
-        c = c + (da1 * da1 + da2 * da2) * w_r
-    return c
-
-
-def _errors(x1, x2, x3, x4, xr1, xr2, xr3, xr4, e_max):
-    """``(e1, e2, e3, e4, ae1, ae2, ae3, ae4, ok)``: the errors, their sizes, and whether all
-    ``|e_i| <= e_max`` (false for NaN). Floats or arrays alike."""
-    e1, e2, e3, e4 = x1 - xr1, x2 - xr2, x3 - xr3, x4 - xr4
-    ae1, ae2, ae3, ae4 = abs(e1), abs(e2), abs(e3), abs(e4)
-    return e1, e2, e3, e4, ae1, ae2, ae3, ae4, (ae1 <= e_max) & (ae2 <= e_max) & (ae3 <= e_max) & (ae4 <= e_max)
-
-
-def _outcome(x1, x2, x3, x4, xr1, xr2, xr3, xr4, a1, a2, ap1, ap2, e_max, costc):
-    """``(e1, e2, e3, e4, ok, r)`` of a step that ended at ``x`` with reference ``x_ref``: the errors
-    and the bound (:func:`_errors`), and the running reward ``r = -cost`` (the caller applies the
-    termination rule where not ``ok``). Floats or arrays alike; the scalar, vector and compiled
-    steps all call this one function."""
-    scales, w_e, w_u, w_r = costc
-    e1, e2, e3, e4, ae1, ae2, ae3, ae4, ok = _errors(x1, x2, x3, x4, xr1, xr2, xr3, xr4, e_max)
-    f1, f2 = _error_terms(ae1, scales), _error_terms(ae2, scales)
-    f3, f4 = _error_terms(ae3, scales), _error_terms(ae4, scales)
-    return e1, e2, e3, e4, ok, -_cost(f1, f2, f3, f4, a1, a2, a1 - ap1, a2 - ap2, w_e, w_u, w_r)
-
-
-def _observed_error(v, lo, hi):
-    """One observed error of a row that broke the bound (a float): NaN to ``hi``, then clipped into
-    ``[lo, hi]``, as :meth:`TrackingCore._error_obs` does on arrays (for the compiled steps)."""
-    v = hi if math.isnan(v) else v
-    v = lo if v < lo else v  # noqa: FURB136 (same as np.clip; one two-way choice per line, which LLVM
-    return hi if v > hi else v  # noqa: FURB136  turns into selects where a nested one stays branches)
+    return tuple(float(v) for v in p.error_scales), w_e, p.w_control / (2.0 * total), p.w_rate / (8.0 * total)
 
 
 def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
@@ -190,10 +125,10 @@ def step_cost(params: EnvParams, e, u, a, a_prev) -> np.ndarray:
     (The envs pass the clipped action for ``u/u_max``, which it is.)
     """
     scales, w_e, w_u, w_r = _cost_constants(params)
-    f = _error_terms(np.abs(np.moveaxis(np.asarray(e, dtype=np.float64), -1, 0)), scales)
+    f = error_terms(np.abs(np.moveaxis(np.asarray(e, dtype=np.float64), -1, 0)), scales)
     r = np.moveaxis(np.asarray(u, dtype=np.float64) / np.asarray(params.u_max), -1, 0)
     da = np.moveaxis(np.asarray(a, dtype=np.float64) - np.asarray(a_prev, dtype=np.float64), -1, 0)
-    return np.asarray(_cost(f[0], f[1], f[2], f[3], r[0], r[1], da[0], da[1], w_e, w_u, w_r))
+    return np.asarray(cost(f, r, da, (w_e, w_u, w_r)))
 
 
 #: Reward of a step taken after the episode ended (terminated or truncated) without ``reset()``:
@@ -383,36 +318,6 @@ class _DisturbanceTable:
         cs = np.stack([np.cos(phase), np.sin(phase)])  # (2, m, 2, ns)
         return np.ascontiguousarray(cs.transpose(0, 2, 3, 1).reshape(4 * self.ns, phase.shape[0]))
 
-    def combine(self, T: np.ndarray, G: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(M1 (4, m), M2 (4, m), P (m,))`` from table columns ``T (C, m)`` and coefficients ``G (4 ns, m)``.
-
-        ``G`` broadcasts against ``T``'s columns, so it may be ``(4 ns, 1)`` (one env, many rows).
-        """
-        if self.mode == "fixed":
-            return T[0:4], T[4:8], T[8]
-        ns = self.ns
-        S, C = T.reshape(2, 2, ns, -1)
-        cp, sp = G.reshape(2, 2, ns, -1)
-        s0 = S * cp + C * sp  # sin theta(t0), (channel, sinusoid, m)
-        c0 = C * cp - S * sp
-        lin = s0[:, 0, None] * self.alpha[:, 0] + c0[:, 0, None] * self.beta[:, 0]
-        for q in range(1, ns):
-            lin = lin + s0[:, q, None] * self.alpha[:, q] + c0[:, q, None] * self.beta[:, q]
-        p = None
-        for q in range(ns):
-            s1, c1 = s0[0, q], c0[0, q]
-            for r in range(ns):
-                s2, c2 = s0[1, r], c0[1, r]
-                qq = self.Q[q, r]
-                term = s1 * (s2 * qq[0] + c2 * qq[1]) + c1 * (s2 * qq[2] + c2 * qq[3])
-                p = term if p is None else p + term
-        return lin[0], lin[1], p
-
-    def rows(self, r: np.ndarray, G: np.ndarray | None):
-        """Moments at grid rows ``r (m,)`` (all inside the table)."""
-        return self.combine(self.T.take(r, axis=1), G)
-
-
 def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:
     """``(9, m)``: ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of ``sig`` for sub-periods ``[t0, t0 + h]``."""
     with np.errstate(all="ignore"):  # a diverging user signal is the env's to report, not the table's
@@ -421,30 +326,45 @@ def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:
     return np.stack([i[..., 0], j[..., 0], k[..., 0], d[..., 0], i[..., 1], j[..., 1], k[..., 1], d[..., 1], p])
 
 
-def _sq_norm4(z0, z1, z2, z3):
-    """``|z|^2`` of a 4-vector, summed left to right (floats or arrays alike). Not ``z.dot(z)``: BLAS
-    may fuse or reorder it, which would make the initial states depend on the machine's BLAS."""
-    return ((z0 * z0 + z1 * z1) + z2 * z2) + z3 * z3
 
 
-def _radius_exponent(lo, span, u):
-    """``log r = lo + span u`` of a log-uniform radius from a uniform ``u`` (floats or arrays; the
-    compiled reset draws call it too)."""
-    return lo + span * u
+class _Recycler:
+    """Output buffers handed out again only once no caller holds them (nor any view of them).
 
+    A step's returned arrays are views of a few blocks; a block comes back into use when its
+    reference count is what it was when made (only this pool holds it). So returned arrays are
+    never overwritten while anyone holds them, and a loop that drops last step's outputs gets them
+    back without allocating (fresh memory costs page faults on every step: at N = 4096 more than
+    the compiled step itself)."""
 
-def _start(x0_ref, z, norm, r, scale):
-    """Random initial state ``x0_ref + r (z / |z|) e0_scale``: floats or broadcastable arrays."""
-    return x0_ref + r * (z / norm) * scale
+    def __init__(self, make, keep: int = 4):
+        self._make, self._keep, self._items = make, keep, []
+
+    def __getstate__(self):  # a copy starts with buffers of its own (the caller may hold the original's)
+        return {"_make": self._make, "_keep": self._keep, "_items": []}
+
+    @staticmethod
+    def _refs(owners) -> tuple[int, ...]:
+        return tuple(sys.getrefcount(a) for a in owners)
+
+    def take(self):
+        for item, owners, base in self._items:
+            if self._refs(owners) == base:
+                return item
+        item, owners = self._make()
+        if len(self._items) < self._keep:
+            self._items.append((item, owners, self._refs(owners)))
+        return item
 
 
 class TrackingCore:
-    """State and step of a batch of chained-form tracking envs (numpy, component-major).
+    """State and step of a batch of chained-form tracking envs, on the model of :mod:`chained_env.model`.
 
     :param params: the env parameters (validated).
     :param batch_shape: ``()`` for one env, ``(n,)`` for ``n`` envs.
-    :param backend: ``"auto"`` (default: numba when installed), ``"numba"`` or ``"numpy"``: how a
-        batched, tabulated step runs (:mod:`chained_env._fused`; both give bitwise the same numbers).
+    :param backend: ``"auto"`` (default: numba when installed), ``"numba"`` or ``"numpy"``: which
+        executor runs a tabulated step (:func:`chained_env.model.step_envs` or
+        :func:`chained_env.model.step_rows`; bitwise the same numbers).
 
     State: ``x`` (plant state, ``batch + (4,)``; a view of the component-major ``X (4, n)``),
     ``k`` (steps since reset), ``a_prev`` (last clipped actions), ``disturbance`` (the realised
@@ -457,6 +377,7 @@ class TrackingCore:
         self.batch_shape = tuple(int(v) for v in batch_shape)
         if len(self.batch_shape) > 1 or (self.batch_shape and self.batch_shape[0] < 1):
             raise ValueError(f"`batch_shape` must be () or (n,) with n >= 1, got {batch_shape!r}")
+        numba_wanted = resolve_backend(backend) == "numba"  # (validates the argument)
         self._single = self.batch_shape == ()
         self._n = n = 1 if self._single else self.batch_shape[0]
         self.reference = make_reference(p.reference)
@@ -470,55 +391,93 @@ class TrackingCore:
         low[-1] = 0.0
         self.obs_high, self.obs_low = high, low
         self._low, self._high = low.astype(np.float64), high.astype(np.float64)
-        self._e_hi, self._e_lo = float(self._high[0]), float(self._low[0])  # the observed errors' bounds
         self._noise = np.asarray(p.obs_noise) if any(p.obs_noise) else None
         self.x0_ref = self.reference.state(0.0)
 
         self._ref = _ReferenceTable(self.reference, p.dt, self.n_steps + 1, self._low, self._high)
-        self._dist = _DisturbanceTable(self.disturbance_spec, p.dt, p.substeps, self.n_steps + 1, p.integrator)
-        self._costc = _cost_constants(p)
-        h = p.dt / p.substeps
-        self._hc = (h, 0.5 * h * h, h * h * h / 3.0)
+        self._dist = d = _DisturbanceTable(self.disturbance_spec, p.dt, p.substeps, self.n_steps + 1, p.integrator)
         self._umax_col = self.u_max[:, None]
-        phases = self._dist.mode == "phases"
-        self._n_phase_draws = 2 * self._dist.ns if phases and self.disturbance_spec.phase is None else 0
-        # Coefficients that no reset changes: the first table rows of an episode can be kept.
-        self._fixed_coefficients = self._dist.mode == "fixed" or (phases and not self._n_phase_draws)
+        phases = d.mode == "phases"
+        self._n_phase_draws = 2 * d.ns if phases and self.disturbance_spec.phase is None else 0
         self._log_e0_norm = tuple(float(v) for v in np.log(p.e0_norm))
         self._e0_scale = np.asarray(p.e0_scale)
+        self.tabulated = d.mode is not None and bool(self._ref.n_rows)
+        self.consts, self._tabs = self._model_constants()
 
-        self.X = np.zeros((4, n))
-        self._k = np.zeros(n, dtype=np.int64)
-        self.A_prev = np.zeros((2, n))
-        if self._dist.mode == "phases":
-            self._phase = np.zeros((n, 2, self._dist.ns))
+        self._state = st = State.empty(n, 4 * d.ns if phases else 0)
+        self.X, self.A_prev, self._k = st.X, st.A_prev, st.K  # views of the state blocks (updated in place)
+        if phases:
+            self._phase = np.zeros((n, 2, d.ns))
             if not self._n_phase_draws:
                 self._phase[:] = self.disturbance_spec._p
-            self._G = self._dist.coefficients(self._phase)
+            self._G = st.G
+            self._G[:] = d.coefficients(self._phase)
         else:
             self._phase = self._G = None
         self._realized: Disturbance | None = None  # generic path: the batched realisation
         self._realized_single: Disturbance | None = None
-        from . import _fused
-
-        self._numba = _fused.resolve_backend(backend) == "numba"  # (validates the argument)
-        self._fused = None
         self._addr_keep = self._addrs = None
-        self._k_bound = 0  # an upper bound of max(k) (the compiled step's table check)
+        self._k_bound = 0  # an upper bound of max(k) (the tables' bound check)
         self.done_rows = np.zeros(0, dtype=np.int64)  # the envs whose episode the last step ended
-        if self._numba and not self._single and self._dist.mode is not None and self._ref.n_rows and self._noise is None:
-            self._fused = self._fused_constants()
-            self._reset_kernels = (_fused.draw_resets, _fused.reset_fill)
-        self.backend = "numba" if self._fused is not None else "numpy"
+        self._outs = _Recycler(functools.partial(_out_and_owners, n))
+        self._reasons = _Recycler(functools.partial(_reason_and_owner, n))
+        self._kernel = None
+        if numba_wanted and self.tabulated and self._noise is None and model.step_envs is not None:
+            self._kernel = model.step_envs
+            self._rec = consts_record(self.consts, static=p.substeps * max(self.consts.ns, 1) <= _MAX_UNROLL)
+            self._Tg = np.empty((p.substeps, self.consts.C, n))  # the kernel's scratch (each env's table rows)
+            self._ones = np.ones(n, dtype=np.uint8)
+            self._zeros_u8 = np.zeros(n, dtype=np.uint8)
+            self._zero_actions = np.zeros(2 * n)
+        self.backend = "numba" if self._kernel is not None else "numpy"
+
+    def _model_constants(self) -> tuple[Consts, np.ndarray]:
+        """The :class:`chained_env.model.Consts` of this configuration and its flat tables."""
+        p, d, ref = self.params, self._dist, self._ref
+        scales, w_e, w_u, w_r = _cost_constants(p)
+        h = p.dt / p.substeps
+        parts, offsets = [], {}
+
+        def put(name, a):
+            offsets[name] = sum(x.size for x in parts)
+            parts.append(np.ascontiguousarray(a, dtype=np.float64).reshape(-1))
+
+        mode, ns, C, n_T, n_R = -1, 0, 0, 0, 0
+        if self.tabulated:
+            mode = 0 if d.mode == "fixed" else 1
+            ns = 0 if mode == 0 else d.ns
+            C, n_T = d.T.shape
+            put("T", d.T.T)
+            put("alpha", d.alpha[..., 0] if mode else np.zeros(0))
+            put("beta", d.beta[..., 0] if mode else np.zeros(0))
+            put("Q", d.Q if mode else np.zeros(0))
+            put("R", np.concatenate([ref.R[:4], ref.RO.astype(np.float64)]).T)
+            n_R = ref.n_rows
+        consts = Consts(
+            dt=float(p.dt), h=h, h2_2=0.5 * h * h, h3_3=h * h * h / 3.0, u_max=tuple(float(v) for v in p.u_max),
+            e_max=float(p.e_max), e_lo=float(self._low[0]), e_hi=float(self._high[0]), n_steps=int(self.n_steps),
+            scales=scales, w_e=tuple(float(v) for v in w_e), w_u=float(w_u), w_r=float(w_r), mode=mode, S=int(p.substeps),
+            ns=ns, C=int(C), off_T=offsets.get("T", 0), n_T=int(n_T), off_alpha=offsets.get("alpha", 0),
+            off_beta=offsets.get("beta", 0), off_Q=offsets.get("Q", 0), off_R=offsets.get("R", 0), n_R=int(n_R),
+        )
+        return consts, (np.concatenate(parts) if parts else np.zeros(0))
 
     def __getstate__(self) -> dict[str, Any]:
         # The compiled resets keep the raw memory addresses of the generators' PCG64 states; they
         # are valid for those objects in this process only. A copy or an unpickled core that kept
         # them drew from (and advanced) the original's generators, or from freed memory (a
-        # segfault, found by tests/test_fuzz.py): drop them, they are looked up again.
+        # segfault, found by tests/test_fuzz.py): drop them, they are looked up again. The output
+        # pools hold what a copy's caller may still use: a copy starts with its own.
         state = self.__dict__.copy()
         state["_addr_keep"] = state["_addrs"] = None
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        st = self._state  # (the views must see the copied blocks)
+        self.X, self.A_prev, self._k = st.X, st.A_prev, st.K
+        if self._G is not None:
+            self._G = st.G
 
     # -- public state ----------------------------------------------------------------------------
     @property
@@ -590,7 +549,7 @@ class TrackingCore:
     def _radius(self, u):
         """Log-uniform radius in ``e0_norm`` from uniforms ``u`` (as ``exp(rng.uniform(log lo, log hi))``)."""
         lo, hi = self._log_e0_norm
-        return np.exp(_radius_exponent(lo, hi - lo, u))
+        return np.exp(lo + (hi - lo) * u)
 
     def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None) -> np.ndarray:
         """Draw (or read from ``options``) one env's initial plant state; validates the options."""
@@ -600,7 +559,7 @@ class TrackingCore:
         if self.params.x0 is not None:
             return np.array(self.params.x0, dtype=np.float64)
         z = rng.standard_normal(4)
-        return _start(self.x0_ref, z, math.sqrt(_sq_norm4(*z.tolist())), self._radius(rng.random()), self._e0_scale)
+        return start_state(self.x0_ref, z, math.sqrt(sq_norm4(*z.tolist())), self._radius(rng.random()), self._e0_scale)
 
     def _draw_starts(self, rows, rngs, options):
         """Initial states ``(m, 4)``, phases ``(m, 2, ns)`` (or ``None``) and generic realisations for ``rows``.
@@ -630,8 +589,8 @@ class TrackingCore:
         if start is not None:
             x0 = np.broadcast_to(start, (m, 4))
         elif random_start:
-            norm = np.sqrt(_sq_norm4(z[:, 0], z[:, 1], z[:, 2], z[:, 3]))
-            x0 = _start(self.x0_ref, z, norm[:, None], self._radius(w[:, :1]), self._e0_scale)
+            norm = np.sqrt(sq_norm4(z[:, 0], z[:, 1], z[:, 2], z[:, 3]))
+            x0 = start_state(self.x0_ref, z, norm[:, None], self._radius(w[:, :1]), self._e0_scale)
         else:
             x0 = np.broadcast_to(np.asarray(p.x0, dtype=np.float64), (m, 4))
         phase = (_TWO_PI * w[:, int(random_start):]).reshape(m, 2, -1) if self._n_phase_draws else None
@@ -646,9 +605,7 @@ class TrackingCore:
             return self._addrs[rows]
         get = operator.itemgetter(*rows.tolist(), rows[0])  # always a tuple (C loops; compares by identity first)
         if keep is None or len(keep) != len(rngs) or get(rngs) != get(keep):
-            from ._fused import state_addresses
-
-            addrs = state_addresses(rngs)
+            addrs = _rng.state_addresses(rngs)
             if addrs is None:
                 return None
             # The tuple keeps the states alive (and is the vector env's own object when it passes one).
@@ -661,18 +618,18 @@ class TrackingCore:
         addrs = self._state_addresses(rngs, rows)
         if addrs is None:
             return False
-        draw_resets, reset_fill = self._reset_kernels
         lo, hi = self._log_e0_norm
-        z, w = draw_resets(addrs, 4, 1 + self._n_phase_draws, lo, hi - lo)
+        z, w = _rng.draw_resets(addrs, 4, 1 + self._n_phase_draws, lo, hi - lo)
         rad = np.exp(w[0])  # (= self._radius of the uniforms: the kernel has made them exponents)
         ph = w[1:]
         if self._n_phase_draws:
             cp, sp = np.cos(ph), np.sin(ph)
-            phase, G = self._phase, self._G
+            phase = self._phase
         else:
             cp = sp = ph
-            phase, G = np.zeros((1, 1, 1)), np.zeros((1, 1))
-        reset_fill(rows, z, rad, ph, cp, sp, self.x0_ref, self._e0_scale, self.X, self._k, self.A_prev, phase, G)
+            phase = np.zeros((1, 1, 1))
+        st = self._state
+        model.reset_fill(rows, (z, rad, ph, cp, sp), (self.x0_ref, self._e0_scale), st.block, st.ints, phase)
         return True
 
     def reset_rows(self, rows, rngs, options=None) -> None:
@@ -680,7 +637,7 @@ class TrackingCore:
         if self._single:
             rows, rngs = [0], [rngs]
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
-        if self._fused is not None and not options and self.params.x0 is None and self._reset_compiled(rows, rngs):
+        if self._kernel is not None and not options and self.params.x0 is None and self._reset_compiled(rows, rngs):
             return
         x0, phase, realized = self._draw_starts(rows, rngs, options)
         self.X[:, rows] = x0.T
@@ -695,165 +652,128 @@ class TrackingCore:
             self._realized = self.disturbance_spec.stack_rows(self._realized, rows, realized, (self._n,))
 
     # -- observe ---------------------------------------------------------------------------------
-    def _draw_noise(self, rngs, rows: np.ndarray, draw) -> np.ndarray | None:
-        """Observation noise ``(4, m)`` for ``rows``; only the envs in ``draw`` (indices) draw it."""
+    def _draw_noise(self, rngs, draw) -> np.ndarray | None:
+        """Observation noise ``(4, n)``; only the envs in ``draw`` (indices) draw it."""
         if self._noise is None:
             return None
-        noise = np.zeros((4, len(rows)))
+        noise = np.zeros((4, self._n))
         if self._single:
             rngs = [rngs]
-        pos = {int(i): j for j, i in enumerate(rows)}
         for i in draw:
-            noise[:, pos[int(i)]] = self._noise * rngs[i].standard_normal(4)
+            noise[:, int(i)] = self._noise * rngs[i].standard_normal(4)
         return noise
 
-    def _error_obs(self, E: np.ndarray, noise, cols=None) -> np.ndarray:
-        """The observed errors: ``E (+ noise)``, NaN/inf to the bounds and clipped (as :func:`observe`)."""
-        eo = E if noise is None else E + noise
-        if cols is not None:
-            eo = eo[:, cols]
-        hi, lo = self._high[0], self._low[0]
-        # = clip(nan_to_num(eo, nan=hi, posinf=hi, neginf=-hi), lo, hi), with lo = -hi
-        return np.minimum(np.maximum(np.where(np.isnan(eo), hi, eo), lo), hi)
-
-    def _observe_rows(self, rows, rngs, noise_rows=None):
-        k = self._k if rows is None else self._k[rows]
-        X = self.X if rows is None else self.X[:, rows]
-        idx = np.arange(self._n) if rows is None else np.asarray(rows)
-        R, RO = self._ref.rows(k)
-        with np.errstate(all="ignore"):
-            E = X - R[:4]
-        noise = self._draw_noise(rngs, idx, idx if noise_rows is None else noise_rows)
-        O = np.empty((9, len(k)), dtype=np.float32)
-        O[:4] = self._error_obs(E, noise)
-        O[4:] = RO
-        info = {"t": k * self.params.dt, "x": X.T.copy(), "x_ref": R[:4].T, "e": E.T}
-        return O.T, info
-
     def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Observation and info (``t, x, x_ref, e``) of the current state.
+        """Observation and info of the current state: a step that holds every env (so the same
+        function computes it): ``t, x, x_ref, e``, ``u = 0``, ``d`` (the disturbance now) and
+        ``termination_reason`` ``None``.
 
         With observation noise, only the envs in ``noise_rows`` (default: all) draw it, each from its
         own generator; the others are observed without noise (their rows are to be overwritten).
         """
-        obs, info = self._observe_rows(None, rngs, noise_rows)
-        if self._single:
-            return obs[0], {k: (v[0] if k != "t" else float(v[0])) for k, v in info.items()}
-        return obs, info
+        out = None
+        if self._kernel is not None and self._in_tables(self._zeros_u8):
+            out, _ = self._run_kernel(self._zero_actions, self._zeros_u8)
+        if out is None:
+            out = self._run_numpy(np.zeros((2, self._n)), np.zeros(self._n, dtype=bool), rngs, noise_rows)
+        self.done_rows = np.zeros(0, dtype=np.int64)
+        return self._outputs(out, 0)[0::4]
 
     def observe_rows(self, rows, rngs) -> tuple[np.ndarray, dict[str, Any]]:
         """Observation ``(m, 9)`` and info of the envs at ``rows`` only (each draws its own noise)."""
-        return self._observe_rows(np.asarray(rows, dtype=np.int64), rngs)
+        rows = np.asarray(rows, dtype=np.int64)
+        obs, info = self.observe(rngs, rows)
+        return obs[rows], {k: v[rows] for k, v in info.items() if k in ("t", "x", "x_ref", "e")}
 
     def disturbance_now(self) -> np.ndarray:
         """The disturbance at each env's current time, ``batch + (2,)``."""
-        S = self.params.substeps
-        if self._dist.mode is not None and self._k.max() * S < self._dist.n_rows:
-            m1, m2, _ = self._dist.rows(self._k * S, self._G)
-            D = np.stack([m1[3], m2[3]])
-        else:
-            D = self._batched_disturbance().value(self._k * self.params.dt).T
-        return D[:, 0].copy() if self._single else D.T
+        return self.observe()[1]["d"].copy()
 
     # -- step ------------------------------------------------------------------------------------
-    def _advance(self, U: np.ndarray, active: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``(X_next (4, n), d (2, n))``: one control period with ``U (2, n)`` held, ``d`` at its start.
+    def _in_tables(self, active=None) -> bool:
+        """Whether this step reads inside the tables: every env's disturbance rows at its step count,
+        and the reference at its new one (held envs keep theirs). ``_k_bound`` is refreshed when near."""
+        S = self.params.substeps
+        kmax = self._k_bound + 1
+        if kmax < self._ref.n_rows and kmax * S <= self._dist.n_rows:
+            return True
+        self._k_bound = k0 = int(self._k.max())
+        kn = k0 + 1 if active is None else int((self._k + active).max())
+        return kn < self._ref.n_rows and (k0 + 1) * S <= self._dist.n_rows
 
-        Envs where ``active`` is false are computed from time 0 (their result is discarded), so a
-        held env past the tables (ended at the horizon) does not send the others off them.
-        """
-        p = self.params
-        S, k0, X = p.substeps, self._k, self.X
-        if active is not None:
-            k0 = np.where(active, k0, 0)
-        if self._dist.mode is not None and (int(k0.max()) + 1) * S <= self._dist.n_rows:
-            h, h2_2, h3_3 = self._hc
-            x1, x2, x3, x4 = X
-            u1, u2 = U
-            base = k0 * S if S > 1 else k0
-            for j in range(S):
-                m1, m2, pp = self._dist.rows(base + j if j else base, self._G)
-                if j == 0:
-                    d = np.stack([m1[3], m2[3]])
-                x1, x2, x3, x4 = zoh_update(
-                    x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m1[0], m2[0], m1[1], m2[1], m1[2], m2[2], pp
-                )
-            return np.stack([x1, x2, x3, x4]), d
+    def _run_kernel(self, flat: np.ndarray, act: np.ndarray):
+        """One compiled step (:func:`chained_env.model.step_envs`); ``(out, n_done)``, ``out`` ``None``
+        on a non-finite action (nothing changed)."""
+        out = self._outs.take()
+        st = self._state
+        bad, ended, k_max, n_done = self._kernel(self._rec, self._tabs, st.block, st.ints, flat, act, out.f, out.obs, out.flags, self._Tg)
+        if bad:
+            return None, 0
+        self._k_bound = k_max
+        return out, n_done
+
+    def _run_numpy(self, A: np.ndarray, active, rngs, noise_rows) -> Out:
+        """One step with numpy (:func:`chained_env.model.step_rows` inside the tables, else the
+        generic plant :func:`chained_env.dynamics.zoh_step` and :func:`chained_env.model.finish`)."""
+        p, n, st = self.params, self._n, self._state
+        out = self._outs.take()
+        noise = self._draw_noise(rngs, range(n) if noise_rows is None else noise_rows)
+        nz = None if noise is None else (noise[0], noise[1], noise[2], noise[3])
+        held = active is not None and not active.any()
+        if self.tabulated and self._in_tables(active):
+            step_rows(self.consts, self._tabs, st, A, active, out, nz)
+            self._k_bound = int(self._k.max())
+            return out
+        k0 = self._k
+        kn = k0 + 1 if active is None else k0 + active
+        U = A * self._umax_col
         dist = self._batched_disturbance()
-        t0 = k0 * p.dt
-        d = dist.value(t0).T
-        return zoh_step(X.T, U.T, t0, p.dt, dist, S, p.integrator).T, d
+        with np.errstate(all="ignore"):
+            t0 = k0 * p.dt
+            D = dist.value(t0).T
+            Y = self.X if held else zoh_step(self.X.T, U.T, t0, p.dt, dist, p.substeps, p.integrator).T
+            R, RO = self._ref.rows(kn)
+            go = True if active is None else active
+            x = (self.X[0], self.X[1], self.X[2], self.X[3])
+            res = finish(self.consts, x, tuple(Y), (D[0], D[1]), ((A[0], A[1]), (self.A_prev[0], self.A_prev[1]), (U[0], U[1])),
+                         (R[0], R[1], R[2], R[3]), kn, go, nz)
+        out.t[:] = kn * p.dt
+        out.x_ref[:] = R[:4]
+        out.obs[4:] = RO
+        self._k[:] = kn
+        store_rows(st, out, res, slice(None))
+        self._k_bound = int(self._k.max())
+        return out
 
-    def _table_constants(self) -> tuple:
-        """``(mode, G, alpha, beta, Q, costc)`` of the compiled steps (vector and scalar)."""
-        d = self._dist
-        if d.mode == "fixed":
-            mode, G, alpha, beta, Q = 0, np.zeros((1, 1)), np.zeros((2, 1, 4, 1)), np.zeros((2, 1, 4, 1)), np.zeros((1, 1, 4))
-        else:
-            mode, G, alpha, beta, Q = 1, None, d.alpha, d.beta, d.Q
-        scales, w_e, w_u, w_r = self._costc
-        costc = (tuple(float(v) for v in scales), tuple(float(v) for v in w_e), float(w_u), float(w_r))
-        return mode, G, alpha, beta, Q, costc
+    def _reason_array(self, out: Out, rows: np.ndarray) -> np.ndarray:
+        """``termination_reason`` (object array, ``None`` but where terminated), from a pool."""
+        slot = self._reasons.take()  # [array, the rows it holds a reason at]
+        reason, old = slot
+        if len(old):
+            reason[old] = None
+        if len(rows):
+            why = out.flags[2].take(rows)
+            rows = rows[why != 0]
+            reason[rows] = _REASONS[why[why != 0]]
+        slot[1] = rows
+        return reason
 
-    def _fused_constants(self) -> tuple:
-        """What :meth:`_step_fused` passes besides the state: the table constants, the kernel for this
-        configuration, its scratch and the tables row-major."""
-        from ._fused import vector_kernel
-
-        mode, G, alpha, beta, Q, costc = self._table_constants()
-        p, d = self.params, self._dist
-        ones = np.ones(self._n, dtype=np.uint8)
-        Tg = np.empty((d.T.shape[0], p.substeps * self._n))  # the kernel's scratch (each env's table columns)
-        # The tables row-major for the kernel's gathers (an env reads a record, not a column of rows).
-        Tr = np.ascontiguousarray(d.T.T)
-        Rr = np.ascontiguousarray(np.concatenate([self._ref.R[:4], self._ref.RO.astype(np.float64)]).T)
-        return (
-            mode, G, alpha, beta, Q, costc, ones, float(p.dt), float(p.e_max),
-            vector_kernel(mode, p.substeps, alpha.shape[1]), (self._e_lo, self._e_hi), Tg, Tr, Rr,
-        )
-
-    def _step_fused(self, action, active):
-        """:meth:`step` as one compiled pass (:func:`chained_env._fused.vector_kernel`); ``None`` when
-        it does not apply (action not a float array of the right shape, times past the tables)."""
-        if not (type(action) is np.ndarray and action.dtype.kind == "f" and action.shape == (self._n, 2)):
-            return None
-        n, d, S = self._n, self._dist, self.params.substeps
-        kmax = self._k_bound + 1  # an upper bound of the step counts after this step
-        if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
-            self._k_bound = int(self._k.max())
-            kmax = self._k_bound + 1
-            if kmax >= self._ref.n_rows or kmax * S > d.n_rows:
-                return None
-        mode, G, alpha, beta, Q, costc, ones, dt, e_max, vector_step, e_bounds, Tg, Tr, Rr = self._fused
-        if active is None:
-            act = ones
-        elif active.dtype == bool and active.flags.c_contiguous:
-            act = active.view(np.uint8)
-        else:
-            act = np.ascontiguousarray(active, dtype=np.uint8)
-        Xn, Kn, A = np.empty((4, n)), np.empty(n, dtype=np.int64), np.empty((2, n))
-        # the outputs component-major, as the numpy path's (obs, x_ref, e, u, d: transposed views)
-        O, reward = np.empty((9, n), dtype=np.float32), np.empty(n)
-        terminated, truncated, why = np.empty(n, dtype=bool), np.empty(n, dtype=bool), np.empty(n, dtype=np.uint8)
-        t, x, x_ref, e = np.empty(n), np.empty((4, n)), np.empty((4, n)), np.empty((4, n))
-        u, dd, rows = np.empty((2, n)), np.empty((2, n)), np.empty(n, dtype=np.int64)
-        bad_actions, ended, self._k_bound, n_done = vector_step(
-            self.X, self._k, self.A_prev, np.ascontiguousarray(action, dtype=np.float64).reshape(-1), act, mode, S,
-            Tr, Tg, self._G if G is None else G, alpha, beta, Q, Rr, self._hc, dt,
-            self.u_max, e_max, e_bounds, self.n_steps, costc, Xn, Kn, A, O, reward, terminated, truncated, why, t, x,
-            x_ref, e, u, dd, rows,
-        )
-        if bad_actions:
-            self._k_bound = int(self._k.max())
-            check_action(action, self.batch_shape)  # raises with the usual message
-        # (the kernel has clipped the observed errors of the ended envs, and coded their reasons)
-        reason = np.empty(n, dtype=object)  # all None
-        self.done_rows = rows = rows[:n_done]
-        if ended:
-            reason[rows] = _REASONS[why[rows]]  # (None for the truncated)
-        self.X, self._k, self.A_prev = Xn, Kn, A
-        info = {"t": t, "x": x.T, "x_ref": x_ref.T, "e": e.T, "u": u.T, "d": dd.T, "termination_reason": reason}
-        return O.T, reward, terminated, truncated, info
+    def _outputs(self, out: Out, n_done: int):
+        """The returned ``obs, reward, terminated, truncated, info`` (new views of ``out``'s blocks)."""
+        f, flags = out.f, out.flags
+        if self._single:
+            why = int(flags[2, 0])
+            info = {
+                "t": float(f[OUT_T, 0]), "x": f[1:5, 0], "x_ref": f[5:9, 0], "e": f[9:13, 0], "u": f[13:15, 0],
+                "d": f[15:17, 0], "termination_reason": _REASONS[why],
+            }
+            return out.obs[:, 0], float(f[OUT_REWARD, 0]), bool(flags[0, 0]), bool(flags[1, 0]), info
+        reason = self._reason_array(out, self.done_rows)
+        info = {
+            "t": f[OUT_T], "x": f[1:5].T, "x_ref": f[5:9].T, "e": f[9:13].T, "u": f[13:15].T, "d": f[15:17].T,
+            "termination_reason": reason,
+        }
+        return out.obs.T, f[OUT_REWARD], flags[0].view(np.bool_), flags[1].view(np.bool_), info
 
     def step(self, action, rngs=None, active=None, noise_rows=None):
         """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info``.
@@ -864,325 +784,47 @@ class TrackingCore:
         their outputs are the reset observation, reward 0, no flags, ``u = 0`` and no reason.
         With observation noise, only the envs in ``noise_rows`` (indices; default all) draw it (the
         vector env's held, ended envs draw none: their outputs are replaced).
+        The returned arrays are views of buffers that are reused only once nothing refers to them.
         """
-        if self._fused is not None:
-            out = self._step_fused(action, active)
-            if out is not None:
-                return out
-        p = self.params
-        n = self._n
+        if self._kernel is not None and type(action) is np.ndarray and action.dtype.kind == "f" and self._in_tables(active):
+            if action.shape == self._action_shape:
+                flat = action if action.dtype is _F64 else action.astype(np.float64)
+                flat = flat.reshape(-1) if flat.flags.c_contiguous else np.ascontiguousarray(flat).reshape(-1)
+                if active is None:
+                    act = self._ones
+                elif active.dtype == bool and active.flags.c_contiguous:
+                    act = active.view(np.uint8)
+                else:
+                    act = np.ascontiguousarray(active, dtype=np.uint8)
+                out, n_done = self._run_kernel(flat, act)
+                if out is None:
+                    check_action(action, self.batch_shape)  # raises with the usual message
+                if not self._single:
+                    self.done_rows = self._state.ints[1, :n_done].copy()
+                return self._outputs(out, n_done)
         a = check_action(action, self.batch_shape)
-        A = np.ascontiguousarray(a.reshape(n, 2).T)
-        U = A * self._umax_col
-        with np.errstate(all="ignore"):
-            Xn, D = self._advance(U, active)
-            if active is None:
-                kn = self._k + 1
-            else:
-                Xn = np.where(active, Xn, self.X)
-                kn = self._k + active
-            O = np.empty((9, n), dtype=np.float32)
-            x_ref = self._ref.step_rows(kn, O[4:])
-            *e, ok, reward = _outcome(*Xn, *x_ref, A[0], A[1], self.A_prev[0], self.A_prev[1], p.e_max, self._costc)
-            E = np.stack(e)
-            all_ok = bool(ok.all())
-        noise = self._draw_noise(rngs, np.arange(n), range(n) if noise_rows is None else noise_rows)
-        if noise is None:
-            with np.errstate(over="ignore"):  # rows beyond the bound overflow float32 here; redone below
-                O[:4] = E
-        else:
-            O[:4] = self._error_obs(E, noise)
-        truncated = kn >= self.n_steps
-        reason = np.empty(n, dtype=object)  # all None
-        if all_ok:
-            terminated = np.zeros(n, dtype=bool)
-        else:
-            terminated = ~ok
-            bad = np.flatnonzero(terminated)
-            if noise is None:
-                O[:4, bad] = self._error_obs(E, None, bad)
-            # Ending never pays: the worst per-step cost (1) for this and every remaining step.
-            reward[bad] = -(1.0 + self.n_steps - kn[bad])
-            truncated[bad] = False
-            reason[bad] = np.where(np.isfinite(Xn[:, bad]).all(axis=0), "error_bound", "non_finite")
-        self.X, self._k = Xn, kn
-        self._k_bound += 1  # (a step adds at most one to any k)
-        self.A_prev = A if active is None else np.where(active, A, self.A_prev)
-        info = {"t": kn * p.dt, "x": Xn.T.copy(), "x_ref": x_ref.T, "e": E.T, "u": U.T, "d": D.T, "termination_reason": reason}
-        if active is not None and not active.all():  # held envs (just reset): as the compiled step reports them
-            held = ~active
-            info["u"][held] = 0.0  # (a view of this step's U)
-            reason[held] = None
-            reward[held] = 0.0
-            terminated[held] = False
-            truncated[held] = False
-        obs = O.T
-        self.done_rows = np.flatnonzero(terminated | truncated)
-        if self._single:
-            info = {k: v[0] for k, v in info.items()}
-            info["t"] = float(info["t"])
-            return obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
-        return obs, reward, terminated, truncated, info
-
-
-class FastScalarCore(TrackingCore):
-    """One env on Python floats: the same tables and the same kernels as :class:`TrackingCore`.
-
-    numpy spends about a microsecond per call on tiny arrays, which is most of a scalar step; this
-    core runs :func:`chained_env.dynamics.zoh_update` and :func:`_outcome` on floats instead and
-    reads the tables a chunk of rows at a time. Same IEEE operations in the same order: its outputs
-    equal the batched core's bitwise (tests/test_speed_paths.py). With the numba backend (and no
-    observation noise) a step is one call of :func:`chained_env._fused.scalar_step` on the full
-    tables instead, again bitwise equal (tests/test_fused.py). Used by the scalar env whenever
-    :func:`make_core` finds the configuration tabulated.
-    """
-
-    def __init__(self, params: EnvParams, backend: str | None = "auto"):
-        super().__init__(params, (), backend)
-        if self._dist.mode is None or not self._ref.n_rows:
-            raise ValueError("FastScalarCore needs a tabulated configuration; use make_core(params)")
-        p = self.params
-        self._xs = (0.0, 0.0, 0.0, 0.0)
-        self._kk = 0
-        self._ap = (0.0, 0.0)
-        self._gcol = None
-        self._chunk = None  # compiled fill of moment rows (numba backend)
-        self._sstep = None  # compiled step (chained_env._fused.scalar_step), numba backend without noise
-        if self._numba:
-            from . import _fused
-
-            self.backend = "numba"
-            d = self._dist
-            self._chunk = _fused.moment_chunk
-            if self._noise is None:
-                self._sstep = _fused.scalar_step
-                mode, G, alpha, beta, Q, costc = self._table_constants()
-                self._gcol = G  # a placeholder for a fixed table (its combine ignores it); sines: set below
-                self._s_tables = (mode, p.substeps, d.T, alpha, beta, Q, self._ref.R, self._ref.RO)
-                fc = np.array([*self._hc, *(float(v) for v in p.u_max), float(p.e_max)])
-                self._s_consts = (fc, self.n_steps, costc)
-                # Steps from k < _s_klimit stay inside the tables (x_ref at k + 1, moments up to (k + 1) S).
-                self._s_klimit = min(self._ref.n_rows - 1, d.n_rows // p.substeps)
-        self._u1max, self._u2max = (float(v) for v in p.u_max)
-        self._e_max, self._dt, self._S = p.e_max, p.dt, p.substeps
-        self._scales = self._costc[0]
-        self._x0_ref_f, self._e0_scale_f = self.x0_ref.tolist(), self._e0_scale.tolist()
-        # Every episode starts at k = 0: keep those first chunks (the moments' only while they do
-        # not depend on the env's coefficients).
-        self._rchunk0 = self._ref_chunk(0)
-        self._rc0, self._rchunk = 0, self._rchunk0
-        if self._dist.mode == "phases":
-            self._gcol = self._G  # (4 ns, 1); replaced at each reset when the phases are drawn
-        self._mchunk0 = self._moment_chunk(0) if self._fixed_coefficients else None
-        self._mc0, self._mchunk = (0, self._mchunk0) if self._mchunk0 else (-_CHUNK, [])
+        A = np.ascontiguousarray(a.reshape(self._n, 2).T)
+        out = self._run_numpy(A, active, rngs, noise_rows)
+        if not self._single:
+            self.done_rows = np.flatnonzero(out.flags[0] | out.flags[1])
+        return self._outputs(out, len(self.done_rows))
 
     @property
-    def x(self) -> np.ndarray:
-        return np.array(self._xs)
+    def _action_shape(self) -> tuple[int, ...]:
+        return self.batch_shape + (2,)
 
-    @property
-    def k(self) -> int:
-        return self._kk
 
-    @property
-    def a_prev(self) -> np.ndarray:
-        return np.array(self._ap)
+def _out_and_owners(n: int):
+    out = Out.empty(n)
+    return out, (out.f, out.obs, out.flags)
 
-    # -- tables as Python floats, a chunk at a time --------------------------------------------
-    def _moment_chunk(self, r: int, length: int = _CHUNK) -> list:
-        """Grid rows ``r .. r + length`` of the moments: lists ``[I1, J1, K1, d1, I2, J2, K2, d2, P]``."""
-        d, p = self._dist, self.params
-        if r < d.n_rows:  # never mix table rows with evaluated ones: the table's rounding is the batched core's
-            length = min(length, d.n_rows - r)
-        stop = r + length
-        if stop <= d.n_rows and self._chunk is not None and d.mode == "phases":
-            return self._chunk(1, d.T, r, stop - r, self._gcol, d.alpha, d.beta, d.Q).tolist()
-        if stop <= d.n_rows:
-            m1, m2, pp = d.combine(d.T[:, r:stop], self._gcol)
-            M = np.concatenate([m1, m2, pp[None]])
-        else:  # past the horizon (stepping on after truncation): evaluate, as the batched core does
-            rows = np.arange(r, stop)
-            t0 = (rows // p.substeps) * p.dt + (rows % p.substeps) * d.h
-            M = _grid_moments(self.disturbance, t0, d.h)
-        return M.T.tolist()
 
-    def _ref_chunk(self, k: int) -> list:
-        """Rows ``k .. k + _CHUNK`` of the reference: ``x_ref (4), u_ref (2)``, then the observation part (5)."""
-        n = self._ref.n_rows
-        R, RO = self._ref.rows(np.arange(k, k + (min(_CHUNK, n - k) if k < n else _CHUNK)))
-        return np.concatenate([R, RO.astype(np.float64)]).T.tolist()
-
-    def _ref_row(self, k: int) -> list:
-        c = k - self._rc0
-        if not 0 <= c < len(self._rchunk):
-            self._rchunk, self._rc0, c = (self._rchunk0, 0, k) if k < len(self._rchunk0) else (self._ref_chunk(k), k, 0)
-        return self._rchunk[c]
-
-    def _moment_rows(self, k: int) -> tuple[list, int]:
-        S = self._S
-        r = k * S
-        c = r - self._mc0
-        if c < 0 or c + S > len(self._mchunk):
-            if self._mchunk0 is not None and r + S <= len(self._mchunk0):
-                self._mchunk, self._mc0, c = self._mchunk0, 0, r
-            else:
-                # Just after a reset, a short chunk: many episodes (random policies) end early.
-                length = _CHUNK if r else max(S, _CHUNK // 4)
-                self._mchunk, self._mc0, c = self._moment_chunk(r, length), r, 0
-        return self._mchunk, c
-
-    # -- reset / observe / step --------------------------------------------------------------------
-    def reset_rows(self, rows, rngs, options=None) -> None:
-        if options or self.params.x0 is not None:
-            x0, phase, _ = self._draw_starts([0], [rngs], options)
-            self._xs = tuple(x0[0].tolist())
-        else:  # _draw_starts' random branch, on floats
-            z = rngs.standard_normal(4)
-            w = rngs.random(1 + self._n_phase_draws)
-            norm = math.sqrt(_sq_norm4(*z.tolist()))
-            r = float(self._radius(w[0]))
-            self._xs = tuple(
-                _start(x0, zi, norm, r, s) for x0, zi, s in zip(self._x0_ref_f, z.tolist(), self._e0_scale_f)
-            )
-            phase = (_TWO_PI * w[1:]).reshape(1, 2, -1) if self._n_phase_draws else None
-        self._kk = 0
-        self._ap = (0.0, 0.0)
-        if phase is not None:
-            self._phase = phase
-            # = self._dist.coefficients(phase) for one env: cos p then sin p, channel-major
-            ph = phase.reshape(-1)
-            self._gcol = np.concatenate([np.cos(ph), np.sin(ph)])[:, None]
-            self._mc0 = -_CHUNK  # the coefficients changed: refill
-
-    def _ref_now(self, k: int) -> list:
-        return self._rchunk[k - self._rc0] if 0 <= k - self._rc0 < len(self._rchunk) else self._ref_row(k)
-
-    def _emit(self, k, ref, x1, x2, x3, x4, u1, u2, d1, d2, e1, e2, e3, e4, ok, rngs, noisy=True):
-        """``obs, info`` at step count ``k`` (Python floats in, the batched core's rounding out)."""
-        noise = None if self._noise is None or not noisy else (self._noise * rngs.standard_normal(4)).tolist()
-        if ok and noise is None:
-            # One buffer: the info arrays are views of it, the observation a float32 copy of its tail.
-            buf = np.array((x1, x2, x3, x4, *ref[:4], u1, u2, d1, d2, e1, e2, e3, e4, *ref[6:11]))
-            info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[12:16], "u": buf[8:10], "d": buf[10:12]}
-            return buf[12:21].astype(np.float32), info
-        if ok:
-            hi, lo = self._e_hi, self._e_lo
-            eo = [min(max(e + z, lo), hi) for e, z in zip((e1, e2, e3, e4), noise)]
-            obs = np.array((*eo, ref[6], ref[7], ref[8], ref[9], ref[10]), dtype=np.float32)
-        else:
-            with np.errstate(all="ignore"):
-                eo = self._error_obs(np.array([[e1], [e2], [e3], [e4]]), None if noise is None else np.array(noise)[:, None])
-            obs = np.concatenate([eo[:, 0], ref[6:]]).astype(np.float32)
-        buf = np.array((x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], e1, e2, e3, e4, u1, u2, d1, d2))
-        info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[8:12], "u": buf[12:14], "d": buf[14:16]}
-        return obs, info
-
-    def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
-        noisy = noise_rows is None or 0 in noise_rows
-        k, (x1, x2, x3, x4) = self._kk, self._xs
-        ref = self._ref_now(k)
-        e1, e2, e3, e4, *_, ok = _errors(x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], self._e_max)
-        obs, info = self._emit(k, ref, x1, x2, x3, x4, 0.0, 0.0, 0.0, 0.0, e1, e2, e3, e4, ok, rngs, noisy)
-        del info["u"], info["d"]
-        return obs, info
-
-    def observe_rows(self, rows, rngs):
-        raise TypeError("observe_rows is for batched cores")
-
-    def disturbance_now(self) -> np.ndarray:
-        k = self._kk
-        if self._sstep is not None and k < self._s_klimit:  # one row, not a chunk (the compiled step reads no chunks)
-            mode, S, T, alpha, beta, Q, _, _ = self._s_tables
-            m = self._chunk(mode, T, k * S, 1, self._gcol, alpha, beta, Q)[0]
-            return np.array([m[3], m[7]])
-        chunk, c = self._moment_rows(k)
-        return np.array([chunk[c][3], chunk[c][7]])
-
-    def _step_compiled(self, action):
-        """:meth:`step` through :func:`chained_env._fused.scalar_step`; ``None`` when it does not apply."""
-        k = self._kk
-        if k >= self._s_klimit or not (
-            type(action) is np.ndarray and action.shape == (2,) and (action.dtype is _F32 or action.dtype is _F64)
-        ):
-            return None
-        x1, x2, x3, x4 = self._xs
-        mode, S, T, alpha, beta, Q, R, RO = self._s_tables
-        fc, n_steps, costc = self._s_consts
-        buf = np.empty(24)  # x (4), x_ref (4), u (2), d (2), e (4), reference obs (5), reward, a1, a2
-        code = self._sstep(
-            action, x1, x2, x3, x4, k, self._ap[0], self._ap[1], mode, S, T, self._gcol, alpha, beta, Q, R, RO, fc, n_steps,
-            costc, buf,
-        )
-        if code < 0:
-            check_action(action, ())  # raises, with the usual message
-        vals = buf.tolist()
-        k += 1
-        info = {"t": k * self._dt, "x": buf[0:4], "x_ref": buf[4:8], "e": buf[12:16], "u": buf[8:10], "d": buf[10:12]}
-        if code:
-            obs, terminated, truncated, reason = buf[12:21].astype(np.float32), False, k >= n_steps, None
-        else:
-            with np.errstate(all="ignore"):
-                eo = self._error_obs(buf[12:16, None], None)
-            obs = np.concatenate([eo[:, 0], buf[16:21]]).astype(np.float32)
-            terminated, truncated = True, False
-            reason = "error_bound" if np.isfinite(buf[0:4]).all() else "non_finite"
-        info["termination_reason"] = reason
-        self._xs, self._kk, self._ap = (vals[0], vals[1], vals[2], vals[3]), k, (vals[22], vals[23])
-        return obs, vals[21], terminated, truncated, info
-
-    def step(self, action, rngs=None, active=None, noise_rows=None):
-        if self._sstep is not None:
-            out = self._step_compiled(action)
-            if out is not None:
-                return out
-        if type(action) is np.ndarray and action.shape == (2,) and (action.dtype is _F32 or action.dtype is _F64):
-            a1, a2 = action.tolist()
-            if not (math.isfinite(a1) and math.isfinite(a2)):
-                check_action(action, ())  # raises, with the usual message
-        else:
-            a1, a2 = check_action(action, ()).tolist()
-        # Conditional expressions, not min/max: this is the hot path of a scalar step.
-        a1 = -1.0 if a1 < -1.0 else (1.0 if a1 > 1.0 else a1)  # noqa: FURB136
-        a2 = -1.0 if a2 < -1.0 else (1.0 if a2 > 1.0 else a2)  # noqa: FURB136
-        u1, u2 = a1 * self._u1max, a2 * self._u2max
-        k = self._kk
-        S = self._S
-        chunk = self._mchunk
-        c = k * S - self._mc0
-        if c < 0 or c + S > len(chunk):
-            chunk, c = self._moment_rows(k)
-        h, h2_2, h3_3 = self._hc
-        x1, x2, x3, x4 = self._xs
-        m = chunk[c]
-        d1, d2 = m[3], m[7]
-        x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m[0], m[4], m[1], m[5], m[2], m[6], m[8])
-        for j in range(1, S):
-            m = chunk[c + j]
-            x1, x2, x3, x4 = zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, m[0], m[4], m[1], m[5], m[2], m[6], m[8])
-        k += 1
-        ref = self._ref_now(k)
-        e1, e2, e3, e4, ok, reward = _outcome(
-            x1, x2, x3, x4, ref[0], ref[1], ref[2], ref[3], a1, a2, self._ap[0], self._ap[1], self._e_max, self._costc
-        )
-        obs, info = self._emit(k, ref, x1, x2, x3, x4, u1, u2, d1, d2, e1, e2, e3, e4, ok, rngs)
-        if ok:
-            terminated, truncated, reason = False, k >= self.n_steps, None
-        else:
-            # Ending never pays: the worst per-step cost (1) for this and every remaining step.
-            reward, terminated, truncated = -(1.0 + self.n_steps - k), True, False
-            reason = "error_bound" if all(map(math.isfinite, (x1, x2, x3, x4))) else "non_finite"
-        info["termination_reason"] = reason
-        self._xs, self._kk, self._ap = (x1, x2, x3, x4), k, (a1, a2)
-        return obs, reward, terminated, truncated, info
+def _reason_and_owner(n: int):
+    reason = np.full(n, None, dtype=object)
+    return [reason, np.zeros(0, dtype=np.int64)], (reason,)
 
 
 def make_core(params: EnvParams, batch_shape: tuple[int, ...] = (), backend: str | None = "auto") -> TrackingCore:
-    """The core for ``params``: :class:`FastScalarCore` for one env when the configuration is
-    tabulated (exact integrator, tabulable disturbance, grid within ``TABLE_ROWS_MAX``), else
-    :class:`TrackingCore`."""
-    rows = (params.n_steps + 1) * params.substeps
-    if tuple(batch_shape) == () and rows <= TABLE_ROWS_MAX and _DisturbanceTable.tabulable(
-        make_disturbance(params.disturbance), rows, params.integrator
-    ):
-        return FastScalarCore(params, backend)
+    """The core for ``params`` (one env: batch shape ``()``): the same :class:`TrackingCore` for every
+    batch size, on the compiled executor when numba is there and the configuration is tabulated."""
     return TrackingCore(params, batch_shape, backend)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from .disturbances import GL_NODES, GL_WEIGHTS, Signal
+from .model import zoh_update  # the one state update (with the model, whose compiled step calls it)
 
 __all__ = ["rhs", "zoh_step", "zoh_update", "zoh_moments", "INTEGRATORS"]
 
@@ -46,24 +47,6 @@ def rhs(x: np.ndarray, u: np.ndarray, d: np.ndarray) -> np.ndarray:
     x2, x4 = x[..., 1], x[..., 3]
     w = u + d
     return np.stack([x2, w[..., 0], x4 * x2, w[..., 1]], axis=-1)
-
-
-def zoh_update(x1, x2, x3, x4, u1, u2, h, h2_2, h3_3, i1, i2, j1, j2, k1, k2, p):
-    """One exact zero-order-hold period, given the disturbance moments of the period.
-
-    Arithmetic only: every argument may be a Python float or a numpy array (all broadcastable),
-    and the result is bitwise the same either way (IEEE operations in the same order).
-
-    :param x1, x2, x3, x4: state at the start of the period.
-    :param u1, u2: input held over the period.
-    :param h: the period in s; ``h2_2 = h*h/2`` and ``h3_3 = h*h*h/3`` (precomputed by the caller).
-    :param i1, i2, j1, j2, k1, k2, p: the moments ``I(h), J(h), K, P`` (:func:`zoh_moments`).
-    :return: ``(x1, x2, x3, x4)`` at the end of the period.
-    """
-    x3_new = x3 + (x4 * x2 * h + (x4 * u1 + x2 * u2) * h2_2 + u1 * u2 * h3_3) + (
-        x2 * j2 + x4 * j1 + u1 * k2 + u2 * k1 + p
-    )
-    return x1 + x2 * h + u1 * h2_2 + j1, x2 + u1 * h + i1, x3_new, x4 + u2 * h + i2
 
 
 def zoh_moments(d: Signal, t0, h) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -91,8 +74,8 @@ def _exact_step(x, u, t, h, d: Signal):
     i, j, k, p = zoh_moments(d, t, h)
     h = np.broadcast_to(h, p.shape)
     new = zoh_update(
-        x1, x2, x3, x4, u1, u2, h, 0.5 * h * h, h * h * h / 3.0,
-        i[..., 0], i[..., 1], j[..., 0], j[..., 1], k[..., 0], k[..., 1], p,
+        (x1, x2, x3, x4), (u1, u2), (h, 0.5 * h * h, h * h * h / 3.0),
+        (i[..., 0], i[..., 1], j[..., 0], j[..., 1], k[..., 0], k[..., 1], p),
     )
     return np.stack(np.broadcast_arrays(*new), axis=-1)
 

@@ -131,7 +131,6 @@ class ChainedTrackingEnv(gym.Env):
         fps = min(1.0 / p.dt, 50.0)
         self.metadata = {**self.metadata, "render_fps": int(round(fps)) if abs(fps - round(fps)) < 1e-9 else fps}
 
-        # Pure-Python fast path when the configuration is tabulated (chained_env.core.make_core).
         self._core = core = make_core(p, (), backend)
         self.reference = core.reference
         self.disturbance_bounds = core.disturbance_bounds
@@ -152,8 +151,7 @@ class ChainedTrackingEnv(gym.Env):
         self._core.reset_rows(None, self.np_random, options)
         self._started = self._live = True
         self._final = None
-        obs, info = self._core.observe(self.np_random)
-        info.update(u=np.zeros(2), d=self._core.disturbance_now(), termination_reason=None)
+        obs, info = self._core.observe(self.np_random)  # (with u = 0, d now, termination_reason None)
         self._trail_reset()
         return obs, info
 

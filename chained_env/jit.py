@@ -17,9 +17,16 @@ forces the numpy path (for comparisons and debugging).
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 
-__all__ = ["AVAILABLE", "BACKENDS", "compiled", "jitable", "resolve_backend"]
+import numpy as np
+
+__all__ = [
+    "AVAILABLE", "BACKENDS", "compiled", "compile_with", "inline_jit", "jitable", "noalias_options", "resolve_backend", "sources_stamp",
+    "where",
+]
 
 BACKENDS = ("auto", "numba", "numpy")
 
@@ -61,8 +68,141 @@ def jitable(fn):
 def compiled(fn, *, cache: bool = True, **options):
     """``fn`` compiled in nopython mode (``error_model="numpy"``, no fastmath: IEEE operations in
     source order, so results equal the numpy path bitwise), cached on disk unless ``cache=False``;
-    ``None`` without numba."""
+    ``None`` without numba.
+
+    The cache is keyed on the sources of the whole package that defines ``fn`` and of this module
+    (:func:`sources_stamp`), not only on ``fn``'s own file as numba's default is: a compiled function
+    inlines its :func:`jitable` callees, and with numba's key an edit to a callee in another file
+    would keep serving the old machine code. If numba's cache internals are not as expected, the
+    function is compiled without a cache (never a stale one)."""
     if numba is None:
         return None
+    if cache and not _install_locator():  # pragma: no cover - depends on numba's internals
+        cache = False
+    if cache:
+        _KEYED.add(fn)
     opts = {"cache": cache, "nogil": True, "error_model": "numpy", **options}
     return numba.njit(**opts)(fn)
+
+
+_KEYED: set = set()  # functions compiled with the package-keyed cache
+_LOCATOR: list = []
+
+
+def sources_stamp(py_file: str) -> str:
+    """A hash of every ``.py`` file of the package that holds ``py_file`` and of this module (the cache
+    key of :func:`compiled`); re-read when a file's size or time changes."""
+    pkg = os.path.dirname(os.path.abspath(py_file))
+    files = sorted({os.path.join(pkg, f) for f in os.listdir(pkg) if f.endswith(".py")} | {os.path.abspath(__file__)})
+    h = hashlib.sha256()
+    for f in files:
+        st = os.stat(f)
+        h.update(f.encode())
+        h.update(_file_hash(f, st.st_mtime_ns, st.st_size))
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=None)
+def _file_hash(path: str, mtime_ns: int, size: int) -> bytes:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).digest()
+
+
+def _install_locator() -> bool:
+    """Put the package-keyed cache locators first in numba's list (once); whether it worked."""
+    if _LOCATOR:
+        return _LOCATOR[0]
+    try:
+        from numba.core import caching, config
+
+        class _Keyed:
+            def get_source_stamp(self):
+                return sources_stamp(self._py_file)
+
+            @classmethod
+            def from_function(cls, py_func, py_file):
+                if py_func not in _KEYED or not cls._applies():
+                    return None
+                return super().from_function(py_func, py_file)
+
+        class _KeyedUserDir(_Keyed, caching.UserProvidedCacheLocator):
+            @staticmethod
+            def _applies():
+                return bool(config.CACHE_DIR)
+
+        class _KeyedInTree(_Keyed, caching.InTreeCacheLocator):
+            @staticmethod
+            def _applies():
+                return not config.CACHE_DIR
+
+        impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl
+        classes = impl._locator_classes
+        classes[:0] = [_KeyedUserDir, _KeyedInTree]
+        _LOCATOR.append(True)
+    except Exception:  # pragma: no cover - depends on numba's internals
+        _LOCATOR.append(False)
+    return _LOCATOR[0]
+
+
+def where(cond, a, b):
+    """``np.where(cond, a, b)`` in Python (arrays, or Python scalars for the one-env numpy path);
+    in compiled code the two-way choice ``a if cond else b`` on scalars, which LLVM turns into a
+    select (no branch), so that a loop over envs keeps vectorising. The same source serves both
+    executors (:mod:`chained_env.model`)."""
+    if type(cond) is bool:
+        return a if cond else b
+    return np.where(cond, a, b)
+
+
+if numba is not None:  # pragma: no cover - exercised when numba is installed
+    from numba.extending import overload as _overload
+
+    @_overload(where)
+    def _where_scalar(cond, a, b):
+        return lambda cond, a, b: a if cond else b
+
+
+_NOALIAS = []
+
+
+def noalias_options() -> dict:
+    """``{"noalias": True}`` when this numba accepts it, else ``{}``.
+
+    ``noalias`` is numba's own flag (its parallel gufuncs set it) marking array arguments as not
+    overlapping; numba does not list it among the ``jit`` options, so it is mapped here (a
+    process-wide addition of one option). Without it LLVM must check at run time that a loop's
+    arrays do not overlap and, with many arrays, gives up vectorising. Only for functions whose
+    array arguments never overlap."""
+    if numba is None:
+        return {}
+    if not _NOALIAS:
+        try:
+            from numba.core import cpu, options
+
+            if not isinstance(getattr(cpu.CPUTargetOptions, "noalias", None), options.TargetOptions.Mapping):
+                cpu.CPUTargetOptions.noalias = options.TargetOptions.Mapping("noalias")
+            _NOALIAS.append({"noalias": True})
+        except Exception:  # pragma: no cover - depends on numba's internals
+            _NOALIAS.append({})
+    return dict(_NOALIAS[0])
+
+
+# -- legacy helpers for baselines (uncached: globals rebound per call site) -------------------------------
+def inline_jit(fn):
+    """``fn`` compiled to be inlined into its compiled callers (not cached); ``None`` without numba."""
+    if numba is None:
+        return None
+    return numba.njit(nogil=True, error_model="numpy", inline="always")(fn)
+
+
+def compile_with(fn, inline: bool = False, jit=None, **kernels):
+    """``fn`` compiled with the global names in ``kernels`` bound to compiled functions (or constants).
+
+    Legacy: functions compiled this way cannot use numba's on-disk cache (their globals are made per
+    call). New code writes its callees with :func:`jitable` and compiles with :func:`compiled`."""
+    if numba is None:
+        return None
+    rebound = type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__, fn.__defaults__)
+    if inline:
+        return inline_jit(rebound)
+    return (jit or numba.njit(cache=False, nogil=True, error_model="numpy"))(rebound)

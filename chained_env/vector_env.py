@@ -164,12 +164,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self._started = not self._never_reset.any()
         self._ended[rows] = False
         self._any_ended = bool(self._ended.any())
-        obs, info = self._core.observe(rngs)
-        info.update(
-            u=np.zeros((self.num_envs, 2)),
-            d=self._core.disturbance_now(),
-            termination_reason=np.full(self.num_envs, None, dtype=object),
-        )
+        obs, info = self._core.observe(rngs)  # (with u = 0, d now, termination_reason None)
         return obs, self._with_masks(info)
 
     def step(self, actions):

@@ -1,0 +1,560 @@
+"""The model: named records, and the one per-env step function both executors run.
+
+gymnax-style (/work/shared/STYLE.md): the configuration is a frozen record of constants
+(:class:`Consts`) and one flat table array (reference and disturbance tables, laid out by
+:class:`Consts`' offsets); the state is a record of arrays (:class:`State`); one step of one env is
+:func:`env_step` (:func:`advance`, the exact zero-order hold over the substeps, then :func:`finish`:
+the action clip, the outcome, the cost with the "ending never pays" rule, the reason code and the
+observed-error clip), returning one named record (:class:`EnvOut`). Two executors run that one
+function:
+
+- :func:`step_rows` (numpy): the function once, on rows of all the envs at once (arrays);
+- :data:`step_envs` (numba): a compiled loop over the envs calling it on scalars (cached on disk).
+
+The scalar env is the ``n = 1`` case of whichever executor its backend picks. Every piece here is
+written with arithmetic and :func:`chained_env.jit.where` only, so it runs on floats, on arrays and
+compiled, with IEEE operations in the same order: the executors agree bitwise (tests/test_fused.py).
+
+Symbols: ``x1..x4`` the plant state (paper eq. 5), ``x_ref`` the reference (eq. 6),
+``e = x - x_ref`` (eq. 10); the moments ``I, J, K, P`` of :mod:`chained_env.dynamics`.
+
+The compiled entry points live in this file together with everything they call (numba's cache
+checks only the entry point's own file; tests/test_model.py checks that no compiled callee lives
+elsewhere), so an edit anywhere in their source invalidates the cache.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .jit import AVAILABLE, compiled, jitable, noalias_options, where
+
+__all__ = [
+    "Consts", "State", "Out", "EnvOut", "OUT_ROWS", "env_step", "advance", "finish", "zoh_update", "step_rows",
+    "step_envs", "reset_fill", "consts_record", "REASONS",
+]
+
+#: ``termination_reason`` by reason code (:attr:`EnvOut.why`).
+REASONS = (None, "error_bound", "non_finite")
+
+
+# -- records -------------------------------------------------------------------------------------------
+class Consts(NamedTuple):
+    """The constants of one configuration (one record per env family; see :func:`consts_record`).
+
+    Offsets index the flat table array ``tabs``: the disturbance table row-major from ``off_T``
+    (``n_T`` rows of ``C`` columns: sub-period ``r = k S + j``), the sum-of-sines coefficients
+    ``alpha, beta (2, ns, 4)`` and ``Q (ns, ns, 4)`` from ``off_alpha, off_beta, off_Q``, the
+    reference row-major from ``off_R`` (``n_R`` rows of 9: ``x_ref (4)``, then the observation's
+    reference part ``x2_ref, x4_ref, u1_ref, u2_ref, t`` as float32 values).
+    ``tag_S, tag_ns, tag_mode`` are empty here; in the compiled record they are arrays of length
+    ``S``, ``ns`` and ``mode + 1`` (part of its type), so a compiled kernel has the counts as
+    compile-time constants (:func:`consts_record`).
+    """
+
+    dt: float  # control period (s)
+    h: float  # sub-period dt / S
+    h2_2: float  # h^2 / 2
+    h3_3: float  # h^3 / 3
+    u_max: tuple  # (u1_max, u2_max)
+    e_max: float  # termination bound on |e_i|
+    e_lo: float  # observed-error bounds (float32 values)
+    e_hi: float
+    n_steps: int  # steps to the horizon
+    scales: tuple  # the reward's error scales
+    w_e: tuple  # per-error weights of the cost (normalisation folded in)
+    w_u: float  # control weight (folded)
+    w_r: float  # action-rate weight (folded)
+    mode: int  # 0: fixed table (C = 9 moments); 1: sum of sines (C = 4 ns: sin, cos of w t)
+    S: int  # substeps
+    ns: int  # sinusoids per channel (mode 1)
+    C: int  # disturbance-table columns
+    off_T: int
+    n_T: int
+    off_alpha: int
+    off_beta: int
+    off_Q: int
+    off_R: int
+    n_R: int
+    tag_S: tuple = ()
+    tag_ns: tuple = ()
+    tag_mode: tuple = ()
+
+
+def consts_record(c: Consts, static: bool):
+    """``c`` as a numpy structured array of one record, for the compiled executor.
+
+    ``static``: the counts ``S``, ``ns`` and ``mode`` also as the lengths of the ``tag_*`` fields, so
+    that the compiled kernel for this record's dtype has them as constants (its inner loops unroll
+    and its loop over the envs vectorises); each such dtype compiles (and caches) its own kernel.
+    """
+    fields, values = [], []
+    for name, v in zip(Consts._fields, c):
+        if name.startswith("tag_"):
+            count = {"tag_S": c.S, "tag_ns": c.ns, "tag_mode": c.mode + 1}[name] if static else 0
+            fields.append((name, np.int8, (count,)))
+            values.append(np.zeros(count, dtype=np.int8))
+        elif isinstance(v, tuple):
+            fields.append((name, np.float64, (len(v),)))
+            values.append(np.array(v, dtype=np.float64))
+        elif isinstance(v, (int, np.integer)) and not isinstance(v, bool):
+            fields.append((name, np.int64))
+            values.append(v)
+        else:
+            fields.append((name, np.float64))
+            values.append(float(v))
+    rec = np.zeros(1, dtype=np.dtype(fields, align=True))
+    for name, v in zip(Consts._fields, values):
+        rec[name][0] = v
+    return rec
+
+
+class State(NamedTuple):
+    """The batched state, component-major views of two blocks (``block (6 + 4 ns, n)`` float64 and
+    ``ints (2, n)`` int64, what the executors take): plant state ``X (4, n)``, last clipped
+    actions ``A_prev (2, n)``, the sum-of-sines coefficients ``G (4 ns, n)`` (``cos p`` then ``sin p``
+    of the phases; no rows for a fixed table), the step counts ``K (n,)``; ``ints[1]`` is scratch
+    (the envs whose episode the last step ended)."""
+
+    block: np.ndarray
+    ints: np.ndarray
+    X: np.ndarray
+    A_prev: np.ndarray
+    G: np.ndarray
+    K: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int, g_rows: int) -> State:
+        block = np.zeros((6 + g_rows, n))
+        ints = np.zeros((2, n), dtype=np.int64)
+        return cls(block, ints, block[0:4], block[4:6], block[6:], ints[0])
+
+
+# Rows of the float64 output block (the named views of :class:`Out`).
+OUT_T, OUT_X, OUT_XREF, OUT_E, OUT_U, OUT_D, OUT_REWARD = 0, 1, 5, 9, 13, 15, 17
+OUT_ROWS = 18
+
+
+class Out(NamedTuple):
+    """One step's outputs for ``n`` envs: views of three blocks (what the executors write),
+    ``f (18, n)`` float64, ``obs (9, n)`` float32 and ``flags (3, n)`` uint8."""
+
+    f: np.ndarray
+    obs: np.ndarray
+    flags: np.ndarray
+    t: np.ndarray
+    x: np.ndarray
+    x_ref: np.ndarray
+    e: np.ndarray
+    u: np.ndarray
+    d: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray  # bool views of flags[0], flags[1]
+    truncated: np.ndarray
+    why: np.ndarray  # reason codes (REASONS)
+
+    @classmethod
+    def empty(cls, n: int) -> Out:
+        f = np.empty((OUT_ROWS, n))
+        obs = np.empty((9, n), dtype=np.float32)
+        flags = np.empty((3, n), dtype=np.uint8)
+        return cls(
+            f, obs, flags, f[OUT_T], f[OUT_X:OUT_X + 4], f[OUT_XREF:OUT_XREF + 4], f[OUT_E:OUT_E + 4],
+            f[OUT_U:OUT_U + 2], f[OUT_D:OUT_D + 2], f[OUT_REWARD], flags[0].view(np.bool_), flags[1].view(np.bool_),
+            flags[2],
+        )
+
+
+class EnvOut(NamedTuple):
+    """What :func:`env_step` returns for one env (scalars; rows of arrays in the numpy executor)."""
+
+    x: tuple  # state after the step (x1..x4)
+    e: tuple  # tracking error x - x_ref after the step
+    obs_e: tuple  # the observed errors (clipped where the bound is broken, or with noise)
+    u: tuple  # the physical control applied (0 for a held env)
+    d: tuple  # the disturbance at the step's start
+    a_prev: tuple  # the clipped action (kept as the next step's a_prev)
+    reward: float
+    terminated: bool
+    truncated: bool
+    why: int  # 0, 1 (error_bound), 2 (non_finite): REASONS
+
+
+# -- the equations (floats, arrays, compiled alike) -------------------------------------------------
+@jitable
+def zoh_update(x, u, hc, m):
+    """One exact zero-order-hold period given the disturbance moments of the period.
+
+    :param x: ``(x1, x2, x3, x4)`` at the start of the period (floats or broadcastable arrays).
+    :param u: ``(u1, u2)`` held over the period.
+    :param hc: ``(h, h^2/2, h^3/3)``.
+    :param m: the moments ``(I1, I2, J1, J2, K1, K2, P)`` (:func:`chained_env.dynamics.zoh_moments`).
+    :return: ``(x1, x2, x3, x4)`` at the end; bitwise the same for floats and arrays.
+    """
+    x1, x2, x3, x4 = x
+    u1, u2 = u
+    h, h2_2, h3_3 = hc
+    i1, i2, j1, j2, k1, k2, p = m
+    x3_new = x3 + (x4 * x2 * h + (x4 * u1 + x2 * u2) * h2_2 + u1 * u2 * h3_3) + (
+        x2 * j2 + x4 * j1 + u1 * k2 + u2 * k1 + p
+    )
+    return x1 + x2 * h + u1 * h2_2 + j1, x2 + u1 * h + i1, x3_new, x4 + u2 * h + i2
+
+
+@jitable
+def error_terms(ae, scales):
+    """``sum_s ae / (ae + s)`` for ``ae = |e_i|``, in the order of ``scales``.
+
+    With four scales (the default) over one common denominator: one division instead of four. All
+    terms are positive, so nothing cancels (a few ulps from the four-division sum), and no overflow
+    for ``ae <= e_max <= 1e30``. Scales are read by index (numba types a tuple unpacking for the
+    real length even in a branch that does not run).
+    """
+    if len(scales) == 4:
+        k = len(scales) - 4
+        s0, s1, s2, s3 = scales[k], scales[k + 1], scales[k + 2], scales[k + 3]
+        b0, b1, b2, b3 = ae + s0, ae + s1, ae + s2, ae + s3
+        b01, b23 = b0 * b1, b2 * b3
+        return ae * ((b0 + b1) * b23 + (b2 + b3) * b01) / (b01 * b23)
+    f = ae / (ae + scales[0])
+    for i in range(1, len(scales)):
+        f = f + ae / (ae + scales[i])
+    return f
+
+
+@jitable
+def cost(f, r, da, w):
+    """The per-step cost from the error terms ``f (4)``, the ratios ``r = u/u_max (2)``, the action
+    changes ``da (2)`` and the folded weights ``w = (w_e (4), w_u, w_r)``."""
+    w_e, w_u, w_r = w
+    c = f[0] * w_e[0] + f[1] * w_e[1] + f[2] * w_e[2] + f[3] * w_e[3] + (r[0] * r[0] + r[1] * r[1]) * w_u
+    if w_r:
+        c = c + (da[0] * da[0] + da[1] * da[1]) * w_r
+    return c
+
+
+@jitable
+def clip_observed(v, lo, hi):
+    """An observed error: NaN to ``hi``, then clipped into ``[lo, hi]`` (two-way choices only)."""
+    v = where(v != v, hi, v)
+    v = where(v < lo, lo, v)
+    return where(v > hi, hi, v)
+
+
+@jitable
+def _sin_cos(T, col, G, gi, j, ns2):
+    """``(sin, cos)`` of ``theta = w t0 + phase`` of sinusoid ``j`` (channel-major) from the gathered
+    table column(s) ``col`` and the coefficients of env(s) ``gi``."""
+    sv, cv = T[j, col], T[ns2 + j, col]
+    cp, sp = G[j, gi], G[ns2 + j, gi]
+    return sv * cp + cv * sp, cv * cp - sv * sp
+
+
+@jitable
+def _counts(c):
+    """``(mode, S, ns)``: compile-time constants in a static compiled record, else the fields."""
+    mode = len(c.tag_mode) - 1 if len(c.tag_mode) else c.mode
+    S = len(c.tag_S) if len(c.tag_S) else c.S
+    ns = len(c.tag_ns) if len(c.tag_ns) else c.ns
+    return mode, S, ns
+
+
+@jitable
+def moments(c, tabs, src):
+    """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of one sub-period from the gathered table
+    ``src = (T (C, m), col, G, gi)``: a fixed table as it is, a sum of sines recombined from
+    ``sin, cos`` of ``w t0`` and the env's ``cos p, sin p`` (the same operations, in the same order,
+    as the table's coefficients were derived with)."""
+    T, col, G, gi = src
+    mode, S, ns = _counts(c)
+    if mode == 0:
+        return T[0, col], T[1, col], T[2, col], T[3, col], T[4, col], T[5, col], T[6, col], T[7, col], T[8, col]
+    ns2 = 2 * ns
+    oa, ob, oq = c.off_alpha, c.off_beta, c.off_Q
+    sa, ca = _sin_cos(T, col, G, gi, 0, ns2)
+    i1 = sa * tabs[oa + 0] + ca * tabs[ob + 0]
+    j1 = sa * tabs[oa + 1] + ca * tabs[ob + 1]
+    k1 = sa * tabs[oa + 2] + ca * tabs[ob + 2]
+    d1 = sa * tabs[oa + 3] + ca * tabs[ob + 3]
+    sb, cb = _sin_cos(T, col, G, gi, ns, ns2)
+    o2 = ns * 4  # channel 2's coefficients
+    i2 = sb * tabs[oa + o2] + cb * tabs[ob + o2]
+    j2 = sb * tabs[oa + o2 + 1] + cb * tabs[ob + o2 + 1]
+    k2 = sb * tabs[oa + o2 + 2] + cb * tabs[ob + o2 + 2]
+    d2 = sb * tabs[oa + o2 + 3] + cb * tabs[ob + o2 + 3]
+    p = sa * (sb * tabs[oq] + cb * tabs[oq + 1]) + ca * (sb * tabs[oq + 2] + cb * tabs[oq + 3])
+    for q in range(1, ns):
+        sa, ca = _sin_cos(T, col, G, gi, q, ns2)
+        sb, cb = _sin_cos(T, col, G, gi, ns + q, ns2)
+        a1, a2 = oa + q * 4, oa + o2 + q * 4
+        b1, b2 = ob + q * 4, ob + o2 + q * 4
+        i1 = i1 + sa * tabs[a1] + ca * tabs[b1]
+        j1 = j1 + sa * tabs[a1 + 1] + ca * tabs[b1 + 1]
+        k1 = k1 + sa * tabs[a1 + 2] + ca * tabs[b1 + 2]
+        d1 = d1 + sa * tabs[a1 + 3] + ca * tabs[b1 + 3]
+        i2 = i2 + sb * tabs[a2] + cb * tabs[b2]
+        j2 = j2 + sb * tabs[a2 + 1] + cb * tabs[b2 + 1]
+        k2 = k2 + sb * tabs[a2 + 2] + cb * tabs[b2 + 2]
+        d2 = d2 + sb * tabs[a2 + 3] + cb * tabs[b2 + 3]
+    if ns > 1:  # P's double sum, q outer and r inner (the (0, 0) term is above)
+        p0 = p
+        for q in range(ns):
+            sa, ca = _sin_cos(T, col, G, gi, q, ns2)
+            for r in range(ns):
+                if q == 0 and r == 0:
+                    p = p0
+                    continue
+                sb, cb = _sin_cos(T, col, G, gi, ns + r, ns2)
+                o = oq + (q * ns + r) * 4
+                p = p + (sa * (sb * tabs[o] + cb * tabs[o + 1]) + ca * (sb * tabs[o + 2] + cb * tabs[o + 3]))
+    return i1, j1, k1, d1, i2, j2, k2, d2, p
+
+
+@jitable
+def clip_action(a):
+    """The normalised action clipped into [-1, 1] (finite inputs)."""
+    a1, a2 = a
+    a1 = where(a1 < -1.0, -1.0, a1)
+    a1 = where(a1 > 1.0, 1.0, a1)
+    a2 = where(a2 < -1.0, -1.0, a2)
+    a2 = where(a2 > 1.0, 1.0, a2)
+    return a1, a2
+
+
+@jitable
+def advance(c, tabs, src, x, u):
+    """``(x (4), d (2))``: the state after one control period with ``u`` held (exact zero-order hold
+    over the substeps, the moments from the gathered tables ``src = (T (S, C, m), col, G, gi)``)
+    and the disturbance at the period's start."""
+    T, col, G, gi = src
+    mode, S, ns = _counts(c)
+    hc = (c.h, c.h2_2, c.h3_3)
+    d1 = d2 = 0.0 * x[0]
+    for s in range(S):
+        i1, j1, k1, dj1, i2, j2, k2, dj2, p = moments(c, tabs, (T[s], col, G, gi))
+        if s == 0:
+            d1, d2 = dj1, dj2
+        x = zoh_update(x, u, hc, (i1, i2, j1, j2, k1, k2, p))
+    return x, (d1, d2)
+
+
+@jitable
+def finish(c, x, y, d, act, xr, kn, go, noise):
+    """Everything of a step after the plant: one env's (or rows') :class:`EnvOut`.
+
+    :param x: the state before the step; ``y`` after it (kept only where ``go``: a held env, just
+        reset, reports its reset observation, reward 0, no flags, ``u = 0``).
+    :param d: the disturbance at the step's start.
+    :param act: ``(a, a_prev, u)``: the clipped action, the previous one, the control ``u_max a``.
+    :param xr: ``x_ref`` at the new step count ``kn``.
+    :param noise: ``None``, or the observation noise ``(4)`` added to the observed errors.
+
+    The error bound: terminated where some ``|e_i| > e_max`` (or NaN). Ending never pays: a
+    terminated step costs 1 for itself and for every step left to the horizon. The observed errors
+    are ``e`` where the bound holds (and no noise), else ``e (+ noise)`` with NaN to the upper bound
+    and clipped into the observation box.
+    """
+    a, ap, u = act
+    x1 = where(go, y[0], x[0])
+    x2 = where(go, y[1], x[1])
+    x3 = where(go, y[2], x[2])
+    x4 = where(go, y[3], x[3])
+    e1, e2, e3, e4 = x1 - xr[0], x2 - xr[1], x3 - xr[2], x4 - xr[3]
+    ae1, ae2, ae3, ae4 = abs(e1), abs(e2), abs(e3), abs(e4)
+    e_max = c.e_max
+    ok = (ae1 <= e_max) & (ae2 <= e_max) & (ae3 <= e_max) & (ae4 <= e_max)
+    f = (error_terms(ae1, c.scales), error_terms(ae2, c.scales), error_terms(ae3, c.scales), error_terms(ae4, c.scales))
+    rew = -cost(f, a, (a[0] - ap[0], a[1] - ap[1]), (c.w_e, c.w_u, c.w_r))
+    rew = where(ok, rew, -(1.0 + c.n_steps - kn))
+    term = go & np.logical_not(ok)
+    trunc = go & ok & (kn >= c.n_steps)
+    finite = np.isfinite(x1) & np.isfinite(x2) & np.isfinite(x3) & np.isfinite(x4)
+    why = where(term, where(finite, 1, 2), 0)
+    lo, hi = c.e_lo, c.e_hi
+    if noise is None:
+        o1, o2 = where(ok, e1, clip_observed(e1, lo, hi)), where(ok, e2, clip_observed(e2, lo, hi))
+        o3, o4 = where(ok, e3, clip_observed(e3, lo, hi)), where(ok, e4, clip_observed(e4, lo, hi))
+    else:
+        o1, o2 = clip_observed(e1 + noise[0], lo, hi), clip_observed(e2 + noise[1], lo, hi)
+        o3, o4 = clip_observed(e3 + noise[2], lo, hi), clip_observed(e4 + noise[3], lo, hi)
+    return EnvOut(
+        (x1, x2, x3, x4), (e1, e2, e3, e4), (o1, o2, o3, o4),
+        (where(go, u[0], 0.0), where(go, u[1], 0.0)), d,
+        (where(go, a[0], ap[0]), where(go, a[1], ap[1])),
+        where(go, rew, 0.0), term, trunc, why,
+    )
+
+
+@jitable
+def env_step(c, tabs, src, x, a, ap, xr, kn, go, noise):
+    """One env's step (the model): clip the action, advance the plant (:func:`advance`), then
+    :func:`finish`. ``src`` are its gathered tables (:func:`advance`); see :func:`finish` for the
+    rest. Returns an :class:`EnvOut`."""
+    a = clip_action(a)
+    u = (a[0] * c.u_max[0], a[1] * c.u_max[1])
+    y, d = advance(c, tabs, src, x, u)
+    return finish(c, x, y, d, (a, ap, u), xr, kn, go, noise)
+
+
+# -- executor 1: numpy over rows ---------------------------------------------------------------------
+def gather_rows(c: Consts, tabs: np.ndarray, k0: np.ndarray, kn: np.ndarray):
+    """``(T (S, C, m), R (9, m))``: the disturbance-table rows each env reads at its own step count
+    ``k0`` and the reference rows at ``kn`` (all inside the tables)."""
+    S, C = c.S, c.C
+    r = k0[None, :] * S + np.arange(S)[:, None]  # (S, m)
+    T = tabs[c.off_T + r[:, None, :] * C + np.arange(C)[None, :, None]]
+    R = tabs[c.off_R + kn[None, :] * 9 + np.arange(9)[:, None]]
+    return T, R
+
+
+def store_rows(st: State, out: Out, res: EnvOut, i) -> None:
+    """Write one :class:`EnvOut` into the state and the output record at env(s) ``i``."""
+    for j in range(4):
+        st.X[j, i] = res.x[j]
+        out.x[j, i] = res.x[j]
+        out.e[j, i] = res.e[j]
+        out.obs[j, i] = res.obs_e[j]
+    for j in range(2):
+        st.A_prev[j, i] = res.a_prev[j]
+        out.u[j, i] = res.u[j]
+        out.d[j, i] = res.d[j]
+    out.reward[i] = res.reward
+    out.terminated[i] = res.terminated
+    out.truncated[i] = res.truncated
+    out.why[i] = res.why
+
+
+def step_rows(c: Consts, tabs: np.ndarray, st: State, A: np.ndarray, active, out: Out, noise=None) -> None:
+    """The numpy executor: :func:`env_step` once on the rows of all envs (tables gathered with numpy).
+
+    ``A (2, n)``: the validated, clipped actions; ``active``: ``None`` or a bool array (held envs
+    where false). Writes the state in place and ``out``; all step counts must stay inside the tables.
+    """
+    go = True if active is None else active
+    k0 = st.K
+    kn = k0 + 1 if active is None else k0 + active
+    T, R = gather_rows(c, tabs, k0, kn)
+    out.t[:] = kn * c.dt
+    out.x_ref[:] = R[:4]
+    out.obs[4:] = R[4:]
+    x = (st.X[0], st.X[1], st.X[2], st.X[3])
+    ap = (st.A_prev[0], st.A_prev[1])
+    with np.errstate(all="ignore"):
+        res = env_step(c, tabs, (T, slice(None), st.G, slice(None)), x, (A[0], A[1]), ap, (R[0], R[1], R[2], R[3]), kn, go, noise)
+    st.K[:] = kn
+    store_rows(st, out, res, slice(None))
+
+
+# -- executor 2: numba, one loop over the envs --------------------------------------------------------
+def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
+    """The compiled executor: one step of every env (callable as plain Python for debugging).
+
+    ``cst``: the :func:`consts_record`; ``block, ints``: the :class:`State` blocks (written in
+    place); ``action (2 n)`` float64, env-major; ``active (n)`` uint8 (0: held); ``f, obs, flags``:
+    the :class:`Out` blocks; ``Tg (S, C, n)`` scratch. Returns ``(bad_actions, ended, k_max,
+    n_done)``; with ``bad_actions`` (non-finite entries) nothing is written. ``ints[1, :n_done]``
+    are the envs whose episode ended.
+
+    Shaped for LLVM's loop vectoriser: the gathers at each env's own step count run in a loop of
+    their own; the arithmetic loop reads and writes only rows indexed by the env and every choice
+    in it is a two-way one (selects, not branches); with the counts static in ``cst``'s type
+    (:func:`consts_record`) its inner loops unroll away. Lanes do the same IEEE operations.
+    """
+    c = cst[0]
+    n = block.shape[1]
+    mode, S, ns = _counts(c)
+    C = 9 if mode == 0 else 4 * ns
+    bad = 0
+    for i in range(n):
+        bad += not (np.isfinite(action[2 * i]) & np.isfinite(action[2 * i + 1]))
+    if bad:
+        return bad, 0, 0, 0
+    k_max = 0
+    dt, off_T, off_R = c.dt, c.off_T, c.off_R
+    for i in range(n):  # the gathers
+        k0 = ints[0, i]
+        kn = k0 + (active[i] != 0)
+        for s in range(S):
+            base = off_T + (k0 * S + s) * C
+            for ch in range(C):
+                Tg[s, ch, i] = tabs[base + ch]
+        rb = off_R + kn * 9
+        for m in range(4):
+            f[OUT_XREF + m, i] = tabs[rb + m]
+        for m in range(5):
+            obs[4 + m, i] = tabs[rb + 4 + m]
+        f[OUT_T, i] = kn * dt
+        ints[0, i] = kn
+        k_max = max(k_max, kn)
+    G = block[6:]
+    ended = 0
+    for i in range(np.uint64(n)):  # the arithmetic (unsigned index: no wraparound to analyse)
+        x = (block[0, i], block[1, i], block[2, i], block[3, i])
+        ap = (block[4, i], block[5, i])
+        xr = (f[OUT_XREF, i], f[OUT_XREF + 1, i], f[OUT_XREF + 2, i], f[OUT_XREF + 3, i])
+        res = env_step(c, tabs, (Tg, i, G, i), x, (action[2 * i], action[2 * i + 1]), ap, xr, ints[0, i], active[i] != 0, None)
+        for j in range(4):
+            block[j, i] = res.x[j]
+            f[OUT_X + j, i] = res.x[j]
+            f[OUT_E + j, i] = res.e[j]
+            obs[j, i] = res.obs_e[j]
+        for j in range(2):
+            block[4 + j, i] = res.a_prev[j]
+            f[OUT_U + j, i] = res.u[j]
+            f[OUT_D + j, i] = res.d[j]
+        f[OUT_REWARD, i] = res.reward
+        flags[0, i] = res.terminated
+        flags[1, i] = res.truncated
+        flags[2, i] = res.why
+        ended += res.terminated
+    n_done = 0
+    for i in range(n):  # the envs whose episode ended, in order
+        if flags[0, i] | flags[1, i]:
+            ints[1, n_done] = i
+            n_done += 1
+    return bad, ended, k_max, n_done
+
+
+def _reset_fill_py(rows, draws, start, block, ints, phase):
+    """Write the random resets of ``rows`` into the state blocks: ``x0 = x0_ref + r (z / |z|) scale``
+    (``|z|^2`` summed left to right), ``k = 0``, ``a_prev = 0``, and the phases with their
+    ``cos``/``sin`` (computed by numpy). ``draws = (z (m, 4), rad (m), ph, cp, sp (2 ns, m))``,
+    ``start = (x0_ref (4), scale (4))``; ``ph`` has no rows when no phases are drawn."""
+    z, rad, ph, cp, sp = draws
+    x0_ref, scale = start
+    n_ph = ph.shape[0]
+    ns = max(n_ph // 2, 1)
+    for j in range(rows.shape[0]):
+        i = rows[j]
+        norm = np.sqrt(sq_norm4(z[j, 0], z[j, 1], z[j, 2], z[j, 3]))
+        for m in range(4):
+            block[m, i] = start_state(x0_ref[m], z[j, m], norm, rad[j], scale[m])
+        ints[0, i] = 0
+        block[4, i] = 0.0
+        block[5, i] = 0.0
+        for m in range(n_ph):
+            phase[i, m // ns, m % ns] = ph[m, j]
+            block[6 + m, i] = cp[m, j]
+            block[6 + n_ph + m, i] = sp[m, j]
+
+
+@jitable
+def sq_norm4(z0, z1, z2, z3):
+    """``|z|^2`` of a 4-vector, summed left to right (floats or arrays). Not ``z.dot(z)``: BLAS may
+    fuse or reorder it, which would make the initial states depend on the machine's BLAS."""
+    return ((z0 * z0 + z1 * z1) + z2 * z2) + z3 * z3
+
+
+@jitable
+def start_state(x0_ref, z, norm, r, scale):
+    """Random initial state ``x0_ref + r (z / |z|) e0_scale``: floats or broadcastable arrays."""
+    return x0_ref + r * (z / norm) * scale
+
+
+if AVAILABLE:
+    step_envs = compiled(_step_envs_py, cache=True, **noalias_options())
+    reset_fill = compiled(_reset_fill_py, cache=True)
+else:  # pragma: no cover
+    step_envs = reset_fill = None
