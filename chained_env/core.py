@@ -687,7 +687,7 @@ class TrackingCore:
 
     def disturbance_now(self) -> np.ndarray:
         """The disturbance at each env's current time, ``batch + (2,)``."""
-        return self.observe()[1]["d"].copy()
+        return self.observe(None, ())[1]["d"].copy()  # (drawing no noise)
 
     # -- step ------------------------------------------------------------------------------------
     def _in_tables(self, active=None) -> bool:
@@ -718,7 +718,7 @@ class TrackingCore:
         p, n, st = self.params, self._n, self._state
         out = self._outs.take()
         noise = self._draw_noise(rngs, range(n) if noise_rows is None else noise_rows)
-        nz = None if noise is None else (noise[0], noise[1], noise[2], noise[3])
+        nz = model.NO_NOISE if noise is None else (True, (noise[0], noise[1], noise[2], noise[3]))
         held = active is not None and not active.any()
         if self.tabulated and self._in_tables(active):
             step_rows(self.consts, self._tabs, st, A, active, out, nz)

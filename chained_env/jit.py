@@ -58,11 +58,18 @@ def resolve_backend(backend: str | None) -> str:
     return backend
 
 
-def jitable(fn):
-    """``fn`` unchanged as a Python function, and callable from compiled code (inlined by LLVM).
+def jitable(fn=None, *, inline: bool = False):
+    """``fn`` unchanged as a Python function, and callable from compiled code (compiled once per
+    signature and linked into its callers, where LLVM inlines it if small). ``inline=True``: inlined
+    at numba's IR level instead (for large bodies that LLVM would keep as calls, which stop a loop
+    from vectorising; each inlined call site costs compile time).
 
     Without numba it is just ``fn``."""
-    return fn if _register_jitable is None else _register_jitable(fn)
+    if fn is None:
+        return functools.partial(jitable, inline=inline)
+    if _register_jitable is None:
+        return fn
+    return _register_jitable(inline="always")(fn) if inline else _register_jitable(fn)
 
 
 def compiled(fn, *, cache: bool = True, **options):

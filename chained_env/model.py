@@ -230,9 +230,9 @@ def cost(f, r, da, w):
     changes ``da (2)`` and the folded weights ``w = (w_e (4), w_u, w_r)``."""
     w_e, w_u, w_r = w
     c = f[0] * w_e[0] + f[1] * w_e[1] + f[2] * w_e[2] + f[3] * w_e[3] + (r[0] * r[0] + r[1] * r[1]) * w_u
-    if w_r:
-        c = c + (da[0] * da[0] + da[1] * da[1]) * w_r
-    return c
+    # No branch on w_r (a branch stops the loop over envs from vectorising): with w_r = 0 this adds
+    # +0.0 to c >= 0, which changes no bit (da is finite: clipped actions).
+    return c + (da[0] * da[0] + da[1] * da[1]) * w_r
 
 
 @jitable
@@ -244,11 +244,13 @@ def clip_observed(v, lo, hi):
 
 
 @jitable
-def _sin_cos(T, col, G, gi, j, ns2):
+def _sin_cos(T, s, idx, blk, j, ns2):
     """``(sin, cos)`` of ``theta = w t0 + phase`` of sinusoid ``j`` (channel-major) from the gathered
-    table column(s) ``col`` and the coefficients of env(s) ``gi``."""
-    sv, cv = T[j, col], T[ns2 + j, col]
-    cp, sp = G[j, gi], G[ns2 + j, gi]
+    table ``T[s]`` at column(s) ``idx[0]`` and the coefficients of env(s) ``idx[1]`` (state-block
+    rows from 6, :class:`State`)."""
+    col, gi = idx
+    sv, cv = T[s, j, col], T[s, ns2 + j, col]
+    cp, sp = blk[6 + j, gi], blk[6 + ns2 + j, gi]
     return sv * cp + cv * sp, cv * cp - sv * sp
 
 
@@ -261,24 +263,27 @@ def _counts(c):
     return mode, S, ns
 
 
-@jitable
-def moments(c, tabs, src):
-    """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of one sub-period from the gathered table
-    ``src = (T (C, m), col, G, gi)``: a fixed table as it is, a sum of sines recombined from
-    ``sin, cos`` of ``w t0`` and the env's ``cos p, sin p`` (the same operations, in the same order,
-    as the table's coefficients were derived with)."""
-    T, col, G, gi = src
+@jitable(inline=True)
+def moments(c, tabs, T, s, idx, blk):
+    """The moments ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of sub-period ``s`` from the gathered table
+    ``T (S, C, m)`` at column(s) ``idx[0]``, for env(s) ``idx[1]`` of the state block ``blk``: a fixed
+    table as it is, a sum of sines recombined from ``sin, cos`` of ``w t0`` and the env's
+    ``cos p, sin p`` (the same operations, in the same order, as the coefficients were derived
+    with). (Arrays are passed as arguments, never in tuples or as views: in compiled code either
+    costs reference counting in the loop, which stops it from vectorising.)"""
+    col = idx[0]
     mode, S, ns = _counts(c)
     if mode == 0:
-        return T[0, col], T[1, col], T[2, col], T[3, col], T[4, col], T[5, col], T[6, col], T[7, col], T[8, col]
+        return (T[s, 0, col], T[s, 1, col], T[s, 2, col], T[s, 3, col], T[s, 4, col], T[s, 5, col], T[s, 6, col],
+                T[s, 7, col], T[s, 8, col])
     ns2 = 2 * ns
     oa, ob, oq = c.off_alpha, c.off_beta, c.off_Q
-    sa, ca = _sin_cos(T, col, G, gi, 0, ns2)
+    sa, ca = _sin_cos(T, s, idx, blk, 0, ns2)
     i1 = sa * tabs[oa + 0] + ca * tabs[ob + 0]
     j1 = sa * tabs[oa + 1] + ca * tabs[ob + 1]
     k1 = sa * tabs[oa + 2] + ca * tabs[ob + 2]
     d1 = sa * tabs[oa + 3] + ca * tabs[ob + 3]
-    sb, cb = _sin_cos(T, col, G, gi, ns, ns2)
+    sb, cb = _sin_cos(T, s, idx, blk, ns, ns2)
     o2 = ns * 4  # channel 2's coefficients
     i2 = sb * tabs[oa + o2] + cb * tabs[ob + o2]
     j2 = sb * tabs[oa + o2 + 1] + cb * tabs[ob + o2 + 1]
@@ -286,8 +291,8 @@ def moments(c, tabs, src):
     d2 = sb * tabs[oa + o2 + 3] + cb * tabs[ob + o2 + 3]
     p = sa * (sb * tabs[oq] + cb * tabs[oq + 1]) + ca * (sb * tabs[oq + 2] + cb * tabs[oq + 3])
     for q in range(1, ns):
-        sa, ca = _sin_cos(T, col, G, gi, q, ns2)
-        sb, cb = _sin_cos(T, col, G, gi, ns + q, ns2)
+        sa, ca = _sin_cos(T, s, idx, blk, q, ns2)
+        sb, cb = _sin_cos(T, s, idx, blk, ns + q, ns2)
         a1, a2 = oa + q * 4, oa + o2 + q * 4
         b1, b2 = ob + q * 4, ob + o2 + q * 4
         i1 = i1 + sa * tabs[a1] + ca * tabs[b1]
@@ -301,12 +306,12 @@ def moments(c, tabs, src):
     if ns > 1:  # P's double sum, q outer and r inner (the (0, 0) term is above)
         p0 = p
         for q in range(ns):
-            sa, ca = _sin_cos(T, col, G, gi, q, ns2)
+            sa, ca = _sin_cos(T, s, idx, blk, q, ns2)
             for r in range(ns):
                 if q == 0 and r == 0:
                     p = p0
                     continue
-                sb, cb = _sin_cos(T, col, G, gi, ns + r, ns2)
+                sb, cb = _sin_cos(T, s, idx, blk, ns + r, ns2)
                 o = oq + (q * ns + r) * 4
                 p = p + (sa * (sb * tabs[o] + cb * tabs[o + 1]) + ca * (sb * tabs[o + 2] + cb * tabs[o + 3]))
     return i1, j1, k1, d1, i2, j2, k2, d2, p
@@ -323,24 +328,23 @@ def clip_action(a):
     return a1, a2
 
 
-@jitable
-def advance(c, tabs, src, x, u):
+@jitable(inline=True)
+def advance(c, tabs, T, idx, blk, x, u):
     """``(x (4), d (2))``: the state after one control period with ``u`` held (exact zero-order hold
-    over the substeps, the moments from the gathered tables ``src = (T (S, C, m), col, G, gi)``)
-    and the disturbance at the period's start."""
-    T, col, G, gi = src
+    over the substeps, the moments from the gathered table ``T``, see :func:`moments`) and the
+    disturbance at the period's start."""
     mode, S, ns = _counts(c)
     hc = (c.h, c.h2_2, c.h3_3)
     d1 = d2 = 0.0 * x[0]
     for s in range(S):
-        i1, j1, k1, dj1, i2, j2, k2, dj2, p = moments(c, tabs, (T[s], col, G, gi))
+        i1, j1, k1, dj1, i2, j2, k2, dj2, p = moments(c, tabs, T, s, idx, blk)
         if s == 0:
             d1, d2 = dj1, dj2
         x = zoh_update(x, u, hc, (i1, i2, j1, j2, k1, k2, p))
     return x, (d1, d2)
 
 
-@jitable
+@jitable(inline=True)
 def finish(c, x, y, d, act, xr, kn, go, noise):
     """Everything of a step after the plant: one env's (or rows') :class:`EnvOut`.
 
@@ -349,12 +353,13 @@ def finish(c, x, y, d, act, xr, kn, go, noise):
     :param d: the disturbance at the step's start.
     :param act: ``(a, a_prev, u)``: the clipped action, the previous one, the control ``u_max a``.
     :param xr: ``x_ref`` at the new step count ``kn``.
-    :param noise: ``None``, or the observation noise ``(4)`` added to the observed errors.
+    :param noise: ``(noisy, z)``: whether observation noise ``z (4)`` is added to the observed errors.
 
     The error bound: terminated where some ``|e_i| > e_max`` (or NaN). Ending never pays: a
     terminated step costs 1 for itself and for every step left to the horizon. The observed errors
-    are ``e`` where the bound holds (and no noise), else ``e (+ noise)`` with NaN to the upper bound
-    and clipped into the observation box.
+    are ``e`` where the bound holds (and no noise), else ``e + z`` with NaN to the upper bound and
+    clipped into the observation box (``z = 0`` without noise: ``e + 0`` differs from ``e`` only for
+    ``e = -0``, which is within the bound).
     """
     a, ap, u = act
     x1 = where(go, y[0], x[0])
@@ -373,12 +378,11 @@ def finish(c, x, y, d, act, xr, kn, go, noise):
     finite = np.isfinite(x1) & np.isfinite(x2) & np.isfinite(x3) & np.isfinite(x4)
     why = where(term, where(finite, 1, 2), 0)
     lo, hi = c.e_lo, c.e_hi
-    if noise is None:
-        o1, o2 = where(ok, e1, clip_observed(e1, lo, hi)), where(ok, e2, clip_observed(e2, lo, hi))
-        o3, o4 = where(ok, e3, clip_observed(e3, lo, hi)), where(ok, e4, clip_observed(e4, lo, hi))
-    else:
-        o1, o2 = clip_observed(e1 + noise[0], lo, hi), clip_observed(e2 + noise[1], lo, hi)
-        o3, o4 = clip_observed(e3 + noise[2], lo, hi), clip_observed(e4 + noise[3], lo, hi)
+    noisy, z = noise
+    c1, c2 = clip_observed(e1 + z[0], lo, hi), clip_observed(e2 + z[1], lo, hi)
+    c3, c4 = clip_observed(e3 + z[2], lo, hi), clip_observed(e4 + z[3], lo, hi)
+    o1, o2 = where(noisy, c1, where(ok, e1, c1)), where(noisy, c2, where(ok, e2, c2))
+    o3, o4 = where(noisy, c3, where(ok, e3, c3)), where(noisy, c4, where(ok, e4, c4))
     return EnvOut(
         (x1, x2, x3, x4), (e1, e2, e3, e4), (o1, o2, o3, o4),
         (where(go, u[0], 0.0), where(go, u[1], 0.0)), d,
@@ -387,18 +391,24 @@ def finish(c, x, y, d, act, xr, kn, go, noise):
     )
 
 
-@jitable
-def env_step(c, tabs, src, x, a, ap, xr, kn, go, noise):
+@jitable(inline=True)
+def env_step(c, tabs, T, blk, idx, x, act, ref, go, noise):
     """One env's step (the model): clip the action, advance the plant (:func:`advance`), then
-    :func:`finish`. ``src`` are its gathered tables (:func:`advance`); see :func:`finish` for the
-    rest. Returns an :class:`EnvOut`."""
+    :func:`finish`. ``T, blk, idx``: its gathered tables and state block (:func:`moments`);
+    ``act = (a, a_prev)``: the action and the previous clipped one; ``ref = (x_ref, kn)``: the
+    reference at the new step count ``kn``; see :func:`finish` for the rest. Returns an
+    :class:`EnvOut`."""
+    a, ap = act
+    xr, kn = ref
     a = clip_action(a)
     u = (a[0] * c.u_max[0], a[1] * c.u_max[1])
-    y, d = advance(c, tabs, src, x, u)
+    y, d = advance(c, tabs, T, idx, blk, x, u)
     return finish(c, x, y, d, (a, ap, u), xr, kn, go, noise)
 
 
 # -- executor 1: numpy over rows ---------------------------------------------------------------------
+NO_NOISE = (False, (0.0, 0.0, 0.0, 0.0))  # finish's noise argument without noise
+
 def gather_rows(c: Consts, tabs: np.ndarray, k0: np.ndarray, kn: np.ndarray):
     """``(T (S, C, m), R (9, m))``: the disturbance-table rows each env reads at its own step count
     ``k0`` and the reference rows at ``kn`` (all inside the tables)."""
@@ -426,11 +436,12 @@ def store_rows(st: State, out: Out, res: EnvOut, i) -> None:
     out.why[i] = res.why
 
 
-def step_rows(c: Consts, tabs: np.ndarray, st: State, A: np.ndarray, active, out: Out, noise=None) -> None:
+def step_rows(c: Consts, tabs: np.ndarray, st: State, A: np.ndarray, active, out: Out, noise=NO_NOISE) -> None:
     """The numpy executor: :func:`env_step` once on the rows of all envs (tables gathered with numpy).
 
     ``A (2, n)``: the validated, clipped actions; ``active``: ``None`` or a bool array (held envs
-    where false). Writes the state in place and ``out``; all step counts must stay inside the tables.
+    where false); ``noise``: as :func:`finish` takes it. Writes the state in place and ``out``; all
+    step counts must stay inside the tables.
     """
     go = True if active is None else active
     k0 = st.K
@@ -442,7 +453,8 @@ def step_rows(c: Consts, tabs: np.ndarray, st: State, A: np.ndarray, active, out
     x = (st.X[0], st.X[1], st.X[2], st.X[3])
     ap = (st.A_prev[0], st.A_prev[1])
     with np.errstate(all="ignore"):
-        res = env_step(c, tabs, (T, slice(None), st.G, slice(None)), x, (A[0], A[1]), ap, (R[0], R[1], R[2], R[3]), kn, go, noise)
+        act = ((A[0], A[1]), ap)
+        res = env_step(c, tabs, T, st.block, (slice(None), slice(None)), x, act, ((R[0], R[1], R[2], R[3]), kn), go, noise)
     st.K[:] = kn
     store_rows(st, out, res, slice(None))
 
@@ -488,13 +500,13 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
         f[OUT_T, i] = kn * dt
         ints[0, i] = kn
         k_max = max(k_max, kn)
-    G = block[6:]
     ended = 0
     for i in range(np.uint64(n)):  # the arithmetic (unsigned index: no wraparound to analyse)
         x = (block[0, i], block[1, i], block[2, i], block[3, i])
         ap = (block[4, i], block[5, i])
         xr = (f[OUT_XREF, i], f[OUT_XREF + 1, i], f[OUT_XREF + 2, i], f[OUT_XREF + 3, i])
-        res = env_step(c, tabs, (Tg, i, G, i), x, (action[2 * i], action[2 * i + 1]), ap, xr, ints[0, i], active[i] != 0, None)
+        act = ((action[2 * i], action[2 * i + 1]), ap)
+        res = env_step(c, tabs, Tg, block, (i, i), x, act, (xr, ints[0, i]), active[i] != 0, NO_NOISE)
         for j in range(4):
             block[j, i] = res.x[j]
             f[OUT_X + j, i] = res.x[j]

@@ -8,9 +8,9 @@ import warnings
 import numpy as np
 import pytest
 
-from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, _fused
+from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, _rng, jit, model
 
-pytestmark = pytest.mark.skipif(not _fused.AVAILABLE, reason="numba is not installed (pip install 'chained-env[fast]')")
+pytestmark = pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed (pip install 'chained-env[fast]')")
 
 CONFIGS = [
     {},  # random-phase sum of sines, one sinusoid per channel
@@ -110,19 +110,19 @@ def test_reset_draws_equal_the_generators_own_calls():
     turn the uniforms into the radius' exponent and the phases as the numpy path does."""
     rngs = [np.random.default_rng(s) for s in range(40)]
     twins = [np.random.default_rng(s) for s in range(40)]
-    addrs = _fused.state_addresses(rngs)
+    addrs = _rng.state_addresses(rngs)
     lo, span = np.log(0.05), np.log(2.0) - np.log(0.05)
     for _ in range(300):
-        z, w = _fused.draw_resets(addrs, 4, 3, lo, span)
+        z, w = _rng.draw_resets(addrs, 4, 3, lo, span)
         for j, r in enumerate(twins):
             np.testing.assert_array_equal(z[j], r.standard_normal(4))
             u = r.random(3)
             np.testing.assert_array_equal(w[:, j], [lo + span * u[0], *(2.0 * np.pi * u[1:])])
     # 2e5 normals from one generator reach the ziggurat's rare branches (tail and wedges) many times.
-    z, _ = _fused.draw_resets(addrs[:1], 200_000, 0, lo, span)
+    z, _ = _rng.draw_resets(addrs[:1], 200_000, 0, lo, span)
     np.testing.assert_array_equal(z[0], twins[0].standard_normal(200_000))
     assert np.abs(z[0]).max() > 3.6541528853610088  # the tail (idx == 0) was drawn
-    assert _fused.state_addresses([np.random.Generator(np.random.MT19937(0))]) is None  # not a PCG64: Python draws
+    assert _rng.state_addresses([np.random.Generator(np.random.MT19937(0))]) is None  # not a PCG64: Python draws
 
 
 def test_reseeding_replaces_the_generators_and_their_addresses():
@@ -292,22 +292,34 @@ def test_huge_errors_end_with_clipped_observations(u_max, reason):
 
 
 def test_kernel_choice_and_vectorisation():
-    """Configs up to 8 substeps x sinusoids get a kernel with them fixed, others the generic one; the
-    default config's arithmetic loop compiles to packed (SIMD) divisions on x86-64 (a branch or an
-    env-major store in that loop would make LLVM give up vectorising it, silently: about 2x slower)."""
+    """Configs up to 8 substeps x sinusoids get a compiled record with the counts in its type (a kernel
+    of their own), others the generic one; the default config's arithmetic loop compiles to packed
+    (SIMD) divisions on x86-64 (a branch or an env-major store in that loop would make LLVM give up
+    vectorising it, silently: about 2x slower)."""
     import platform
 
-    assert _fused.vector_kernel(1, 1, 1) is _fused.vector_kernel(1, 1, 1)  # made once
-    assert _fused.vector_kernel(1, 5, 2) is _fused.vector_kernel(0, 9, 1)  # both beyond: the generic one
+    def tags(**kw):
+        rec = ChainedTrackingVectorEnv(2, backend="numba", **kw)._core._rec
+        return tuple(rec.dtype[f].shape[0] for f in ("tag_S", "tag_ns", "tag_mode"))
+
+    assert tags() == (1, 1, 2)  # S = 1, ns = 1, mode 1 (sum of sines) + 1
+    assert tags(disturbance="zero", substeps=3) == (3, 0, 1)
+    assert tags(disturbance="sines_other", substeps=5) == (0, 0, 0)  # 10 > 8: the generic kernel
     env = ChainedTrackingVectorEnv(8, backend="numba")
     env.reset(seed=0)
     env.step(np.zeros((8, 2)))
-    kernel = env._core._fused[9]
-    assert kernel is _fused.vector_kernel(1, 1, 1)
     if platform.machine().lower() not in ("x86_64", "amd64"):
         pytest.skip("the packed-division check reads x86-64 assembly")
-    asm = kernel.inspect_asm(kernel.signatures[0])
+    kernel = model.step_envs
+    sig = next(s for s in kernel.signatures if s[0].dtype == numba_record(env._core._rec))
+    asm = kernel.inspect_asm(sig)
     assert re.search(r"\bv?divpd\b", asm), "the vector step's arithmetic loop is no longer vectorised"
+
+
+def numba_record(rec):
+    from numba import typeof
+
+    return typeof(rec).dtype
 
 
 def _same_bits(a, b):

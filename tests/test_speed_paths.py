@@ -12,9 +12,11 @@ import pytest
 
 import chained_env  # noqa: F401
 from chained_env import ChainedTrackingEnv, EnvParams, zoh_step
-from chained_env.core import FastScalarCore, TrackingCore, _cost, _cost_constants, _error_terms, make_core, step_cost
+from chained_env import model
+from chained_env.core import TrackingCore, _cost_constants, make_core, step_cost
 from chained_env.disturbances import SumOfSines
-from chained_env.dynamics import zoh_moments, zoh_update
+from chained_env.dynamics import zoh_moments
+from chained_env.model import cost, error_terms, zoh_update
 
 
 def test_zoh_update_floats_equal_arrays_bitwise():
@@ -22,9 +24,12 @@ def test_zoh_update_floats_equal_arrays_bitwise():
     args = rng.normal(size=(16, 500)) * np.array([5, 5, 5, 5, 50, 2500, 1, 1, 1, 1, 1, 1, 1e-3, 1e-3, 1e-6, 1e-6])[:, None]
     args[6] = 0.01
     args[7], args[8] = 0.5 * args[6] ** 2, args[6] ** 3 / 3
-    batched = np.stack(zoh_update(*args))
+    def call(a):
+        return zoh_update(tuple(a[0:4]), tuple(a[4:6]), tuple(a[6:9]), tuple(a[9:16]))
+
+    batched = np.stack(call(args))
     for j in range(args.shape[1]):
-        one = zoh_update(*(float(v) for v in args[:, j]))
+        one = call([float(v) for v in args[:, j]])
         assert all(type(v) is float for v in one)
         np.testing.assert_array_equal(np.array(one), batched[:, j])
 
@@ -34,11 +39,11 @@ def test_cost_floats_equal_arrays_and_public_step_cost():
     scales, w_e, w_u, w_r = _cost_constants(p)
     rng = np.random.default_rng(1)
     e, a, ap = rng.normal(size=(200, 4)) * 3, rng.uniform(-1, 1, (200, 2)), rng.uniform(-1, 1, (200, 2))
-    f = _error_terms(np.abs(e.T), scales)
-    batched = _cost(*f, *a.T, *(a - ap).T, w_e, w_u, w_r)
+    f = error_terms(np.abs(e.T), scales)
+    batched = cost(f, a.T, (a - ap).T, (w_e, w_u, w_r))
     for i in range(200):
-        fi = [_error_terms(abs(float(v)), scales) for v in e[i]]
-        one = _cost(*fi, *a[i].tolist(), *(a[i] - ap[i]).tolist(), w_e, w_u, w_r)
+        fi = [error_terms(abs(float(v)), scales) for v in e[i]]
+        one = cost(fi, a[i].tolist(), (a[i] - ap[i]).tolist(), (w_e, w_u, w_r))
         assert one == batched[i]
     # The public step_cost (u / u_max instead of the clipped action) is the same function.
     np.testing.assert_allclose(step_cost(p, e, a * np.array(p.u_max), a, ap), batched, rtol=1e-14)
@@ -77,7 +82,10 @@ def test_phase_table_coefficients_reproduce_the_moments():
     core.reset_rows(np.arange(5), rngs)
     dist, d = core.disturbance, core._dist
     for k in (0, 7, 39):
-        m1, m2, p = d.rows(np.full(5, k), core._G)
+        kk0 = np.full(5, k)
+        T, _ = model.gather_rows(core.consts, core._tabs, kk0, kk0)
+        m = model.moments(core.consts, core._tabs, T, 0, (slice(None), slice(None)), core._state.block)
+        m1, m2, p = np.stack(m[0:4]), np.stack(m[4:8]), m[8]
         i, j, kk, pp = zoh_moments(dist, np.full(5, k * 0.05), 0.05)
         np.testing.assert_allclose(np.stack([m1[0], m1[1], m1[2]]), np.stack([i[:, 0], j[:, 0], kk[:, 0]]), rtol=1e-12, atol=1e-18)
         np.testing.assert_allclose(np.stack([m2[0], m2[1], m2[2]]), np.stack([i[:, 1], j[:, 1], kk[:, 1]]), rtol=1e-12, atol=1e-18)
@@ -95,16 +103,16 @@ CONFIGS = [
 
 
 @pytest.mark.parametrize("kw", CONFIGS, ids=lambda kw: ",".join(kw) or "default")
-def test_fast_scalar_core_equals_the_batched_core_bitwise(kw):
-    """Same seeds, same actions: the float path and the numpy path (batch shape ()) agree bitwise,
-    through terminations, resets and stepping on past the horizon."""
+def test_scalar_core_backends_agree_bitwise(kw):
+    """Same seeds, same actions: the scalar env's core on the default backend (compiled, n = 1) and
+    on numpy agree bitwise, through terminations, resets and stepping on past the horizon."""
     from chained_env.params import PRESETS
 
     kw = dict(kw)
     preset = kw.pop("preset", "default")
     p = EnvParams.from_kwargs(**{**PRESETS[preset], "horizon": 0.3, **kw})
-    fast, slow = make_core(p), TrackingCore(p)
-    assert isinstance(fast, FastScalarCore) and type(slow) is TrackingCore
+    fast, slow = make_core(p), TrackingCore(p, backend="numpy")
+    assert type(fast) is TrackingCore and slow.backend == "numpy"
     r1, r2 = np.random.default_rng(7), np.random.default_rng(7)
     rng = np.random.default_rng(8)
     fast.reset_rows(None, r1)
@@ -132,10 +140,10 @@ def test_fast_scalar_core_equals_the_batched_core_bitwise(kw):
 
 
 def test_make_core_falls_back_to_the_generic_path():
-    assert type(make_core(EnvParams(integrator="rk4"))) is TrackingCore
-    assert type(make_core(EnvParams(disturbance="ou"))) is TrackingCore
-    assert type(make_core(EnvParams(dt=1e-4, horizon=100.0))) is TrackingCore  # grid too long to tabulate
-    assert type(make_core(EnvParams(), (3,))) is TrackingCore
+    assert not make_core(EnvParams(integrator="rk4")).tabulated
+    assert not make_core(EnvParams(disturbance="ou")).tabulated
+    assert not make_core(EnvParams(dt=1e-4, horizon=100.0)).tabulated  # grid too long to tabulate
+    assert make_core(EnvParams(), (3,)).tabulated
 
 
 def test_reset_stream_is_the_documented_one():
