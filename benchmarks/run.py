@@ -5,8 +5,10 @@
     python -m benchmarks.run --quick --out /tmp/speed.md
 
 Every speed is measured against a peer in the same run, interleaved (ours, CartPole, ours, ...),
-``--repeats`` times; the table gives the best rate of each (the least disturbed by other load on
-the machine) and the ratio of the bests. Nothing here asserts a timing.
+``--repeats`` times; the table gives the median rate of each and the median of the per-repeat
+ratios, with their range over the repeats. Nothing here asserts a timing. Each timed case runs
+at most ``MAX_STEPS`` steps (small batches step fast: a budget in env-steps made them run for
+minutes, with the numpy and implicit closed loops the slowest).
 
 1. Single env through ``gym.make`` (with its PassiveEnvChecker and OrderEnforcing wrappers):
    ``ChainedTracking-v0`` against ``CartPole-v1``, uniform random actions pre-sampled from each
@@ -24,8 +26,9 @@ the machine) and the ratio of the bests. Nothing here asserts a timing.
    (tables included) against ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-12, atol 1e-14).
 5. Memory: peak RSS of a fresh process running the vector env at ``N = 65536``, and traced
    allocations (tracemalloc) over many steps, to show that nothing grows per step.
-6. Start-up: in fresh processes, the import and the first steps with each backend (numba compiles
-   its kernels at the first step of a process).
+6. Start-up: fresh processes, from before ``import gymnasium`` to the return of the first step of a
+   scalar env (``gym.make``) and, separately, of a vector env: with the on-disk cache warm (median
+   of three) and cold (an empty ``NUMBA_CACHE_DIR``: the compilation, once per machine).
 
 Sections 1-3 run each case with the default backend (numba when installed) and with
 ``backend="numpy"``, so the table shows what the compiled paths earn.
@@ -55,7 +58,8 @@ DEFAULT_OUT = ROOT / "docs" / "results" / "speed.md"
 
 @dataclass
 class Row:
-    """One comparison: our rate, the peer's, in steps (env-steps) per second."""
+    """One comparison: our median rate, the peer's, in steps (env-steps) per second, and the median
+    (``ratio``) and range (``lo``, ``hi``) of the per-repeat ratios."""
 
     section: str
     case: str
@@ -63,10 +67,17 @@ class Row:
     peer: float | None
     peer_name: str = ""
     note: str = ""
+    ratios: tuple = ()
 
     @property
     def ratio(self) -> float | None:
+        if self.ratios:
+            return float(np.median(self.ratios))
         return None if not self.peer else self.ours / self.peer
+
+    @property
+    def spread(self) -> str:
+        return f"{min(self.ratios):.2f}-{max(self.ratios):.2f}" if self.ratios else ""
 
 
 @dataclass
@@ -111,19 +122,28 @@ def _closed_loop_rate(env, policy, steps: int, warmup: int = CLOSED_LOOP_WARMUP)
     return steps * env.num_envs / (time.perf_counter() - t)
 
 
-def _best_interleaved(fns: dict, repeats: int) -> dict:
-    best = {k: 0.0 for k in fns}
+MAX_STEPS = 4000  # timed steps per case and repeat (at most)
+
+
+def _interleaved(fns: dict, repeats: int) -> dict:
+    """Per case, the rates of all repeats (the cases interleaved within each repeat)."""
+    rates = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
-            best[k] = max(best[k], fn())
-    return best
+            rates[k].append(fn())
+    return rates
+
+
+def _row(sec, case, rates, key, peer="peer", peer_name="") -> Row:
+    ours, other = np.asarray(rates[key]), np.asarray(rates[peer])
+    return Row(sec, case, float(np.median(ours)), float(np.median(other)), peer_name, ratios=tuple(ours / other))
 
 
 # -- sections ------------------------------------------------------------------------------------------
 def bench_single(res: Results, steps: int, repeats: int) -> None:
     # Twice the repeats on half the steps: the same time, interleaved more finely (a slow stretch of
     # the shared machine then spoils fewer of one case's repeats).
-    steps, repeats = max(1, steps // 2), 2 * repeats
+    steps, repeats = max(1, min(steps, 2 * MAX_STEPS) // 2), 2 * repeats
     ours, peer = gym.make("ChainedTracking-v0"), gym.make("CartPole-v1")
     slow = gym.make("ChainedTracking-v0", backend="numpy")
     ours.action_space.seed(0)
@@ -131,21 +151,6 @@ def bench_single(res: Results, steps: int, repeats: int) -> None:
     a_ours = [ours.action_space.sample() for _ in range(steps)]
     a_peer = [peer.action_space.sample() for _ in range(steps)]
     a_zero = [np.zeros(2, dtype=np.float32)] * steps
-    best = _best_interleaved(
-        {
-            "ours": lambda: _scalar_rate(ours, a_ours),
-            "peer": lambda: _scalar_rate(peer, a_peer),
-            "zero": lambda: _scalar_rate(ours, a_zero),
-            "numpy": lambda: _scalar_rate(slow, a_ours),
-            "numpy_zero": lambda: _scalar_rate(slow, a_zero),
-        },
-        repeats,
-    )
-    sec, backend = "single env (gym.make)", ours.unwrapped._core.backend
-    res.rows.append(Row(sec, f"random actions ({backend})", best["ours"], best["peer"], "CartPole-v1"))
-    res.rows.append(Row(sec, f"zero action, long episodes ({backend})", best["zero"], best["peer"], "CartPole-v1"))
-    res.rows.append(Row(sec, "random actions (backend='numpy')", best["numpy"], best["peer"], "CartPole-v1"))
-    res.rows.append(Row(sec, "zero action, long episodes (backend='numpy')", best["numpy_zero"], best["peer"], "CartPole-v1"))
 
     from baselines import FixedTimeExpert
 
@@ -160,8 +165,23 @@ def bench_single(res: Results, steps: int, repeats: int) -> None:
                 obs, _ = ours.reset()
         return (steps // 4) / (time.perf_counter() - t)
 
-    rate = _best_interleaved({"ours": loop}, repeats)["ours"]
-    res.rows.append(Row("single env (gym.make)", "FixedTimeExpert closed loop", rate, best["peer"], "CartPole-v1"))
+    rates = _interleaved(
+        {
+            "ours": lambda: _scalar_rate(ours, a_ours),
+            "peer": lambda: _scalar_rate(peer, a_peer),
+            "zero": lambda: _scalar_rate(ours, a_zero),
+            "numpy": lambda: _scalar_rate(slow, a_ours[: steps // 4]),
+            "numpy_zero": lambda: _scalar_rate(slow, a_zero[: steps // 4]),
+            "expert": loop,
+        },
+        repeats,
+    )
+    sec, backend, peer_name = "single env (gym.make)", ours.unwrapped._core.backend, "CartPole-v1"
+    res.rows.append(_row(sec, f"random actions ({backend})", rates, "ours", peer_name=peer_name))
+    res.rows.append(_row(sec, f"zero action, long episodes ({backend})", rates, "zero", peer_name=peer_name))
+    res.rows.append(_row(sec, "random actions (backend='numpy')", rates, "numpy", peer_name=peer_name))
+    res.rows.append(_row(sec, "zero action, long episodes (backend='numpy')", rates, "numpy_zero", peer_name=peer_name))
+    res.rows.append(_row(sec, "FixedTimeExpert closed loop", rates, "expert", peer_name=peer_name))
 
 
 def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
@@ -172,7 +192,8 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
     except ImportError:  # another engineer's expert; benchmarked when it exists
         ImplicitFixedTimeExpert = None
     for n in sizes:
-        steps = max(10, steps_budget // n)
+        steps = max(10, min(MAX_STEPS, steps_budget // n))
+        slow_steps = max(10, steps // 4)  # the numpy backend and the closed loops: fewer steps
         ours = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point")
         slow = gym.make_vec("ChainedTracking-v0", num_envs=n, vectorization_mode="vector_entry_point", backend="numpy")
         peer = gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
@@ -181,80 +202,99 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
         a_ours = [ours.action_space.sample() for _ in range(steps)]
         a_zero = [np.zeros((n, 2), dtype=np.float32)] * steps
         a_peer = [peer.action_space.sample() for _ in range(steps)]
-        expert_numpy = FixedTimeExpert.for_env(ours, backend="numpy")
+        experts = {"fixed_time": FixedTimeExpert.for_env(ours), "fixed_time_numpy": FixedTimeExpert.for_env(ours, backend="numpy")}
         fns = {
             "random": lambda e=ours, a=a_ours: _vector_rate(e, a),
             "zero": lambda e=ours, a=a_zero: _vector_rate(e, a),
             "peer": lambda e=peer, a=a_peer: _vector_rate(e, a),
-            "numpy": lambda e=slow, a=a_ours: _vector_rate(e, a),
-            "numpy_zero": lambda e=slow, a=a_zero: _vector_rate(e, a),
-            "fixed_time": lambda e=ours, s=steps: _closed_loop_rate(e, FixedTimeExpert.for_env(e), s),
-            "fixed_time_numpy": lambda e=slow, s=steps, x=expert_numpy: _closed_loop_rate(e, x, s),
+            "numpy": lambda e=slow, a=a_ours[:slow_steps]: _vector_rate(e, a),
+            "numpy_zero": lambda e=slow, a=a_zero[:slow_steps]: _vector_rate(e, a),
+            "fixed_time": lambda e=ours, s=slow_steps: _closed_loop_rate(e, experts["fixed_time"], s),
+            "fixed_time_numpy": lambda e=slow, s=slow_steps: _closed_loop_rate(e, experts["fixed_time_numpy"], s),
         }
         if ImplicitFixedTimeExpert is not None:
-            fns["implicit"] = lambda e=ours, s=steps: _closed_loop_rate(e, ImplicitFixedTimeExpert.for_env(e), s)
-            fns["implicit_numpy"] = lambda e=slow, s=steps: _closed_loop_rate(
-                e, ImplicitFixedTimeExpert.for_env(e, backend="numpy"), s
-            )
-        best = _best_interleaved(fns, repeats)
+            experts["implicit"] = ImplicitFixedTimeExpert.for_env(ours)
+            experts["implicit_numpy"] = ImplicitFixedTimeExpert.for_env(ours, backend="numpy")
+            fns["implicit"] = lambda e=ours, s=slow_steps: _closed_loop_rate(e, experts["implicit"], s)
+            fns["implicit_numpy"] = lambda e=slow, s=slow_steps: _closed_loop_rate(e, experts["implicit_numpy"], s)
+        rates = _interleaved(fns, repeats)
         sec, peer_name, backend = f"vector env, N = {n}", "CartPole vector env", ours.unwrapped._core.backend
-        res.rows.append(Row(sec, f"random actions ({backend})", best["random"], best["peer"], peer_name))
-        res.rows.append(Row(sec, f"zero action, long episodes ({backend})", best["zero"], best["peer"], peer_name))
-        res.rows.append(Row(sec, "random actions (backend='numpy')", best["numpy"], best["peer"], peer_name))
-        res.rows.append(Row(sec, "zero action, long episodes (backend='numpy')", best["numpy_zero"], best["peer"], peer_name))
-        res.rows.append(Row(sec, f"FixedTimeExpert closed loop ({backend})", best["fixed_time"], best["peer"], peer_name))
-        res.rows.append(
-            Row(sec, "FixedTimeExpert closed loop (backend='numpy')", best["fixed_time_numpy"], best["peer"], peer_name)
-        )
-        if "implicit" in best:
-            res.rows.append(Row(sec, f"ImplicitFixedTimeExpert closed loop ({backend})", best["implicit"], best["peer"], peer_name))
+        res.rows.append(_row(sec, f"random actions ({backend})", rates, "random", peer_name=peer_name))
+        res.rows.append(_row(sec, f"zero action, long episodes ({backend})", rates, "zero", peer_name=peer_name))
+        res.rows.append(_row(sec, "random actions (backend='numpy')", rates, "numpy", peer_name=peer_name))
+        res.rows.append(_row(sec, "zero action, long episodes (backend='numpy')", rates, "numpy_zero", peer_name=peer_name))
+        res.rows.append(_row(sec, f"FixedTimeExpert closed loop ({backend})", rates, "fixed_time", peer_name=peer_name))
+        res.rows.append(_row(sec, "FixedTimeExpert closed loop (backend='numpy')", rates, "fixed_time_numpy", peer_name=peer_name))
+        if "implicit" in rates:
+            res.rows.append(_row(sec, f"ImplicitFixedTimeExpert closed loop ({backend})", rates, "implicit", peer_name=peer_name))
             res.rows.append(
-                Row(sec, "ImplicitFixedTimeExpert closed loop (backend='numpy')", best["implicit_numpy"], best["peer"], peer_name)
+                _row(sec, "ImplicitFixedTimeExpert closed loop (backend='numpy')", rates, "implicit_numpy", peer_name=peer_name)
             )
         # The policy alone, to tell its share of a closed loop (on observations past Ts, as above).
         obs, _ = ours.reset(seed=0)
-        driver = FixedTimeExpert.for_env(ours)
+        driver = experts["fixed_time"]
         for _ in range(CLOSED_LOOP_WARMUP):
             obs = ours.step(driver.predict(obs)[0])[0]
-        for name, cls in (("FixedTimeExpert", FixedTimeExpert), ("ImplicitFixedTimeExpert", ImplicitFixedTimeExpert)):
-            if cls is None:
+        peer_rate = float(np.median(rates["peer"]))
+        for name, key in (("FixedTimeExpert", "fixed_time"), ("ImplicitFixedTimeExpert", "implicit")):
+            if key not in experts:
                 continue
-            pol = cls.for_env(ours)
-            reps = max(3, steps // 4)
+            pol = experts[key]
+            reps = max(3, slow_steps)
             t = time.perf_counter()
             for _ in range(reps):
                 pol.predict(obs, None, np.ones(n, dtype=bool), True)
-            res.rows.append(Row(sec, f"{name}.predict alone", reps * n / (time.perf_counter() - t), best["peer"], peer_name))
+            res.rows.append(Row(sec, f"{name}.predict alone", reps * n / (time.perf_counter() - t), peer_rate, peer_name))
         ours.close()
         peer.close()
 
 
 _FIRST_STEP_CHILD = r"""
-import json, sys, time
+import time
 t0 = time.perf_counter()
-import numpy as np, gymnasium as gym, chained_env
-t1 = time.perf_counter()
-backend = sys.argv[1]
-env = gym.make_vec("ChainedTracking-v0", num_envs=8, vectorization_mode="vector_entry_point", backend=backend)
-env.reset(seed=0)
-env.step(np.zeros((8, 2), dtype=np.float32))
-t2 = time.perf_counter()
-one = gym.make("ChainedTracking-v0", backend=backend)
-one.reset(seed=0)
-one.step(np.zeros(2, dtype=np.float32))
-t3 = time.perf_counter()
-print(json.dumps({"import_s": t1 - t0, "vector_first_step_s": t2 - t1, "scalar_first_step_s": t3 - t2}))
+import json, sys
+import numpy as np
+import gymnasium as gym
+import chained_env
+kind, backend = sys.argv[1], sys.argv[2]
+if kind == "scalar":
+    env = gym.make("ChainedTracking-v0", backend=backend)
+    env.reset(seed=0)
+    env.step(np.zeros(2, dtype=np.float32))
+else:
+    env = gym.make_vec("ChainedTracking-v0", num_envs=8, vectorization_mode="vector_entry_point", backend=backend)
+    env.reset(seed=0)
+    env.step(np.zeros((8, 2), dtype=np.float32))
+print(json.dumps({"first_step_s": time.perf_counter() - t0}))
 """
 
 
-def bench_first_step(res: Results) -> None:
-    """Start-up cost in fresh processes: import, then the first vector and scalar steps (numba compiles there)."""
-    for backend in ("numba", "numpy"):
-        try:
-            out = subprocess.run([sys.executable, "-c", _FIRST_STEP_CHILD, backend], capture_output=True, text=True, check=True)
-        except subprocess.CalledProcessError:  # numba not installed
-            continue
-        res.memory[f"first step ({backend})"] = json.loads(out.stdout.strip().splitlines()[-1])
+def first_step_seconds(kind: str, backend: str = "numba", cache_dir: str | None = None) -> float | None:
+    """Seconds from a fresh process's start (before ``import gymnasium``) to its first ``kind``
+    (``"scalar"`` or ``"vector"``) step's return; ``cache_dir``: numba's cache there (empty: cold)."""
+    env = dict(os.environ, **({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {}))
+    try:
+        out = subprocess.run([sys.executable, "-c", _FIRST_STEP_CHILD, kind, backend], capture_output=True, text=True,
+                             check=True, env=env, cwd=ROOT)
+    except subprocess.CalledProcessError:  # numba not installed
+        return None
+    return json.loads(out.stdout.strip().splitlines()[-1])["first_step_s"]
+
+
+def bench_first_step(res: Results, cold: bool = True, repeats: int = 3) -> None:
+    """Start-up in fresh processes: warm cache (median of ``repeats``, after one run that fills the
+    cache), cold cache (an empty cache directory: what numba's compilation costs), and numpy."""
+    import tempfile
+
+    for kind in ("scalar", "vector"):
+        first_step_seconds(kind)  # fills the cache if it is cold
+        warm = [first_step_seconds(kind) for _ in range(repeats)]
+        entry = {"warm_median_s": float(np.median(warm)), "warm_min_s": min(warm), "warm_max_s": max(warm)}
+        if cold:
+            with tempfile.TemporaryDirectory() as d:
+                entry["cold_s"] = first_step_seconds(kind, cache_dir=d)
+        entry["numpy_s"] = first_step_seconds(kind, backend="numpy")
+        res.memory[f"first {kind} step"] = entry
 
 
 def bench_accuracy(res: Results, n: int) -> None:
@@ -397,15 +437,16 @@ def to_markdown(res: Results, argv: list[str]) -> str:
         "",
         f"Command: `{' '.join(['python -m benchmarks.run', *argv])}`",
         "",
-        "Rates are the best of the interleaved repeats; *ratio* = ours / peer, measured in the same run.",
+        "Rates are the medians of the interleaved repeats; *ratio* = ours / peer in the same repeat,",
+        "median and range over the repeats.",
         "",
-        "| section | case | ours (steps/s) | peer | peer (steps/s) | ratio |",
-        "|---|---|---:|---|---:|---:|",
+        "| section | case | ours (steps/s) | peer | peer (steps/s) | ratio | range |",
+        "|---|---|---:|---|---:|---:|---:|",
     ]
     for r in res.rows:
         ratio = "" if r.ratio is None else f"{r.ratio:.2f}x"
         peer = "" if r.peer is None else _fmt_rate(r.peer)
-        lines.append(f"| {r.section} | {r.case} | {_fmt_rate(r.ours)} | {r.peer_name} | {peer} | {ratio} |")
+        lines.append(f"| {r.section} | {r.case} | {_fmt_rate(r.ours)} | {r.peer_name} | {peer} | {ratio} | {r.spread} |")
     lines += ["", "## Physics accuracy (relative one-step state error vs solve_ivp DOP853, rtol 1e-12)", ""]
     lines += ["| id | dt | envs | max | median |", "|---|---:|---:|---:|---:|"]
     for k, v in res.accuracy.items():
@@ -422,10 +463,12 @@ def to_markdown(res: Results, argv: list[str]) -> str:
                     f"{_fmt_rate(m['env_steps_per_s'])} env-steps/s there."
                 )
         for k, v in res.memory.items():
-            if k.startswith("first step"):
+            if k.startswith("first "):
+                cold = f", cold cache {v['cold_s']:.1f} s (compilation, once per machine)" if v.get("cold_s") else ""
+                numpy_s = f"; backend='numpy' {v['numpy_s']:.2f} s" if v.get("numpy_s") else ""
                 lines.append(
-                    f"- {k}: import {v['import_s']:.2f} s; first vector-env step {v['vector_first_step_s']:.2f} s, "
-                    f"first scalar-env step {v['scalar_first_step_s']:.2f} s (compilation, once per process)."
+                    f"- {k} of a fresh process (from before `import gymnasium` to the step's return): warm cache "
+                    f"{v['warm_median_s']:.2f} s (median; {v['warm_min_s']:.2f}-{v['warm_max_s']:.2f}){cold}{numpy_s}."
                 )
             elif not k.startswith("rss"):
                 lines.append(
@@ -441,7 +484,7 @@ def to_markdown(res: Results, argv: list[str]) -> str:
 def _ratio(res: Results, section: str, case: str) -> str:
     for r in res.rows:
         if r.section == section and r.case.startswith(case) and r.ratio is not None:
-            return f"{r.ratio:.2f}x"
+            return f"{r.ratio:.2f}x" + (f" ({r.spread})" if r.spread else "")
     return "-"
 
 
@@ -485,11 +528,13 @@ def summary_markdown(res: Results, sizes) -> str:
             return "-" if not v else f"{v['peak_rss_mb']:.0f} MB"
 
         lines.append(f"| memory: peak RSS of a process running the vector env at N = {n} (104 B of state per env) | {cell(m)} | {cell(mn)} |")
-    fs = res.memory.get("first step (numba)")
-    if fs:
+    fv, fsc = res.memory.get("first vector step"), res.memory.get("first scalar step")
+    if fv and fsc:
+        cold = f"; cold cache {fv['cold_s']:.0f} s / {fsc['cold_s']:.0f} s" if fv.get("cold_s") and fsc.get("cold_s") else ""
+        numpy_s = f"{fv['numpy_s']:.2f} s / {fsc['numpy_s']:.2f} s" if fv.get("numpy_s") and fsc.get("numpy_s") else ""
         lines.append(
-            f"| start-up: first vector / scalar step of a process (numba compiles) | {fs['vector_first_step_s']:.1f} s / "
-            f"{fs['scalar_first_step_s']:.1f} s | |"
+            f"| start-up: a fresh process to its first vector / scalar step, warm cache{cold} "
+            f"| {fv['warm_median_s']:.2f} s / {fsc['warm_median_s']:.2f} s | {numpy_s} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -512,12 +557,12 @@ def print_table(res: Results) -> None:
     except ImportError:  # rich is in the train extra; fall back to plain text
         print(to_markdown(res, []))
         return
-    table = Table(title="chained-env vs CartPole (best of interleaved repeats)")
-    for col in ("section", "case", "ours steps/s", "peer", "peer steps/s", "ratio"):
-        table.add_column(col, justify="right" if "steps" in col or col == "ratio" else "left")
+    table = Table(title="chained-env vs CartPole (medians of interleaved repeats)")
+    for col in ("section", "case", "ours steps/s", "peer", "peer steps/s", "ratio", "range"):
+        table.add_column(col, justify="right" if "steps" in col or col in ("ratio", "range") else "left")
     for r in res.rows:
         table.add_row(r.section, r.case, _fmt_rate(r.ours), r.peer_name, "" if r.peer is None else _fmt_rate(r.peer),
-                      "" if r.ratio is None else f"{r.ratio:.2f}x")
+                      "" if r.ratio is None else f"{r.ratio:.2f}x", r.spread)
     console = Console()
     console.print(table)
     for k, v in res.accuracy.items():
@@ -531,9 +576,10 @@ def main(argv: list[str] | None = None) -> Results:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="tiny budgets: checks that everything runs (numbers meaningless)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[8, 256, 4096], help="vector env sizes N")
-    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats; the best rate of each is kept")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats; medians and ranges are reported")
     ap.add_argument("--memory-n", type=int, default=65536, help="N for the peak-RSS measurement")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory section")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold-cache start-up (it compiles: a minute or more)")
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help="markdown report to write")
     ap.add_argument("--update-docs", action="store_true", help="write the ratios table into README.md and docs/speed.md")
     args = ap.parse_args(argv)
@@ -547,7 +593,7 @@ def main(argv: list[str] | None = None) -> Results:
     bench_accuracy(res, acc_n)
     if not args.no_memory:
         bench_memory(res, args.memory_n, mem_steps, trace_steps)
-    bench_first_step(res)
+    bench_first_step(res, cold=not args.quick and not args.no_cold, repeats=1 if args.quick else 3)
     res.machine["load_average_end"] = os.getloadavg() if hasattr(os, "getloadavg") else None
     print_table(res)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,99 @@
+"""The model's compiled executors: cached on disk, the cache keyed on the package's sources, and
+every compiled callee of an entry point in the package whose sources key its cache."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from chained_env import jit
+
+pytestmark = pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed")
+
+_CHILD = r"""
+import json, numpy as np, gymnasium as gym, chained_env
+from chained_env import model, _rng
+env = gym.make("ChainedTracking-v0")
+env.reset(seed=0)
+env.step(np.zeros(2, dtype=np.float32))
+venv = gym.make_vec("ChainedTracking-v0", num_envs=4, vectorization_mode="vector_entry_point")
+venv.reset(seed=0)
+venv.step(np.zeros((4, 2), dtype=np.float32))
+stats = {name: (f.stats.cache_hits.total(), f.stats.cache_misses.total())
+         for name, f in (("step_envs", model.step_envs), ("reset_fill", model.reset_fill), ("draw", _rng._draw))}
+print(json.dumps(stats))
+"""
+
+
+def _run(code: str, **env) -> str:
+    import os
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env={**os.environ, **env})
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_a_second_process_loads_the_compiled_step_from_the_cache():
+    """The first process may compile (a cold cache); the next one loads every kernel it uses, the
+    scalar env's and the vector env's step alike (one kernel: the scalar env is its n = 1 case)."""
+    _run(_CHILD)
+    stats = json.loads(_run(_CHILD))
+    for name, (hits, misses) in stats.items():
+        assert misses == 0 and hits >= 1, (name, stats)
+
+
+def test_an_edit_to_a_callee_in_another_file_invalidates_the_cache(tmp_path):
+    """numba's own key is the entry point's file only; :func:`chained_env.jit.compiled` keys the cache
+    on every source file of the package, so a changed callee elsewhere is recompiled, not served stale."""
+    pkg = tmp_path / "pkg16"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "callee.py").write_text("from chained_env.jit import jitable\n\n@jitable\ndef g(x):\n    return x + 1.0\n")
+    (pkg / "entry.py").write_text(textwrap.dedent("""
+        from chained_env.jit import compiled
+        from .callee import g
+
+        def _f(x):
+            return g(x)
+
+        f = compiled(_f)
+    """))
+    code = (
+        "import json, sys; sys.path.insert(0, %r)\n"
+        "from pkg16 import entry\n"
+        "v = entry.f(1.0)\n"
+        "print(json.dumps([v, entry.f.stats.cache_hits.total(), entry.f.stats.cache_misses.total()]))\n"
+    ) % str(tmp_path)
+    cache = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    assert json.loads(_run(code, **cache)) == [2.0, 0, 1]  # compiled and stored
+    assert json.loads(_run(code, **cache)) == [2.0, 1, 0]  # loaded
+    (pkg / "callee.py").write_text("from chained_env.jit import jitable\n\n@jitable\ndef g(x):\n    return x + 2.0\n")
+    assert json.loads(_run(code, **cache)) == [3.0, 0, 1]  # the edit is seen: recompiled
+
+
+def test_sources_stamp_changes_with_any_file_of_the_package(tmp_path):
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "b.py").write_text("y = 1\n")
+    before = jit.sources_stamp(str(tmp_path / "a.py"))
+    assert jit.sources_stamp(str(tmp_path / "a.py")) == before
+    (tmp_path / "b.py").write_text("y = 2\n")
+    assert jit.sources_stamp(str(tmp_path / "a.py")) != before
+
+
+def test_one_step_function_serves_both_executors():
+    """The numba executor compiles the same function objects the numpy executor calls."""
+    from chained_env import core, model
+
+    assert model.step_envs.py_func is model._step_envs_py
+    assert "env_step(" in _source(model._step_envs_py) and "env_step(" in _source(model.step_rows)
+    assert not hasattr(core, "FastScalarCore")
+
+
+def _source(fn) -> str:
+    import inspect
+
+    return inspect.getsource(fn)
