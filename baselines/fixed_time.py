@@ -27,15 +27,20 @@ Corrections (SPEC section 4), each with its own switch, all off under ``paper_li
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from chained_env.jit import AVAILABLE, compiled, jitable, resolve_backend
+
 from .policy import (
-    OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, check_actions_finite, check_episode_start, sig, unpack_obs,
+    OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, check_actions_finite, check_episode_start,
 )
 
-__all__ = ["FixedTimeBase", "FixedTimeExpert", "fixed_time_law", "phi", "settling_times", "surface"]
+__all__ = [
+    "FixedTimeBase", "FixedTimeConstants", "FixedTimeExpert", "Observation", "fixed_time_law", "observation_record", "phi",
+    "settling_times", "surface",
+]
 
 PAPER_GAINS = {"alpha1": 20.0, "alpha2": 10.0, "beta1": 20.0, "beta2": 10.0}
 
@@ -46,18 +51,155 @@ def settling_times(alpha1: float, alpha2: float, beta1: float, beta2: float) -> 
     return ts, 2 * ts
 
 
+# -- the law, written once on records (numpy columns or one compiled row; see _select) -----------------
+# Everything compiled code calls is defined in this file: numba's on-disk cache checks the stamp of
+# the compiled function's own file only, so a callee in another file could go stale unnoticed.
+class Observation(NamedTuple):
+    """One observation's components (``chained_env.OBS_NAMES``): floats (one compiled row) or
+    float64 arrays (numpy columns, one entry per env)."""
+
+    e1: Any
+    e2: Any
+    e3: Any
+    e4: Any
+    x2r: Any
+    x4r: Any
+    u1r: Any
+    u2r: Any
+    t: Any
+
+
+class FixedTimeConstants(NamedTuple):
+    """Everything :func:`fixed_time_law` needs besides the observation (one expert's configuration)."""
+
+    alpha1: float
+    alpha2: float
+    beta1: float
+    beta2: float
+    d1max: float
+    d2max: float
+    Ts: float
+    u2_first: float  # used when not u2_first_is_ref
+    u2_first_is_ref: bool
+    k2_scales_with_speed: bool
+    phi2_uses_e3: bool
+    signed_s2: bool
+    exact_zeta4: bool
+    u1max: float  # action scaling
+    u2max: float
+
+
+def _select(cond, a, b):
+    """``a`` where ``cond`` else ``b``: ``np.where`` on arrays; compiled, a scalar select."""
+    return np.where(cond, a, b)
+
+
+def _f64(x):
+    """``x`` as float64: an array without copy (numpy), a float32 or float64 value cast (compiled)."""
+    return np.asarray(x, dtype=np.float64)
+
+
+def _clip(x, lo, hi):
+    """``np.clip``; compiled, ``minimum(maximum(x, lo), hi)`` on floats (NaN stays NaN)."""
+    return np.clip(x, lo, hi)
+
+
+if AVAILABLE:  # the scalar meaning of the three helpers above, in compiled code
+    from numba.extending import overload
+
+    overload(_select)(lambda cond, a, b: (lambda cond, a, b: a if cond else b))
+    overload(_f64)(lambda x: (lambda x: np.float64(x)))
+    overload(_clip)(lambda x, lo, hi: (lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi)))
+
+
+@jitable
+def observation_record(O) -> Observation:
+    """:class:`Observation` from ``O``, indexable by component: ``obs.T`` (numpy columns) or ``obs[i]``
+    (one compiled row, float32 or float64)."""
+    return Observation(_f64(O[0]), _f64(O[1]), _f64(O[2]), _f64(O[3]), _f64(O[4]), _f64(O[5]), _f64(O[6]),
+                       _f64(O[7]), _f64(O[8]))
+
+
+@jitable
+def _sig_half(z):
+    """``sig(z)^(1/2)`` exactly as :func:`baselines.policy.sig` computes it (sqrt)."""
+    return np.sign(z) * np.sqrt(np.abs(z))
+
+
+@jitable
+def _sig_sq(z):
+    """``sig(z)^2`` as :func:`baselines.policy.sig` (one product)."""
+    a = np.abs(z)
+    return np.sign(z) * (a * a)
+
+
+@jitable
+def _sig_cube(z):
+    """``sig(z)^3`` as :func:`baselines.policy.sig` (two products)."""
+    a = np.abs(z)
+    return np.sign(z) * (a * a * a)
+
+
+@jitable
 def surface(a, b, alpha1: float, beta1: float, signed: bool = True) -> np.ndarray:
     """Sliding variable ``s(a, b)`` of eq. (14); ``signed=False`` is the printed s2 (defect 3)."""
     if signed:
-        inner = sig(b, 2) + alpha1 * a + beta1 * sig(a, 3)
+        inner = _sig_sq(b) + alpha1 * a + beta1 * _sig_cube(a)
     else:
         inner = b * b + alpha1 * a + beta1 * (np.abs(a) * np.abs(a) * np.abs(a))
-    return b + sig(inner, 0.5)
+    return b + _sig_half(inner)
 
 
+@jitable
 def phi(s, g, k, alpha1: float, alpha2: float, beta1: float, beta2: float) -> np.ndarray:
     """``phi`` of eq. (13): ``-((alpha1 + 3 beta1 g^2)/2 + k) sign(s) - sig(alpha2 s + beta2 sig(s)^3)^(1/2)``."""
-    return -((alpha1 + 3.0 * beta1 * g * g) / 2.0 + k) * np.sign(s) - sig(alpha2 * s + beta2 * sig(s, 3), 0.5)
+    return -((alpha1 + 3.0 * beta1 * g * g) / 2.0 + k) * np.sign(s) - _sig_half(alpha2 * s + beta2 * _sig_cube(s))
+
+
+@jitable
+def fixed_time_law(o: Observation, c: FixedTimeConstants):
+    """``(u1, u2)`` of :class:`FixedTimeExpert` from an :class:`Observation` (floats or arrays).
+
+    The whole law in one place, for the numpy path (columns) and the compiled row loop (floats),
+    with the same operations in the same order (bitwise the same results).
+    """
+    a1, a2, b1, b2 = c.alpha1, c.alpha2, c.beta1, c.beta2
+    s1 = surface(o.e1, o.e2, a1, b1)
+    u1 = o.u1r + phi(s1, o.e1, c.d1max, a1, a2, b1, b2)
+    k2 = c.d2max * np.abs(o.x2r) if c.k2_scales_with_speed else c.d2max
+    g2 = o.e3 if c.phi2_uses_e3 else o.e2
+    if c.exact_zeta4:
+        x2, x4 = o.e2 + o.x2r, o.e4 + o.x4r
+        zeta4 = x4 * x2 - o.x4r * o.x2r
+        s2 = surface(o.e3, zeta4, a1, b1, c.signed_s2)
+        u2_late = (o.u2r * o.x2r + o.x4r * o.u1r - x4 * u1 + phi(s2, g2, k2, a1, a2, b1, b2)) / x2
+    else:
+        zeta4 = o.e4 * o.x2r
+        s2 = surface(o.e3, zeta4, a1, b1, c.signed_s2)
+        u2_late = o.u2r - o.e4 * o.u1r / o.x2r + phi(s2, g2, k2, a1, a2, b1, b2) / o.x2r
+    u2 = _select(o.t < c.Ts, o.u2r if c.u2_first_is_ref else c.u2_first, u2_late)
+    return u1, u2
+
+
+def _fixed_time_rows_py(c, obs, u, a):
+    """For every row ``i`` of ``obs (N, >= 9)``: ``u[i] = fixed_time_law(obs[i], c)`` and the action
+    ``a[i] = clip(u[i] / u_max, -1, 1)`` (as :meth:`ChainedPolicy.predict`). Compiled whole."""
+    for i in range(obs.shape[0]):
+        u1, u2 = fixed_time_law(observation_record(obs[i]), c)
+        u[i, 0], u[i, 1] = u1, u2
+        a[i, 0] = _clip(u1 / c.u1max, -1.0, 1.0)
+        a[i, 1] = _clip(u2 / c.u2max, -1.0, 1.0)
+
+
+_ROWS = None
+
+
+def _compiled_rows():
+    """The compiled row loop (made on first use, loaded from numba's disk cache when warm)."""
+    global _ROWS
+    if _ROWS is None:
+        _ROWS = compiled(_fixed_time_rows_py)
+    return _ROWS
 
 
 class FixedTimeBase(ChainedPolicy):
@@ -156,26 +298,29 @@ class FixedTimeExpert(FixedTimeBase):
         self.k2_scales_with_speed = fix if k2_scales_with_speed is None else bool(k2_scales_with_speed)
         self.signed_s2 = fix if signed_s2 is None else bool(signed_s2)
         self.exact_zeta4 = bool(exact_zeta4)
-        from chained_env.jit import resolve_backend
-
         self.backend = resolve_backend(backend)
-        self._compiled = _compiled_law_loop() if self.backend == "numba" else None
         g = self.gains
-        self._law_args = (
+        #: The law's constants (:class:`FixedTimeConstants`): what the compiled row loop takes as an argument.
+        self.constants = FixedTimeConstants(
             g["alpha1"], g["alpha2"], g["beta1"], g["beta2"], self.d1max, self.d2max, self._Ts,
             1.0 if self.u2_first is None else self.u2_first, self.u2_first is None, self.k2_scales_with_speed,
-            self.phi2_uses_e3, self.signed_s2, self.exact_zeta4,
+            self.phi2_uses_e3, self.signed_s2, self.exact_zeta4, float(self.u_max[0]), float(self.u_max[1]),
         )
+
+    def _rows(self, obs):
+        """``(u, a)`` of a batch ``obs (N, >= 9)`` (float32 or float64) in one compiled call."""
+        u, a = np.empty((obs.shape[0], 2)), np.empty((obs.shape[0], 2))
+        _compiled_rows()(self.constants, obs, u, a)
+        return u, a
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation
         if (
-            self._compiled is not None and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM
+            self.backend == "numba" and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM
             and obs.dtype in (np.float32, np.float64)  # (other dtypes: validated and converted by the base class)
         ):
             batch = obs.reshape(-1, obs.shape[-1])
-            a = np.empty((batch.shape[0], 2))
-            self._compiled(batch, self._law_args, self.u_max, a, True)  # the law and the clip in one pass
+            _, a = self._rows(batch)  # the law and the clip in one pass
             check_actions_finite(a, obs)
             if episode_start is not None:
                 check_episode_start(episode_start, batch.shape[0])
@@ -183,86 +328,8 @@ class FixedTimeExpert(FixedTimeBase):
         return super().predict(observation, state, episode_start, deterministic)
 
     def control(self, obs, state=None, episode_start=None):
-        if self._compiled is not None and obs.ndim == 2:
-            u = np.empty((obs.shape[0], 2))
-            self._compiled(obs, self._law_args, self.u_max, u, False)
-            return u, None
-        o = unpack_obs(obs)
+        if self.backend == "numba" and obs.ndim == 2:
+            return self._rows(obs)[0], None
         with np.errstate(divide="ignore", invalid="ignore"):
-            u1, u2 = fixed_time_law(
-                o["e1"], o["e2"], o["e3"], o["e4"], o["x2_ref"], o["x4_ref"], o["u1_ref"], o["u2_ref"], o["t"],
-                *self._law_args,
-            )
-        return np.stack([u1, u2], axis=-1), None
-
-
-def _select(cond, a, b):
-    """``a`` where ``cond`` else ``b`` (numpy; the compiled law binds a scalar version)."""
-    return np.where(cond, a, b)
-
-
-def fixed_time_law(
-    e1, e2, e3, e4, x2r, x4r, u1r, u2r, t,
-    a1, a2, b1, b2, d1max, d2max, Ts, u2_first, u2_first_is_ref, k2_scales_with_speed, phi2_uses_e3,
-    signed_s2, exact_zeta4,
-):
-    """``(u1, u2)`` of :class:`FixedTimeExpert` from the observation's components (floats or arrays).
-
-    The whole law in one place, for the numpy path (arrays) and the compiled one (floats, with
-    :func:`surface`, :func:`phi`, :func:`baselines.policy.sig` compiled from the same source).
-    """
-    s1 = surface(e1, e2, a1, b1)
-    u1 = u1r + phi(s1, e1, d1max, a1, a2, b1, b2)
-    k2 = d2max * np.abs(x2r) if k2_scales_with_speed else d2max
-    g2 = e3 if phi2_uses_e3 else e2
-    if exact_zeta4:
-        x2, x4 = e2 + x2r, e4 + x4r
-        zeta4 = x4 * x2 - x4r * x2r
-        s2 = surface(e3, zeta4, a1, b1, signed_s2)
-        u2_late = (u2r * x2r + x4r * u1r - x4 * u1 + phi(s2, g2, k2, a1, a2, b1, b2)) / x2
-    else:
-        zeta4 = e4 * x2r
-        s2 = surface(e3, zeta4, a1, b1, signed_s2)
-        u2_late = u2r - e4 * u1r / x2r + phi(s2, g2, k2, a1, a2, b1, b2) / x2r
-    u2 = _select(t < Ts, u2r if u2_first_is_ref else u2_first, u2_late)
-    return u1, u2
-
-
-def _law_loop_py(obs, args, u_max, u, normalise):
-    """``u[i] = fixed_time_law(obs[i, :9], *args)`` for every row (compiled by numba); with
-    ``normalise``, the action ``clip(u / u_max, -1, 1)`` instead (as :meth:`ChainedPolicy.predict`)."""
-    for i in range(obs.shape[0]):
-        u1, u2 = fixed_time_law(
-            np.float64(obs[i, 0]), np.float64(obs[i, 1]), np.float64(obs[i, 2]), np.float64(obs[i, 3]),
-            np.float64(obs[i, 4]), np.float64(obs[i, 5]), np.float64(obs[i, 6]), np.float64(obs[i, 7]),
-            np.float64(obs[i, 8]), *args,
-        )
-        if normalise:
-            u1, u2 = u1 / u_max[0], u2 / u_max[1]
-            u1 = -1.0 if u1 < -1.0 else (1.0 if u1 > 1.0 else u1)  # noqa: FURB136 (np.clip: NaN stays NaN)
-            u2 = -1.0 if u2 < -1.0 else (1.0 if u2 > 1.0 else u2)  # noqa: FURB136
-        u[i, 0], u[i, 1] = u1, u2
-
-
-_LAW_LOOP = None
-
-
-def _compiled_law_loop():
-    """The compiled row loop (built on first use; ``None`` without numba)."""
-    global _LAW_LOOP
-    if _LAW_LOOP is None:
-        from chained_env import _fused
-
-        if not _fused.AVAILABLE:
-            return None
-        jit, compile_with = _fused.inline_jit, _fused.compile_with
-        sig_c = jit(sig)
-        surface_c = compile_with(surface, inline=True, sig=sig_c)
-        phi_c = compile_with(phi, inline=True, sig=sig_c)
-        law_c = compile_with(fixed_time_law, surface=surface_c, phi=phi_c, _select=jit(_scalar_select))
-        _LAW_LOOP = compile_with(_law_loop_py, fixed_time_law=law_c)
-    return _LAW_LOOP
-
-
-def _scalar_select(cond, a, b):
-    return a if cond else b
+            u1, u2 = fixed_time_law(observation_record(obs.T), self.constants)
+        return np.stack(np.broadcast_arrays(u1, u2), axis=-1), None

@@ -57,18 +57,20 @@ env, laid out as :data:`MEMORY_FIELDS`; ``None`` or ``episode_start[i]`` resets 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from chained_env.jit import AVAILABLE, compiled, jitable, resolve_backend
 from chained_env.references import Reference
 
-from .fixed_time import PAPER_GAINS, FixedTimeBase
-from .policy import EnvFacts, unpack_obs
+from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation
+from .policy import OBS_DIM, EnvFacts, check_actions_finite, check_episode_start, unpack_obs
 
 __all__ = [
     "DEFAULT_FIRST_STAGE", "FIRST_STAGES", "KALMAN_FIELDS", "LEGACY_OPTIONS", "MEMORY_FIELDS", "OBSERVERS",
-    "ImplicitFixedTimeExpert", "implicit_sign_target", "solve_surface",
+    "ImplicitConstants", "ImplicitFixedTimeExpert", "KalmanState", "Period", "implicit_sign_target", "solve_surface",
+    "surface_exact",
 ]
 
 #: ``u2`` before ``Ts``: ``"literal"`` (the paper: ``u2_first``, open loop), ``"cancel"`` (``u2_first``
@@ -96,37 +98,147 @@ TARGET_ITERS = 5
 SURFACE_ITERS = 6
 
 
-def _sig_half(z: np.ndarray) -> np.ndarray:
-    """``sig(z)^(1/2)`` with ``sqrt`` (correctly rounded: batched and single results agree)."""
-    return np.sign(z) * np.sqrt(np.abs(z))
+# -- records ---------------------------------------------------------------------------------------------
+# The law below is written once, on these records, with operations that mean the same on float64
+# arrays (the numpy executor: one entry per env, a column pass per operation) and on floats (the
+# compiled executor: one loop over the envs calling the same functions on one row). Everything the
+# compiled entry points call is defined in this file: numba's on-disk cache (``cache=True``) checks
+# the stamp of the compiled function's own file only, so a callee in another file could go stale
+# unnoticed. (The records are plain data; the one imported class, ``Observation``, has no code.)
+class ImplicitConstants(NamedTuple):
+    """One expert's configuration, as the compiled law takes it (an argument, not a global)."""
+
+    alpha1: float
+    alpha2: float
+    beta1: float
+    beta2: float
+    d1max: float
+    d2max: float
+    dt: float
+    u1max: float
+    u2max: float
+    Ts: float
+    u2_first: float  # used when not u2_first_is_ref
+    u2_first_is_ref: bool
+    closed: bool  # first_stage == "closed": Sigma2's law from t = 0
+    cancel: bool  # first_stage == "cancel": u2_first - d2_hat before Ts
+    estimate: bool
+    kalman: bool
+    extrapolate_d2: bool
+    saturation_aware: bool
 
 
-def surface_exact(a: np.ndarray, b: np.ndarray, alpha1: float, beta1: float) -> np.ndarray:
-    """``s(a, b)`` of eq. (14), signed, with only ``+ - * sqrt`` (bit-identical across batch sizes)."""
-    return b + _sig_half(b * np.abs(b) + a * (alpha1 + beta1 * a * a))
+class Period(NamedTuple):
+    """The reference over one control period ``[t, t + dt]``: the (snapped) time, ``x2_ref``,
+    ``x4_ref`` at t, the increments ``R2``, ``R4`` and the drift terms ``J1``, ``J3`` of the module
+    docstring. Floats or arrays; one row of the ``(M, 7)`` table :meth:`ImplicitFixedTimeExpert._periods` makes."""
+
+    t: Any
+    x2r: Any
+    x4r: Any
+    R2: Any
+    R4: Any
+    J1: Any
+    J3: Any
 
 
-def _where(cond, a, b):
-    """``a`` where ``cond`` else ``b`` (numpy; the compiled solvers bind a scalar version)."""
+class KalmanState(NamedTuple):
+    """The observer's state (:data:`KALMAN_FIELDS` without ``n_seen``), in error coordinates."""
+
+    e1: Any
+    e2: Any
+    d1: Any
+    d1_rate: Any
+    e3: Any
+    e4: Any
+    d2: Any
+    d2_rate: Any
+
+
+class Outputs(NamedTuple):
+    """Where the compiled row loop writes: ``u (N, 2)``, the new memory ``(N, width)`` and the action ``(N, 2)``."""
+
+    u: np.ndarray
+    memory: np.ndarray
+    action: np.ndarray
+
+
+# -- primitives: numpy on arrays, their scalar meaning in compiled code ------------------------------------
+def _select(cond, a, b):
+    """``a`` where ``cond`` else ``b``."""
     return np.where(cond, a, b)
 
 
 def _clip(x, lo, hi):
-    """``np.clip`` (the compiled solvers bind ``minimum(maximum(x, lo), hi)`` on floats)."""
+    """``np.clip`` (compiled: ``minimum(maximum(x, lo), hi)`` on floats; NaN stays NaN)."""
     return np.clip(x, lo, hi)
 
 
-def _target_prelude(s, K, dt: float, alpha2: float, beta2: float):
-    """``(r, pos, z0)`` of :func:`implicit_sign_target`: ``r = |s| - 2 K dt`` (0 where not positive),
-    where it is positive, and Newton's start, the smallest of three upper bounds. numpy on both
-    backends (its ``cbrt``, whose last bit may depend on the CPU's numpy build, is computed once)."""
-    r = np.abs(s) - 2.0 * K * dt
-    pos = r > 0.0
-    r = np.where(pos, r, 0.0)
-    sa, sb = math.sqrt(alpha2), math.sqrt(beta2)
-    return r, pos, np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), np.cbrt(r / (dt * sb)))
+def _any(mask):
+    """Whether any entry is true (compiled: the flag itself)."""
+    return bool(np.any(mask))
 
 
+def _all(mask):
+    """Whether every entry is true (compiled: the flag itself)."""
+    return bool(np.all(mask))
+
+
+def _falses(x):
+    """``False`` in the shape of ``x``."""
+    return np.zeros(np.shape(x), dtype=bool)
+
+
+def _zeros(x):
+    """``0.0`` in the shape of ``x``."""
+    return np.zeros(np.shape(x))
+
+
+def _f64(x):
+    """``x`` as float64 (numpy: no copy of a float64 array; compiled: a cast of a float32 or float64 value)."""
+    return np.asarray(x, dtype=np.float64)
+
+
+if AVAILABLE:
+    from numba.extending import overload
+
+    overload(_select)(lambda cond, a, b: (lambda cond, a, b: a if cond else b))
+    overload(_clip)(lambda x, lo, hi: (lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi)))
+    overload(_any)(lambda mask: (lambda mask: mask))
+    overload(_all)(lambda mask: (lambda mask: mask))
+    overload(_falses)(lambda x: (lambda x: False))
+    overload(_zeros)(lambda x: (lambda x: 0.0))
+    overload(_f64)(lambda x: (lambda x: np.float64(x)))
+
+
+@jitable
+def _observation(O) -> Observation:
+    """:class:`~baselines.fixed_time.Observation` from ``O`` indexable by component: ``obs.T``
+    (numpy columns) or ``obs[i]`` (one compiled row, float32 or float64)."""
+    return Observation(_f64(O[0]), _f64(O[1]), _f64(O[2]), _f64(O[3]), _f64(O[4]), _f64(O[5]), _f64(O[6]),
+                       _f64(O[7]), _f64(O[8]))
+
+
+@jitable
+def _period(P) -> Period:
+    """:class:`Period` from ``P`` indexable by field: a row of the period table, or its transpose."""
+    return Period(P[0], P[1], P[2], P[3], P[4], P[5], P[6])
+
+
+# -- the two scalar problems -------------------------------------------------------------------------------
+@jitable
+def _sig_half(z):
+    """``sig(z)^(1/2)`` with ``sqrt`` (correctly rounded: batched and single results agree)."""
+    return np.sign(z) * np.sqrt(np.abs(z))
+
+
+@jitable
+def surface_exact(a, b, alpha1: float, beta1: float):
+    """``s(a, b)`` of eq. (14), signed, with only ``+ - * sqrt`` (bit-identical across batch sizes)."""
+    return b + _sig_half(b * np.abs(b) + a * (alpha1 + beta1 * a * a))
+
+
+@jitable
 def _target_step(z, r, dt, alpha2, beta2):
     """One Newton step of :func:`implicit_sign_target` (arrays or floats)."""
     z2 = z * z
@@ -134,6 +246,33 @@ def _target_step(z, r, dt, alpha2, beta2):
     q = np.sqrt(alpha2 + z4b)
     # F'(z) >= dt sqrt(alpha2) > 0: no guard needed; the max keeps z >= 0 under round-off.
     return np.maximum(z - (z2 + dt * z * q - r) / (2.0 * z + dt * (q + 2.0 * z4b / q)), 0.0)
+
+
+@jitable
+def _at_roundoff(new, old):
+    """Whether an iterate moved by at most 4 ulps (Newton at round-off); arrays or floats."""
+    return np.abs(new - old) <= 8.9e-16 * np.abs(old)
+
+
+@jitable
+def _target(s, K, dt, alpha2, beta2, iters):
+    """:func:`implicit_sign_target` on arrays (numpy) or floats (compiled). A row stops once its
+    Newton step is at round-off, and the loop once every row has: each row's result depends on its
+    own iterates only, so batched, single and compiled results agree bitwise."""
+    r = np.abs(s) - 2.0 * K * dt
+    pos = r > 0.0
+    r = _select(pos, r, 0.0)
+    done = r <= 0.0  # not pos (r is 0 there, and positive elsewhere)
+    sa, sb = math.sqrt(alpha2), math.sqrt(beta2)
+    # Newton's start: the smallest of three upper bounds (libm's cbrt on both executors).
+    z = np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), np.cbrt(r / (dt * sb)))
+    for _ in range(iters):
+        if _all(done):
+            break
+        z_next = _target_step(z, r, dt, alpha2, beta2)
+        done = done | _at_roundoff(z_next, z)
+        z = _select(done, z, z_next)
+    return _select(pos, np.sign(s) * (z * z), 0.0)
 
 
 def implicit_sign_target(
@@ -154,27 +293,12 @@ def implicit_sign_target(
     :param beta2: gain > 0.
     :param iters: Newton iterations, >= 1.
     """
-    r, pos, z = _target_prelude(s, K, dt, alpha2, beta2)
-    done = ~pos
-    for _ in range(iters):
-        z_next = _target_step(z, r, dt, alpha2, beta2)
-        done = _converged(z_next, z, done)  # rows at round-off keep their value (see solve_surface)
-        z = np.where(done, z, z_next)
-        if done.all():
-            break
-    return np.where(pos, np.sign(s) * (z * z), 0.0)
+    s, K = np.asarray(s, dtype=np.float64), np.asarray(K, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _target(s, K, float(dt), float(alpha2), float(beta2), int(iters))
 
 
-def _at_roundoff(new, old):
-    """Whether an iterate moved by at most 4 ulps (Newton at round-off); arrays or floats."""
-    return np.abs(new - old) <= 8.9e-16 * np.abs(old)
-
-
-def _converged(new, old, done):
-    """Rows already done, or at round-off (:func:`_at_roundoff`)."""
-    return done | _at_roundoff(new, old)
-
-
+@jitable
 def _closed_form_b(c, k, sigma):
     """Root of the piecewise quadratic ``b|b| + (b - sigma)|b - sigma| + k b + c = 0``, ``k >= 0``.
 
@@ -183,35 +307,29 @@ def _closed_form_b(c, k, sigma):
     roots are taken in their cancellation-free form. Arrays (callers silence numpy's warnings) or
     floats.
     """
-    sg = _where(sigma < 0.0, -1.0, 1.0)
+    sg = _select(sigma < 0.0, -1.0, 1.0)
     m, cc = sigma * sg, c * sg  # the odd symmetry (b, sigma, c) -> -(b, sigma, c) reduces to sigma >= 0
     m2 = m * m
     # b >= sigma: 2 b^2 + B b + C = 0, larger root (C <= -k sigma <= 0 there).
     B, C = k - 2.0 * m, m2 + cc
     q = np.sqrt(np.maximum(B * B - 8.0 * C, 0.0))
-    above = _where(B >= 0.0, -2.0 * C / (B + q), 0.25 * (q - B))
+    above = _select(B >= 0.0, -2.0 * C / (B + q), 0.25 * (q - B))
     # b <= 0: 2 b^2 - B' b + C' = 0, smaller root (C' <= 0 there).
     Bp, Cp = 2.0 * m + k, m2 - cc
     below = 2.0 * Cp / (Bp + np.sqrt(np.maximum(Bp * Bp - 8.0 * Cp, 0.0)))
     # 0 <= b <= sigma: linear.
     middle = (m2 - cc) / (2.0 * m + k)
-    b = _where(m2 + k * m + cc <= 0.0, above, _where(cc >= m2, below, middle))
-    return sg * _where(np.isfinite(b), b, 0.0)
+    b = _select(m2 + k * m + cc <= 0.0, above, _select(cc >= m2, below, middle))
+    return sg * _select(np.isfinite(b), b, 0.0)
 
 
+@jitable
 def _h(a, alpha1, beta1):
     """``h(a) = alpha1 a + beta1 a^3`` as :func:`solve_surface` evaluates it."""
     return a * (alpha1 + beta1 * a * a)
 
 
-def _surface_cbrt(A, rho, sigma, beta1):
-    """``cbrt`` of :func:`solve_surface`'s second start (numpy on both backends, as in
-    :func:`_target_prelude`): ``a = A + rho b`` small, ``a = -cbrt(P(b)/beta1)`` at ``b = -A/rho``."""
-    b0 = np.where(rho > 0.0, -A / rho, 0.0)
-    d0 = b0 - sigma
-    return np.cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1)
-
-
+@jitable
 def _surface_start(A, rho, sigma, cb, alpha1, beta1):
     """``(b, lo, hi)``: :func:`solve_surface`'s bracket and its better start (arrays or floats)."""
     m_lo, m_hi = np.minimum(sigma, 0.0), np.maximum(sigma, 0.0)
@@ -220,19 +338,20 @@ def _surface_start(A, rho, sigma, cb, alpha1, beta1):
     # Two starts: the root with h linearised at A (exact for rho = 0) and the one where the cubic
     # dominates (cb). Both evaluations shrink the bracket; Newton starts from the one with the smaller |G|.
     c1 = _clip(_closed_form_b(_h(A, alpha1, beta1), rho * (alpha1 + 3.0 * beta1 * A * A), sigma), lo, hi)
-    c2 = _where(rho > 0.0, (-cb - A) / rho, c1)
-    c2 = _clip(_where(np.isfinite(c2), c2, c1), lo, hi)
+    c2 = _select(rho > 0.0, (-cb - A) / rho, c1)
+    c2 = _clip(_select(np.isfinite(c2), c2, c1), lo, hi)
     d = c1 - sigma
     g1 = c1 * np.abs(c1) + d * np.abs(d) + _h(A + rho * c1, alpha1, beta1)
-    lo = _where(g1 < 0.0, np.maximum(lo, c1), lo)
-    hi = _where(g1 > 0.0, np.minimum(hi, c1), hi)
+    lo = _select(g1 < 0.0, np.maximum(lo, c1), lo)
+    hi = _select(g1 > 0.0, np.minimum(hi, c1), hi)
     d = c2 - sigma
     g2 = c2 * np.abs(c2) + d * np.abs(d) + _h(A + rho * c2, alpha1, beta1)
-    lo = _where(g2 < 0.0, np.maximum(lo, c2), lo)
-    hi = _where(g2 > 0.0, np.minimum(hi, c2), hi)
-    return _where(np.abs(g2) < np.abs(g1), c2, c1), lo, hi
+    lo = _select(g2 < 0.0, np.maximum(lo, c2), lo)
+    hi = _select(g2 > 0.0, np.minimum(hi, c2), hi)
+    return _select(np.abs(g2) < np.abs(g1), c2, c1), lo, hi
 
 
+@jitable
 def _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1):
     """One safeguarded Newton step of :func:`solve_surface`: ``(b_next, lo, hi)`` (arrays or floats)."""
     a = rho * b + A
@@ -242,12 +361,30 @@ def _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1):
     g = b * ab + d * ad + a * (alpha1 + beta1 * a2)
     dg = 2.0 * (ab + ad) + rho * (alpha1 + 3.0 * beta1 * a2)
     neg = g < 0.0
-    lo = _where(neg, b, lo)
-    hi = _where(neg, hi, b)
+    lo = _select(neg, b, lo)
+    hi = _select(neg, hi, b)
     # A Newton step that leaves the bracket (or is NaN: dg = 0 at a double root at 0) falls back
     # to bisection; at a root, g = 0 and the step stays put.
     step = b - g / dg
-    return _where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi)), lo, hi
+    return _select((step >= lo) & (step <= hi), step, 0.5 * (lo + hi)), lo, hi
+
+
+@jitable
+def _surface(A, rho, sigma, alpha1, beta1, iters):
+    """:func:`solve_surface` on arrays (numpy, broadcast) or floats (compiled); rows stop as in :func:`_target`."""
+    # The second start's cbrt: a = A + rho b small, a = -cbrt(P(b)/beta1) at b = -A/rho.
+    b0 = _select(rho > 0.0, -A / rho, 0.0)
+    d0 = b0 - sigma
+    cb = np.cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1)
+    b, lo, hi = _surface_start(A, rho, sigma, cb, alpha1, beta1)
+    done = _falses(b)
+    for _ in range(iters):
+        if _all(done):
+            break
+        b_next, lo, hi = _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1)
+        done = done | _at_roundoff(b_next, b)
+        b = _select(done, b, b_next)
+    return b
 
 
 def solve_surface(
@@ -274,92 +411,47 @@ def solve_surface(
     if A.shape != shape:  # the iterates take the shape of A by broadcasting
         A = A + np.zeros(shape)
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        b, lo, hi = _surface_start(A, rho, sigma, _surface_cbrt(A, rho, sigma, beta1), alpha1, beta1)
-        done = np.zeros(b.shape, dtype=bool)
-        for _ in range(iters):
-            b_next, lo, hi = _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1)
-            # A row whose Newton step has reached round-off is frozen; the loop stops when all are.
-            # Each row's result depends on its own iterates only, so batched and single solves agree
-            # (and the compiled solver, which runs row by row, agrees bitwise).
-            done = _converged(b_next, b, done)
-            b = np.where(done, b, b_next)
-            if done.all():
-                break
-    return b
+        return _surface(A, rho, sigma, float(alpha1), float(beta1), int(iters))
 
 
-# -- compiled solvers (numba; the same step functions, row by row) -----------------------------------
-def _target_rows_py(s, r, pos, z0, dt, alpha2, beta2, iters, out):
-    """:func:`implicit_sign_target` after its prelude, one row at a time (each row stops where the
-    batched loop would freeze it)."""
+# -- the solves alone, compiled row by row (for tests: the same functions as the law's) ---------------------
+def _target_rows_py(s, K, dt, alpha2, beta2, iters, out):
+    """``out[i] = implicit_sign_target(s[i], K[i], ...)``, one compiled row at a time."""
     for i in range(out.shape[0]):
-        if not pos[i]:
-            out[i] = 0.0
-            continue
-        z = z0[i]
-        for _ in range(iters):
-            z_next = _target_step(z, r[i], dt, alpha2, beta2)
-            if _at_roundoff(z_next, z):
-                break
-            z = z_next
-        out[i] = np.sign(s[i]) * (z * z)
+        out[i] = _target(s[i], K[i], dt, alpha2, beta2, iters)
 
 
-def _surface_rows_py(A, rho, sigma, cb, alpha1, beta1, iters, out):
-    """:func:`solve_surface` after its ``cbrt``, one row at a time."""
+def _surface_rows_py(A, rho, sigma, alpha1, beta1, iters, out):
+    """``out[i] = solve_surface(A[i], rho[i], sigma[i], ...)``, one compiled row at a time."""
     for i in range(out.shape[0]):
-        a, p, sg = A[i], rho[i], sigma[i]
-        b, lo, hi = _surface_start(a, p, sg, cb[i], alpha1, beta1)
-        for _ in range(iters):
-            b_next, lo, hi = _surface_step(b, lo, hi, a, p, sg, alpha1, beta1)
-            if _at_roundoff(b_next, b):
-                break
-            b = b_next
-        out[i] = b
-
-
-def _scalar_where(cond, a, b):
-    return a if cond else b
-
-
-def _scalar_clip(x, lo, hi):
-    return np.minimum(np.maximum(x, lo), hi)
+        out[i] = _surface(A[i], rho[i], sigma[i], alpha1, beta1, iters)
 
 
 _SOLVERS = None
 
 
 def _compiled_solvers():
-    """``(target_rows, surface_rows)`` compiled from the step functions above (built on first use;
-    ``None`` without numba)."""
+    """``(target_rows, surface_rows)``, compiled (made on first use; ``None`` without numba)."""
     global _SOLVERS
-    if _SOLVERS is None:
-        from chained_env import _fused
-
-        if not _fused.AVAILABLE:
-            return None
-        jit, compile_with = _fused.inline_jit, _fused.compile_with
-        where_c, clip_c = jit(_scalar_where), jit(_scalar_clip)
-        step_t = compile_with(_target_step, inline=True)
-        closed = compile_with(_closed_form_b, inline=True, _where=where_c)
-        h_c, at_c = jit(_h), jit(_at_roundoff)
-        start_s = compile_with(_surface_start, inline=True, _where=where_c, _clip=clip_c, _closed_form_b=closed, _h=h_c)
-        step_s = compile_with(_surface_step, inline=True, _where=where_c)
-        _SOLVERS = (
-            compile_with(_target_rows_py, _target_step=step_t, _at_roundoff=at_c),
-            compile_with(_surface_rows_py, _surface_start=start_s, _surface_step=step_s, _at_roundoff=at_c),
-        )
+    if _SOLVERS is None and AVAILABLE:
+        _SOLVERS = (compiled(_target_rows_py), compiled(_surface_rows_py))
     return _SOLVERS
+
+
+def _own_rows(*arrays):
+    """The arrays broadcast to one 1-D shape, as owned, writeable, contiguous float64 copies where needed."""
+    arrays = [np.asarray(v, dtype=np.float64) for v in arrays]
+    shape = np.broadcast_shapes(*(v.shape for v in arrays))
+    return [np.ascontiguousarray(v) if v.shape == shape else np.broadcast_to(v, shape).copy() for v in arrays]
 
 
 def _solve_target(solvers, s, K, dt, alpha2, beta2):
     """:func:`implicit_sign_target` on 1-D rows, compiled when ``solvers`` (bitwise the same)."""
     if solvers is None:
         return implicit_sign_target(s, K, dt, alpha2, beta2)
-    s = np.ascontiguousarray(s, dtype=np.float64)
-    r, pos, z0 = _target_prelude(s, K, dt, alpha2, beta2)
+    s, K = _own_rows(s, K)
     out = np.empty(s.shape)
-    solvers[0](s, np.ascontiguousarray(r), np.ascontiguousarray(pos), np.ascontiguousarray(z0), dt, alpha2, beta2, TARGET_ITERS, out)
+    solvers[0](s, K, float(dt), float(alpha2), float(beta2), TARGET_ITERS, out)
     return out
 
 
@@ -367,14 +459,9 @@ def _solve_surface(solvers, A, rho, sigma, alpha1, beta1):
     """:func:`solve_surface` on 1-D rows, compiled when ``solvers`` (bitwise the same)."""
     if solvers is None:
         return solve_surface(A, rho, sigma, alpha1, beta1)
-    A, rho, sigma = (np.asarray(v, dtype=np.float64) for v in (A, rho, sigma))
-    shape = np.broadcast_shapes(A.shape, rho.shape, sigma.shape)
-    # Own, writeable, contiguous rows (a broadcast view would be none of these).
-    A, rho, sigma = (np.ascontiguousarray(v) if v.shape == shape else np.broadcast_to(v, shape).copy() for v in (A, rho, sigma))
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        cb = _surface_cbrt(A, rho, sigma, beta1)
+    A, rho, sigma = _own_rows(A, rho, sigma)
     out = np.empty(A.shape)
-    solvers[1](A, rho, sigma, cb, alpha1, beta1, SURFACE_ITERS, out)
+    solvers[1](A, rho, sigma, float(alpha1), float(beta1), SURFACE_ITERS, out)
     return out
 
 
@@ -427,73 +514,180 @@ def _kalman_gains(dt: float, noise: np.ndarray, d1max: float, d2max: float, band
     return np.concatenate([K1.reshape(-1), K2.reshape(-1), [L3]])
 
 
-def _observer_correct(Z, Y, K, out):
-    """Measurement update of the observer: ``out = Z + K (Y - H Z)``, field by field.
+@jitable
+def _kalman_correct(z, o, K) -> KalmanState:
+    """Measurement update ``z + K (y - H z)`` of the observer, ``y`` the measured errors of the
+    observation ``o``; ``K``: :func:`_kalman_gains` (floats or arrays)."""
+    n1 = o.e1 - z.e1
+    n2 = o.e2 - z.e2
+    n4 = o.e4 - z.e4
+    return KalmanState(
+        z.e1 + (K[0] * n1 + K[1] * n2),
+        z.e2 + (K[2] * n1 + K[3] * n2),
+        z.d1 + (K[4] * n1 + K[5] * n2),
+        z.d1_rate + (K[6] * n1 + K[7] * n2),
+        z.e3 + K[11] * (o.e3 - z.e3),
+        z.e4 + K[8] * n4,
+        z.d2 + K[9] * n4,
+        z.d2_rate + K[10] * n4,
+    )
 
-    ``Z (8, ...)``: the a priori state (:data:`KALMAN_FIELDS` without ``n_seen``); ``Y (4, ...)``:
-    the measured errors; ``K``: :func:`_kalman_gains`. Columns (numpy) or one env (compiled rows)."""
-    n1 = Y[0] - Z[0]
-    n2 = Y[1] - Z[1]
-    for j in range(4):
-        out[j] = Z[j] + (K[2 * j] * n1 + K[2 * j + 1] * n2)
-    out[4] = Z[4] + K[11] * (Y[2] - Z[4])
-    n4 = Y[3] - Z[5]
-    for j in range(3):
-        out[5 + j] = Z[5 + j] + K[8 + j] * n4
+
+@jitable
+def _kalman_predict(z, u1, u2, p, dt) -> KalmanState:
+    """Time update: the a priori state at the next sample from the corrected ``z``, the applied
+    controls ``u1``, ``u2`` and the reference terms ``p`` (:class:`Period`) of the period, as in the
+    law's prediction (the disturbance held at its estimated mean over it)."""
+    dt2 = dt * dt
+    w1 = u1 + (z.d1 + z.d1_rate * (0.5 * dt))
+    w2 = u2 + (z.d2 + z.d2_rate * (0.5 * dt))
+    x2, x4 = z.e2 + p.x2r, z.e4 + p.x4r
+    return KalmanState(
+        z.e1 + z.e2 * dt + (u1 + z.d1) * (0.5 * dt2) + z.d1_rate * (dt2 * dt / 6.0) - p.J1,
+        z.e2 + (u1 + z.d1) * dt + z.d1_rate * (0.5 * dt2) - p.R2,
+        z.d1 + z.d1_rate * dt,
+        z.d1_rate,
+        z.e3 + (z.e4 * x2 + p.x4r * z.e2) * dt + (x4 * w1 + x2 * w2) * (0.5 * dt2) + w1 * w2 * (dt2 * dt / 3.0) - p.J3,
+        z.e4 + (u2 + z.d2) * dt + z.d2_rate * (0.5 * dt2) - p.R4,
+        z.d2 + z.d2_rate * dt,
+        z.d2_rate,
+    )
+
+
+def _observer_correct(Z, Y, K, out):
+    """Measurement update on columns: ``out = Z + K (Y - H Z)``, ``Z (8, ...)`` the a priori state
+    (:data:`KALMAN_FIELDS` without ``n_seen``), ``Y (4, ...)`` the measured errors (:func:`_kalman_correct`)."""
+    y = Observation(Y[0], Y[1], Y[2], Y[3], None, None, None, None, None)
+    out[:] = np.stack(np.broadcast_arrays(*_kalman_correct(KalmanState(*Z[:8]), y, K)))
 
 
 def _observer_predict(Z, U, P, dt, out):
-    """Time update: the a priori state at the next sample from the corrected ``Z (8, ...)``, the
-    applied controls ``U (2, ...)`` and the reference terms ``P = (x2_ref, x4_ref, R2, R4, J1, J3)``
-    of the period (as in the law's prediction; the disturbance held at its estimated mean over it)."""
-    e1, e2, d1, v1, e3, e4, d2, v2 = Z[0], Z[1], Z[2], Z[3], Z[4], Z[5], Z[6], Z[7]
-    x2r, x4r, R2, R4, J1, J3 = P[0], P[1], P[2], P[3], P[4], P[5]
-    dt2 = dt * dt
-    w1 = U[0] + (d1 + v1 * (0.5 * dt))
-    w2 = U[1] + (d2 + v2 * (0.5 * dt))
-    x2, x4 = e2 + x2r, e4 + x4r
-    out[0] = e1 + e2 * dt + (U[0] + d1) * (0.5 * dt2) + v1 * (dt2 * dt / 6.0) - J1
-    out[1] = e2 + (U[0] + d1) * dt + v1 * (0.5 * dt2) - R2
-    out[2] = d1 + v1 * dt
-    out[3] = v1
-    out[4] = e3 + (e4 * x2 + x4r * e2) * dt + (x4 * w1 + x2 * w2) * (0.5 * dt2) + w1 * w2 * (dt2 * dt / 3.0) - J3
-    out[5] = e4 + (U[1] + d2) * dt + v2 * (0.5 * dt2) - R4
-    out[6] = d2 + v2 * dt
-    out[7] = v2
+    """Time update on columns (:func:`_kalman_predict`): ``Z (8, ...)`` corrected, ``U (2, ...)`` the
+    applied controls, ``P = (x2_ref, x4_ref, R2, R4, J1, J3)`` the period's reference terms."""
+    p = Period(None, P[0], P[1], P[2], P[3], P[4], P[5])
+    out[:] = np.stack(np.broadcast_arrays(*_kalman_predict(KalmanState(*Z[:8]), U[0], U[1], p, float(dt))))
 
 
-def _observer_rows_py(Z, Y, K, out):
-    """:func:`_observer_correct` one env (column) at a time: the compiled twin of the numpy pass."""
-    for i in range(Z.shape[1]):
-        _observer_correct(Z[:, i], Y[:, i], K, out[:, i])
+# -- the law ---------------------------------------------------------------------------------------------
+@jitable
+def _implicit_law(c, K, o, p, m, m_out):
+    """``(u1, u2)`` of :class:`ImplicitFixedTimeExpert` (scheme of the module docstring), and the
+    new memory written to ``m_out``.
+
+    :param c: :class:`ImplicitConstants`.
+    :param K: the Kalman gains (:func:`_kalman_gains`; unused without the observer).
+    :param o: the :class:`~baselines.fixed_time.Observation`.
+    :param p: the :class:`Period`.
+    :param m: the memory (:data:`MEMORY_FIELDS` or :data:`KALMAN_FIELDS`), indexable by field,
+        already reset where an episode starts.
+    :param m_out: where the new memory goes, indexable by field.
+    """
+    dt = c.dt
+    a1, a2, b1, b2 = c.alpha1, c.alpha2, c.beta1, c.beta2
+    e1, e2, e3, e4 = o.e1, o.e2, o.e3, o.e4
+    zero = _zeros(e1)
+    x2, x4 = e2 + p.x2r, e4 + p.x4r
+    z = KalmanState(zero, zero, zero, zero, zero, zero, zero, zero)
+    m2 = zero
+    if c.kalman:
+        # Correct the stored prediction with the measurement (the first sample initialises it:
+        # errors as measured, no disturbance), then act on the estimates.
+        sk = m[0] >= 1.0
+        z = KalmanState(_select(sk, m[1], e1), _select(sk, m[2], e2), _select(sk, m[3], 0.0), _select(sk, m[4], 0.0),
+                        _select(sk, m[5], e3), _select(sk, m[6], e4), _select(sk, m[7], 0.0), _select(sk, m[8], 0.0))
+        z = _kalman_correct(z, o, K)
+        e1, e2, e3, e4 = z.e1, z.e2, z.e3, z.e4
+        x2, x4 = e2 + p.x2r, e4 + p.x4r
+        d1_hat = _clip(z.d1 + z.d1_rate * (0.5 * dt), -c.d1max, c.d1max)
+        d2_hat = _clip(z.d2 + z.d2_rate * (0.5 * dt), -c.d2max, c.d2max)
+    elif c.estimate:
+        seen = m[0]
+        m1 = _clip((x2 - m[1] - m[3] * dt) / dt, -c.d1max, c.d1max)
+        m2 = _clip((x4 - m[2] - m[4] * dt) / dt, -c.d2max, c.d2max)
+        m1 = _select(seen >= 1.0, m1, 0.0)
+        m2 = _select(seen >= 1.0, m2, 0.0)
+        d1_hat = m1
+        if c.extrapolate_d2:
+            d2_hat = _select(seen >= 2.0, _clip(2.0 * m2 - m[5], -c.d2max, c.d2max), m2)
+        else:
+            d2_hat = m2
+    else:
+        d1_hat = zero
+        d2_hat = zero
+
+    # Sigma1: (a, b) = (e1+, e2+), a = A1 + (dt/2) b.
+    s1 = surface_exact(e1, e2, a1, b1)
+    K1 = 0.5 * (a1 + 3.0 * b1 * e1 * e1) + c.d1max
+    sigma1 = _target(s1, K1, dt, a2, b2, TARGET_ITERS)
+    A1 = e1 + 0.5 * (e2 + p.R2) * dt - p.J1
+    b1_ = _surface(A1, 0.5 * dt, sigma1, a1, b1, SURFACE_ITERS)
+    u1 = (b1_ - e2 + p.R2) / dt - d1_hat
+    if c.saturation_aware:
+        u1 = _clip(u1, -c.u1max, c.u1max)
+
+    late = (p.t >= c.Ts) | c.closed
+    if _any(late):  # before Ts (all rows), Sigma2 is open loop: skip its solve
+        # Sigma2: (a, b) = (e3+, zeta4+), a = A2 + rho2 b, with the applied u1.
+        w1 = u1 + d1_hat
+        x2r_next = p.x2r + p.R2
+        q = 0.5 * x2 * dt + w1 * (dt * dt / 3.0)
+        rho2 = np.maximum(q / x2r_next, 0.0)
+        A2 = e3 + (e4 * x2 + p.x4r * e2) * dt + (0.5 * dt * dt) * x4 * w1 - p.J3 + (p.R4 - e4) * q
+        s2 = surface_exact(e3, e4 * p.x2r, a1, b1)
+        K2 = 0.5 * (a1 + 3.0 * b1 * e3 * e3) + c.d2max * np.abs(p.x2r)
+        sigma2 = _target(s2, K2, dt, a2, b2, TARGET_ITERS)
+        b2_ = _surface(A2, rho2, sigma2, a1, b1, SURFACE_ITERS)
+        u2_late = (b2_ / x2r_next - e4 + p.R4) / dt - d2_hat
+    else:
+        u2_late = zero
+    u2_early = o.u2r if c.u2_first_is_ref else c.u2_first
+    if c.cancel:
+        u2_early = u2_early - d2_hat
+    u2 = _select(late, u2_late, u2_early)
+    if c.saturation_aware:
+        u2 = _clip(u2, -c.u2max, c.u2max)
+
+    if c.estimate:  # the memory: what the env applies, the estimate's inputs or the observer's prediction
+        ap1, ap2 = _clip(u1, -c.u1max, c.u1max), _clip(u2, -c.u2max, c.u2max)
+        m_out[0] = np.minimum(m[0] + 1.0, 2.0)
+        if c.kalman:
+            zp = _kalman_predict(z, ap1, ap2, p, dt)
+            m_out[1], m_out[2], m_out[3], m_out[4] = zp.e1, zp.e2, zp.d1, zp.d1_rate
+            m_out[5], m_out[6], m_out[7], m_out[8] = zp.e3, zp.e4, zp.d2, zp.d2_rate
+        else:
+            m_out[1], m_out[2], m_out[3], m_out[4], m_out[5] = x2, x4, ap1, ap2, m2
+    return u1, u2
 
 
-def _observer_predict_rows_py(Z, U, P, dt, out):
-    """:func:`_observer_predict` one env (column) at a time."""
-    for i in range(Z.shape[1]):
-        _observer_predict(Z[:, i], U[:, i], P[:, i], dt, out[:, i])
+def _implicit_rows_py(c, K, obs, P, mem, start, out):
+    """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
+    float64), :func:`_implicit_law` with the period ``P[i]`` and the memory ``mem[i]`` (both may have
+    one shared row), reset where ``start[i]`` (``start``: ``(N,)`` or one shared flag), writing
+    :class:`Outputs` row ``i``, the action ``clip(u / u_max, -1, 1)`` included."""
+    fresh = np.zeros(mem.shape[1])
+    shared_p, shared_m, shared_s = P.shape[0] == 1, mem.shape[0] == 1, start.shape[0] == 1
+    for i in range(obs.shape[0]):
+        m = mem[0 if shared_m else i]
+        if start[0 if shared_s else i]:
+            m = fresh
+        u1, u2 = _implicit_law(c, K, _observation(obs[i]), _period(P[0 if shared_p else i]), m, out.memory[i])
+        out.u[i, 0], out.u[i, 1] = u1, u2
+        out.action[i, 0] = _clip(u1 / c.u1max, -1.0, 1.0)
+        out.action[i, 1] = _clip(u2 / c.u2max, -1.0, 1.0)
 
 
-_OBSERVER = None
+_ROWS = None
 
 
-def _compiled_observer():
-    """``(correct_rows, predict_rows)`` compiled from :func:`_observer_correct` and
-    :func:`_observer_predict` (``None`` without numba)."""
-    global _OBSERVER
-    if _OBSERVER is None:
-        from chained_env import _fused
+def _compiled_rows():
+    """The compiled batched law (made on first use; loaded from numba's disk cache when warm)."""
+    global _ROWS
+    if _ROWS is None:
+        _ROWS = compiled(_implicit_rows_py)
+    return _ROWS
 
-        if not _fused.AVAILABLE:
-            return None
-        compile_with = _fused.compile_with
-        corr = compile_with(_observer_correct, inline=True)
-        pred = compile_with(_observer_predict, inline=True)
-        _OBSERVER = (
-            compile_with(_observer_rows_py, _observer_correct=corr),
-            compile_with(_observer_predict_rows_py, _observer_predict=pred),
-        )
-    return _OBSERVER
+
+_NO_GAINS = np.zeros(12)
 
 
 class ImplicitFixedTimeExpert(FixedTimeBase):
@@ -607,11 +801,15 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         self.observer = observer if self.estimate else "none"
         self._kalman = _kalman_gains(self.dt, noise, self.d1max, self.d2max, self.observer_bandwidth) if self.observer == "kalman" else None
         self.snap_time = bool(snap_time)
-        from chained_env.jit import resolve_backend
-
         self.backend = resolve_backend(backend)
-        self._solvers = _compiled_solvers() if self.backend == "numba" else None
-        self._observer_rows = _compiled_observer() if self.backend == "numba" and self._kalman is not None else None
+        g = self.gains
+        #: The law's constants (:class:`ImplicitConstants`), an argument of the compiled law.
+        self.constants = ImplicitConstants(
+            g["alpha1"], g["alpha2"], g["beta1"], g["beta2"], self.d1max, self.d2max, self.dt,
+            float(self.u_max[0]), float(self.u_max[1]), self._Ts, 1.0 if self.u2_first is None else self.u2_first,
+            self.u2_first is None, first_stage == "closed", first_stage == "cancel", self.estimate,
+            self.observer == "kalman", self.extrapolate_d2, self.saturation_aware,
+        )
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
@@ -629,8 +827,16 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         return np.zeros((n, len(self.memory_fields)))
 
     def _memory(self, state, episode_start, n: int) -> np.ndarray:
+        """The memory rows for ``n`` observations, reset where ``episode_start``."""
         if state is None:
             return self.initial_state(n)
+        mem = self._checked_state(state, n)
+        if episode_start is not None:
+            start = np.broadcast_to(episode_start, (n,))
+            mem = np.where(start[:, None], 0.0, mem)
+        return mem
+
+    def _checked_state(self, state, n: int) -> np.ndarray:
         mem = np.asarray(state, dtype=np.float64)
         width = len(self.memory_fields)
         if mem.shape != (n, width):
@@ -638,9 +844,6 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
                 f"`state` must be None or the array this policy returned, shape ({n}, {width}) "
                 f"for {n} observation(s), got shape {mem.shape}"
             )
-        if episode_start is not None:
-            start = np.broadcast_to(episode_start, (n,))
-            mem = np.where(start[:, None], 0.0, mem)
         return mem
 
     # -- the law ---------------------------------------------------------------------------------
@@ -667,92 +870,53 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             J3 = 0.5 * (x4r * u1r + x2r * u2r) * dt * dt + u1r * u2r * dt**3 / 3.0
         return t, x2r, x4r, R2, R4, J1, J3
 
-    def control(self, obs, state=None, episode_start=None):
+    def _periods(self, obs) -> np.ndarray:
+        """The :class:`Period` table of a batch ``obs (N, >= 9)``: ``(1, 7)`` when the rows share it
+        (a vector env in lockstep, with the reference object), else ``(N, 7)``."""
+        t = obs[:, 8]
+        if self.reference is not None and (t.shape[0] == 1 or (t[0] == t[-1] and np.all(t == t[0]))):
+            terms = self._reference_increments({"t": np.array([float(t[0])])})
+        else:
+            terms = self._reference_increments(unpack_obs(np.asarray(obs, dtype=np.float64)))
+        return np.stack(np.broadcast_arrays(*terms), axis=1)
+
+    def _run(self, obs, state, episode_start):
+        """``(u, new state, action)`` of a batch ``obs (N, >= 9)``: one compiled call (numba), or
+        the same law on numpy columns."""
         n = obs.shape[0]
-        o = unpack_obs(obs)
-        g = self.gains
-        a1, a2, b1, b2 = g["alpha1"], g["alpha2"], g["beta1"], g["beta2"]
-        dt = self.dt
-        e1, e2, e3, e4 = o["e1"], o["e2"], o["e3"], o["e4"]
-        t, x2r, x4r, R2, R4, J1, J3 = self._reference_increments(o)
-        x2, x4 = e2 + x2r, e4 + x4r
-
-        mem = self._memory(state, episode_start, n) if self.estimate else None
-        if self.observer == "kalman":
-            # Correct the stored prediction with the measurement (the first sample initialises it:
-            # errors as measured, no disturbance), then act on the estimates.
-            Y = np.stack([e1, e2, e3, e4])
-            Z = np.where(mem[:, 0] >= 1, mem[:, 1:].T, np.concatenate([Y[:2], np.zeros((2, n)), Y[2:], np.zeros((2, n))]))
-            Z = np.ascontiguousarray(Z)
-            Zc = np.empty_like(Z)
-            if self._observer_rows is None:
-                _observer_correct(Z, Y, self._kalman, Zc)
+        P = self._periods(obs)
+        width = len(self.memory_fields) if self.estimate else 0
+        K = self._kalman if self._kalman is not None else _NO_GAINS
+        new = np.empty((n, width))
+        if self.backend == "numba":
+            if state is None or not self.estimate:
+                mem, start = np.zeros((1, width)), np.zeros(1, dtype=bool)
             else:
-                self._observer_rows[0](Z, np.ascontiguousarray(Y), self._kalman, Zc)
-            e1, e2, e3, e4 = Zc[0], Zc[1], Zc[4], Zc[5]
-            x2, x4 = e2 + x2r, e4 + x4r
-            d1_hat = np.clip(Zc[2] + Zc[3] * (0.5 * dt), -self.d1max, self.d1max)
-            d2_hat = np.clip(Zc[6] + Zc[7] * (0.5 * dt), -self.d2max, self.d2max)
-        elif self.estimate:
-            seen = mem[:, 0]
-            m1 = np.clip((x2 - mem[:, 1] - mem[:, 3] * dt) / dt, -self.d1max, self.d1max)
-            m2 = np.clip((x4 - mem[:, 2] - mem[:, 4] * dt) / dt, -self.d2max, self.d2max)
-            m1 = np.where(seen >= 1, m1, 0.0)
-            m2 = np.where(seen >= 1, m2, 0.0)
-            d1_hat = m1
-            if self.extrapolate_d2:
-                d2_hat = np.where(seen >= 2, np.clip(2.0 * m2 - mem[:, 5], -self.d2max, self.d2max), m2)
-            else:
-                d2_hat = m2
-        else:
-            d1_hat = d2_hat = np.zeros(n)
-
+                mem = np.ascontiguousarray(self._checked_state(state, n))
+                start = np.zeros(1, dtype=bool) if episode_start is None else np.ascontiguousarray(episode_start, dtype=bool)
+            out = Outputs(np.empty((n, 2)), new, np.empty((n, 2)))
+            _compiled_rows()(self.constants, K, obs, P, mem, start, out)
+            return out.u, (new if self.estimate else None), out.action
+        mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 0))
+        obs = np.asarray(obs, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            # Sigma1: (a, b) = (e1+, e2+), a = A1 + (dt/2) b.
-            s1 = surface_exact(e1, e2, a1, b1)
-            K1 = 0.5 * (a1 + 3.0 * b1 * e1 * e1) + self.d1max
-            sigma1 = _solve_target(self._solvers, s1, K1, dt, a2, b2)
-            A1 = e1 + 0.5 * (e2 + R2) * dt - J1
-            b1_ = _solve_surface(self._solvers, A1, 0.5 * dt, sigma1, a1, b1)
-            u1 = (b1_ - e2 + R2) / dt - d1_hat
-            if self.saturation_aware:
-                u1 = np.clip(u1, -self.u_max[0], self.u_max[0])
+            u1, u2 = _implicit_law(self.constants, K, _observation(obs.T), _period(P.T), mem.T, new.T)
+            u = np.stack(np.broadcast_arrays(u1, u2), axis=-1)
+            action = np.clip(u / self.u_max, -1.0, 1.0)
+        return u, (new if self.estimate else None), action
 
-        late = t >= self._Ts if self.first_stage != "closed" else np.ones(n, dtype=bool)
-        if np.any(late):  # before Ts (all rows), Sigma2 is open loop: skip its solve
-            # Sigma2: (a, b) = (e3+, zeta4+), a = A2 + rho2 b, with the applied u1.
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                w1 = u1 + d1_hat
-                x2r_next = x2r + R2
-                q = 0.5 * x2 * dt + w1 * (dt * dt / 3.0)
-                rho2 = np.maximum(q / x2r_next, 0.0)
-                A2 = e3 + (e4 * x2 + x4r * e2) * dt + (0.5 * dt * dt) * x4 * w1 - J3 + (R4 - e4) * q
-                s2 = surface_exact(e3, e4 * x2r, a1, b1)
-                K2 = 0.5 * (a1 + 3.0 * b1 * e3 * e3) + self.d2max * np.abs(x2r)
-                sigma2 = _solve_target(self._solvers, s2, K2, dt, a2, b2)
-                b2_ = _solve_surface(self._solvers, A2, rho2, sigma2, a1, b1)
-                u2_late = (b2_ / x2r_next - e4 + R4) / dt - d2_hat
-        else:
-            u2_late = 0.0
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = observation
+        if (
+            self.backend == "numba" and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM
+            and obs.dtype in (np.float32, np.float64)  # (other dtypes: validated and converted by the base class)
+        ):
+            batch = obs.reshape(-1, obs.shape[-1])
+            start = check_episode_start(episode_start, batch.shape[0])
+            _, new, a = self._run(batch, state, start)
+            check_actions_finite(a, obs)
+            return (a[0] if obs.ndim == 1 else a), new
+        return super().predict(observation, state, episode_start, deterministic)
 
-        u2_early = o["u2_ref"] if self.u2_first is None else np.full(n, self.u2_first)
-        if self.cancel_first_stage:
-            u2_early = u2_early - d2_hat
-        u2 = np.where(late, u2_late, u2_early)
-        if self.saturation_aware:
-            u2 = np.clip(u2, -self.u_max[1], self.u_max[1])
-        u = np.stack([u1, u2], axis=-1)
-        if not self.estimate:
-            return u, None
-        applied = np.clip(u, -self.u_max, self.u_max)
-        if self.observer == "kalman":
-            U = np.ascontiguousarray(applied.T)
-            Pr = np.ascontiguousarray(np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3)))
-            Zp = np.empty_like(Zc)
-            if self._observer_rows is None:
-                _observer_predict(Zc, U, Pr, dt, Zp)
-            else:
-                self._observer_rows[1](Zc, U, Pr, dt, Zp)
-            return u, np.concatenate([np.minimum(mem[:, :1] + 1.0, 2.0), Zp.T], axis=1)
-        new = np.stack([np.minimum(mem[:, 0] + 1.0, 2.0), x2, x4, applied[:, 0], applied[:, 1], m2], axis=-1)
-        return u, new
+    def control(self, obs, state=None, episode_start=None):
+        return self._run(obs, state, episode_start)[:2]
