@@ -1,6 +1,9 @@
 """Measure the targets of the implicit expert (issue 3) and write them as a Markdown table.
 
 ``python -m baselines.bench_implicit [--quick] [--out docs/results/implicit_targets.md]``
+``python -m baselines.bench_implicit --speed [--repeats 9]``: the speed of the implicit expert only
+(closed loop with the vector env at N = 4096 against CartPole's vector env, same run, medians of
+interleaved repeats; the scalar ``predict``), printed, nothing written.
 
 Prints each target, the measured value and pass/fail, and writes the same table. Runs use the
 paper's gains, reference and disturbance amplitudes; controls are unsaturated (``u_max`` = 1e300)
@@ -374,6 +377,124 @@ def _inbound_and_noise_report(n: int, seed: int = 0) -> list[Target]:
     return out
 
 
+# -- speed (issue 16) ----------------------------------------------------------------------------------------
+def _vector_rate(env, actions) -> float:
+    """Env-steps per second of ``env`` (a vector env) stepped with ``actions``."""
+    env.reset(seed=0)
+    t = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return len(actions) * env.num_envs / (time.perf_counter() - t)
+
+
+def _closed_loop_rate(env, policy, steps: int, warmup: int) -> float:
+    """Env-steps per second of ``policy.predict`` + ``env.step``, timed after ``warmup`` untimed steps
+    (past Ts: both subsystems solve), as ``benchmarks/run.py`` times its closed loops."""
+    obs, _ = env.reset(seed=0)
+    state, start = None, np.ones(env.num_envs, dtype=bool)
+    for k in range(warmup + steps):
+        if k == warmup:
+            t = time.perf_counter()
+        a, state = policy.predict(obs, state, start, True)
+        obs, _, term, trunc, _ = env.step(a)
+        start = term | trunc
+    return steps * env.num_envs / (time.perf_counter() - t)
+
+
+def _scalar_predict_us(policy, observations, calls: int) -> float:
+    """Median µs per ``predict`` call of one env's observations (memory carried, as in a rollout)."""
+    per = []
+    state, start = None, np.ones(1, dtype=bool)
+    for k in range(calls):
+        obs = observations[k % len(observations)]
+        t = time.perf_counter()
+        _, state = policy.predict(obs, state=state, episode_start=start)
+        per.append(time.perf_counter() - t)
+        start = np.zeros(1, dtype=bool)
+    return float(np.median(per) * 1e6)
+
+
+def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int = 300, progress: bool = True) -> dict:
+    """The implicit expert's speed, interleaved with its peers in one process (the machine may be shared:
+    only the same-run ratios mean anything). Returns the per-repeat values and their medians:
+
+    - ``ratio``: implicit expert + ``ChainedTrackingVectorEnv`` closed loop (``predict`` + ``step``, N = n)
+      over ``CartPoleVectorEnv``'s random-action step rate (N = n), per repeat;
+    - ``ratio_fixed_time``: the same with :class:`FixedTimeExpert`;
+    - ``predict_us``: the implicit expert's ``predict`` alone on the batch (µs per call, past Ts);
+    - ``scalar_us``: the implicit expert's ``predict`` on one ``ChainedTracking-v0`` observation (median µs per call).
+    """
+    import gymnasium as gym
+
+    from chained_env.vector_env import ChainedTrackingVectorEnv
+
+    ours = ChainedTrackingVectorEnv(n)
+    peer = gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
+    peer.action_space.seed(0)
+    a_peer = [peer.action_space.sample() for _ in range(steps)]
+    implicit = ImplicitFixedTimeExpert.for_env(ours)
+    explicit = FixedTimeExpert.for_env(ours)
+    one = gym.make("ChainedTracking-v0")
+    scalar = ImplicitFixedTimeExpert.for_env(one)
+    obs, _ = one.reset(seed=0)
+    traj, state, start, done = [], None, np.ones(1, dtype=bool), False
+    while not done:  # one episode's observations (the compiled code is warm afterwards)
+        traj.append(obs)
+        a, state = scalar.predict(obs, state=state, episode_start=start)
+        start = np.zeros(1, dtype=bool)
+        obs, _, term, trunc, _ = one.step(a)
+        done = term or trunc
+    _closed_loop_rate(ours, implicit, 2, 2)  # compile or load everything before timing
+    _closed_loop_rate(ours, explicit, 2, 2)
+    obs_late, _ = ours.reset(seed=0)
+    for _ in range(warmup):
+        obs_late = ours.step(explicit.predict(obs_late)[0])[0]
+    out = {k: [] for k in ("cartpole", "implicit", "fixed_time", "ratio", "ratio_fixed_time", "predict_us", "scalar_us")}
+    for r in range(repeats):
+        cp = _vector_rate(peer, a_peer)
+        im = _closed_loop_rate(ours, implicit, steps, warmup)
+        ex = _closed_loop_rate(ours, explicit, steps, warmup)
+        cp2 = _vector_rate(peer, a_peer)  # CartPole before and after: the ratio's reference is their mean
+        ref = 0.5 * (cp + cp2)
+        t = time.perf_counter()
+        for _ in range(steps):
+            implicit.predict(obs_late, None, np.ones(n, dtype=bool), True)
+        out["predict_us"].append((time.perf_counter() - t) / steps * 1e6)
+        out["scalar_us"].append(_scalar_predict_us(scalar, traj, 2000))
+        out["cartpole"].append(ref)
+        out["implicit"].append(im)
+        out["fixed_time"].append(ex)
+        out["ratio"].append(im / ref)
+        out["ratio_fixed_time"].append(ex / ref)
+        if progress:
+            print(f"  .. repeat {r + 1}/{repeats}: implicit closed loop / CartPole = {im / ref:.3f}, "
+                  f"scalar predict {out['scalar_us'][-1]:.1f} µs", flush=True)
+    ours.close()
+    peer.close()
+    one.close()
+    out["median"] = {k: float(np.median(v)) for k, v in out.items() if isinstance(v, list)}
+    out["n"], out["repeats"] = n, repeats
+    return out
+
+
+def speed_report(res: dict) -> str:
+    """Medians with the spread (min-max over the repeats), one line per quantity."""
+    def line(key, label, fmt):
+        v = np.asarray(res[key])
+        return f"{label}: median {fmt.format(np.median(v))} (min {fmt.format(v.min())}, max {fmt.format(v.max())})"
+
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return "\n".join([
+        f"N = {res['n']}, {res['repeats']} interleaved repeats, load average {load:.1f} on {os.cpu_count()} cores",
+        line("ratio", "implicit + vector env closed loop / CartPoleVectorEnv random", "{:.3f}x"),
+        line("ratio_fixed_time", "FixedTimeExpert + vector env closed loop / CartPoleVectorEnv random", "{:.3f}x"),
+        line("cartpole", "CartPoleVectorEnv random actions (env-steps/s)", "{:.3g}"),
+        line("implicit", "implicit closed loop (env-steps/s)", "{:.3g}"),
+        line("predict_us", f"implicit predict alone, N = {res['n']} (µs per call)", "{:.0f}"),
+        line("scalar_us", "implicit predict, one env (µs per call)", "{:.1f}"),
+    ])
+
+
 def to_markdown(rows: list[Target], command: str) -> str:
     """The table as Markdown, with the command that produced it."""
     lines = [
@@ -401,8 +522,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=os.path.join("docs", "results", "implicit_targets.md"), help="Markdown output")
     parser.add_argument("--expert-kwargs", default="{}",
                         help="JSON keywords of the implicit expert in the unsaturated rows, e.g. '{\"first_stage\": \"closed\"}'")
+    parser.add_argument("--speed", action="store_true", help="only the speed measurements (printed)")
+    parser.add_argument("--repeats", type=int, default=9, help="--speed: interleaved repeats")
     args = parser.parse_args(argv)
     t0 = time.time()
+    if args.speed:
+        print(speed_report(measure_speed(repeats=args.repeats)))
+        return 0
     import json
 
     EXPERT_KWARGS.clear()

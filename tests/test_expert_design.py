@@ -1,0 +1,162 @@
+"""The experts' design (issue 16): one law on records, two executors bitwise equal, cached compilation,
+and no function in baselines/ with more than 10 positional parameters."""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
+from baselines.fixed_time import FixedTimeConstants, Observation, fixed_time_law, observation_record
+from baselines.implicit import ImplicitConstants
+from chained_env.jit import AVAILABLE
+from chained_env.references import PaperReference
+from tests.expert_trajectories import same_bits
+
+ROOT = Path(__file__).resolve().parents[1]
+REF = PaperReference()
+NOISE = (1e-3, 5e-3, 5e-3, 1e-2)
+needs_numba = pytest.mark.skipif(not AVAILABLE, reason="numba not installed")
+
+
+def _observations(rng, n, extreme=False):
+    """Random observations on both sides of Ts, over nine decades of error; ``extreme`` adds rows
+    with inf and NaN entries, zero references and huge errors."""
+    scale = 10.0 ** rng.uniform(-6, 3, (n, 1))
+    obs = np.zeros((n, 9))
+    obs[:, :4] = rng.standard_normal((n, 4)) * scale
+    obs[:, 4] = rng.uniform(0.5, 30.0, n)
+    obs[:, 5:8] = rng.uniform(-3, 3, (n, 3))
+    obs[:, 8] = rng.choice([0.0, 0.01, 1.0, 2.52, 2.54, 3.0, 7.123, 9.99], n)
+    if extreme:
+        obs[0, 0], obs[1, 2], obs[2, 3], obs[3, 1] = np.inf, np.nan, -np.inf, 1e300
+        obs[4, 4] = 0.0  # x2_ref = 0: divisions by zero
+        obs[5, :4] = 0.0
+    return obs
+
+
+IMPLICIT_VARIANTS = [
+    {}, {"first_stage": "literal"}, {"first_stage": "closed"}, {"estimate": False}, {"extrapolate_d2": False},
+    {"saturation_aware": False}, {"u2_first": 0.5}, {"reference": None}, {"observer": "kalman", "obs_noise": NOISE},
+    {"reference": None, "observer": "kalman", "obs_noise": NOISE, "first_stage": "closed"},
+]
+
+
+@needs_numba
+@pytest.mark.parametrize("kw", IMPLICIT_VARIANTS, ids=lambda kw: ",".join(f"{k}={v}" for k, v in kw.items()) or "default")
+def test_implicit_law_compiled_equals_numpy_columns_bitwise(kw):
+    """The compiled row loop and the numpy columns run the same source: the same bits for u, the
+    memory and the action, over random batches with memory, episode starts and non-finite rows."""
+    kw = {"reference": REF, **kw}
+    pols = [ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), backend=b, **kw) for b in ("numba", "numpy")]
+    rng = np.random.default_rng(11)
+    states = [None, None]
+    for k in range(5):
+        obs = _observations(rng, 300, extreme=k == 2)
+        start = rng.random(300) < 0.2 if k else None
+        outs = []
+        for i, pol in enumerate(pols):
+            with np.errstate(all="ignore"):
+                u, states[i] = pol.control(obs, states[i], start)
+            outs.append(u)
+        assert same_bits(outs[0], outs[1]), k
+        if pols[0].estimate:
+            assert same_bits(states[0], states[1]), k
+        else:
+            assert states[0] is None and states[1] is None
+    # predict (float32 observations, as the env returns them): the compiled action equals the base class's
+    obs32 = _observations(rng, 64).astype(np.float32)
+    a0, m0 = pols[0].predict(obs32, None, np.ones(64, dtype=bool))
+    a1, m1 = pols[1].predict(obs32, None, np.ones(64, dtype=bool))
+    assert same_bits(a0, a1) and (m0 is None or same_bits(m0, m1))
+
+
+@needs_numba
+@pytest.mark.parametrize("kw", [{}, {"paper_literal": True}, {"exact_zeta4": True}, {"k2_scales_with_speed": False}])
+def test_fixed_time_law_compiled_equals_numpy_columns_bitwise(kw):
+    rng = np.random.default_rng(5)
+    obs = _observations(rng, 500, extreme=True)
+    pols = [FixedTimeExpert(u_max=(50.0, 2500.0), backend=b, **kw) for b in ("numba", "numpy")]
+    with np.errstate(all="ignore"):
+        u = [p.control(obs)[0] for p in pols]
+    assert same_bits(u[0], u[1])
+    obs32 = _observations(rng, 64).astype(np.float32)
+    assert same_bits(pols[0].predict(obs32)[0], pols[1].predict(obs32)[0])
+
+
+def test_the_laws_take_named_records():
+    """The law's configuration is a record (an argument of the compiled code, not a global), and the
+    public law is a function of two records, callable on floats as on arrays."""
+    ex = FixedTimeExpert(u_max=(50.0, 2500.0))
+    assert isinstance(ex.constants, FixedTimeConstants) and ex.constants.Ts == ex.Ts
+    im = ImplicitFixedTimeExpert(dt=2e-2, reference=REF, first_stage="closed")
+    assert isinstance(im.constants, ImplicitConstants)
+    assert im.constants.dt == 2e-2 and im.constants.closed and not im.constants.cancel
+    row = np.array([0.1, -0.2, 0.3, 0.05, 2.0, 1.0, 0.5, 0.2, 3.0])
+    u_floats = fixed_time_law(Observation(*(float(v) for v in row)), ex.constants)
+    u_arrays = fixed_time_law(observation_record(row[:, None]), ex.constants)
+    assert u_floats[0] == u_arrays[0][0] and u_floats[1] == u_arrays[1][0]
+
+
+_CACHE_CHILD = r"""
+import json, sys
+import numpy as np
+from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
+from baselines import fixed_time, implicit
+from chained_env.references import PaperReference
+
+rng = np.random.default_rng(0)
+obs = rng.standard_normal((8, 9)); obs[:, 4] += 3.0; obs[:, 8] = [0, 1, 2, 3, 4, 5, 6, 7]
+for kw in ({}, {"observer": "kalman", "obs_noise": 1e-3}, {"estimate": False}, {"first_stage": "closed"}):
+    pol = ImplicitFixedTimeExpert(reference=PaperReference(), u_max=(50.0, 2500.0), backend="numba", **kw)
+    _, state = pol.predict(obs.astype(np.float32), None, None)
+    pol.predict(obs, state, np.zeros(8, dtype=bool))
+    pol.predict(obs[0].astype(np.float32), None if state is None else state[:1], np.ones(1, dtype=bool))
+FixedTimeExpert(u_max=(50.0, 2500.0), backend="numba").predict(obs.astype(np.float32))
+FixedTimeExpert(u_max=(50.0, 2500.0), backend="numba").control(obs)
+stats = {name: (sum(d.stats.cache_hits.values()), sum(d.stats.cache_misses.values()))
+         for name, d in (("implicit", implicit._ROWS), ("fixed_time", fixed_time._ROWS))}
+print(json.dumps(stats))
+"""
+
+
+@needs_numba
+def test_a_fresh_process_with_a_warm_cache_compiles_no_expert():
+    """numba's on-disk cache works for the experts (their constants are arguments): after one process
+    has run them (and compiled them, if the cache was cold or stale), a fresh process loads every
+    compiled expert from the cache and compiles nothing. (numba's own cache directory: the run is
+    quick when the suite has already warmed it.)"""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", _CACHE_CHILD], capture_output=True, text=True, env=env, cwd=ROOT,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    run()  # warms the cache if it was cold or stale
+    warm = run()
+    assert all(hits > 0 and misses == 0 for hits, misses in warm.values()), warm
+
+
+def _positional(fn: ast.AST) -> int:
+    return len(fn.args.posonlyargs) + len(fn.args.args)
+
+
+def test_no_function_in_baselines_takes_more_than_10_positional_parameters():
+    """Keyword-only parameters or records beyond ten (baselines/safety.py is issue 14's, checked there)."""
+    bad = []
+    for path in sorted((ROOT / "baselines").glob("*.py")):
+        if path.name == "safety.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) and _positional(node) > 10:
+                bad.append(f"{path.name}:{node.lineno} {getattr(node, 'name', 'lambda')} ({_positional(node)})")
+    assert not bad, bad
