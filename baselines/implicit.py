@@ -184,6 +184,50 @@ def _all(mask):
     return bool(np.all(mask))
 
 
+#: glibc's cube root (sysdeps/ieee754/dbl-64/s_cbrt.c): a polynomial start, one Halley step, and
+#: exact scalings by 2^(k/3); written out so that compiled code runs it inline (no libm call) and
+#: both executors agree bitwise even where numpy's cbrt is another algorithm (SIMD builds, other libms).
+_CBRT2 = 1.2599210498948731648
+_SQR_CBRT2 = 1.5874010519681994748
+_CBRT_FACTOR = np.array([1.0 / _SQR_CBRT2, 1.0 / _CBRT2, 1.0, _CBRT2, _SQR_CBRT2])
+
+
+@jitable
+def _cbrt_poly(xm):
+    return (0.354895765043919860 + ((1.50819193781584896 + ((-2.11499494167371287 + ((2.44693122563534430 + (
+        (-1.83469277483613086 + (0.784932344976639262 - 0.145263899385486377 * xm) * xm) * xm)) * xm)) * xm)) * xm))
+
+
+def _cbrt_glibc(x):
+    """glibc's ``cbrt`` on arrays, in numpy (exact ``frexp``/``ldexp``, the same operations in the same order)."""
+    x = np.asarray(x, dtype=np.float64)
+    with np.errstate(all="ignore"):
+        xm, xe = np.frexp(np.abs(x))
+        u = _cbrt_poly(xm)
+        t2 = u * u * u
+        rem = np.fmod(xe, 3)  # C's xe % 3 and xe / 3 (truncating)
+        ym = u * (t2 + 2.0 * xm) / (2.0 * t2 + xm) * _CBRT_FACTOR[2 + rem]
+        y = np.ldexp(np.where(x > 0.0, ym, -ym), (xe - rem) // 3)
+        return np.where(np.isfinite(x) & (x != 0.0), y, x + x)
+
+
+def _probe_cbrt() -> bool:
+    """Whether numpy's ``cbrt`` is glibc's here (then the numpy executor uses it: faster)."""
+    x = np.random.default_rng(0).standard_normal(4096) * 10.0 ** np.linspace(-300, 300, 4096)
+    x[:5] = (0.0, -0.0, np.inf, 5e-324, -1e-310)
+    a, b = np.cbrt(x), _cbrt_glibc(x)
+    return bool(np.all((a == b) & (np.signbit(a) == np.signbit(b))))
+
+
+_NP_CBRT_IS_GLIBC = _probe_cbrt()
+
+
+def _cbrt(x):
+    """The cube root both executors use: glibc's algorithm (numpy's ``np.cbrt`` where the probe
+    finds it equal, else :func:`_cbrt_glibc`; compiled: the inline version below)."""
+    return np.cbrt(x) if _NP_CBRT_IS_GLIBC else _cbrt_glibc(x)
+
+
 def _falses(x):
     """``False`` in the shape of ``x``."""
     return np.zeros(np.shape(x), dtype=bool)
@@ -209,6 +253,44 @@ if AVAILABLE:
     overload(_falses)(lambda x: (lambda x: False))
     overload(_zeros)(lambda x: (lambda x: 0.0))
     overload(_f64)(lambda x: (lambda x: np.float64(x)))
+
+    from numba.core import types as _nbtypes
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def _bits(typingctx, x):
+        """The IEEE bits of a float64, as int64 (compiled only)."""
+        def codegen(context, builder, sig, args):
+            return builder.bitcast(args[0], context.get_value_type(_nbtypes.int64))
+        return _nbtypes.int64(_nbtypes.float64), codegen
+
+    @intrinsic
+    def _from_bits(typingctx, b):
+        """The float64 with IEEE bits ``b`` (compiled only)."""
+        def codegen(context, builder, sig, args):
+            return builder.bitcast(args[0], context.get_value_type(_nbtypes.float64))
+        return _nbtypes.float64(_nbtypes.int64), codegen
+
+    def _cbrt_scalar(x):
+        a = np.abs(x)
+        special = not (a > 0.0 and a < np.inf)
+        sub = a < 2.2250738585072014e-308  # subnormal: scale by 2^54 first (frexp's normalisation)
+        a = a * 18014398509481984.0 if sub else a
+        bits = _bits(a)
+        xe = ((bits >> 52) & 0x7FF) - 1022 - (54 if sub else 0)
+        xm = _from_bits((bits & 0x000FFFFFFFFFFFFF) | (1022 << 52))
+        u = _cbrt_poly(xm)
+        t2 = u * u * u
+        aq = np.abs(xe) // 3
+        q = aq if xe >= 0 else -aq  # C's truncating xe / 3, and xe % 3
+        rem = xe - 3 * q
+        f = _SQR_CBRT2 if rem == 2 else (_CBRT2 if rem == 1 else (1.0 if rem == 0 else (
+            1.0 / _CBRT2 if rem == -1 else 1.0 / _SQR_CBRT2)))
+        ym = u * (t2 + 2.0 * xm) / (2.0 * t2 + xm) * f
+        y = (ym if x > 0.0 else -ym) * _from_bits((q + 1023) << 52)  # ldexp: an exact power of 2 (no subnormal result)
+        return x + x if special else y
+
+    overload(_cbrt)(lambda x: _cbrt_scalar)
 
 
 @jitable
@@ -255,6 +337,14 @@ def _at_roundoff(new, old):
 
 
 @jitable
+def _target_iter(z, done, r, dt, alpha2, beta2):
+    """One Newton step of :func:`implicit_sign_target` where not ``done``: ``(z, done)``."""
+    z_next = _target_step(z, r, dt, alpha2, beta2)
+    done = done | _at_roundoff(z_next, z)
+    return _select(done, z, z_next), done
+
+
+@jitable
 def _target(s, K, dt, alpha2, beta2, iters):
     """:func:`implicit_sign_target` on arrays (numpy) or floats (compiled). A row stops once its
     Newton step is at round-off, and the loop once every row has: each row's result depends on its
@@ -263,15 +353,27 @@ def _target(s, K, dt, alpha2, beta2, iters):
     pos = r > 0.0
     r = _select(pos, r, 0.0)
     done = r <= 0.0  # not pos (r is 0 there, and positive elsewhere)
-    sa, sb = math.sqrt(alpha2), math.sqrt(beta2)
-    # Newton's start: the smallest of three upper bounds (libm's cbrt on both executors).
-    z = np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), np.cbrt(r / (dt * sb)))
-    for _ in range(iters):
-        if _all(done):
-            break
-        z_next = _target_step(z, r, dt, alpha2, beta2)
-        done = done | _at_roundoff(z_next, z)
-        z = _select(done, z, z_next)
+    if _all(done):  # no row to solve (near the surface): skip the start's cube root
+        return _zeros(r)
+    sa, sb = np.sqrt(alpha2), np.sqrt(beta2)
+    # Newton's start: the smallest of three upper bounds (glibc's cbrt on both executors: _cbrt).
+    z = np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), _cbrt(r / (dt * sb)))
+    # Six iterations written out, then a loop for more (the same steps either way).
+    if iters > 0 and not _all(done):
+        z, done = _target_iter(z, done, r, dt, alpha2, beta2)
+    if iters > 1 and not _all(done):
+        z, done = _target_iter(z, done, r, dt, alpha2, beta2)
+    if iters > 2 and not _all(done):
+        z, done = _target_iter(z, done, r, dt, alpha2, beta2)
+    if iters > 3 and not _all(done):
+        z, done = _target_iter(z, done, r, dt, alpha2, beta2)
+    if iters > 4 and not _all(done):
+        z, done = _target_iter(z, done, r, dt, alpha2, beta2)
+    if iters > 5 and not _all(done):
+        z, done = _target_iter(z, done, r, dt, alpha2, beta2)
+    for _ in range(6, iters):
+        if not _all(done):
+            z, done = _target_iter(z, done, r, dt, alpha2, beta2)
     return _select(pos, np.sign(s) * (z * z), 0.0)
 
 
@@ -370,20 +472,38 @@ def _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1):
 
 
 @jitable
+def _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1):
+    """One step of :func:`solve_surface` where not ``done``: ``(b, lo, hi, done)``."""
+    b_next, lo, hi = _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1)
+    done = done | _at_roundoff(b_next, b)
+    return _select(done, b, b_next), lo, hi, done
+
+
+@jitable
 def _surface(A, rho, sigma, alpha1, beta1, iters):
     """:func:`solve_surface` on arrays (numpy, broadcast) or floats (compiled); rows stop as in :func:`_target`."""
     # The second start's cbrt: a = A + rho b small, a = -cbrt(P(b)/beta1) at b = -A/rho.
     b0 = _select(rho > 0.0, -A / rho, 0.0)
     d0 = b0 - sigma
-    cb = np.cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1)
+    cb = _cbrt((b0 * np.abs(b0) + d0 * np.abs(d0)) / beta1)
     b, lo, hi = _surface_start(A, rho, sigma, cb, alpha1, beta1)
     done = _falses(b)
-    for _ in range(iters):
-        if _all(done):
-            break
-        b_next, lo, hi = _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1)
-        done = done | _at_roundoff(b_next, b)
-        b = _select(done, b, b_next)
+    # as in _target: six iterations written out, then a loop for more
+    if iters > 0 and not _all(done):
+        b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
+    if iters > 1 and not _all(done):
+        b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
+    if iters > 2 and not _all(done):
+        b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
+    if iters > 3 and not _all(done):
+        b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
+    if iters > 4 and not _all(done):
+        b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
+    if iters > 5 and not _all(done):
+        b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
+    for _ in range(6, iters):
+        if not _all(done):
+            b, lo, hi, done = _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1)
     return b
 
 
@@ -570,9 +690,10 @@ def _observer_predict(Z, U, P, dt, out):
 
 # -- the law ---------------------------------------------------------------------------------------------
 @jitable
-def _implicit_law(c, K, o, p, m, m_out):
-    """``(u1, u2)`` of :class:`ImplicitFixedTimeExpert` (scheme of the module docstring), and the
-    new memory written to ``m_out``.
+def _implicit_law(c, K, o, p, m):
+    """``(u1, u2, memory)`` of :class:`ImplicitFixedTimeExpert` (scheme of the module docstring):
+    the controls and the new memory, nine values (:data:`KALMAN_FIELDS`, or :data:`MEMORY_FIELDS`
+    in the first six; unused without the estimate).
 
     :param c: :class:`ImplicitConstants`.
     :param K: the Kalman gains (:func:`_kalman_gains`; unused without the observer).
@@ -580,7 +701,6 @@ def _implicit_law(c, K, o, p, m, m_out):
     :param p: the :class:`Period`.
     :param m: the memory (:data:`MEMORY_FIELDS` or :data:`KALMAN_FIELDS`), indexable by field,
         already reset where an episode starts.
-    :param m_out: where the new memory goes, indexable by field.
     """
     dt = c.dt
     a1, a2, b1, b2 = c.alpha1, c.alpha2, c.beta1, c.beta2
@@ -647,33 +767,44 @@ def _implicit_law(c, K, o, p, m, m_out):
     if c.saturation_aware:
         u2 = _clip(u2, -c.u2max, c.u2max)
 
-    if c.estimate:  # the memory: what the env applies, the estimate's inputs or the observer's prediction
-        ap1, ap2 = _clip(u1, -c.u1max, c.u1max), _clip(u2, -c.u2max, c.u2max)
-        m_out[0] = np.minimum(m[0] + 1.0, 2.0)
-        if c.kalman:
-            zp = _kalman_predict(z, ap1, ap2, p, dt)
-            m_out[1], m_out[2], m_out[3], m_out[4] = zp.e1, zp.e2, zp.d1, zp.d1_rate
-            m_out[5], m_out[6], m_out[7], m_out[8] = zp.e3, zp.e4, zp.d2, zp.d2_rate
-        else:
-            m_out[1], m_out[2], m_out[3], m_out[4], m_out[5] = x2, x4, ap1, ap2, m2
-    return u1, u2
+    # The memory (unused without the estimate): what the env applies, the estimate's inputs or the
+    # observer's prediction, in nine slots (the caller keeps the policy's own width).
+    ap1, ap2 = _clip(u1, -c.u1max, c.u1max), _clip(u2, -c.u2max, c.u2max)
+    zp = _kalman_predict(z, ap1, ap2, p, dt) if c.kalman else z
+    memory = (np.minimum(m[0] + 1.0, 2.0), _select(c.kalman, zp.e1, x2), _select(c.kalman, zp.e2, x4),
+              _select(c.kalman, zp.d1, ap1), _select(c.kalman, zp.d1_rate, ap2), _select(c.kalman, zp.e3, m2),
+              zp.e4, zp.d2, zp.d2_rate)
+    return u1, u2, memory
 
 
 def _implicit_rows_py(c, K, obs, P, mem, start, out):
     """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
-    float64), :func:`_implicit_law` with the period ``P[i]`` and the memory ``mem[i]`` (both may have
-    one shared row), reset where ``start[i]`` (``start``: ``(N,)`` or one shared flag), writing
-    :class:`Outputs` row ``i``, the action ``clip(u / u_max, -1, 1)`` included."""
-    fresh = np.zeros(mem.shape[1])
-    shared_p, shared_m, shared_s = P.shape[0] == 1, mem.shape[0] == 1, start.shape[0] == 1
+    float64), :func:`_implicit_law` with the period ``P[i]`` and the memory ``mem[i]`` (either may
+    be one row shared by all), reset where ``start[i]``, writing :class:`Outputs` row ``i`` (memory:
+    all nine slots), the action ``clip(u / u_max, -1, 1)`` included."""
+    sp = 0 if P.shape[0] == 1 else 1
+    sm = 0 if mem.shape[0] == 1 else 1
+    w = mem.shape[1] - 1
+    u_out, mem_out, act = out.u, out.memory, out.action
     for i in range(obs.shape[0]):
-        m = mem[0 if shared_m else i]
-        if start[0 if shared_s else i]:
-            m = fresh
-        u1, u2 = _implicit_law(c, K, _observation(obs[i]), _period(P[0 if shared_p else i]), m, out.memory[i])
-        out.u[i, 0], out.u[i, 1] = u1, u2
-        out.action[i, 0] = _clip(u1 / c.u1max, -1.0, 1.0)
-        out.action[i, 1] = _clip(u2 / c.u2max, -1.0, 1.0)
+        fresh = start[i]
+        r = i * sm
+        m = (_select(fresh, 0.0, mem[r, 0]), _select(fresh, 0.0, mem[r, min(1, w)]),
+             _select(fresh, 0.0, mem[r, min(2, w)]), _select(fresh, 0.0, mem[r, min(3, w)]),
+             _select(fresh, 0.0, mem[r, min(4, w)]), _select(fresh, 0.0, mem[r, min(5, w)]),
+             _select(fresh, 0.0, mem[r, min(6, w)]), _select(fresh, 0.0, mem[r, min(7, w)]),
+             _select(fresh, 0.0, mem[r, min(8, w)]))
+        o = Observation(_f64(obs[i, 0]), _f64(obs[i, 1]), _f64(obs[i, 2]), _f64(obs[i, 3]), _f64(obs[i, 4]),
+                        _f64(obs[i, 5]), _f64(obs[i, 6]), _f64(obs[i, 7]), _f64(obs[i, 8]))
+        ip = i * sp
+        p = Period(P[ip, 0], P[ip, 1], P[ip, 2], P[ip, 3], P[ip, 4], P[ip, 5], P[ip, 6])
+        u1, u2, new = _implicit_law(c, K, o, p, m)
+        u_out[i, 0], u_out[i, 1] = u1, u2
+        mem_out[i, 0], mem_out[i, 1], mem_out[i, 2] = new[0], new[1], new[2]
+        mem_out[i, 3], mem_out[i, 4], mem_out[i, 5] = new[3], new[4], new[5]
+        mem_out[i, 6], mem_out[i, 7], mem_out[i, 8] = new[6], new[7], new[8]
+        act[i, 0] = _clip(u1 / c.u1max, -1.0, 1.0)
+        act[i, 1] = _clip(u2 / c.u2max, -1.0, 1.0)
 
 
 _ROWS = None
@@ -688,6 +819,7 @@ def _compiled_rows():
 
 
 _NO_GAINS = np.zeros(12)
+_FRESH_ROW = np.zeros((1, 1))  # the memory of rows that all start afresh
 
 
 class ImplicitFixedTimeExpert(FixedTimeBase):
@@ -887,23 +1019,26 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         P = self._periods(obs)
         width = len(self.memory_fields) if self.estimate else 0
         K = self._kalman if self._kalman is not None else _NO_GAINS
-        new = np.empty((n, width))
+        new = np.empty((n, 9))  # all nine memory slots; the policy's own width is returned
         if self.backend == "numba":
             if state is None or not self.estimate:
-                mem, start = np.zeros((1, width)), np.zeros(1, dtype=bool)
+                mem, start = _FRESH_ROW, np.ones(n, dtype=bool)
             else:
                 mem = np.ascontiguousarray(self._checked_state(state, n))
-                start = np.zeros(1, dtype=bool) if episode_start is None else np.ascontiguousarray(episode_start, dtype=bool)
+                start = np.zeros(n, dtype=bool) if episode_start is None else np.broadcast_to(episode_start, (n,)).astype(bool)
             out = Outputs(np.empty((n, 2)), new, np.empty((n, 2)))
             _compiled_rows()(self.constants, K, obs, P, mem, start, out)
-            return out.u, (new if self.estimate else None), out.action
-        mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 0))
+            return out.u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), out.action
+        mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))
         obs = np.asarray(obs, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            u1, u2 = _implicit_law(self.constants, K, _observation(obs.T), _period(P.T), mem.T, new.T)
+            u1, u2, memory = _implicit_law(self.constants, K, _observation(obs.T), _period(P.T), mem.T)
+            if self.estimate:
+                for j in range(width):
+                    new[:, j] = memory[j]
             u = np.stack(np.broadcast_arrays(u1, u2), axis=-1)
             action = np.clip(u / self.u_max, -1.0, 1.0)
-        return u, (new if self.estimate else None), action
+        return u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), action
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation

@@ -160,3 +160,27 @@ def test_no_function_in_baselines_takes_more_than_10_positional_parameters():
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)) and _positional(node) > 10:
                 bad.append(f"{path.name}:{node.lineno} {getattr(node, 'name', 'lambda')} ({_positional(node)})")
     assert not bad, bad
+
+
+@needs_numba
+def test_cube_root_is_glibcs_on_both_executors():
+    """The Newton starts' cube root: the compiled inline version, the numpy formula and (where the
+    probe found it so) numpy's own cbrt give the same bits, zeros, infinities, NaN and subnormals included."""
+    import numba
+
+    from baselines import implicit as imp
+
+    @numba.njit(error_model="numpy")
+    def rows(x, out):
+        for i in range(x.shape[0]):
+            out[i] = imp._cbrt(x[i])
+
+    rng = np.random.default_rng(2)
+    with np.errstate(over="ignore"):
+        x = rng.standard_normal(200_000) * 10.0 ** rng.uniform(-320, 308, 200_000)
+    x[:8] = (0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324, -2.2e-308, 1.7e308)
+    out = np.empty_like(x)
+    rows(x, out)
+    assert same_bits(out, imp._cbrt_glibc(x))
+    if imp._NP_CBRT_IS_GLIBC:
+        assert same_bits(out, np.cbrt(x))
