@@ -89,6 +89,14 @@ class FixedTimeConstants(NamedTuple):
     u2max: float
 
 
+@jitable
+def _constants_from(v) -> FixedTimeConstants:
+    """:class:`FixedTimeConstants` from its fields as a float64 vector (how the compiled call takes
+    it: numba types an array argument in C, a record in Python, which costs more than the law)."""
+    return FixedTimeConstants(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8] != 0.0, v[9] != 0.0, v[10] != 0.0,
+                              v[11] != 0.0, v[12] != 0.0, v[13], v[14])
+
+
 def _select(cond, a, b):
     """``a`` where ``cond`` else ``b``: ``np.where`` on arrays; compiled, a scalar select."""
     return np.where(cond, a, b)
@@ -181,11 +189,15 @@ def fixed_time_law(o: Observation, c: FixedTimeConstants):
     return u1, u2
 
 
-def _fixed_time_rows_py(c, obs, u, a):
+def _fixed_time_rows_py(cv, obs, u, a):
     """For every row ``i`` of ``obs (N, >= 9)``: ``u[i] = fixed_time_law(obs[i], c)`` and the action
-    ``a[i] = clip(u[i] / u_max, -1, 1)`` (as :meth:`ChainedPolicy.predict`). Compiled whole."""
+    ``a[i] = clip(u[i] / u_max, -1, 1)`` (as :meth:`ChainedPolicy.predict`), with ``c`` the
+    constants ``cv`` (:func:`_constants_from`). Compiled whole."""
+    c = _constants_from(cv)
     for i in range(obs.shape[0]):
-        u1, u2 = fixed_time_law(observation_record(obs[i]), c)
+        o = Observation(_f64(obs[i, 0]), _f64(obs[i, 1]), _f64(obs[i, 2]), _f64(obs[i, 3]), _f64(obs[i, 4]),
+                        _f64(obs[i, 5]), _f64(obs[i, 6]), _f64(obs[i, 7]), _f64(obs[i, 8]))
+        u1, u2 = fixed_time_law(o, c)
         u[i, 0], u[i, 1] = u1, u2
         a[i, 0] = _clip(u1 / c.u1max, -1.0, 1.0)
         a[i, 1] = _clip(u2 / c.u2max, -1.0, 1.0)
@@ -306,11 +318,12 @@ class FixedTimeExpert(FixedTimeBase):
             1.0 if self.u2_first is None else self.u2_first, self.u2_first is None, self.k2_scales_with_speed,
             self.phi2_uses_e3, self.signed_s2, self.exact_zeta4, float(self.u_max[0]), float(self.u_max[1]),
         )
+        self._constant_vector = np.array([float(v) for v in self.constants])
 
     def _rows(self, obs):
         """``(u, a)`` of a batch ``obs (N, >= 9)`` (float32 or float64) in one compiled call."""
         u, a = np.empty((obs.shape[0], 2)), np.empty((obs.shape[0], 2))
-        _compiled_rows()(self.constants, obs, u, a)
+        _compiled_rows()(self._constant_vector, obs, u, a)
         return u, a
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):

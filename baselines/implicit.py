@@ -128,6 +128,15 @@ class ImplicitConstants(NamedTuple):
     saturation_aware: bool
 
 
+@jitable
+def _constants_from(v) -> ImplicitConstants:
+    """:class:`ImplicitConstants` from its fields as a float64 vector (how the compiled call takes it:
+    numba types an array argument in C, a record of 18 fields in Python, which costs more than the
+    scalar law itself)."""
+    return ImplicitConstants(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11] != 0.0,
+                             v[12] != 0.0, v[13] != 0.0, v[14] != 0.0, v[15] != 0.0, v[16] != 0.0, v[17] != 0.0)
+
+
 class Period(NamedTuple):
     """The reference over one control period ``[t, t + dt]``: the (snapped) time, ``x2_ref``,
     ``x4_ref`` at t, the increments ``R2``, ``R4`` and the drift terms ``J1``, ``J3`` of the module
@@ -153,14 +162,6 @@ class KalmanState(NamedTuple):
     e4: Any
     d2: Any
     d2_rate: Any
-
-
-class Outputs(NamedTuple):
-    """Where the compiled row loop writes: ``u (N, 2)``, the new memory ``(N, width)`` and the action ``(N, 2)``."""
-
-    u: np.ndarray
-    memory: np.ndarray
-    action: np.ndarray
 
 
 # -- primitives: numpy on arrays, their scalar meaning in compiled code ------------------------------------
@@ -777,15 +778,16 @@ def _implicit_law(c, K, o, p, m):
     return u1, u2, memory
 
 
-def _implicit_rows_py(c, K, obs, P, mem, start, out):
+def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
-    float64), :func:`_implicit_law` with the period ``P[i]`` and the memory ``mem[i]`` (either may
-    be one row shared by all), reset where ``start[i]``, writing :class:`Outputs` row ``i`` (memory:
-    all nine slots), the action ``clip(u / u_max, -1, 1)`` included."""
+    float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
+    ``P[i]`` and the memory ``mem[i]`` (either may be one row shared by all), reset where
+    ``start[i]``; writes ``u_out[i]``, the nine memory slots ``mem_out[i]`` and the action
+    ``act[i] = clip(u / u_max, -1, 1)``."""
+    c = _constants_from(cv)
     sp = 0 if P.shape[0] == 1 else 1
     sm = 0 if mem.shape[0] == 1 else 1
     w = mem.shape[1] - 1
-    u_out, mem_out, act = out.u, out.memory, out.action
     for i in range(obs.shape[0]):
         fresh = start[i]
         r = i * sm
@@ -942,6 +944,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             self.u2_first is None, first_stage == "closed", first_stage == "cancel", self.estimate,
             self.observer == "kalman", self.extrapolate_d2, self.saturation_aware,
         )
+        self._constant_vector = np.array([float(v) for v in self.constants])
 
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
@@ -1007,10 +1010,22 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         (a vector env in lockstep, with the reference object), else ``(N, 7)``."""
         t = obs[:, 8]
         if self.reference is not None and (t.shape[0] == 1 or (t[0] == t[-1] and np.all(t == t[0]))):
-            terms = self._reference_increments({"t": np.array([float(t[0])])})
+            return self._shared_period(float(t[0]))
         else:
             terms = self._reference_increments(unpack_obs(np.asarray(obs, dtype=np.float64)))
         return np.stack(np.broadcast_arrays(*terms), axis=1)
+
+    def _shared_period(self, t: float) -> np.ndarray:
+        """:meth:`_reference_increments` for one time ``t``, on floats, as a ``(1, 7)`` table (the
+        same operations; one evaluation of the reference at ``[t, t + dt]``)."""
+        dt = self.dt
+        if self.snap_time:
+            k = float(np.rint(t / dt))
+            t = k * dt if abs(t / dt - k) < 0.1 else t
+        x = self.reference.state(np.array([[t, t + dt]]))[0]
+        x2r, x4r = float(x[0, 1]), float(x[0, 3])
+        R1, R2, R3, R4 = (float(x[1, j] - x[0, j]) for j in range(4))
+        return np.array([[t, x2r, x4r, R2, R4, R1 - x2r * dt, R3 - x4r * x2r * dt]])
 
     def _run(self, obs, state, episode_start):
         """``(u, new state, action)`` of a batch ``obs (N, >= 9)``: one compiled call (numba), or
@@ -1026,9 +1041,9 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             else:
                 mem = np.ascontiguousarray(self._checked_state(state, n))
                 start = np.zeros(n, dtype=bool) if episode_start is None else np.broadcast_to(episode_start, (n,)).astype(bool)
-            out = Outputs(np.empty((n, 2)), new, np.empty((n, 2)))
-            _compiled_rows()(self.constants, K, obs, P, mem, start, out)
-            return out.u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), out.action
+            u, action = np.empty((n, 2)), np.empty((n, 2))
+            _compiled_rows()(self._constant_vector, K, obs, P, mem, start, u, new, action)
+            return u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), action
         mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))
         obs = np.asarray(obs, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
