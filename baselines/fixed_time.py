@@ -33,9 +33,7 @@ import numpy as np
 
 from chained_env.jit import AVAILABLE, compiled, jitable, resolve_backend
 
-from .policy import (
-    OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, check_actions_finite, check_episode_start,
-)
+from .policy import OBS_DIM, ChainedPolicy, EnvFacts, bounded_facts, check_actions_finite, check_episode_start
 
 __all__ = [
     "FixedTimeBase", "FixedTimeConstants", "FixedTimeExpert", "Observation", "fixed_time_law", "observation_record", "phi",

@@ -136,8 +136,8 @@ def test_a_fresh_process_with_a_warm_cache_compiles_no_expert():
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
 
     def run():
-        out = subprocess.run([sys.executable, "-c", _CACHE_CHILD], capture_output=True, text=True, env=env, cwd=ROOT,
-                             timeout=300)
+        out = subprocess.run([sys.executable, "-c", _CACHE_CHILD], check=False, capture_output=True, text=True, env=env,
+                             cwd=ROOT, timeout=300)
         assert out.returncode == 0, out.stderr[-2000:]
         return json.loads(out.stdout.strip().splitlines()[-1])
 
