@@ -1,4 +1,13 @@
-"""Batched rollouts of a policy on a scenario, their metrics, and aggregation with bootstrap CIs.
+"""The one evaluation loop of train/: batched rollouts of policies, their metrics, and aggregation.
+
+- :func:`run_policies` is the loop: policies in lockstep on one native vector env, then every
+  episode's metrics; :func:`rollout` (one policy on a scenario), :func:`rollout_group` (several,
+  sharing the implicit expert's law per step: :class:`PolicyGroup`) and :func:`evaluate_control`
+  (a policy on an env id's test seeds, as ``train.train`` and ``train.policies`` score models)
+  are thin entry points to it.
+- :func:`aggregate`: mean, bootstrap CI, IQM and CVaR per (policy, scenario, metric);
+  :func:`aggregate_seed_groups`: the same for a group of training seeds as one policy (per-seed
+  means first, then across seeds); :func:`mean_metrics`: the mean/median line of a test table.
 
 One scenario's seeds run as one batch on the native vector env (no autoreset): one ``predict`` per
 control period for all episodes, whatever the policy (every controller of :mod:`baselines` and SB3's
@@ -28,11 +37,15 @@ __all__ = [
     "Episode",
     "PolicyGroup",
     "aggregate",
+    "aggregate_seed_groups",
     "benchmark_T",
     "bootstrap_ci",
+    "evaluate_control",
     "iqm",
+    "mean_metrics",
     "rollout",
     "rollout_group",
+    "run_policies",
 ]
 
 #: Metrics in seconds that are ``inf`` when the event never happens; aggregated censored at the horizon.
@@ -95,31 +108,93 @@ def rollout(
     :param T: the fixed-time bound in s; ``None``: :func:`benchmark_T`.
     :param deterministic: passed to ``predict``.
     """
+    return rollout_group([make_policy], scenario, seeds, [policy_name], T, deterministic)[0]
+
+
+def run_policies(policies: list[Any], env, seeds, names: list[str], scenario: str, T: float | None = None,
+                 deterministic: bool = True) -> list[list[Episode]]:
+    """The one evaluation loop: ``policies`` (built for ``env``) in lockstep on the native vector env
+    ``env`` of ``len(policies) * len(seeds)`` envs (policy ``j`` on rows ``[j n, (j + 1) n)``, each
+    block seeded with ``seeds``; one policy runs as itself, several as a :class:`PolicyGroup`), then
+    every episode's metrics (:func:`chained_env.metrics.summarize`). Returns the episodes per policy.
+
+    ``Episode.policy_stats`` holds what a policy reports per episode (``episode_stats(i)``, e.g.
+    the MPC's solve times) and, for a policy behind a safety net (``policy.safety``), the
+    ``intervention_rate``: the fraction of the episode's steps whose action the net replaced.
+    The caller closes ``env``.
+    """
     seeds = [int(s) for s in seeds]
-    n = len(seeds)
+    n, k = len(seeds), len(policies)
+    if env.num_envs != n * k:
+        raise ValueError(f"`env` must have len(policies) * len(seeds) = {n * k} envs, got {env.num_envs}")
     T = benchmark_T() if T is None else float(T)
-    env = scenario.make_vec(n)
+    nets = [getattr(p, "safety", None) for p in policies]
+    for net in nets:
+        if net is not None:
+            net.reset_stats()
+    group = policies[0] if k == 1 else PolicyGroup(policies, n)
+    run = run_episodes(group, env, seed=seeds * k, deterministic=deterministic)
+    p = env.unwrapped.params
+    bounds = tuple(env.unwrapped.disturbance_bounds)
+    u_max = (float(p.u_max[0]), float(p.u_max[1]))
+    out = []
+    for j, name in enumerate(names):
+        stats_of = getattr(policies[j], "episode_stats", None)  # rows of policy j's own block
+        rates = None if nets[j] is None else nets[j].episode_rates(run.length[j * n : (j + 1) * n])
+        eps = []
+        for i, s in enumerate(seeds):
+            ep = run.episode(j * n + i)
+            metrics = summarize(
+                ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
+                disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
+            )
+            stats = stats_of(i) if callable(stats_of) else None
+            if rates is not None:
+                stats = {**(stats or {}), "intervention_rate": float(rates[i])}
+            eps.append(Episode(name, scenario, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
+                               ep["terminated"], ep["termination_reason"], metrics, float(p.horizon), u_max, stats))
+        out.append(eps)
+    return out
+
+
+def evaluate_control(
+    policy: Any,
+    seeds,
+    env_id: str = "ChainedTracking-v0",
+    env_kwargs: dict | None = None,
+    T: float | None = None,
+    deterministic: bool = True,
+) -> list[dict[str, Any]]:
+    """Roll ``policy`` once per seed (one batch on the native vector env); metrics per episode.
+
+    Episodes are seeded exactly as ``gym.make(env_id, **env_kwargs).reset(seed=s)`` would be.
+
+    :param policy: anything with SB3's ``predict`` returning normalised env actions.
+    :param seeds: the reset seeds (one episode each).
+    :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
+    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field,
+        plus ``intervention_rate`` (the fraction of the episode's steps whose action the safety net
+        replaced) for a policy with a ``safety`` filter.
+    """
+    import gymnasium as gym
+
+    from chained_env import PRESETS, ChainedTrackingVectorEnv
+
+    seeds = [int(s) for s in seeds]
+    preset = gym.spec(env_id).kwargs.get("preset", "default") if env_id in gym.registry else "default"
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r} of {env_id!r}")
+    venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
     try:
-        policy = make_policy(env)
-        p = env.unwrapped.params
-        run = run_episodes(policy, env, seed=seeds, deterministic=deterministic)
-        bounds = tuple(env.unwrapped.disturbance_bounds)
-        stats_of = getattr(policy, "episode_stats", None)
+        (episodes,) = run_policies([policy], venv, seeds, ["policy"], env_id, T, deterministic)
     finally:
-        env.close()
-    episodes = []
-    for i, s in enumerate(seeds):
-        ep = run.episode(i)
-        metrics = summarize(
-            ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
-            disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
-        )
-        episodes.append(
-            Episode(policy_name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
-                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
-                    (float(p.u_max[0]), float(p.u_max[1])), stats_of(i) if callable(stats_of) else None)
-        )
-    return episodes
+        venv.close()
+    out = []
+    for ep in episodes:
+        out.append({"seed": ep.seed, **ep.metrics.as_dict()})
+        if ep.policy_stats is not None and "intervention_rate" in ep.policy_stats:
+            out[-1]["intervention_rate"] = ep.policy_stats["intervention_rate"]
+    return out
 
 
 def iqm(x: np.ndarray) -> float:
@@ -146,6 +221,21 @@ def bootstrap_ci(x: np.ndarray, n_boot: int = 2000, level: float = 0.95, seed: i
     return (float(lo), float(hi))
 
 
+def _values(eps: list[Episode], metric: str) -> tuple[np.ndarray, int]:
+    """A metric's finite values over episodes (times that never happened censored at the horizon)
+    and how many were censored."""
+    v = np.array([float(getattr(ep.metrics, metric)) for ep in eps])
+    censored = 0
+    if metric in TIME_METRICS:
+        censored = int(np.sum(np.isinf(v)))
+        v = np.where(np.isinf(v), eps[0].horizon, v)
+    return v[np.isfinite(v)], censored
+
+
+def _cvar(v: np.ndarray, metric: str) -> float:
+    return cvar(v, CVAR_ALPHA, higher_is_better=METRICS[metric][1] == "higher") if v.size else math.nan
+
+
 def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any]]:
     """Per (policy, scenario, metric): ``mean``, 95% bootstrap ``ci_lo``/``ci_hi``, ``iqm``, ``n``, and
     ``cvar``: the mean of the worst 10% of episodes (:func:`chained_env.metrics.cvar`, in the
@@ -159,21 +249,75 @@ def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any
         groups.setdefault((ep.policy, ep.scenario), []).append(ep)
     out = []
     for (pol, scen), eps in groups.items():
-        horizon = eps[0].horizon
         for metric in METRICS:
-            v = np.array([float(getattr(ep.metrics, metric)) for ep in eps])
-            censored = 0
-            if metric in TIME_METRICS:
-                censored = int(np.sum(np.isinf(v)))
-                v = np.where(np.isinf(v), horizon, v)
-            v = v[np.isfinite(v)]
+            v, censored = _values(eps, metric)
             lo, hi = bootstrap_ci(v, n_boot)
             out.append({
                 "policy": pol, "scenario": scen, "metric": metric,
                 "mean": float(np.mean(v)) if v.size else math.nan, "ci_lo": lo, "ci_hi": hi,
                 "iqm": iqm(v) if v.size else math.nan, "n": int(v.size), "n_censored": censored,
-                "cvar": cvar(v, CVAR_ALPHA, higher_is_better=METRICS[metric][1] == "higher") if v.size else math.nan,
+                "cvar": _cvar(v, metric),
             })
+    return out
+
+
+def aggregate_seed_groups(episodes: list[Episode], groups: dict[str, list[str]], n_boot: int = 2000) -> list[dict[str, Any]]:
+    """Per (group, scenario, metric): a group of policies (the same recipe trained with several
+    seeds, ``groups = {group name: [member policy names]}``) as one row, rliable style.
+
+    Each member's (training seed's) metric is first averaged over its episodes (the evaluation
+    seeds, censoring and dropping as :func:`aggregate` does); then, across the members: ``mean``
+    and ``iqm`` of those per-seed means, ``ci_lo``/``ci_hi`` the 95% percentile bootstrap of their
+    mean (resampling training seeds), ``n`` the number of training seeds, ``spread_lo``/``spread_hi``
+    the smallest and largest per-seed mean and ``std`` their standard deviation (ddof 1); ``cvar``
+    and ``n_censored`` pool every episode of the group; ``n_episodes`` counts them.
+    """
+    by: dict[tuple[str, str], list[Episode]] = {}
+    for ep in episodes:
+        by.setdefault((ep.policy, ep.scenario), []).append(ep)
+    scenarios = list(dict.fromkeys(ep.scenario for ep in episodes))
+    out = []
+    for name, members in groups.items():
+        for scen in scenarios:
+            per = [by[(m, scen)] for m in members if (m, scen) in by]
+            if not per:
+                continue
+            for metric in METRICS:
+                vals = [_values(eps, metric) for eps in per]
+                means = np.array([float(np.mean(v)) for v, _ in vals if v.size])
+                pooled = np.concatenate([v for v, _ in vals])
+                lo, hi = bootstrap_ci(means, n_boot)
+                out.append({
+                    "policy": name, "scenario": scen, "metric": metric,
+                    "mean": float(np.mean(means)) if means.size else math.nan, "ci_lo": lo, "ci_hi": hi,
+                    "iqm": iqm(means) if means.size else math.nan, "n": int(means.size),
+                    "n_censored": sum(c for _, c in vals), "cvar": _cvar(pooled, metric),
+                    "n_episodes": int(pooled.size),
+                    "spread_lo": float(means.min()) if means.size else math.nan,
+                    "spread_hi": float(means.max()) if means.size else math.nan,
+                    "std": float(np.std(means, ddof=1)) if means.size > 1 else 0.0,
+                })
+    return out
+
+
+def mean_metrics(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """The per-policy line of a test table from :func:`evaluate_control`'s rows: the mean over
+    episodes of every numeric metric (``success`` becomes the rate), the median for times, and
+    ``n_episodes`` (``train.policies.aggregate``, ``train.train``'s ``eval.json``)."""
+    keys = [k for k in rows[0] if k != "seed"]
+    out = {}
+    for k in keys:
+        v = np.array([float(r[k]) for r in rows])
+        if k in TIME_METRICS:
+            out[k] = float(np.median(v))
+        else:
+            with np.errstate(invalid="ignore"):
+                out[k] = (
+                    float(np.mean(v))
+                    if np.all(np.isfinite(v)) or k in ("success", "terminated")
+                    else float(np.nanmean(np.where(np.isfinite(v), v, np.nan)))
+                )
+    out["n_episodes"] = len(rows)
     return out
 
 
@@ -287,29 +431,8 @@ def rollout_group(
     envs (each policy's block seeded with ``seeds``), stepped in lockstep (:class:`PolicyGroup`).
     Returns the episodes per policy, in order; each equals what :func:`rollout` gives it alone."""
     seeds = [int(s) for s in seeds]
-    n, k = len(seeds), len(makers)
-    T = benchmark_T() if T is None else float(T)
-    env = scenario.make_vec(n * k)
+    env = scenario.make_vec(len(seeds) * len(makers))
     try:
-        group = PolicyGroup([make(env) for make in makers], n)
-        p = env.unwrapped.params
-        run = run_episodes(group, env, seed=seeds * k, deterministic=deterministic)
-        bounds = tuple(env.unwrapped.disturbance_bounds)
+        return run_policies([make(env) for make in makers], env, seeds, list(names), scenario.name, T, deterministic)
     finally:
         env.close()
-    out = []
-    for j, name in enumerate(names):
-        eps = []
-        stats_of = getattr(group.policies[j], "episode_stats", None)  # rows of policy j's own block
-        for i, s in enumerate(seeds):
-            ep = run.episode(j * n + i)
-            metrics = summarize(
-                ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
-                disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
-            )
-            eps.append(Episode(name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
-                               ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
-                               (float(p.u_max[0]), float(p.u_max[1])),
-                               stats_of(i) if callable(stats_of) else None))
-        out.append(eps)
-    return out

@@ -26,7 +26,8 @@ import numpy as np
 
 from chained_env.scenarios import SUITE
 
-from .compare import REPO, _pct, fmt, replace_between, solve_time_rows
+from .cli import replace_between
+from .compare_report import REPO, _pct, fmt, solve_time_rows
 from .evaluate import aggregate, benchmark_T, rollout
 
 #: The scenarios of the comparison table: the training distribution, the paper's x0 on RL settings,
@@ -65,7 +66,8 @@ def _nmpc_maker(kwargs: dict[str, Any]):
 
 
 def _named_maker(name: str):
-    from .compare import CONTROLLERS, _controller_class
+    from .registry import CONTROLLERS
+    from .registry import controller_class as _controller_class
 
     cls = _controller_class(name)
     return lambda env: cls.for_env(env, **CONTROLLERS[name][2])

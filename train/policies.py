@@ -1,17 +1,21 @@
-"""Base controllers by name, trained models as policies, and batched control-metric evaluation.
+"""Policies by name or path: trained models as policies, residual bases, and what the CLIs resolve.
 
-Three things live here, shared by :mod:`train.train`, :mod:`train.export_expert`, rl-zoo3's YAML
-and the comparison CLI:
+Shared by :mod:`train.train`, :mod:`train.export_expert`, rl-zoo3's YAML and the comparison CLI,
+on top of the one controller table (:mod:`train.registry`) and the one evaluation loop
+(:mod:`train.evaluate`):
 
-- :func:`make_base_policy` (``"implicit"``, ``"fixed_time"``): the controllers of :mod:`baselines`
-  built for an env; :func:`residual_wrapper` puts one under :class:`chained_env.wrappers.ResidualAction`
-  from a name, so rl-zoo3's ``env_wrapper`` YAML can use it.
+- :func:`make_base_policy` (``"implicit"``, ``"fixed_time"``; from :mod:`train.registry`): the
+  experts built for an env; :func:`residual_wrapper` puts one under
+  :class:`chained_env.wrappers.ResidualAction` from a name, so rl-zoo3's ``env_wrapper`` YAML can use it.
 - :func:`load_policy`: a model folder (``models/<name>/``) as a policy with SB3's
   ``predict(obs, state, episode_start, deterministic)`` on the *raw* env observation, returning
   *normalised env actions*: the observation wrappers, VecNormalize and the residual composition
-  are applied inside, so a comparison treats it exactly like an expert.
-- :func:`evaluate_control`: roll any such policy on the native vector env and score every episode
-  with :func:`chained_env.metrics.summarize`.
+  are applied inside, so a comparison treats it exactly like an expert. :func:`load_zip`: a bare
+  SB3 zip as a direct policy.
+- :func:`resolve_policies`: command-line names (controllers, model folders, zips, seed groups
+  ``group:NAME``) as :class:`PolicySpec` records; :func:`default_policies`, :func:`shipped_models`.
+- :func:`evaluate_control` (from :mod:`train.evaluate`): roll any such policy on an env id's
+  test seeds and score every episode; ``python -m train.policies`` prints the test table.
 
 ``config.json`` schema (``"schema": "chained-env/model/v1"``), written by :mod:`train.train`::
 
@@ -37,9 +41,13 @@ and the comparison CLI:
 
 from __future__ import annotations
 
+import dataclasses
+import glob
 import json
-import pickle
+import re
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,60 +63,53 @@ from chained_env.wrappers import (
     residual_gate,
 )
 
+from .cli import replace_between
+from .evaluate import evaluate_control
+from .evaluate import mean_metrics as aggregate
+from .registry import (
+    ALGOS,
+    BASE_POLICIES,
+    CONTROLLERS,
+    EXPERTS,
+    algo_class,
+    available_controllers,
+    check_sb3_zip,
+    default_base_policy,
+    load_vecnormalize,
+    make_base_policy,
+    make_controller,
+    zip_algo,
+)
+
+_algo_class = algo_class  # (the name train.train imports)
+
 __all__ = [
     "BASE_DEFAULTS",
     "BASE_POLICIES",
     "SCHEMA",
     "LoadedPolicy",
+    "PolicySpec",
     "aggregate",
+    "available_policies",
     "base_kwargs_of",
     "check_model_folder",
     "check_sb3_zip",
     "default_base_policy",
+    "default_policies",
     "evaluate_control",
     "expert_times",
+    "group_seeds",
     "load_policy",
+    "load_zip",
     "make_base_policy",
     "residual_wrapper",
+    "resolve_policies",
     "safety_filter",
+    "seed_group_members",
+    "shipped_models",
 ]
 
 SCHEMA = "chained-env/model/v1"
-
-
-def _fixed_time(env, **kwargs):
-    from baselines import FixedTimeExpert
-
-    return FixedTimeExpert.for_env(env, **kwargs)
-
-
-def _implicit(env, **kwargs):
-    from baselines.implicit import ImplicitFixedTimeExpert
-
-    return ImplicitFixedTimeExpert.for_env(env, **kwargs)
-
-
-#: Base controllers by name: ``name -> f(env, **kwargs) -> policy``.
-BASE_POLICIES = {"implicit": _implicit, "fixed_time": _fixed_time}
-
-
-def default_base_policy() -> str:
-    """``"implicit"`` (the sampling-consistent expert) when :mod:`baselines.implicit` exists, else ``"fixed_time"``."""
-    try:
-        import baselines.implicit  # noqa: F401
-    except ImportError:
-        return "fixed_time"
-    return "implicit"
-
-
-def make_base_policy(name: str, env: Any, **kwargs: Any):
-    """The controller ``name`` (a key of :data:`BASE_POLICIES`, or ``"auto"``: :func:`default_base_policy`)
-    built from ``env``'s declared facts."""
-    if name == "auto":
-        name = default_base_policy()
-    if name not in BASE_POLICIES:
-        raise ValueError(f"base policy must be one of {sorted(BASE_POLICIES)}, got {name!r}")
-    return BASE_POLICIES[name](env, **kwargs)
 
 
 def expert_times(policy: Any) -> tuple[float, float]:
@@ -143,19 +144,6 @@ def residual_wrapper(
 
 
 # -- trained models as policies ----------------------------------------------------------------------
-def _algo_class(algo: str):
-    import stable_baselines3 as sb3
-
-    classes = {"sac": sb3.SAC, "td3": sb3.TD3, "ppo": sb3.PPO, "ddpg": sb3.DDPG, "a2c": sb3.A2C}
-    if algo == "tqc":
-        from sb3_contrib import TQC
-
-        return TQC
-    if algo not in classes:
-        raise ValueError(f"`algo` must be one of {sorted([*classes, 'tqc'])}, got {algo!r}")
-    return classes[algo]
-
-
 class LoadedPolicy:
     """A trained model with its observation transform, normalisation and residual composition.
 
@@ -260,28 +248,6 @@ def base_kwargs_of(residual: dict) -> dict:
     return kwargs
 
 
-_ALGOS = ("a2c", "ddpg", "ppo", "sac", "td3", "tqc")
-
-
-def check_sb3_zip(path: str | Path) -> Path:
-    """``path`` if it is an SB3 save (a zip archive with SB3's ``data`` entry), else ``ValueError``.
-
-    Only the archive's structure is checked: loading it still unpickles parts of it, so load only
-    files you trust.
-    """
-    import zipfile
-
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such model file")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path}: not a zip archive (an SB3 model is saved as one by model.save)")
-    with zipfile.ZipFile(path) as z:
-        if "data" not in z.namelist():
-            raise ValueError(f"{path}: a zip archive but not an SB3 save (it has no 'data' entry)")
-    return path
-
-
 def _plain_name(folder: Path, value: Any, key: str) -> Path:
     if not (isinstance(value, str) and value and Path(value).name == value and value not in (".", "..")):
         raise ValueError(f"{folder / 'config.json'}: `{key}` must be a file name inside the folder, got {value!r}")
@@ -327,7 +293,7 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
     need("env_id", lambda v: isinstance(v, str), "a Gymnasium id (a string)")
     if "env_kwargs" in config:
         need("env_kwargs", lambda v: isinstance(v, dict), "an object of env keywords")
-    need("algo", lambda v: v in _ALGOS, f"one of {list(_ALGOS)}")
+    need("algo", lambda v: v in ALGOS, f"one of {list(ALGOS)}")
     need("mode", lambda v: v in ("direct", "residual"), "'direct' or 'residual'")
     need("u_max", numbers(2), "2 finite numbers")
     need("obs_high", numbers(len(OBS_INDEX)), f"{len(OBS_INDEX)} finite numbers")
@@ -378,12 +344,8 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
 
     path = Path(path)
     config = check_model_folder(path)
-    model = _algo_class(config["algo"]).load(path / config["model_file"], device=device)
-    vecnorm = None
-    if config["normalize"]["obs"]:
-        with open(path / config["normalize"]["file"], "rb") as f:
-            vecnorm = pickle.load(f)
-        vecnorm.training = False
+    model = algo_class(config["algo"]).load(path / config["model_file"], device=device)
+    vecnorm = load_vecnormalize(path / config["normalize"]["file"]) if config["normalize"]["obs"] else None
     own_env = env is None
     if own_env:
         env = gym.make(config["env_id"], **config.get("env_kwargs", {}))
@@ -416,77 +378,234 @@ def safety_filter(config: dict, env: Any, safety: Any = SAFETY_DEFAULT):
     return SafetyFilter.for_env(env, TrainingRegion.from_config(config), **safety)
 
 
-# -- evaluation --------------------------------------------------------------------------------------
-def evaluate_control(
-    policy: Any,
-    seeds,
-    env_id: str = "ChainedTracking-v0",
-    env_kwargs: dict | None = None,
-    T: float | None = None,
-    deterministic: bool = True,
-) -> list[dict[str, Any]]:
-    """Roll ``policy`` once per seed (one batch on the native vector env); metrics per episode.
+# -- policies by name or path: what the command lines resolve ----------------------------------------
+REPO = Path(__file__).resolve().parent.parent
+#: A model folder trained with seed ``k`` ends in ``_s<k>`` (``train.train``'s run names).
+SEED_SUFFIX = re.compile(r"^(?P<base>.+)_s(?P<seed>\d+)$")
+GROUP_PREFIX = "group:"
 
-    Episodes are seeded exactly as ``gym.make(env_id, **env_kwargs).reset(seed=s)`` would be.
 
-    :param policy: anything with SB3's ``predict`` returning normalised env actions.
-    :param seeds: the reset seeds (one episode each).
-    :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
-    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field,
-        plus ``intervention_rate`` (the fraction of the episode's steps whose action the safety net
-        replaced) for a policy with a ``safety`` filter.
+@dataclass(frozen=True)
+class PolicySpec:
+    """A policy to evaluate: ``make(env)`` builds it for a (vector) env; ``source`` says where from.
+
+    A *seed group* (``members`` not empty: the same recipe trained with several seeds) is one row
+    of the comparison: its members run as policies of their own, and their metrics are aggregated
+    per training seed first (:func:`train.evaluate.aggregate_seed_groups`); ``make`` builds its
+    first member.
     """
-    import gymnasium as gym
 
-    from chained_env import PRESETS, ChainedTrackingVectorEnv
-    from chained_env.metrics import summarize
-    from chained_env.rollout import run_episodes
-
-    seeds = [int(s) for s in seeds]
-    preset = gym.spec(env_id).kwargs.get("preset", "default") if env_id in gym.registry else "default"
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r} of {env_id!r}")
-    venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
-    if T is None:
-        T = expert_times(None)[1]
-    safety = getattr(policy, "safety", None)
-    if safety is not None:
-        safety.reset_stats()
-    run = run_episodes(policy, venv, seed=seeds, deterministic=deterministic, record=("t", "e", "u", "rewards"))
-    rates = safety.episode_rates(run.length) if safety is not None else None
-    p = venv.params
-    out = []
-    for i, s in enumerate(seeds):
-        ep = run.episode(i)
-        res = summarize(
-            ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
-            disturbance_bounds=venv.disturbance_bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
-        )
-        out.append({"seed": s, **res.as_dict()})
-        if rates is not None:
-            out[-1]["intervention_rate"] = float(rates[i])
-    venv.close()
-    return out
+    name: str
+    description: str
+    make: Callable[[Any], Any]
+    source: str
+    key: str = ""
+    """What named it on the command line (a worker process resolves it again from this)."""
+    members: tuple[PolicySpec, ...] = ()
+    """The training seeds of a seed group (each a model folder's spec); empty for a single policy."""
 
 
-def aggregate(rows: list[dict[str, Any]]) -> dict[str, float]:
-    """Mean over episodes of every numeric metric (``success`` becomes the rate); medians for times."""
-    keys = [k for k in rows[0] if k != "seed"]
-    out = {}
-    for k in keys:
-        v = np.array([float(r[k]) for r in rows])
-        if k in ("settling_time", "settling_time_sigma1", "first_entry_time"):
-            out[k] = float(np.median(v))
+def available_policies() -> dict[str, str]:
+    """Names usable in ``--policies`` (besides model paths and seed groups) with their descriptions."""
+    return available_controllers()
+
+
+def _model_dirs(root: Path) -> list[Path]:
+    """Model folders under ``root``: those with a ``config.json`` and the model file it names."""
+    found = []
+    for cfg in sorted(root.glob("*/config.json")):
+        try:
+            model_file = json.loads(cfg.read_text()).get("model_file", "model.zip")
+        except (OSError, json.JSONDecodeError):
+            continue
+        if (cfg.parent / model_file).is_file():
+            found.append(cfg.parent)
+    return found
+
+
+def _model_roots() -> list[Path]:
+    return list(dict.fromkeys(p.resolve() for p in (Path.cwd() / "models", REPO / "models") if p.is_dir()))
+
+
+def shipped_models() -> list[Path]:
+    """Every model folder under ``./models`` and the repository's ``models/``."""
+    return [d for root in _model_roots() for d in _model_dirs(root)]
+
+
+def default_policies() -> list[str]:
+    """The experts (``fixed_time``, ``implicit``) and every shipped model folder."""
+    names = [n for n in EXPERTS if n in available_policies()]
+    return names + [str(p) for p in shipped_models()]
+
+
+class _DirectZipPolicy:
+    """A bare SB3 zip as a direct policy on the raw observation (VecNormalize stats if beside it).
+
+    Its actions are taken in units of ``u_max_train`` (the RL default's) and re-expressed in the
+    evaluated env's, so a scenario with other bounds saturates the same physical control.
+    """
+
+    def __init__(self, model, vecnormalize, u_max_train, u_max_env):
+        from train.inference import numpy_actor
+
+        self.model, self.vecnormalize = model, vecnormalize
+        self._actor = numpy_actor(model)  # float64 numpy actions (train.inference); None: model.predict
+        self.ratio = np.asarray(u_max_train, dtype=np.float64) / np.asarray(u_max_env, dtype=np.float64)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation, dtype=np.float32)
+        if self.vecnormalize is not None:
+            obs = self.vecnormalize.normalize_obs(obs)
+        if self._actor is not None and deterministic:
+            a = self._actor(obs)
         else:
-            with np.errstate(invalid="ignore"):
-                out[k] = (
-                    float(np.mean(v))
-                    if np.all(np.isfinite(v)) or k in ("success", "terminated")
-                    else float(np.nanmean(np.where(np.isfinite(v), v, np.nan)))
-                )
-    out["n_episodes"] = len(rows)
+            a, _ = self.model.predict(obs, deterministic=deterministic)
+        a = np.asarray(a, dtype=np.float64).reshape(np.shape(observation)[:-1] + (2,))
+        return np.clip(np.clip(a, -1.0, 1.0) * self.ratio, -1.0, 1.0), state
+
+
+def load_zip(path: str | Path, env: Any, device: str = "cpu") -> _DirectZipPolicy:
+    """A bare SB3 ``.zip`` (any algorithm of :data:`train.registry.ALGOS`, told from the zip) as a
+    direct policy on the raw observation for ``env``, with the ``vecnormalize.pkl`` beside it if
+    there is one. A pickle: load only files you trust."""
+    from chained_env import EnvParams
+
+    path = Path(path)
+    model = algo_class(zip_algo(path)).load(path, device=device)
+    stats = path.parent / "vecnormalize.pkl"
+    vecnorm = load_vecnormalize(stats) if stats.is_file() else None
+    return _DirectZipPolicy(model, vecnorm, EnvParams().u_max, env.unwrapped.params.u_max)
+
+
+def _unique(name: str, taken: set[str]) -> str:
+    base, k = name, 2
+    while name in taken:
+        name, k = f"{base}_{k}", k + 1
+    return name
+
+
+def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
+    """The spec of a model folder (checked against the ``config.json`` schema before anything is
+    unpickled; loaded by :func:`load_policy`) or of a bare SB3 zip (:func:`load_zip`)."""
+    folder = path if path.is_dir() else path.parent
+    cfg_file = folder / "config.json"
+    name = folder.name if path.is_dir() or (path.suffix == ".zip" and cfg_file.is_file()) else path.stem
+    name = _unique(name, taken)
+    if cfg_file.is_file():
+        cfg = check_model_folder(folder)
+        desc = f"{cfg.get('algo', '?')} {cfg.get('mode', '?')} model ({folder})"
+        return PolicySpec(name, desc, lambda env: load_policy(folder, env, device=device), str(folder))
+    if path.suffix != ".zip" or not path.is_file():
+        raise ValueError(f"{path}: not a model folder (no config.json) nor a .zip file")
+    zip_algo(path)  # an SB3 save whose algorithm can be told, or ValueError
+    return PolicySpec(name, f"SB3 zip, direct ({path})", lambda env: load_zip(path, env, device), str(path))
+
+
+def _is_glob(text: str) -> bool:
+    return any(c in text for c in "*?[")
+
+
+def seed_group_members(pattern: str) -> list[Path]:
+    """The model folders of a seed group: ``NAME`` (the folders ``NAME_s<k>`` under ``./models`` and
+    the repository's ``models/``) or a glob of folders (``models/sac_residual_v3_s*``), sorted by
+    training seed."""
+    if _is_glob(pattern) or "/" in pattern or Path(pattern).is_dir():
+        paths = [Path(p) for p in sorted(glob.glob(pattern))] if _is_glob(pattern) else [Path(pattern)]
+        found = [p for p in paths if (p / "config.json").is_file()]
+    else:
+        found = [d for root in _model_roots() for d in _model_dirs(root)
+                 if (m := SEED_SUFFIX.match(d.name)) is not None and m["base"] == pattern]
+    found = list(dict.fromkeys(found))
+
+    def seed(p: Path):
+        m = SEED_SUFFIX.match(p.name)
+        return (0, int(m["seed"]), p.name) if m else (1, 0, p.name)
+
+    return sorted(found, key=seed)
+
+
+def _group_name(pattern: str, members: list[Path]) -> str:
+    """``NAME`` for ``group:NAME``; for a glob, the members' common ``<base>`` of ``<base>_s<k>``."""
+    bases = {m["base"] for p in members if (m := SEED_SUFFIX.match(p.name)) is not None}
+    if len(bases) == 1 and all(SEED_SUFFIX.match(p.name) for p in members):
+        return bases.pop()
+    return re.sub(r"[*?\[\]]+", "", Path(pattern).name).rstrip("_") or "group"
+
+
+def _group_spec(raw: str, pattern: str, device: str, taken: set[str]) -> PolicySpec:
+    paths = seed_group_members(pattern)
+    if not paths:
+        raise ValueError(f"seed group {raw!r}: no model folder matches (a group is group:NAME for the folders "
+                         f"models/NAME_s<k>, or a glob of model folders such as 'models/sac_residual_s*')")
+    members = []
+    for p in paths:
+        m = _model_spec(p, device, taken)
+        members.append(dataclasses.replace(m, key=str(p)))
+        taken.add(m.name)
+    modes = {json.loads((p / "config.json").read_text()).get("mode") for p in paths}
+    if len(modes) > 1:
+        raise ValueError(f"seed group {raw!r} mixes direct and residual models ({', '.join(map(str, paths))})")
+    name = _unique(_group_name(pattern, paths), taken)
+    desc = f"seed group of {len(members)}: {', '.join(m.name for m in members)}"
+    return PolicySpec(name, desc, members[0].make, members[0].source, members=tuple(members))
+
+
+def group_seeds(names) -> list[str]:
+    """``names`` with the model folders ``<base>_s<k>`` that share a base (two or more) replaced,
+    at the first one's place, by the seed group ``group:<dir>/<base>_s*`` (``--seed-groups``)."""
+    names = list(names)
+    bases: dict[tuple[str, str], list[str]] = {}
+    for n in names:
+        p = Path(n)
+        m = SEED_SUFFIX.match(p.name)
+        if m is not None and (p / "config.json").is_file():
+            bases.setdefault((str(p.parent), m["base"]), []).append(n)
+    out: list[str] = []
+    for n in names:
+        p = Path(n)
+        m = SEED_SUFFIX.match(p.name)
+        key = (str(p.parent), m["base"]) if m is not None else None
+        if key in bases and len(bases[key]) > 1:
+            group = f"{GROUP_PREFIX}{Path(key[0]) / key[1]}_s*"
+            if group not in out:
+                out.append(group)
+        else:
+            out.append(n)
     return out
 
+
+def resolve_policies(names, device: str = "cpu") -> list[PolicySpec]:
+    """Policies by name or path; an unknown one raises ``ValueError`` listing the valid names.
+
+    A name is a controller of :data:`train.registry.CONTROLLERS` (or ``zero``/``random``), a model
+    folder (``config.json``), a bare SB3 ``.zip``, or a seed group: ``group:NAME`` (the folders
+    ``models/NAME_s<k>``), ``group:GLOB``, or a quoted glob of model folders matching two or more
+    (``'models/sac_residual_s*'``), evaluated as one policy (:class:`PolicySpec`'s ``members``).
+    """
+    avail = available_policies()
+    specs: list[PolicySpec] = []
+    taken: set[str] = set()
+    for raw in dict.fromkeys(names):
+        if raw in avail:
+            specs.append(PolicySpec(raw, avail[raw], make_controller(raw), "builtin"))
+        elif raw in CONTROLLERS:
+            raise ValueError(f"policy {raw!r} needs {CONTROLLERS[raw][0]}, which is not available here")
+        elif raw.startswith(GROUP_PREFIX):
+            specs.append(_group_spec(raw, raw[len(GROUP_PREFIX):], device, taken))
+        elif Path(raw).exists():
+            specs.append(_model_spec(Path(raw), device, taken))
+        elif _is_glob(raw) and len(seed_group_members(raw)) > 1:
+            specs.append(_group_spec(raw, raw, device, taken))
+        elif _is_glob(raw) and len(found := seed_group_members(raw)) == 1:
+            specs.append(_model_spec(found[0], device, taken))
+        else:
+            raise ValueError(
+                f"unknown policy {raw!r}; valid names: {', '.join(avail)}, or the path of a model folder "
+                f"(with config.json) or an SB3 .zip, or a seed group (group:NAME or a glob of model folders)"
+            )
+        specs[-1] = dataclasses.replace(specs[-1], key=raw)
+        taken.add(specs[-1].name)
+    return specs
 
 # -- command line: the final table -------------------------------------------------------------------
 TABLE = (
@@ -555,8 +674,6 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
                     else " ".join(map(str, seeds)))
         names = " ".join("models/*" if n == "models/*" else n for n in _collapse_models(args.policies))
         command = f"python -m train.policies {names} --seeds {seed_arg} --write-eval --update-readme"
-        from train.compare import replace_between
-
         readme = Path(__file__).resolve().parent.parent / "README.md"
         ok = replace_between(readme, "policies-test", f"Regenerate this table (and each model's eval.json "
                              f"\"test\" and model card) with:\n\n```bash\n{command}\n```\n\n{md}")

@@ -68,12 +68,14 @@ def reference_expert(names: list[str], roles: dict[str, str]) -> str | None:
 
 
 def compute_verdicts(episodes, names: list[str], roles: dict[str, str], scenarios: list[str],
-                     n_boot: int) -> tuple[str | None, list[PairVerdict]]:
+                     n_boot: int, groups: dict[str, list[str]] | None = None) -> tuple[str | None, list[PairVerdict]]:
+    """The reference expert and the verdict of every learned policy in ``names`` against it
+    (``groups``: the seed groups among ``names``, ``{name: [members]}``; see :func:`train.verdict.verdicts`)."""
     ref = reference_expert(names, roles)
     if ref is None:
         return None, []
     learned = [(n, roles[n]) for n in names if roles[n].startswith("learned")]
-    return ref, verdicts(verdict_values(episodes), ref, learned, scenarios, n_boot)
+    return ref, verdicts(verdict_values(episodes), ref, learned, scenarios, n_boot, groups=groups)
 
 
 _SHORT = {"expert": "expert", "classical": "classical", "learned direct": "direct", "learned residual": "residual"}

@@ -18,15 +18,10 @@ expert's on the same seeds).
 
 from __future__ import annotations
 
-import argparse
-import ast
 import dataclasses
 import datetime as _dt
-import inspect
-import itertools
 import json
 import os
-import platform
 import shlex
 import sys
 import time
@@ -35,6 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from train import cli
+from train.cli import versions
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 
@@ -103,38 +101,10 @@ class Args:
     """SB3 verbosity."""
 
 
-# -- command line from the dataclass (field docstrings are the help) ---------------------------------
-def _field_docs(cls) -> dict[str, str]:
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body
-    docs = {}
-    for node, nxt in itertools.pairwise(body):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            docs[node.target.id] = str(nxt.value.value)
-    return docs
-
-
+# -- command line from the dataclass (field docstrings are the help: train.cli) ---------------------
 def parse_args(argv: list[str] | None = None, cls=Args) -> Args:
-    """``Args`` from the command line: ``--field-name value``; booleans as ``--flag`` / ``--no-flag``."""
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
-    docs = _field_docs(cls)
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        kw: dict[str, Any] = {"default": f.default, "help": docs.get(f.name, "").replace("%", "%%"), "dest": f.name}
-        ftype = f.type if not isinstance(f.type, str) else eval(f.type, {"tuple": tuple})
-        if ftype is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        elif getattr(ftype, "__origin__", None) is tuple:
-            inner = ftype.__args__[0]
-            nargs = "+" if ftype.__args__[-1] is Ellipsis else len(ftype.__args__)
-            parser.add_argument(flag, type=inner, nargs=nargs, **kw)
-        else:
-            parser.add_argument(flag, type=ftype, **kw)
-    ns = vars(parser.parse_args(argv))
-    ns = {k: tuple(v) if isinstance(v, list) else v for k, v in ns.items()}
-    return cls(**ns)
+    """``Args`` (or another dataclass ``cls``) from the command line (:func:`train.cli.parse_args`)."""
+    return cli.parse_args(argv, cls)
 
 
 def check_args(args: Args) -> None:
@@ -321,30 +291,6 @@ def model_config(args: Args, run_name: str, u_max, obs_high, normalize: bool) ->
         "residual": residual,
         "args": dataclasses.asdict(args),
     }
-
-
-def versions() -> dict[str, str]:
-    import gymnasium
-    import stable_baselines3
-    import torch
-
-    import chained_env
-
-    out = {
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "torch": torch.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-        "gymnasium": gymnasium.__version__,
-        "chained_env": chained_env.__version__,
-    }
-    try:
-        import sb3_contrib
-
-        out["sb3_contrib"] = sb3_contrib.__version__
-    except ImportError:
-        pass
-    return out
 
 
 # -- near-zero residual at start, behaviour cloning --------------------------------------------------

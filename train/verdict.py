@@ -10,6 +10,13 @@ percentile interval, and a label:
   (ratio below 0.95 or above 1.05; for success, the whole interval above or below 0);
 - ``same`` (printed "no clear difference"): otherwise.
 
+A *seed group* (one recipe trained with several seeds, ``groups`` of :func:`verdicts`) is judged as
+one policy: its members' values form a (training seed x evaluation seed) matrix, and
+:func:`paired_bootstrap_groups` resamples both axes together in each draw (training seeds, and
+evaluation seeds shared with the expert, so the pairing with the expert stays), a two-level
+bootstrap: the interval covers both how seeds of training and how evaluation episodes vary, and a
+group whose seeds disagree gets "no clear difference" where one lucky seed alone would not.
+
 A scenario with one seed is deterministic (fixed x0, deterministic disturbance, no noise): its one
 episode is exact, the interval is the point, and the label is the margin test alone.
 
@@ -42,6 +49,7 @@ __all__ = [
     "format_verdict",
     "in_words",
     "paired_bootstrap",
+    "paired_bootstrap_groups",
     "verdict_markdown",
     "verdicts",
 ]
@@ -119,6 +127,40 @@ def paired_bootstrap(
     return (point, float(lo), float(hi))
 
 
+def paired_bootstrap_groups(
+    learned: np.ndarray, expert: np.ndarray, kind: str, n_boot: int = 2000, seed: int = 0, level: float = 0.95
+) -> tuple[float, float, float]:
+    """:func:`paired_bootstrap` for a seed group: ``learned`` is ``(training seeds, evaluation seeds)``,
+    ``expert`` ``(evaluation seeds,)``. The statistic is the ratio (or difference) of the grand mean
+    of ``learned`` to the mean of ``expert``; each draw resamples the training seeds and the
+    evaluation seeds (the same evaluation seeds for both policies: paired). Evaluation seeds with a
+    non-finite value in either are dropped. One training seed is exactly :func:`paired_bootstrap`."""
+    if kind not in ("ratio", "difference"):
+        raise ValueError(f"`kind` must be 'ratio' or 'difference', got {kind!r}")
+    a, b = np.asarray(learned, dtype=np.float64), np.asarray(expert, dtype=np.float64)
+    if a.ndim != 2 or b.ndim != 1 or a.shape[1] != b.shape[0]:
+        raise ValueError(f"`learned` must be (training seeds, evaluation seeds) and `expert` (evaluation seeds,), "
+                         f"got {a.shape} and {b.shape}")
+    if a.shape[0] == 1:
+        return paired_bootstrap(a[0], b, kind, n_boot, seed, level)
+    ok = np.all(np.isfinite(a), axis=0) & np.isfinite(b)
+    a, b = a[:, ok], b[ok]
+    if b.size == 0:
+        return (math.nan, math.nan, math.nan)
+    stat = _ratio if kind == "ratio" else np.subtract
+    point = float(stat(a.mean(), b.mean()))
+    m, n = a.shape
+    rng = np.random.default_rng(seed)
+    idx_s = rng.integers(0, n, size=(n_boot, n))
+    idx_m = rng.integers(0, m, size=(n_boot, m))
+    s = stat(a[idx_m[:, :, None], idx_s[:, None, :]].mean(axis=(1, 2)), b[idx_s].mean(axis=1))
+    alpha = (1.0 - level) / 2.0
+    if np.all(np.isinf(s)):
+        return (point, math.inf, math.inf)
+    lo, hi = np.quantile(s, [alpha, 1.0 - alpha], method="linear")
+    return (point, float(lo), float(hi))
+
+
 def _label(kind: str, better: str, point: float, lo: float, hi: float) -> str:
     if not math.isfinite(point) and not math.isinf(point):
         return "same"
@@ -155,6 +197,8 @@ class PairVerdict:
     role: str
     n: int
     metrics: dict[str, MetricVerdict] = field(default_factory=dict)
+    n_train: int = 1
+    """Training seeds: more than 1 for a seed group (``n`` counts the evaluation seeds)."""
 
     @property
     def label(self) -> str:
@@ -169,6 +213,7 @@ class PairVerdict:
     def to_dict(self) -> dict[str, Any]:
         return {
             "scenario": self.scenario, "policy": self.policy, "role": self.role, "n": self.n, "label": self.label,
+            **({"n_train": self.n_train} if self.n_train > 1 else {}),
             **{f"{k}_{f}": getattr(v, f) for k, v in self.metrics.items()
                for f in ("point", "lo", "hi", "label", "expert_mean", "learned_mean")},
         }
@@ -180,6 +225,7 @@ def verdicts(
     learned: Iterable[tuple[str, str]],
     scenarios: Iterable[str],
     n_boot: int = 2000,
+    groups: dict[str, list[str]] | None = None,
 ) -> list[PairVerdict]:
     """Paired verdicts of every learned policy against ``reference`` on every scenario.
 
@@ -187,8 +233,12 @@ def verdicts(
     :param reference: the reference expert's policy name.
     :param learned: ``(name, role)`` of the policies to judge.
     :param scenarios: scenario names, in order.
+    :param groups: ``{name: [member policies]}`` of the learned names that are seed groups: judged
+        on their members' values by :func:`paired_bootstrap_groups`, on the evaluation seeds every
+        member and the expert ran.
     """
     learned = list(learned)
+    groups = groups or {}
     out = []
     better_of = {"success": "higher"}
     for s in scenarios:
@@ -196,18 +246,23 @@ def verdicts(
         if not ref:
             continue
         for name, role in learned:
-            mine = values.get((name, s))
-            if not mine:
+            members = groups.get(name)
+            runs = [values.get((m, s)) for m in members] if members else [values.get((name, s))]
+            runs = [r for r in runs if r]
+            if not runs:
                 continue
-            seeds = sorted(set(ref) & set(mine))
+            seeds = sorted(set(ref).intersection(*runs))
             mv = {}
             for key, _, kind in DECIDING:
-                a = np.array([mine[k][key] for k in seeds])
+                a = np.array([[r[k][key] for k in seeds] for r in runs])
                 b = np.array([ref[k][key] for k in seeds])
-                point, lo, hi = paired_bootstrap(a, b, kind, n_boot)
+                if members:
+                    point, lo, hi = paired_bootstrap_groups(a, b, kind, n_boot)
+                else:
+                    point, lo, hi = paired_bootstrap(a[0], b, kind, n_boot)
                 mv[key] = MetricVerdict(key, point, lo, hi, _label(kind, better_of.get(key, "lower"), point, lo, hi),
                                         float(np.mean(b)), float(np.mean(a)))
-            out.append(PairVerdict(s, name, role, len(seeds), mv))
+            out.append(PairVerdict(s, name, role, len(seeds), mv, len(runs)))
     return out
 
 
@@ -245,6 +300,11 @@ def display_name(name: str, role: str) -> str:
     return f"{name} expert" if role == "expert" and not name.endswith("expert") else name
 
 
+def _label_of(p: PairVerdict) -> str:
+    """The policy's name; a seed group's with its number of training seeds."""
+    return p.policy if p.n_train == 1 else f"{p.policy} [{p.n_train} seeds]"
+
+
 _SHORT_ROLE = {"learned direct": "direct", "learned residual": "residual", "expert": "expert", "classical": "classical"}
 
 
@@ -260,7 +320,7 @@ def format_verdict(pairs: list[PairVerdict], reference: str, seeds_note: str, wi
     if not pairs:
         return lines + ["  (no learned policy, or no reference expert, in this run: nothing to judge)"]
     heads = [h for _, h, _ in DECIDING]
-    pw = max(len(ref_name), max(len(p.policy) for p in pairs))
+    pw = max(len(ref_name), max(len(_label_of(p)) for p in pairs))
     sw = max(8, max(len(p.scenario) for p in pairs))
     rw = 9
     cw = 10
@@ -275,7 +335,7 @@ def format_verdict(pairs: list[PairVerdict], reference: str, seeds_note: str, wi
                          + "".join(f"{c:>{cw}}" for c in ex) + f"  reference{note}")
             last = p.scenario
         cells = [_cell(p.metrics[k]) for k, _, _ in DECIDING]
-        lines.append(f"{'':<{sw}} {p.policy:<{pw}} {_SHORT_ROLE.get(p.role, p.role):<{rw}} "
+        lines.append(f"{'':<{sw}} {_label_of(p):<{pw}} {_SHORT_ROLE.get(p.role, p.role):<{rw}} "
                      + "".join(f"{c:>{cw}}" for c in cells) + f"  {LABELS[p.label]}")
     lines += ["", *wrap("In words: " + in_words(pairs, reference), width)]
     return [line[:width].rstrip() for line in lines]
@@ -353,7 +413,8 @@ def verdict_markdown(pairs: list[PairVerdict], reference: str) -> str:
                 c += (f" [{v.lo * 100:+.0f}, {v.hi * 100:+.0f}]" if kind == "difference"
                       else f" [{_num(v.lo)}, {_num(v.hi)}]")
             cells.append(f"**{c}**" if v.label == "better" else f"*{c}*" if v.label == "worse" else c)
-        lines.append(f"| {p.scenario} | {p.policy} | {p.role} | {p.n} | " + " | ".join(cells) + f" | {LABELS[p.label]} |")
+        n = p.n if p.n_train == 1 else f"{p.n_train}x{p.n}"
+        lines.append(f"| {p.scenario} | {_label_of(p)} | {p.role} | {n} | " + " | ".join(cells) + f" | {LABELS[p.label]} |")
     defs = "; ".join(f"{h}: {DEFINITIONS[k]}" for k, h, _ in DECIDING)
     return "\n".join(lines) + (
         f"\n\nBold: better than the {ref_name}, italic: worse (paired bootstrap over the same seeds, 95% interval in "

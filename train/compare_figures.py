@@ -1,0 +1,194 @@
+"""The figures of :mod:`train.compare`: errors, controls and plane paths per scenario (first seed),
+and per-metric bars with CIs. Experts black, classical grey, learned policies in a 10-colour palette
+(:func:`train.report.styles`); legends outside the axes; a caption line with scenario and seeds.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chained_env.metrics import DT_BASE, METRICS
+from chained_env.scenarios import SUITE, SUITE_VERSION
+
+from .compare_report import _index
+from .evaluate import Episode
+from .report import styles
+
+__all__ = ["BAR_METRICS", "write_figures"]
+
+BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
+
+
+def _colors(policies: list[str]) -> dict[str, Any]:
+    import matplotlib.pyplot as plt
+
+    cmap = plt.get_cmap("tab10")
+    return {p: cmap(i % 10) for i, p in enumerate(policies)}
+
+
+def _first_episodes(episodes: list[Episode], scenario: str, policies: list[str]) -> list[Episode]:
+    first: dict[str, Episode] = {}
+    for ep in episodes:
+        if ep.scenario == scenario and ep.policy not in first:
+            first[ep.policy] = ep
+    return [first[p] for p in policies if p in first]
+
+
+def _envelope(t: np.ndarray, y: np.ndarray, max_points: int = 1500) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` thinned for drawing: above ``max_points`` samples, each bin keeps its min and max
+    (in time order), so chattering keeps its envelope and a 10,000-step episode draws as fast as a
+    1,000-step one."""
+    n = y.shape[0]
+    if n <= max_points:
+        return t, y
+    k = math.ceil(n / (max_points // 2))
+    m = (n // k) * k
+    tb, yb = t[:m].reshape(-1, k), y[:m].reshape(-1, k)
+    lo, hi = np.argmin(yb, axis=1), np.argmax(yb, axis=1)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    rows = np.arange(tb.shape[0])
+    tt = np.stack([tb[rows, first], tb[rows, second]], axis=1).reshape(-1)
+    yy = np.stack([yb[rows, first], yb[rows, second]], axis=1).reshape(-1)
+    return np.concatenate([tt, t[m:]]), np.concatenate([yy, y[m:]])
+
+
+def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, roles: dict[str, str] | None = None,
+                  seeds_desc: str = "") -> list[Path]:
+    """The PNG figures (see the module docstring); returns their paths.
+
+    Experts are black (the reference ``implicit`` solid, on top), classical controllers grey and
+    dotted, learned policies in a 10-colour palette (solid: residual, dash-dot: direct); each
+    legend names the role and sits outside the axes; every figure has a caption line with the
+    scenario(s) and seeds.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from chained_env.metrics import default_band
+
+    roles = roles or {p: "classical" for p in policies}
+    sty = styles(policies, roles)
+    written = []
+
+    def line_kw(p):
+        st = sty[p]
+        return {"color": st["color"], "ls": st["ls"], "lw": st["lw"], "zorder": st["zorder"], "label": st["label"]}
+
+    def legend(fig, ax):
+        handles, labels = ax.get_legend_handles_labels()
+        fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.745, 0.5), fontsize=7, frameon=False)
+
+    def caption(fig, text):
+        fig.text(0.01, 0.005, text, fontsize=7, color="0.25", ha="left", va="bottom")
+
+    def save(fig, name):
+        path = out / f"{name}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+
+    for s in scenarios:
+        eps = _first_episodes(episodes, s, policies)
+        if not eps:
+            continue
+        scen = SUITE[s]
+        seed_note = f"scenario {s} (suite {SUITE_VERSION}), seed {eps[0].seed} (first of {seeds_desc or 'its seeds'})"
+        dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
+        band = default_band(float(dt))
+        fig, axes = plt.subplots(4, 1, figsize=(10.5, 8), sharex=True)
+        for i, ax in enumerate(axes):
+            for ep in eps:
+                ax.semilogy(*_envelope(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9)), **line_kw(ep.policy))
+            ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
+            ax.axvline(T, color="gray", ls=":", lw=0.8)
+            ax.set_ylabel(f"|e{i + 1}|")
+        axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
+        legend(fig, axes[0])
+        axes[-1].set_xlabel("t [s]")
+        fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
+        caption(fig, seed_note)
+        save(fig, f"errors_{s}")
+
+        fig, axes = plt.subplots(2, 1, figsize=(10.5, 5), sharex=True)
+        for j, ax in enumerate(axes):
+            for ep in eps:
+                tu, uu = _envelope(ep.t[:-1], ep.u[:, j])
+                ax.step(tu, uu, where="post", **line_kw(ep.policy))
+            ax.set_yscale("symlog", linthresh=1.0)
+            ax.set_ylabel(f"u{j + 1}")
+        axes[0].set_title(f"{s}: controls", fontsize=9)
+        legend(fig, axes[0])
+        axes[-1].set_xlabel("t [s]")
+        fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
+        caption(fig, seed_note)
+        save(fig, f"controls_{s}")
+
+        fig, ax = plt.subplots(figsize=(9.5, 5))
+        ref = eps[0].x_ref
+        ax.plot(ref[:, 0], ref[:, 2], color="0.6", ls="--", lw=2.5, label="reference", zorder=1)
+        for ep in eps:
+            step = max(1, ep.x.shape[0] // 2000)
+            ax.plot(ep.x[::step, 0], ep.x[::step, 2], **line_kw(ep.policy))
+            ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=sty[ep.policy]["color"], ms=3)
+        # Frame the reference (with a margin): a diverged path must not shrink it to a dot.
+        lo, hi = ref[:, [0, 2]].min(axis=0), ref[:, [0, 2]].max(axis=0)
+        pad = 0.2 * (hi - lo) + 1.0
+        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+        ax.set_xlabel("x1")
+        ax.set_ylabel("x3")
+        ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9)
+        legend(fig, ax)
+        fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
+        caption(fig, seed_note)
+        save(fig, f"paths_{s}")
+
+    idx = _index(summary)
+    width = 0.8 / max(1, len(policies))
+    x = np.arange(len(scenarios))
+    for metric in BAR_METRICS:
+        fig, ax = plt.subplots(figsize=(max(10, 0.9 * len(scenarios) + 6), 4.2))
+        means_all = []
+        for k, p in enumerate(policies):
+            rows = [idx.get((p, s, metric)) for s in scenarios]
+            m = np.array([r["mean"] if r else np.nan for r in rows])
+            lo = np.array([r["ci_lo"] if r else np.nan for r in rows])
+            hi = np.array([r["ci_hi"] if r else np.nan for r in rows])
+            err = np.vstack([np.maximum(m - lo, 0), np.maximum(hi - m, 0)])
+            st = sty[p]
+            xs = x + (k - (len(policies) - 1) / 2) * width
+            second_expert = roles.get(p) == "expert" and st["ls"] != "-"
+            ax.bar(xs, m, width, yerr=err, capsize=2, color="white" if second_expert else st["color"],
+                   label=st["label"], edgecolor="black" if roles.get(p) == "expert" else st["color"], linewidth=1.0,
+                   hatch="xxx" if second_expert else None)
+            zero = np.isfinite(m) & (m == 0)
+            # A 0 bar has no height: mark it, so it reads as 0, not as a missing bar.
+            ax.plot(xs[zero], np.zeros(int(zero.sum())), marker="_", ls="none", ms=max(4, 300 * width / max(1, len(scenarios)) ** 0.5),
+                    mew=2.5, color="black" if second_expert else st["color"], zorder=6, clip_on=False)
+            means_all.append(m)
+        vals = np.concatenate(means_all)
+        vals = vals[np.isfinite(vals)]
+        if vals.size and np.all(vals > 0) and vals.max() / vals.min() > 100:
+            ax.set_yscale("log")
+        elif vals.size and np.all(vals >= 0):
+            top = float(vals.max()) if vals.max() > 0 else 1.0
+            ax.set_ylim(-0.03 * top, None)
+        if metric == "success":
+            ax.set_ylim(-0.04, 1.08)
+        ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
+        desc, better = METRICS[metric]
+        ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds; "
+                     f"a bar at 0 is drawn as a short dash)", fontsize=9)
+        legend(fig, ax)
+        fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
+        caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
+        save(fig, f"bars_{metric}")
+    return written
+
+
