@@ -64,7 +64,7 @@ from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, su
 
 from . import cli
 from .cli import replace_between, versions
-from .compare_figures import BAR_METRICS, _envelope, _first_episodes, write_figures
+from .compare_figures import BAR_METRICS, _envelope, _first_episodes, bar_figures, scenario_figures, write_figures
 from .compare_report import (
     DOCS_FIGURES,
     HEADLINE,
@@ -204,14 +204,29 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
     out = Path(args.out) if args.out else Path("runs/compare") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     T = benchmark_T()
-    start = time.perf_counter()
-    episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args)
-    eval_time = time.perf_counter() - start
-
     pnames, snames = [p.name for p in policies], [s.name for s in scenarios]
     roles = roles_of(policies)
     groups = seed_groups_of(policies)
     group_of = {m: g for g, members in groups.items() for m in members}
+    seeds_desc = seeds_description(scenarios, n_seeds)
+    first_member = {members[0]: g for g, members in groups.items()}
+    scenario_figs: dict[int, list[Path]] = {}
+    drawing = [0.0]
+
+    def draw(j: int, per_policy: list[list[Episode]]) -> None:
+        """A scenario's figures, as soon as its episodes are in (a seed group drawn as its first member)."""
+        if not args.figures:
+            return
+        t0 = time.perf_counter()
+        eps = [dataclasses.replace(ep, policy=first_member[ep.policy]) if ep.policy in first_member else ep
+               for eps in per_policy for ep in eps]
+        scenario_figs[j] = scenario_figures(eps, snames[j], pnames, out, T, roles, seeds_desc)
+        drawing[0] += time.perf_counter() - t0
+
+    start = time.perf_counter()
+    episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=draw)
+    eval_time = time.perf_counter() - start
+
     summary = aggregate(episodes, args.bootstrap)
     if groups:  # one row per seed group: per-training-seed means, then across seeds
         summary += aggregate_seed_groups(episodes, groups, args.bootstrap)
@@ -227,7 +242,6 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         title += ("; a seed group's row: the mean over its training seeds of their per-seed means, CI over "
                   "training seeds, n = training seeds")
     ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
-    seeds_desc = seeds_description(scenarios, n_seeds)
     for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
         print(line)
     table_md = markdown_table(summary, pnames, snames, roles)
@@ -243,12 +257,11 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         print()
         print_table(summary, pnames, snames, title, roles)
 
-    # A seed group is drawn as its first member's episodes (the bars use the group's rows).
-    first = {members[0]: g for g, members in groups.items()}
-    drawn = [dataclasses.replace(ep, policy=first[ep.policy]) if ep.policy in first else ep for ep in episodes]
-    figures = write_figures(drawn, summary, pnames, snames, out, T, roles, seeds_desc) if args.figures else []
+    t0 = time.perf_counter()
+    figures = ([f for j in range(len(scenarios)) for f in scenario_figs.get(j, [])]
+               + bar_figures(summary, pnames, snames, out, roles, seeds_desc)) if args.figures else []
     total = time.perf_counter() - start
-    timings.update(evaluation=eval_time, total=total)
+    timings.update(evaluation=eval_time, total=total, figures=drawing[0] + time.perf_counter() - t0)
     results = {
         "command": command_line(argv),
         "args": dataclasses.asdict(args),

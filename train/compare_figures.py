@@ -18,7 +18,7 @@ from .compare_report import _index
 from .evaluate import Episode
 from .report import styles
 
-__all__ = ["BAR_METRICS", "write_figures"]
+__all__ = ["BAR_METRICS", "bar_figures", "scenario_figures", "write_figures"]
 
 BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
 
@@ -65,16 +65,21 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, r
     legend names the role and sits outside the axes; every figure has a caption line with the
     scenario(s) and seeds.
     """
+    roles = roles or {p: "classical" for p in policies}
+    written = []
+    for s in scenarios:
+        written += scenario_figures([ep for ep in episodes if ep.scenario == s], s, policies, out, T, roles, seeds_desc)
+    return written + bar_figures(summary, policies, scenarios, out, roles, seeds_desc)
+
+
+def _drawing(policies, roles, out: Path, written: list[Path]):
+    """Matplotlib (Agg) and the shared drawing helpers of the figures."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from chained_env.metrics import default_band
-
-    roles = roles or {p: "classical" for p in policies}
     sty = styles(policies, roles)
-    written = []
 
     def line_kw(p):
         st = sty[p]
@@ -93,62 +98,79 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, r
         plt.close(fig)
         written.append(path)
 
-    for s in scenarios:
-        eps = _first_episodes(episodes, s, policies)
-        if not eps:
-            continue
-        scen = SUITE[s]
-        seed_note = f"scenario {s} (suite {SUITE_VERSION}), seed {eps[0].seed} (first of {seeds_desc or 'its seeds'})"
-        dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
-        band = default_band(float(dt))
-        fig, axes = plt.subplots(4, 1, figsize=(10.5, 8), sharex=True)
-        for i, ax in enumerate(axes):
-            for ep in eps:
-                ax.semilogy(*_envelope(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9)), **line_kw(ep.policy))
-            ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
-            ax.axvline(T, color="gray", ls=":", lw=0.8)
-            ax.set_ylabel(f"|e{i + 1}|")
-        axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
-        legend(fig, axes[0])
-        axes[-1].set_xlabel("t [s]")
-        fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
-        caption(fig, seed_note)
-        save(fig, f"errors_{s}")
+    return plt, sty, line_kw, legend, caption, save
 
-        fig, axes = plt.subplots(2, 1, figsize=(10.5, 5), sharex=True)
-        for j, ax in enumerate(axes):
-            for ep in eps:
-                tu, uu = _envelope(ep.t[:-1], ep.u[:, j])
-                ax.step(tu, uu, where="post", **line_kw(ep.policy))
-            ax.set_yscale("symlog", linthresh=1.0)
-            ax.set_ylabel(f"u{j + 1}")
-        axes[0].set_title(f"{s}: controls", fontsize=9)
-        legend(fig, axes[0])
-        axes[-1].set_xlabel("t [s]")
-        fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
-        caption(fig, seed_note)
-        save(fig, f"controls_{s}")
 
-        fig, ax = plt.subplots(figsize=(9.5, 5))
-        ref = eps[0].x_ref
-        ax.plot(ref[:, 0], ref[:, 2], color="0.6", ls="--", lw=2.5, label="reference", zorder=1)
+def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dict[str, str], seeds_desc: str = "") -> list[Path]:
+    """``errors_<s>.png``, ``controls_<s>.png`` and ``paths_<s>.png`` from one scenario's episodes (the
+    first seed of each policy); what :func:`write_figures` draws per scenario (:mod:`train.compare`
+    calls it as each scenario's episodes arrive, while the others still run)."""
+    from chained_env.metrics import default_band
+
+    written: list[Path] = []
+    plt, sty, line_kw, legend, caption, save = _drawing(policies, roles, out, written)
+    eps = _first_episodes(episodes, s, policies)
+    if not eps:
+        return written
+    scen = SUITE[s]
+    seed_note = f"scenario {s} (suite {SUITE_VERSION}), seed {eps[0].seed} (first of {seeds_desc or 'its seeds'})"
+    dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
+    band = default_band(float(dt))
+    fig, axes = plt.subplots(4, 1, figsize=(10.5, 8), sharex=True)
+    for i, ax in enumerate(axes):
         for ep in eps:
-            step = max(1, ep.x.shape[0] // 2000)
-            ax.plot(ep.x[::step, 0], ep.x[::step, 2], **line_kw(ep.policy))
-            ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=sty[ep.policy]["color"], ms=3)
-        # Frame the reference (with a margin): a diverged path must not shrink it to a dot.
-        lo, hi = ref[:, [0, 2]].min(axis=0), ref[:, [0, 2]].max(axis=0)
-        pad = 0.2 * (hi - lo) + 1.0
-        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
-        ax.set_xlabel("x1")
-        ax.set_ylabel("x3")
-        ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9)
-        legend(fig, ax)
-        fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
-        caption(fig, seed_note)
-        save(fig, f"paths_{s}")
+            ax.semilogy(*_envelope(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9)), **line_kw(ep.policy))
+        ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
+        ax.axvline(T, color="gray", ls=":", lw=0.8)
+        ax.set_ylabel(f"|e{i + 1}|")
+    axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
+    legend(fig, axes[0])
+    axes[-1].set_xlabel("t [s]")
+    fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
+    caption(fig, seed_note)
+    save(fig, f"errors_{s}")
 
+    fig, axes = plt.subplots(2, 1, figsize=(10.5, 5), sharex=True)
+    for j, ax in enumerate(axes):
+        for ep in eps:
+            tu, uu = _envelope(ep.t[:-1], ep.u[:, j])
+            ax.step(tu, uu, where="post", **line_kw(ep.policy))
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylabel(f"u{j + 1}")
+    axes[0].set_title(f"{s}: controls", fontsize=9)
+    legend(fig, axes[0])
+    axes[-1].set_xlabel("t [s]")
+    fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
+    caption(fig, seed_note)
+    save(fig, f"controls_{s}")
+
+    fig, ax = plt.subplots(figsize=(9.5, 5))
+    ref = eps[0].x_ref
+    ax.plot(ref[:, 0], ref[:, 2], color="0.6", ls="--", lw=2.5, label="reference", zorder=1)
+    for ep in eps:
+        step = max(1, ep.x.shape[0] // 2000)
+        ax.plot(ep.x[::step, 0], ep.x[::step, 2], **line_kw(ep.policy))
+        ax.plot(ep.x[0, 0], ep.x[0, 2], "o", color=sty[ep.policy]["color"], ms=3)
+    # Frame the reference (with a margin): a diverged path must not shrink it to a dot.
+    lo, hi = ref[:, [0, 2]].min(axis=0), ref[:, [0, 2]].max(axis=0)
+    pad = 0.2 * (hi - lo) + 1.0
+    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+    ax.set_xlabel("x1")
+    ax.set_ylabel("x3")
+    ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9)
+    legend(fig, ax)
+    fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
+    caption(fig, seed_note)
+    save(fig, f"paths_{s}")
+
+    return written
+
+
+def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "") -> list[Path]:
+    """``bars_<metric>.png`` for :data:`BAR_METRICS`: per-scenario means with their CIs."""
+    written: list[Path] = []
+    plt, sty, _, legend, caption, save = _drawing(policies, roles, out, written)
     idx = _index(summary)
     width = 0.8 / max(1, len(policies))
     x = np.arange(len(scenarios))
@@ -190,5 +212,6 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, r
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
         save(fig, f"bars_{metric}")
     return written
+
 
 

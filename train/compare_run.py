@@ -8,7 +8,9 @@ aggregates them (:func:`train.evaluate.aggregate_seed_groups`).
 from __future__ import annotations
 
 import functools
+import itertools
 import time
+from collections.abc import Callable
 from typing import Any
 
 from chained_env.scenarios import SUITE
@@ -16,7 +18,7 @@ from chained_env.scenarios import SUITE
 from .evaluate import Episode, rollout_group
 from .policies import PolicySpec, resolve_policies
 
-__all__ = ["evaluate_all", "flat_policies"]
+__all__ = ["evaluate_all", "flat_policies", "work_units"]
 
 
 def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
@@ -38,48 +40,90 @@ def _worker_spec(key: str, device: str, torch_threads: int) -> PolicySpec:
     return resolve_policies([key], device)[0]
 
 
-def _evaluate_scenario(keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int, scenario: str,
-                       seeds, T: float):
-    """Worker: every policy on one scenario in lockstep (:func:`train.evaluate.rollout_group`)."""
+def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int, scenario: str,
+                   seeds, T: float):
+    """Worker: some policies on one scenario in lockstep (:func:`train.evaluate.rollout_group`)."""
     specs = [_worker_spec(k, device, torch_threads) for k in keys]
     t0 = time.perf_counter()
     episodes = rollout_group([s.make for s in specs], SUITE[scenario], seeds, list(names), T)
     return episodes, time.perf_counter() - t0
 
 
-def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Any):
+_evaluate_scenario = _evaluate_unit  # (its name before units could be parts of a scenario)
+
+
+def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: int) -> list[tuple[int, slice]]:
+    """``(scenario index, policy slice)`` units of work, the costliest first (for a greedy schedule).
+
+    A scenario is one unit (its policies in lockstep share the implicit expert's law per step),
+    unless it alone costs more than the rest of the run spread over the other workers (the
+    10,000-step ``paper`` scenario of ``--quick``): then its policies are split into ``workers``
+    contiguous blocks, so that the workers finish together. Every row of a lockstep batch equals
+    its separate rollout bitwise, so the split changes no result.
+    """
+    costs = [_scenario_cost(s, n_seeds) for s in scenarios]
+    total = sum(costs)
+    units = []
+    for j, c in enumerate(costs):
+        parts = 1
+        if workers > 1 and n_policies > 1 and c > (total - c) / (workers - 1):
+            parts = min(workers, n_policies)
+        bounds = [round(k * n_policies / parts) for k in range(parts + 1)]
+        units += [(j, slice(a, b), c * (b - a) / n_policies) for a, b in itertools.pairwise(bounds)]
+    units.sort(key=lambda u: -u[2])
+    return [(j, sl) for j, sl, _ in units]
+
+
+def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Any,
+                 on_scenario: Callable[[int, list[list[Episode]]], None] | None = None):
     """Every (policy, scenario) pair, with progress; in ``args.workers`` processes if > 1.
 
     All policies of one scenario run in lockstep on one vector env (``train.evaluate.rollout_group``:
     one env step per control period for all of them, and one call of the implicit expert's law for
-    itself and every residual on it); each episode equals its separate rollout bitwise. Scenarios are
-    the units of work, the longest first, so the episodes (returned in (policy, scenario) order) do
-    not depend on the number of workers. ``timings`` has one entry per scenario. A seed group's
-    members run as policies of their own: the episodes are labelled with the members' names.
+    itself and every residual on it); each episode equals its separate rollout bitwise. The units of
+    work (:func:`work_units`) are scenarios, or blocks of a scenario's policies, the costliest first,
+    and the episodes (returned in (policy, scenario) order) do not depend on the number of workers.
+    ``timings`` has one entry per scenario (the sum of its units). A seed group's members run as
+    policies of their own: the episodes are labelled with the members' names.
+
+    :param on_scenario: called as ``on_scenario(j, episodes per policy)`` when scenario ``j`` is
+        complete (``train.compare`` draws its figures there, while the workers run the rest).
     """
     import os
 
     from .report import Progress
 
-    workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
-    workers = max(1, min(workers, len(scenarios)))
-    order = sorted(range(len(scenarios)), key=lambda j: -_scenario_cost(scenarios[j], n_seeds))
     policies = flat_policies(policies)
+    workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
+    workers = max(1, min(workers, len(scenarios) * len(policies)))
+    units = work_units(scenarios, len(policies), n_seeds, workers)
+    parts: dict[int, dict[int, list[list[Episode]]]] = {j: {} for j in range(len(scenarios))}
+    n_parts = {j: sum(1 for jj, _ in units if jj == j) for j in range(len(scenarios))}
     per_scenario: dict[int, list[list[Episode]]] = {}
     timings: dict[str, float] = {}
     keys = tuple(p.key for p in policies)
     names = tuple(p.name for p in policies)
     bar = Progress(len(scenarios), "compare", unit="scenario")
+
+    def done(j: int, sl: slice, episodes: list[list[Episode]], seconds: float) -> None:
+        parts[j][sl.start] = episodes
+        name = scenarios[j].name
+        timings[name] = timings.get(name, 0.0) + seconds
+        if len(parts[j]) == n_parts[j]:
+            per_scenario[j] = [eps for start in sorted(parts[j]) for eps in parts[j][start]]
+            if on_scenario is not None:
+                on_scenario(j, per_scenario[j])
+            bar.update(name)
+
     with bar:
         if workers == 1:
             if any(p.source != "builtin" for p in policies):
                 _set_torch_threads(args.torch_threads)
-            for j in order:
+            for j, sl in units:
                 scen = scenarios[j]
                 t0 = time.perf_counter()
-                per_scenario[j] = rollout_group([p.make for p in policies], scen, scen.seeds_for(n_seeds), list(names), T)
-                timings[scen.name] = time.perf_counter() - t0
-                bar.update(scen.name)
+                eps = rollout_group([p.make for p in policies[sl]], scen, scen.seeds_for(n_seeds), list(names[sl]), T)
+                done(j, sl, eps, time.perf_counter() - t0)
         else:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -87,22 +131,23 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
             # spawn, not fork: torch and BLAS threads do not survive a fork reliably.
             with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
                 futures = {
-                    pool.submit(_evaluate_scenario, keys, names, args.device, args.torch_threads, scenarios[j].name,
-                                scenarios[j].seeds_for(n_seeds), T): j
-                    for j in order
+                    pool.submit(_evaluate_unit, keys[sl], names[sl], args.device, args.torch_threads, scenarios[j].name,
+                                scenarios[j].seeds_for(n_seeds), T): (j, sl)
+                    for j, sl in units
                 }
                 for fut in as_completed(futures):
-                    j = futures[fut]
-                    per_scenario[j], seconds = fut.result()
-                    timings[scenarios[j].name] = seconds
-                    bar.update(scenarios[j].name)
+                    j, sl = futures[fut]
+                    eps, seconds = fut.result()
+                    done(j, sl, eps, seconds)
     episodes = [ep for i in range(len(policies)) for j in range(len(scenarios)) for ep in per_scenario[j][i]]
     return episodes, timings
 
 
 def _scenario_cost(scen, n_seeds: int | None) -> float:
-    """Steps x seeds of a scenario (its horizon over its dt): to start the longest first."""
+    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``. A step of a
+    batch costs about the same for 1 or 10 seeds (the Python around the arrays dominates), so the
+    10,000-step ``paper`` scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
     kw = dict(scen.kwargs)
     dt = float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
-    return len(scen.seeds_for(n_seeds)) * 10.0 / dt
+    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
 
