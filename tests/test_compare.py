@@ -196,3 +196,29 @@ def test_help_prints(capsys):
     with pytest.raises(SystemExit) as ex:
         compare.parse_args(["--help"])
     assert ex.value.code == 0 and "95%" in capsys.readouterr().out
+
+
+def test_lockstep_shares_the_safety_fallbacks_bitwise(monkeypatch):
+    """Residuals behind their safety nets in one lockstep group: the nets' fallback experts join the
+    shared implicit call, and every episode (and its intervention rate) equals its separate rollout."""
+    from pathlib import Path
+
+    from chained_env.scenarios import SUITE
+    from train.evaluate import PolicyGroup, rollout, rollout_group
+
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
+    models = Path(__file__).resolve().parent.parent / "models"
+    specs = compare.resolve_policies(["implicit", *(str(models / m) for m in (
+        "sac_residual_s0", "sac_residual_s1", "sac_residual_rate_s0"))])
+    scen = SUITE["e0_large"]
+    env = scen.make_vec(2 * len(specs))
+    group = PolicyGroup([s.make(env) for s in specs], 2)
+    env.close()
+    assert sum(len(m) for m in group.shared) >= 4  # implicit + the nets' fallbacks (at least)
+    grouped = rollout_group([s.make for s in specs], scen, (0, 1), [s.name for s in specs])
+    for spec, eps in zip(specs, grouped):
+        alone = rollout(spec.make, scen, (0, 1), spec.name)
+        for a, b in zip(alone, eps):
+            assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
+            assert a.policy_stats == b.policy_stats, spec.name
+    assert any(ep.policy_stats and ep.policy_stats["intervention_rate"] > 0 for eps in grouped for ep in eps)

@@ -356,46 +356,68 @@ def _base_of(policy: Any) -> Any:
 
 class PolicyGroup:
     """Several policies as one batched policy over ``len(policies) * n`` envs: policy ``i`` acts on
-    rows ``[i n, (i + 1) n)``, with its own memory. Policies whose expert (their own, or the base of
-    a residual) has the same parameters share one ``control`` call per step on all their rows: the
-    expert's law is row-wise (elementwise arithmetic and row-by-row solves), so each row gets the
-    bits it would get alone (``tests/test_compare.py`` checks it against separate rollouts)."""
+    rows ``[i n, (i + 1) n)``, with its own memory.
+
+    The implicit experts inside the policies (a policy that is one, the base of a residual, and the
+    fallback of a residual's safety net) that have the same parameters share one ``control`` call
+    per step on all their rows, each row with its own memory: the expert's law is row-wise
+    (elementwise arithmetic and row-by-row solves), so each row gets the bits it would get alone
+    (``tests/test_compare.py`` checks it against separate rollouts, residuals with their safety
+    nets included)."""
 
     def __init__(self, policies: list[Any], n: int):
         self.policies, self.n = list(policies), int(n)
-        groups: dict[str, list[int]] = {}
-        self.bases = [_base_of(p) for p in self.policies]  # (found once: the key is a repr of every parameter)
-        for i, base in enumerate(self.bases):
+        #: ``(policy index, expert, "base" | "fallback")`` of every shareable expert.
+        self.experts: list[tuple[int, Any, str]] = []
+        for i, p in enumerate(self.policies):
+            base = _base_of(p)
             if base is not None:
-                groups.setdefault(_share_key(base), []).append(i)
+                self.experts.append((i, base, "base"))
+            fallback = getattr(getattr(p, "safety", None), "fallback", None)
+            if fallback is not None and fallback is not base and _share_key(fallback) is not None:
+                self.experts.append((i, fallback, "fallback"))
+        groups: dict[str, list[int]] = {}
+        for k, (_, expert, _) in enumerate(self.experts):  # (found once: the key is a repr of every parameter)
+            groups.setdefault(_share_key(expert), []).append(k)
         self.shared = [members for members in groups.values() if len(members) > 1]
+
+    def _memory(self, k: int, states: list[Any]) -> Any:
+        """The memory the ``k``-th shareable expert would be called with this step (``None``: fresh)."""
+        i, expert, kind = self.experts[k]
+        if kind == "base":
+            return _base_memory(self.policies[i], states[i])
+        net_state = None if states[i] is None else states[i][1]  # LoadedPolicy: (base memory, filter memory)
+        if net_state is None or not expert.estimate:
+            return None
+        return np.asarray(net_state, dtype=np.float64)[:, :-1]  # SafetyFilter: (fallback memory, latch)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         n, k = self.n, len(self.policies)
         obs = np.asarray(observation)
         starts = np.ones(n * k, bool) if episode_start is None else np.asarray(episode_start, bool)
         states = [None] * k if state is None else list(state)
-        for members in self.shared:
-            base0 = self.bases[members[0]]
-            rows = np.concatenate([np.arange(i * n, (i + 1) * n) for i in members])
-            mem = np.concatenate([base0.initial_state(n) if _base_memory(self.policies[i], states[i]) is None
-                                  else np.asarray(_base_memory(self.policies[i], states[i]), np.float64)
-                                  for i in members])
-            u, new = base0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
-            for j, i in enumerate(members):
-                sl = slice(j * n, (j + 1) * n)
-                self.bases[i].control = _Cached(u[sl], None if new is None else new[sl])
-        actions, out_states = [], []
+        cached = []
         try:
+            for members in self.shared:
+                expert0 = self.experts[members[0]][1]
+                rows = np.concatenate([np.arange(self.experts[m][0] * n, (self.experts[m][0] + 1) * n) for m in members])
+                mems = [self._memory(m, states) for m in members]
+                mem = np.concatenate([expert0.initial_state(n) if x is None else np.asarray(x, np.float64) for x in mems])
+                u, new = expert0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
+                for j, m in enumerate(members):
+                    sl = slice(j * n, (j + 1) * n)
+                    expert = self.experts[m][1]
+                    expert.control = _Cached(u[sl], None if new is None else new[sl])
+                    cached.append(expert)
+            actions, out_states = [], []
             for i, p in enumerate(self.policies):
                 sl = slice(i * n, (i + 1) * n)
                 a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
                 actions.append(np.asarray(a, dtype=np.float64).reshape(n, 2))
                 out_states.append(s)
         finally:
-            for members in self.shared:
-                for i in members:
-                    vars(self.bases[i]).pop("control", None)
+            for expert in cached:
+                vars(expert).pop("control", None)
         return np.concatenate(actions), out_states
 
 
@@ -408,14 +430,15 @@ def _base_memory(policy: Any, state: Any) -> Any:
 
 
 class _Cached:
-    """A one-step stand-in for an expert's ``control``: the rows the group computed for it."""
+    """A one-step, one-call stand-in for an expert's ``control``: the rows the group computed for it."""
 
     def __init__(self, u, state):
-        self.u, self.state = u, state
+        self.u, self.state, self.used = u, state, False
 
     def __call__(self, obs, state=None, episode_start=None):
-        if obs.shape[0] != self.u.shape[0]:
+        if obs.shape[0] != self.u.shape[0] or self.used:
             raise RuntimeError("PolicyGroup: a shared expert was called on rows it was not computed for")
+        self.used = True
         return self.u, self.state
 
 
