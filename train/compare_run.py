@@ -42,11 +42,14 @@ def _worker_spec(key: str, device: str, torch_threads: int) -> PolicySpec:
 
 def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int, scenario: str,
                    seeds, T: float):
-    """Worker: some policies on one scenario in lockstep (:func:`train.evaluate.rollout_group`)."""
-    specs = [_worker_spec(k, device, torch_threads) for k in keys]
+    """Worker: some policies on one scenario in lockstep (:func:`train.evaluate.rollout_group`).
+    Returns the episodes, the seconds rolling them and the seconds resolving the policies (imports
+    and checks, once per process)."""
     t0 = time.perf_counter()
+    specs = [_worker_spec(k, device, torch_threads) for k in keys]
+    t1 = time.perf_counter()
     episodes = rollout_group([s.make for s in specs], SUITE[scenario], seeds, list(names), T)
-    return episodes, time.perf_counter() - t0
+    return episodes, time.perf_counter() - t1, t1 - t0
 
 
 _evaluate_scenario = _evaluate_unit  # (its name before units could be parts of a scenario)
@@ -83,7 +86,9 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     itself and every residual on it); each episode equals its separate rollout bitwise. The units of
     work (:func:`work_units`) are scenarios, or blocks of a scenario's policies, the costliest first,
     and the episodes (returned in (policy, scenario) order) do not depend on the number of workers.
-    ``timings`` has one entry per scenario (the sum of its units). A seed group's members run as
+    ``timings`` has one entry per scenario (the sum of its units; with workers, the first unit of
+    each worker includes compiling what it runs) and ``worker_setup`` (resolving the policies in
+    the workers: imports, model checks). A seed group's members run as
     policies of their own: the episodes are labelled with the members' names.
 
     :param on_scenario: called as ``on_scenario(j, episodes per policy)`` when scenario ``j`` is
@@ -137,7 +142,8 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
                 }
                 for fut in as_completed(futures):
                     j, sl = futures[fut]
-                    eps, seconds = fut.result()
+                    eps, seconds, setup = fut.result()
+                    timings["worker_setup"] = timings.get("worker_setup", 0.0) + setup
                     done(j, sl, eps, seconds)
     episodes = [ep for i in range(len(policies)) for j in range(len(scenarios)) for ep in per_scenario[j][i]]
     return episodes, timings
