@@ -198,27 +198,37 @@ def test_help_prints(capsys):
     assert ex.value.code == 0 and "95%" in capsys.readouterr().out
 
 
-def test_lockstep_shares_the_safety_fallbacks_bitwise(monkeypatch):
-    """Residuals behind their safety nets in one lockstep group: the nets' fallback experts join the
-    shared implicit call, and every episode (and its intervention rate) equals its separate rollout."""
+def test_lockstep_shares_the_safety_nets_bitwise(monkeypatch):
+    """Residuals behind their safety nets in one lockstep group: interchangeable nets certify all their
+    rows in one call, the other nets' fallback experts join the shared implicit call, and every episode,
+    its intervention rate and each net's counters equal those of its separate rollout."""
+    import dataclasses
     from pathlib import Path
 
     from chained_env.scenarios import SUITE
-    from train.evaluate import PolicyGroup, rollout, rollout_group
+    from train.evaluate import PolicyGroup, run_policies
 
     monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
     models = Path(__file__).resolve().parent.parent / "models"
     specs = compare.resolve_policies(["implicit", *(str(models / m) for m in (
         "sac_residual_s0", "sac_residual_s1", "sac_residual_rate_s0"))])
-    scen = SUITE["e0_large"]
-    env = scen.make_vec(2 * len(specs))
-    group = PolicyGroup([s.make(env) for s in specs], 2)
+    big = SUITE["e0_large"]  # initial errors outside the training region: the nets intervene
+    scen, seeds = dataclasses.replace(big, kwargs={**big.kwargs, "horizon": 6.0}), (0, 1)
+    env = scen.make_vec(len(seeds) * len(specs))
+    policies = [s.make(env) for s in specs]
+    group = PolicyGroup(policies, len(seeds))
+    assert group.shared_nets == [[1, 2]]  # s0 and s1 were trained in the same region; rate_s0's reward differs
+    assert any(len(m) > 1 for m in group.shared)  # rate_s0's fallback shares the implicit expert's call
+    grouped = run_policies(policies, env, seeds, [s.name for s in specs], scen.name)
     env.close()
-    assert sum(len(m) for m in group.shared) >= 4  # implicit + the nets' fallbacks (at least)
-    grouped = rollout_group([s.make for s in specs], scen, (0, 1), [s.name for s in specs])
-    for spec, eps in zip(specs, grouped):
-        alone = rollout(spec.make, scen, (0, 1), spec.name)
+    for spec, p, eps in zip(specs, policies, grouped):
+        env1 = scen.make_vec(len(seeds))
+        p1 = spec.make(env1)
+        (alone,) = run_policies([p1], env1, seeds, [spec.name], scen.name)
+        env1.close()
         for a, b in zip(alone, eps):
             assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
             assert a.policy_stats == b.policy_stats, spec.name
+        if getattr(p, "safety", None) is not None:
+            assert p.safety.stats == p1.safety.stats, spec.name
     assert any(ep.policy_stats and ep.policy_stats["intervention_rate"] > 0 for eps in grouped for ep in eps)

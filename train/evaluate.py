@@ -367,6 +367,14 @@ class PolicyGroup:
 
     def __init__(self, policies: list[Any], n: int):
         self.policies, self.n = list(policies), int(n)
+        nets: dict[str, list[int]] = {}
+        for i, p in enumerate(self.policies):
+            key = _net_key(p)
+            if key is not None:
+                nets.setdefault(key, []).append(i)
+        #: policies whose safety nets have the same parameters: one ``certify_action`` per step for all.
+        self.shared_nets = [members for members in nets.values() if len(members) > 1]
+        in_shared_net = {i for members in self.shared_nets for i in members}
         #: ``(policy index, expert, "base" | "fallback")`` of every shareable expert.
         self.experts: list[tuple[int, Any, str]] = []
         for i, p in enumerate(self.policies):
@@ -374,7 +382,8 @@ class PolicyGroup:
             if base is not None:
                 self.experts.append((i, base, "base"))
             fallback = getattr(getattr(p, "safety", None), "fallback", None)
-            if fallback is not None and fallback is not base and _share_key(fallback) is not None:
+            if (fallback is not None and fallback is not base and i not in in_shared_net
+                    and _share_key(fallback) is not None):
                 self.experts.append((i, fallback, "fallback"))
         groups: dict[str, list[int]] = {}
         for k, (_, expert, _) in enumerate(self.experts):  # (found once: the key is a repr of every parameter)
@@ -409,16 +418,93 @@ class PolicyGroup:
                     expert = self.experts[m][1]
                     expert.control = _Cached(u[sl], None if new is None else new[sl])
                     cached.append(expert)
-            actions, out_states = [], []
+            actions: list[Any] = [None] * k
+            out_states: list[Any] = [None] * k
+            for members in self.shared_nets:
+                self._certify_together(members, obs, states, starts, deterministic, actions, out_states)
             for i, p in enumerate(self.policies):
+                if actions[i] is not None:
+                    continue
                 sl = slice(i * n, (i + 1) * n)
                 a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
-                actions.append(np.asarray(a, dtype=np.float64).reshape(n, 2))
-                out_states.append(s)
+                actions[i] = np.asarray(a, dtype=np.float64).reshape(n, 2)
+                out_states[i] = s
         finally:
             for expert in cached:
                 vars(expert).pop("control", None)
         return np.concatenate(actions), out_states
+
+
+    def _certify_together(self, members, obs, states, starts, deterministic, actions, out_states) -> None:
+        """Policies ``members`` (their nets interchangeable): each proposes its actions
+        (``LoadedPolicy.propose``), the first net certifies all their rows in one call (row-wise:
+        the same bits per row), and each net gets its own rows' statistics and history."""
+        n = self.n
+        rows = [np.arange(i * n, (i + 1) * n) for i in members]
+        proposals, net_states = [], []
+        for i, r in zip(members, rows):
+            base_state, net_state = (None, None) if states[i] is None else states[i]
+            act, base_state = self.policies[i].propose(np.asarray(obs[r]), base_state, starts[r], deterministic)
+            proposals.append((act, base_state))
+            net_states.append(self.policies[i].safety.initial_state(n) if net_state is None
+                              else np.asarray(net_state, dtype=np.float64))
+        net0 = self.policies[members[0]].safety
+        kept = (list(net0.history), dict(net0.stats))
+        all_rows = np.concatenate(rows)
+        state_in = np.concatenate(net_states)
+        out, new = net0.certify_action(np.asarray(obs[all_rows], dtype=np.float64),
+                                       np.concatenate([a for a, _ in proposals]), state_in, starts[all_rows])
+        info = net0.last_info
+        net0.history, net0.stats = kept
+        for j, i in enumerate(members):
+            sl = slice(j * n, (j + 1) * n)
+            _record_certify(self.policies[i].safety, {key: v[sl] for key, v in info.items()}, state_in[sl],
+                            starts[rows[j]])
+            actions[i] = out[sl]
+            out_states[i] = (proposals[j][1], new[sl])
+
+
+def _record_certify(net: Any, info: dict[str, np.ndarray], state_in: np.ndarray, starts: np.ndarray) -> None:
+    """What ``SafetyFilter.certify_action`` records about its rows (history, counters, ``last_info``),
+    for the rows of one policy certified in a shared call. Mirrors the bookkeeping at the end of
+    ``baselines.safety.SafetyFilter.certify_action``; ``tests/test_compare.py`` checks the episodes'
+    intervention rates against separate rollouts."""
+    replace = info["intervened"]
+    latched = (state_in[:, -1] > 0.5) & ~starts  # the latch flag is the memory's last column
+    if all(starts):
+        net.history = []
+    net.history.append(replace.copy())
+    net.stats["steps"] += replace.shape[0]
+    net.stats["interventions"] += int(replace.sum())
+    net.stats["region"] += int((info["region"] & ~latched).sum())
+    net.stats["predicted"] += int((info["predicted"] & ~latched).sum())
+    net.last_info = info
+
+
+def _net_key(policy: Any) -> str | None:
+    """What makes two policies' safety nets interchangeable in one ``certify_action`` call: the
+    same class and every parameter, the fallback expert's included (``None``: never shared, e.g.
+    a policy without a net or without ``propose``)."""
+    net = getattr(policy, "safety", None)
+    if net is None or not callable(getattr(policy, "propose", None)) or type(net).__name__ != "SafetyFilter":
+        return None
+    fallback = _share_key(getattr(net, "fallback", None))
+    if fallback is None:
+        return None
+    items = [("class", f"{type(net).__module__}.{type(net).__qualname__}"), ("fallback", fallback)]
+    for k, v in sorted(vars(net).items()):
+        if k in ("fallback", "stats", "history", "last_info"):
+            continue
+        if k == "region":
+            r = repr((getattr(v, "params", None), getattr(v, "facts", None)))
+        elif isinstance(v, np.ndarray):
+            r = repr((v.dtype.str, v.shape, v.tolist()))
+        else:
+            r = repr(v)
+        if " at 0x" in r:
+            return None
+        items.append((k, r))
+    return repr(items)
 
 
 def _base_memory(policy: Any, state: Any) -> Any:

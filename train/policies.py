@@ -205,10 +205,22 @@ class LoadedPolicy:
             obs = obs[None]
         n = obs.shape[0]
         starts = np.ones(n, bool) if episode_start is None else np.atleast_1d(np.asarray(episode_start, bool))
-        u_base = None
         safety_state = None
         if self.safety is not None:
             state, safety_state = (None, None) if state is None else state
+        act, state = self.propose(obs, state, starts, deterministic)
+        if self.safety is not None:
+            act, safety_state = self.safety.certify_action(obs, act, safety_state, starts)
+            state = (state, safety_state)
+        return (act[0] if single else act), state
+
+    def propose(self, obs: np.ndarray, state, starts: np.ndarray, deterministic: bool = True):
+        """The action before the safety net: ``(actions (N, 2), base memory)`` for raw observations
+        ``(N, 9)``, the base controller's memory ``state`` and ``starts (N,)``. :meth:`predict` is
+        this, then ``safety.certify_action`` (``train.evaluate.PolicyGroup`` certifies several
+        policies' proposals in one call)."""
+        n = obs.shape[0]
+        u_base = None
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
         x = self._features(obs, u_base)
@@ -223,10 +235,7 @@ class LoadedPolicy:
             act = residual_control(u_base, a, np.asarray(r["scale"]), self.u_max, gate)
         else:
             act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
-        if self.safety is not None:
-            act, safety_state = self.safety.certify_action(obs, act, safety_state, starts)
-            state = (state, safety_state)
-        return (act[0] if single else act), state
+        return act, state
 
 
 #: The ``residual["base_defaults"]`` that ``train.train`` writes: the base expert's defaults it trained on.
