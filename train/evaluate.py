@@ -1,4 +1,13 @@
-"""Batched rollouts of a policy on a scenario, their metrics, and aggregation with bootstrap CIs.
+"""The one evaluation loop of train/: batched rollouts of policies, their metrics, and aggregation.
+
+- :func:`run_policies` is the loop: policies in lockstep on one native vector env, then every
+  episode's metrics; :func:`rollout` (one policy on a scenario), :func:`rollout_group` (several,
+  sharing the implicit expert's law per step: :class:`PolicyGroup`) and :func:`evaluate_control`
+  (a policy on an env id's test seeds, as ``train.train`` and ``train.policies`` score models)
+  are thin entry points to it.
+- :func:`aggregate`: mean, bootstrap CI, IQM and CVaR per (policy, scenario, metric);
+  :func:`aggregate_seed_groups`: the same for a group of training seeds as one policy (per-seed
+  means first, then across seeds); :func:`mean_metrics`: the mean/median line of a test table.
 
 One scenario's seeds run as one batch on the native vector env (no autoreset): one ``predict`` per
 control period for all episodes, whatever the policy (every controller of :mod:`baselines` and SB3's
@@ -28,11 +37,15 @@ __all__ = [
     "Episode",
     "PolicyGroup",
     "aggregate",
+    "aggregate_seed_groups",
     "benchmark_T",
     "bootstrap_ci",
+    "evaluate_control",
     "iqm",
+    "mean_metrics",
     "rollout",
     "rollout_group",
+    "run_policies",
 ]
 
 #: Metrics in seconds that are ``inf`` when the event never happens; aggregated censored at the horizon.
@@ -95,31 +108,93 @@ def rollout(
     :param T: the fixed-time bound in s; ``None``: :func:`benchmark_T`.
     :param deterministic: passed to ``predict``.
     """
+    return rollout_group([make_policy], scenario, seeds, [policy_name], T, deterministic)[0]
+
+
+def run_policies(policies: list[Any], env, seeds, names: list[str], scenario: str, T: float | None = None,
+                 deterministic: bool = True) -> list[list[Episode]]:
+    """The one evaluation loop: ``policies`` (built for ``env``) in lockstep on the native vector env
+    ``env`` of ``len(policies) * len(seeds)`` envs (policy ``j`` on rows ``[j n, (j + 1) n)``, each
+    block seeded with ``seeds``; one policy runs as itself, several as a :class:`PolicyGroup`), then
+    every episode's metrics (:func:`chained_env.metrics.summarize`). Returns the episodes per policy.
+
+    ``Episode.policy_stats`` holds what a policy reports per episode (``episode_stats(i)``, e.g.
+    the MPC's solve times) and, for a policy behind a safety net (``policy.safety``), the
+    ``intervention_rate``: the fraction of the episode's steps whose action the net replaced.
+    The caller closes ``env``.
+    """
     seeds = [int(s) for s in seeds]
-    n = len(seeds)
+    n, k = len(seeds), len(policies)
+    if env.num_envs != n * k:
+        raise ValueError(f"`env` must have len(policies) * len(seeds) = {n * k} envs, got {env.num_envs}")
     T = benchmark_T() if T is None else float(T)
-    env = scenario.make_vec(n)
+    nets = [getattr(p, "safety", None) for p in policies]
+    for net in nets:
+        if net is not None:
+            net.reset_stats()
+    group = policies[0] if k == 1 else PolicyGroup(policies, n)
+    run = run_episodes(group, env, seed=seeds * k, deterministic=deterministic)
+    p = env.unwrapped.params
+    bounds = tuple(env.unwrapped.disturbance_bounds)
+    u_max = (float(p.u_max[0]), float(p.u_max[1]))
+    out = []
+    for j, name in enumerate(names):
+        stats_of = getattr(policies[j], "episode_stats", None)  # rows of policy j's own block
+        rates = None if nets[j] is None else nets[j].episode_rates(run.length[j * n : (j + 1) * n])
+        eps = []
+        for i, s in enumerate(seeds):
+            ep = run.episode(j * n + i)
+            metrics = summarize(
+                ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
+                disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
+            )
+            stats = stats_of(i) if callable(stats_of) else None
+            if rates is not None:
+                stats = {**(stats or {}), "intervention_rate": float(rates[i])}
+            eps.append(Episode(name, scenario, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
+                               ep["terminated"], ep["termination_reason"], metrics, float(p.horizon), u_max, stats))
+        out.append(eps)
+    return out
+
+
+def evaluate_control(
+    policy: Any,
+    seeds,
+    env_id: str = "ChainedTracking-v0",
+    env_kwargs: dict | None = None,
+    T: float | None = None,
+    deterministic: bool = True,
+) -> list[dict[str, Any]]:
+    """Roll ``policy`` once per seed (one batch on the native vector env); metrics per episode.
+
+    Episodes are seeded exactly as ``gym.make(env_id, **env_kwargs).reset(seed=s)`` would be.
+
+    :param policy: anything with SB3's ``predict`` returning normalised env actions.
+    :param seeds: the reset seeds (one episode each).
+    :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
+    :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field,
+        plus ``intervention_rate`` (the fraction of the episode's steps whose action the safety net
+        replaced) for a policy with a ``safety`` filter.
+    """
+    import gymnasium as gym
+
+    from chained_env import PRESETS, ChainedTrackingVectorEnv
+
+    seeds = [int(s) for s in seeds]
+    preset = gym.spec(env_id).kwargs.get("preset", "default") if env_id in gym.registry else "default"
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r} of {env_id!r}")
+    venv = ChainedTrackingVectorEnv(len(seeds), preset=preset, autoreset_mode="Disabled", **(env_kwargs or {}))
     try:
-        policy = make_policy(env)
-        p = env.unwrapped.params
-        run = run_episodes(policy, env, seed=seeds, deterministic=deterministic)
-        bounds = tuple(env.unwrapped.disturbance_bounds)
-        stats_of = getattr(policy, "episode_stats", None)
+        (episodes,) = run_policies([policy], venv, seeds, ["policy"], env_id, T, deterministic)
     finally:
-        env.close()
-    episodes = []
-    for i, s in enumerate(seeds):
-        ep = run.episode(i)
-        metrics = summarize(
-            ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
-            disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
-        )
-        episodes.append(
-            Episode(policy_name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
-                    ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
-                    (float(p.u_max[0]), float(p.u_max[1])), stats_of(i) if callable(stats_of) else None)
-        )
-    return episodes
+        venv.close()
+    out = []
+    for ep in episodes:
+        out.append({"seed": ep.seed, **ep.metrics.as_dict()})
+        if ep.policy_stats is not None and "intervention_rate" in ep.policy_stats:
+            out[-1]["intervention_rate"] = ep.policy_stats["intervention_rate"]
+    return out
 
 
 def iqm(x: np.ndarray) -> float:
@@ -146,6 +221,21 @@ def bootstrap_ci(x: np.ndarray, n_boot: int = 2000, level: float = 0.95, seed: i
     return (float(lo), float(hi))
 
 
+def _values(eps: list[Episode], metric: str) -> tuple[np.ndarray, int]:
+    """A metric's finite values over episodes (times that never happened censored at the horizon)
+    and how many were censored."""
+    v = np.array([float(getattr(ep.metrics, metric)) for ep in eps])
+    censored = 0
+    if metric in TIME_METRICS:
+        censored = int(np.sum(np.isinf(v)))
+        v = np.where(np.isinf(v), eps[0].horizon, v)
+    return v[np.isfinite(v)], censored
+
+
+def _cvar(v: np.ndarray, metric: str) -> float:
+    return cvar(v, CVAR_ALPHA, higher_is_better=METRICS[metric][1] == "higher") if v.size else math.nan
+
+
 def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any]]:
     """Per (policy, scenario, metric): ``mean``, 95% bootstrap ``ci_lo``/``ci_hi``, ``iqm``, ``n``, and
     ``cvar``: the mean of the worst 10% of episodes (:func:`chained_env.metrics.cvar`, in the
@@ -159,21 +249,75 @@ def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any
         groups.setdefault((ep.policy, ep.scenario), []).append(ep)
     out = []
     for (pol, scen), eps in groups.items():
-        horizon = eps[0].horizon
         for metric in METRICS:
-            v = np.array([float(getattr(ep.metrics, metric)) for ep in eps])
-            censored = 0
-            if metric in TIME_METRICS:
-                censored = int(np.sum(np.isinf(v)))
-                v = np.where(np.isinf(v), horizon, v)
-            v = v[np.isfinite(v)]
+            v, censored = _values(eps, metric)
             lo, hi = bootstrap_ci(v, n_boot)
             out.append({
                 "policy": pol, "scenario": scen, "metric": metric,
                 "mean": float(np.mean(v)) if v.size else math.nan, "ci_lo": lo, "ci_hi": hi,
                 "iqm": iqm(v) if v.size else math.nan, "n": int(v.size), "n_censored": censored,
-                "cvar": cvar(v, CVAR_ALPHA, higher_is_better=METRICS[metric][1] == "higher") if v.size else math.nan,
+                "cvar": _cvar(v, metric),
             })
+    return out
+
+
+def aggregate_seed_groups(episodes: list[Episode], groups: dict[str, list[str]], n_boot: int = 2000) -> list[dict[str, Any]]:
+    """Per (group, scenario, metric): a group of policies (the same recipe trained with several
+    seeds, ``groups = {group name: [member policy names]}``) as one row, rliable style.
+
+    Each member's (training seed's) metric is first averaged over its episodes (the evaluation
+    seeds, censoring and dropping as :func:`aggregate` does); then, across the members: ``mean``
+    and ``iqm`` of those per-seed means, ``ci_lo``/``ci_hi`` the 95% percentile bootstrap of their
+    mean (resampling training seeds), ``n`` the number of training seeds, ``spread_lo``/``spread_hi``
+    the smallest and largest per-seed mean and ``std`` their standard deviation (ddof 1); ``cvar``
+    and ``n_censored`` pool every episode of the group; ``n_episodes`` counts them.
+    """
+    by: dict[tuple[str, str], list[Episode]] = {}
+    for ep in episodes:
+        by.setdefault((ep.policy, ep.scenario), []).append(ep)
+    scenarios = list(dict.fromkeys(ep.scenario for ep in episodes))
+    out = []
+    for name, members in groups.items():
+        for scen in scenarios:
+            per = [by[(m, scen)] for m in members if (m, scen) in by]
+            if not per:
+                continue
+            for metric in METRICS:
+                vals = [_values(eps, metric) for eps in per]
+                means = np.array([float(np.mean(v)) for v, _ in vals if v.size])
+                pooled = np.concatenate([v for v, _ in vals])
+                lo, hi = bootstrap_ci(means, n_boot)
+                out.append({
+                    "policy": name, "scenario": scen, "metric": metric,
+                    "mean": float(np.mean(means)) if means.size else math.nan, "ci_lo": lo, "ci_hi": hi,
+                    "iqm": iqm(means) if means.size else math.nan, "n": int(means.size),
+                    "n_censored": sum(c for _, c in vals), "cvar": _cvar(pooled, metric),
+                    "n_episodes": int(pooled.size),
+                    "spread_lo": float(means.min()) if means.size else math.nan,
+                    "spread_hi": float(means.max()) if means.size else math.nan,
+                    "std": float(np.std(means, ddof=1)) if means.size > 1 else 0.0,
+                })
+    return out
+
+
+def mean_metrics(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """The per-policy line of a test table from :func:`evaluate_control`'s rows: the mean over
+    episodes of every numeric metric (``success`` becomes the rate), the median for times, and
+    ``n_episodes`` (``train.policies.aggregate``, ``train.train``'s ``eval.json``)."""
+    keys = [k for k in rows[0] if k != "seed"]
+    out = {}
+    for k in keys:
+        v = np.array([float(r[k]) for r in rows])
+        if k in TIME_METRICS:
+            out[k] = float(np.median(v))
+        else:
+            with np.errstate(invalid="ignore"):
+                out[k] = (
+                    float(np.mean(v))
+                    if np.all(np.isfinite(v)) or k in ("success", "terminated")
+                    else float(np.nanmean(np.where(np.isfinite(v), v, np.nan)))
+                )
+    out["n_episodes"] = len(rows)
     return out
 
 
@@ -212,47 +356,155 @@ def _base_of(policy: Any) -> Any:
 
 class PolicyGroup:
     """Several policies as one batched policy over ``len(policies) * n`` envs: policy ``i`` acts on
-    rows ``[i n, (i + 1) n)``, with its own memory. Policies whose expert (their own, or the base of
-    a residual) has the same parameters share one ``control`` call per step on all their rows: the
-    expert's law is row-wise (elementwise arithmetic and row-by-row solves), so each row gets the
-    bits it would get alone (``tests/test_compare.py`` checks it against separate rollouts)."""
+    rows ``[i n, (i + 1) n)``, with its own memory.
+
+    The implicit experts inside the policies (a policy that is one, the base of a residual, and the
+    fallback of a residual's safety net) that have the same parameters share one ``control`` call
+    per step on all their rows, each row with its own memory: the expert's law is row-wise
+    (elementwise arithmetic and row-by-row solves), so each row gets the bits it would get alone
+    (``tests/test_compare.py`` checks it against separate rollouts, residuals with their safety
+    nets included)."""
 
     def __init__(self, policies: list[Any], n: int):
         self.policies, self.n = list(policies), int(n)
-        groups: dict[str, list[int]] = {}
-        self.bases = [_base_of(p) for p in self.policies]  # (found once: the key is a repr of every parameter)
-        for i, base in enumerate(self.bases):
+        nets: dict[str, list[int]] = {}
+        for i, p in enumerate(self.policies):
+            key = _net_key(p)
+            if key is not None:
+                nets.setdefault(key, []).append(i)
+        #: policies whose safety nets have the same parameters: one ``certify_action`` per step for all.
+        self.shared_nets = [members for members in nets.values() if len(members) > 1]
+        in_shared_net = {i for members in self.shared_nets for i in members}
+        #: ``(policy index, expert, "base" | "fallback")`` of every shareable expert.
+        self.experts: list[tuple[int, Any, str]] = []
+        for i, p in enumerate(self.policies):
+            base = _base_of(p)
             if base is not None:
-                groups.setdefault(_share_key(base), []).append(i)
+                self.experts.append((i, base, "base"))
+            fallback = getattr(getattr(p, "safety", None), "fallback", None)
+            if (fallback is not None and fallback is not base and i not in in_shared_net
+                    and _share_key(fallback) is not None):
+                self.experts.append((i, fallback, "fallback"))
+        groups: dict[str, list[int]] = {}
+        for k, (_, expert, _) in enumerate(self.experts):  # (found once: the key is a repr of every parameter)
+            groups.setdefault(_share_key(expert), []).append(k)
         self.shared = [members for members in groups.values() if len(members) > 1]
+
+    def _memory(self, k: int, states: list[Any]) -> Any:
+        """The memory the ``k``-th shareable expert would be called with this step (``None``: fresh)."""
+        i, expert, kind = self.experts[k]
+        if kind == "base":
+            return _base_memory(self.policies[i], states[i])
+        net_state = None if states[i] is None else states[i][1]  # LoadedPolicy: (base memory, filter memory)
+        if net_state is None or not expert.estimate:
+            return None
+        return np.asarray(net_state, dtype=np.float64)[:, :-1]  # SafetyFilter: (fallback memory, latch)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         n, k = self.n, len(self.policies)
         obs = np.asarray(observation)
         starts = np.ones(n * k, bool) if episode_start is None else np.asarray(episode_start, bool)
         states = [None] * k if state is None else list(state)
-        for members in self.shared:
-            base0 = self.bases[members[0]]
-            rows = np.concatenate([np.arange(i * n, (i + 1) * n) for i in members])
-            mem = np.concatenate([base0.initial_state(n) if _base_memory(self.policies[i], states[i]) is None
-                                  else np.asarray(_base_memory(self.policies[i], states[i]), np.float64)
-                                  for i in members])
-            u, new = base0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
-            for j, i in enumerate(members):
-                sl = slice(j * n, (j + 1) * n)
-                self.bases[i].control = _Cached(u[sl], None if new is None else new[sl])
-        actions, out_states = [], []
+        cached = []
         try:
+            for members in self.shared:
+                expert0 = self.experts[members[0]][1]
+                rows = np.concatenate([np.arange(self.experts[m][0] * n, (self.experts[m][0] + 1) * n) for m in members])
+                mems = [self._memory(m, states) for m in members]
+                mem = np.concatenate([expert0.initial_state(n) if x is None else np.asarray(x, np.float64) for x in mems])
+                u, new = expert0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
+                for j, m in enumerate(members):
+                    sl = slice(j * n, (j + 1) * n)
+                    expert = self.experts[m][1]
+                    expert.control = _Cached(u[sl], None if new is None else new[sl])
+                    cached.append(expert)
+            actions: list[Any] = [None] * k
+            out_states: list[Any] = [None] * k
+            for members in self.shared_nets:
+                self._certify_together(members, obs, states, starts, deterministic, actions, out_states)
             for i, p in enumerate(self.policies):
+                if actions[i] is not None:
+                    continue
                 sl = slice(i * n, (i + 1) * n)
                 a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
-                actions.append(np.asarray(a, dtype=np.float64).reshape(n, 2))
-                out_states.append(s)
+                actions[i] = np.asarray(a, dtype=np.float64).reshape(n, 2)
+                out_states[i] = s
         finally:
-            for members in self.shared:
-                for i in members:
-                    vars(self.bases[i]).pop("control", None)
+            for expert in cached:
+                vars(expert).pop("control", None)
         return np.concatenate(actions), out_states
+
+
+    def _certify_together(self, members, obs, states, starts, deterministic, actions, out_states) -> None:
+        """Policies ``members`` (their nets interchangeable): each proposes its actions
+        (``LoadedPolicy.propose``), the first net certifies all their rows in one call (row-wise:
+        the same bits per row), and each net gets its own rows' statistics and history."""
+        n = self.n
+        rows = [np.arange(i * n, (i + 1) * n) for i in members]
+        proposals, net_states = [], []
+        for i, r in zip(members, rows):
+            base_state, net_state = (None, None) if states[i] is None else states[i]
+            act, base_state = self.policies[i].propose(np.asarray(obs[r]), base_state, starts[r], deterministic)
+            proposals.append((act, base_state))
+            net_states.append(self.policies[i].safety.initial_state(n) if net_state is None
+                              else np.asarray(net_state, dtype=np.float64))
+        net0 = self.policies[members[0]].safety
+        kept = (list(net0.history), dict(net0.stats))
+        all_rows = np.concatenate(rows)
+        state_in = np.concatenate(net_states)
+        out, new = net0.certify_action(np.asarray(obs[all_rows], dtype=np.float64),
+                                       np.concatenate([a for a, _ in proposals]), state_in, starts[all_rows])
+        info = net0.last_info
+        net0.history, net0.stats = kept
+        for j, i in enumerate(members):
+            sl = slice(j * n, (j + 1) * n)
+            _record_certify(self.policies[i].safety, {key: v[sl] for key, v in info.items()}, state_in[sl],
+                            starts[rows[j]])
+            actions[i] = out[sl]
+            out_states[i] = (proposals[j][1], new[sl])
+
+
+def _record_certify(net: Any, info: dict[str, np.ndarray], state_in: np.ndarray, starts: np.ndarray) -> None:
+    """What ``SafetyFilter.certify_action`` records about its rows (history, counters, ``last_info``),
+    for the rows of one policy certified in a shared call. Mirrors the bookkeeping at the end of
+    ``baselines.safety.SafetyFilter.certify_action``; ``tests/test_compare.py`` checks the episodes'
+    intervention rates against separate rollouts."""
+    replace = info["intervened"]
+    latched = (state_in[:, -1] > 0.5) & ~starts  # the latch flag is the memory's last column
+    if all(starts):
+        net.history = []
+    net.history.append(replace.copy())
+    net.stats["steps"] += replace.shape[0]
+    net.stats["interventions"] += int(replace.sum())
+    net.stats["region"] += int((info["region"] & ~latched).sum())
+    net.stats["predicted"] += int((info["predicted"] & ~latched).sum())
+    net.last_info = info
+
+
+def _net_key(policy: Any) -> str | None:
+    """What makes two policies' safety nets interchangeable in one ``certify_action`` call: the
+    same class and every parameter, the fallback expert's included (``None``: never shared, e.g.
+    a policy without a net or without ``propose``)."""
+    net = getattr(policy, "safety", None)
+    if net is None or not callable(getattr(policy, "propose", None)) or type(net).__name__ != "SafetyFilter":
+        return None
+    fallback = _share_key(getattr(net, "fallback", None))
+    if fallback is None:
+        return None
+    items = [("class", f"{type(net).__module__}.{type(net).__qualname__}"), ("fallback", fallback)]
+    for k, v in sorted(vars(net).items()):
+        if k in ("fallback", "stats", "history", "last_info"):
+            continue
+        if k == "region":
+            r = repr((getattr(v, "params", None), getattr(v, "facts", None)))
+        elif isinstance(v, np.ndarray):
+            r = repr((v.dtype.str, v.shape, v.tolist()))
+        else:
+            r = repr(v)
+        if " at 0x" in r:
+            return None
+        items.append((k, r))
+    return repr(items)
 
 
 def _base_memory(policy: Any, state: Any) -> Any:
@@ -264,14 +516,15 @@ def _base_memory(policy: Any, state: Any) -> Any:
 
 
 class _Cached:
-    """A one-step stand-in for an expert's ``control``: the rows the group computed for it."""
+    """A one-step, one-call stand-in for an expert's ``control``: the rows the group computed for it."""
 
     def __init__(self, u, state):
-        self.u, self.state = u, state
+        self.u, self.state, self.used = u, state, False
 
     def __call__(self, obs, state=None, episode_start=None):
-        if obs.shape[0] != self.u.shape[0]:
+        if obs.shape[0] != self.u.shape[0] or self.used:
             raise RuntimeError("PolicyGroup: a shared expert was called on rows it was not computed for")
+        self.used = True
         return self.u, self.state
 
 
@@ -287,29 +540,8 @@ def rollout_group(
     envs (each policy's block seeded with ``seeds``), stepped in lockstep (:class:`PolicyGroup`).
     Returns the episodes per policy, in order; each equals what :func:`rollout` gives it alone."""
     seeds = [int(s) for s in seeds]
-    n, k = len(seeds), len(makers)
-    T = benchmark_T() if T is None else float(T)
-    env = scenario.make_vec(n * k)
+    env = scenario.make_vec(len(seeds) * len(makers))
     try:
-        group = PolicyGroup([make(env) for make in makers], n)
-        p = env.unwrapped.params
-        run = run_episodes(group, env, seed=seeds * k, deterministic=deterministic)
-        bounds = tuple(env.unwrapped.disturbance_bounds)
+        return run_policies([make(env) for make in makers], env, seeds, list(names), scenario.name, T, deterministic)
     finally:
         env.close()
-    out = []
-    for j, name in enumerate(names):
-        eps = []
-        stats_of = getattr(group.policies[j], "episode_stats", None)  # rows of policy j's own block
-        for i, s in enumerate(seeds):
-            ep = run.episode(j * n + i)
-            metrics = summarize(
-                ep["t"], ep["e"], ep["u"], u_max=p.u_max, dt=p.dt, T=T, rewards=ep["rewards"],
-                disturbance_bounds=bounds, terminated=ep["terminated"], horizon=p.horizon, e_max=p.e_max,
-            )
-            eps.append(Episode(name, scenario.name, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
-                               ep["terminated"], ep["termination_reason"], metrics, float(p.horizon),
-                               (float(p.u_max[0]), float(p.u_max[1])),
-                               stats_of(i) if callable(stats_of) else None))
-        out.append(eps)
-    return out
