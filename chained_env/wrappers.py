@@ -4,6 +4,9 @@
 - :class:`MultiScaleObservation`: errors spanning 1e-3 to 1e2 as ``tanh(e_i / s)`` features.
 - :class:`PowerAction`: ``a_env = sig(a)^p``, fine resolution near 0 for a direct policy (with
   ``u2_max = 2500`` a linear map puts the expert's typical ``|u2| ~ 1`` at ``|a2| ~ 4e-4``).
+- :class:`VectorResidualAction`, :class:`VectorMultiScaleObservation`: the same two transforms on a
+  batched ``gymnasium.vector.VectorEnv`` (``chained_env.ChainedTrackingVectorEnv``, ``SameStep``
+  autoreset): one batched base-policy call per vector step instead of one per env.
 
 The pure functions behind them (:func:`residual_control`, :func:`residual_gate`,
 :func:`multiscale_features`) are what :func:`train.policies.load_policy` applies to reproduce a
@@ -30,6 +33,8 @@ __all__ = [
     "MultiScaleObservation",
     "PowerAction",
     "ResidualAction",
+    "VectorMultiScaleObservation",
+    "VectorResidualAction",
     "base_control",
     "multiscale_features",
     "power_action",
@@ -263,3 +268,170 @@ class PowerAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     def action(self, action):
         return power_action(action, self.power)
+
+
+# -- the same transforms on a batched vector env -----------------------------------------------------
+def _same_step(env) -> None:
+    from gymnasium.vector import AutoresetMode
+
+    mode = env.metadata.get("autoreset_mode")
+    try:
+        ok = AutoresetMode(mode) == AutoresetMode.SAME_STEP
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"the vector env must use autoreset_mode='SameStep' (an env that ends is reset in the same step, "
+            f"its last observation in info['final_obs']), got {mode!r}"
+        )
+
+
+def _map_final_obs(info: dict, done: np.ndarray, fn) -> dict:
+    """``info`` with ``fn(rows (k, d), index (k,)) -> (k, d')`` applied to the final observations of ``done``."""
+    if not done.any() or "final_obs" not in info:
+        return info
+    idx = np.flatnonzero(done)
+    rows = fn(np.stack([np.asarray(info["final_obs"][i]) for i in idx]), idx)
+    final_obs = np.full(len(done), None, dtype=object)
+    for j, i in enumerate(idx):
+        final_obs[i] = rows[j]
+    return {**info, "final_obs": final_obs}
+
+
+class VectorResidualAction(gym.vector.VectorWrapper):
+    """:class:`ResidualAction` on a batched vector env: ``u = clip(u_base(obs) + g(t) scale a, +-u_max)``
+    for all envs at once, the base policy called once per vector step on the whole batch.
+
+    Same arithmetic as :class:`ResidualAction` row by row (float32 observation into the base
+    policy, float64 composition), so env ``i`` of a vector env seeded ``seed + i`` follows the same
+    trajectory as a single wrapped env seeded ``seed + i`` given the same residual actions. The
+    base policy's memory rows are reset for the envs that end (``SameStep`` autoreset: the step's
+    observation of an ended env is its reset observation). ``info["final_obs"]`` rows gain the base
+    action of the last observation (computed from the memory before the reset).
+
+    ``info`` gains ``u_base`` ``(N, 2)`` and ``residual_gate`` ``(N,)``.
+
+    :param env: a ``VectorEnv`` over the chained-form tracking env with ``autoreset_mode="SameStep"``
+        (e.g. ``ChainedTrackingVectorEnv(n, autoreset_mode="SameStep")``), raw observations.
+    :param base_policy: a batched policy with ``control()`` or ``predict()`` (see :func:`base_control`).
+    :param scale, append_base_action, t_off, t_fade: as :class:`ResidualAction`.
+    """
+
+    def __init__(
+        self,
+        env,
+        base_policy: Any,
+        scale: float | tuple[float, float] = 20.0,
+        append_base_action: bool = False,
+        t_off: float | None = None,
+        t_fade: float = 0.0,
+    ):
+        super().__init__(env)
+        _same_step(env)
+        if not (hasattr(base_policy, "control") or hasattr(base_policy, "predict")):
+            raise TypeError(f"`base_policy` must have control() or predict(), got {type(base_policy).__name__}")
+        sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), (2,))
+        if sc.shape != (2,) or not np.all(np.isfinite(sc)) or np.any(sc < 0):
+            raise ValueError(f"`scale` must be a number or 2 numbers, finite and >= 0, got {scale!r}")
+        if t_off is not None and not (np.isfinite(t_off) and t_off >= 0):
+            raise ValueError(f"`t_off` must be None or a finite time >= 0 s, got {t_off!r}")
+        if not (np.isfinite(t_fade) and t_fade >= 0):
+            raise ValueError(f"`t_fade` must be a finite duration >= 0 s, got {t_fade!r}")
+        self.base_policy = base_policy
+        self.scale = sc.copy()
+        self.append_base_action = bool(append_base_action)
+        self.t_off = None if t_off is None else float(t_off)
+        self.t_fade = float(t_fade)
+        self.u_max = np.asarray(env.unwrapped.u_max, dtype=np.float64)
+        n = self.num_envs
+        self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, n)
+        if self.append_base_action:
+            so = env.single_observation_space
+            self.single_observation_space = spaces.Box(
+                np.concatenate([so.low, -np.ones(2, np.float32)]),
+                np.concatenate([so.high, np.ones(2, np.float32)]),
+                dtype=np.float32,
+            )
+            self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, n)
+        self._state: Any = None
+        self._u_base = np.zeros((n, 2))
+        self._t = np.zeros(n)
+
+    def _augment(self, obs: np.ndarray, u_base: np.ndarray) -> np.ndarray:
+        if not self.append_base_action:
+            return obs
+        a_base = np.clip(u_base / self.u_max, -1.0, 1.0).astype(np.float32)
+        return np.concatenate([obs, a_base], axis=-1)
+
+    def _update_base(self, obs: np.ndarray, episode_start: np.ndarray) -> np.ndarray:
+        self._u_base, self._state = base_control(self.base_policy, obs, self._state, episode_start, self.u_max)
+        self._t = np.asarray(obs[:, OBS_INDEX["t"]], dtype=np.float64)
+        return self._augment(obs, self._u_base)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._state = None
+        return self._update_base(obs, np.ones(self.num_envs, dtype=bool)), info
+
+    def step(self, actions):
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 2) or not np.all(np.isfinite(a)):
+            raise ValueError(
+                f"residual actions must be finite numbers in [-1, 1] of shape ({self.num_envs}, 2), got shape {a.shape}"
+            )
+        gate = residual_gate(self._t, self.t_off, self.t_fade)
+        u_base, state_before = self._u_base, self._state
+        obs, reward, terminated, truncated, info = self.env.step(
+            residual_control(u_base, a, self.scale, self.u_max, gate)
+        )
+        done = np.asarray(terminated | truncated)
+
+        def final_rows(rows, idx):
+            mem = None if state_before is None else np.asarray(state_before)[idx]
+            u, _ = base_control(self.base_policy, rows, mem, np.zeros(len(idx), dtype=bool), self.u_max)
+            return self._augment(rows, u)
+
+        info = _map_final_obs(info, done, final_rows)
+        info = {**info, "u_base": u_base, "residual_gate": gate}
+        return self._update_base(obs, done), reward, terminated, truncated, info
+
+
+class VectorMultiScaleObservation(gym.vector.VectorWrapper):
+    """:class:`MultiScaleObservation` on a batched ``SameStep`` vector env (the final observations too).
+
+    :param env: a ``VectorEnv`` over the chained-form tracking env (possibly with
+        :class:`VectorResidualAction`'s extra features), ``autoreset_mode="SameStep"``.
+    :param scales: the error scales ``s`` (> 0).
+    """
+
+    def __init__(self, env, scales: tuple[float, ...] = MULTISCALE_SCALES):
+        super().__init__(env)
+        _same_step(env)
+        s = np.atleast_1d(np.asarray(scales, dtype=np.float64))
+        if s.ndim != 1 or s.size == 0 or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"`scales` must be one or more finite numbers > 0, got {scales!r}")
+        self.scales = tuple(float(v) for v in s)
+        self.high = np.asarray(env.unwrapped.single_observation_space.high, dtype=np.float64)
+        so = env.single_observation_space
+        n_extra = so.shape[0] - OBS_DIM
+        if n_extra < 0:
+            raise ValueError(f"expected at least {OBS_DIM} observation features, got {so.shape}")
+        n_ref = OBS_DIM - 4
+        low = np.concatenate([-np.ones(4 * s.size + n_ref), so.low[OBS_DIM:]]).astype(np.float32)
+        low[4 * s.size + n_ref - 1] = 0.0
+        high = np.concatenate([np.ones(4 * s.size + n_ref), so.high[OBS_DIM:]]).astype(np.float32)
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+
+    def _features(self, obs):
+        return multiscale_features(obs, self.high, self.scales)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._features(obs), info
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        info = _map_final_obs(info, np.asarray(terminated | truncated), lambda rows, idx: self._features(rows))
+        return self._features(obs), reward, terminated, truncated, info

@@ -56,7 +56,9 @@ class Args:
     w_rate: float = 0.0
     """Weight of the action-rate penalty in the reward (EnvParams.w_rate); > 0 asks for less chattering."""
     n_envs: int = 0
-    """Parallel training envs (DummyVecEnv); 0: the YAML's n_envs (default 1)."""
+    """Parallel training envs; 0: the YAML's n_envs (default 1)."""
+    vec_env: str = "auto"
+    """native (one batched ChainedTrackingVectorEnv, the expert batched inside VectorResidualAction), dummy (SB3's DummyVecEnv of wrapped envs), or auto (native when n_envs > 1 and action_power is 1)."""
     action_power: float = 1.0
     """Direct mode: env action = sig(a)^action_power (PowerAction); 3 gives fine control near 0."""
     obs_wrapper: str = "multiscale"
@@ -147,6 +149,12 @@ def check_args(args: Args) -> None:
         raise ValueError(f"`obs_wrapper` must be raw or multiscale, got {args.obs_wrapper!r}")
     if args.base_policy not in ("auto", "implicit", "fixed_time"):
         raise ValueError(f"`base_policy` must be auto, implicit or fixed_time, got {args.base_policy!r}")
+    if args.vec_env not in ("auto", "native", "dummy"):
+        raise ValueError(f"`vec_env` must be auto, native or dummy, got {args.vec_env!r}")
+    if args.vec_env == "native" and args.action_power != 1.0:
+        raise ValueError(
+            f"`vec_env` native has no PowerAction; use vec_env dummy with action_power={args.action_power}"
+        )
     if args.normalize not in ("auto", "on", "off"):
         raise ValueError(f"`normalize` must be auto, on or off, got {args.normalize!r}")
     if args.bc_dataset and args.mode != "direct":
@@ -279,6 +287,48 @@ def make_env(args: Args, seed: int):
         return env
 
     return thunk
+
+
+def use_native(args: Args, n_envs: int) -> bool:
+    """Whether this run trains on the native batched vector env (``--vec-env``)."""
+    if args.vec_env == "auto":
+        return n_envs > 1 and args.action_power == 1.0
+    return args.vec_env == "native"
+
+
+def make_native_vec_env(args: Args, n_envs: int):
+    """The training envs as one batched :class:`chained_env.ChainedTrackingVectorEnv` (``SameStep``
+    autoreset) under the batched wrappers, as an SB3 ``VecEnv`` with episode statistics.
+
+    Env ``i`` is seeded ``args.seed + i`` and follows, for the same actions, the trajectory of
+    :func:`make_env`'s env ``i`` (``tests/test_train_fast.py`` checks it): only the cost differs (one
+    numpy batch and one batched expert call per vector step instead of ``n_envs`` Python envs).
+    """
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    import chained_env  # noqa: F401
+    from chained_env.sb3 import GymnasiumVecEnvToSB3
+    from chained_env.vector_env import ChainedTrackingVectorEnv
+    from chained_env.wrappers import VectorMultiScaleObservation, VectorResidualAction
+    from train.policies import make_base_policy
+
+    venv = ChainedTrackingVectorEnv(n_envs, autoreset_mode="SameStep", **env_kwargs(args))
+    if args.mode == "residual":
+        base = make_base_policy(base_name(args), venv)
+        venv = VectorResidualAction(
+            venv,
+            base,
+            scale=args.residual_scale,
+            append_base_action=args.append_base_action,
+            t_off=t_off_value(args, base),
+            t_fade=args.residual_t_fade,
+        )
+    if args.obs_wrapper == "multiscale":
+        venv = VectorMultiScaleObservation(venv)
+    sb3_env = GymnasiumVecEnvToSB3(venv)
+    sb3_env.seed(args.seed)
+    sb3_env.action_space.seed(args.seed)
+    return VecMonitor(sb3_env)
 
 
 def model_config(args: Args, run_name: str, u_max, obs_high, normalize: bool) -> dict[str, Any]:
@@ -496,7 +546,8 @@ def main(argv: list[str] | None = None) -> Path:
         (save_dir / stale).unlink(missing_ok=True)
     run_dir = Path(args.run_dir) / run_name
 
-    venv = DummyVecEnv([make_env(args, args.seed + i) for i in range(n_envs)])
+    native = use_native(args, n_envs)
+    venv = make_native_vec_env(args, n_envs) if native else DummyVecEnv([make_env(args, args.seed + i) for i in range(n_envs)])
     normalize = use_normalize(args, zoo_entry)
     if normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False, gamma=algo_kwargs.get("gamma", 0.99))
@@ -504,7 +555,11 @@ def main(argv: list[str] | None = None) -> Path:
     u_max, obs_high = probe.unwrapped.u_max, probe.unwrapped.observation_space.high
     config = model_config(args, save_dir.name, u_max, obs_high, normalize)
     command = " ".join(["python -m train.train", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
-    print(f"[train] {run_name}: {total} steps, {n_envs} env(s), hyperparams {zoo_entry['_path']}", flush=True)
+    print(
+        f"[train] {run_name}: {total} steps, {n_envs} env(s) ({'native vector env' if native else 'DummyVecEnv'}), "
+        f"hyperparams {zoo_entry['_path']}",
+        flush=True,
+    )
 
     # The expert's metrics on the eval seeds, for the learning curves' reference line.
     expert_name = base_name(args)
@@ -553,7 +608,9 @@ def main(argv: list[str] | None = None) -> Path:
         total_timesteps=int(model.num_timesteps),
         requested_timesteps=total,
         n_envs=n_envs,
+        vec_env="native" if native else "dummy",
         wall_time_s=round(wall, 1),
+        steps_per_s=round(model.num_timesteps / max(wall, 1e-9), 1),
         versions=versions(),
         hyperparams=algo_kwargs_jsonable(algo_kwargs),
         hyperparams_file=os.path.relpath(zoo_entry["_path"]),
