@@ -59,6 +59,8 @@ class Args:
     """Parallel training envs; 0: the YAML's n_envs (default 1)."""
     vec_env: str = "auto"
     """native (one batched ChainedTrackingVectorEnv, the expert batched inside VectorResidualAction), dummy (SB3's DummyVecEnv of wrapped envs), or auto (native when n_envs > 1 and action_power is 1)."""
+    env_backend: str = "numpy"
+    """Backend of the native vector env (auto, numba, numpy). numpy: no per-process compile of the fused kernel (about a minute on a loaded machine), and at 8 envs about 1 ms per vector step, against 10-40 ms per SAC gradient step."""
     action_power: float = 1.0
     """Direct mode: env action = sig(a)^action_power (PowerAction); 3 gives fine control near 0."""
     obs_wrapper: str = "multiscale"
@@ -149,6 +151,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"`obs_wrapper` must be raw or multiscale, got {args.obs_wrapper!r}")
     if args.base_policy not in ("auto", "implicit", "fixed_time"):
         raise ValueError(f"`base_policy` must be auto, implicit or fixed_time, got {args.base_policy!r}")
+    if args.env_backend not in ("auto", "numba", "numpy"):
+        raise ValueError(f"`env_backend` must be auto, numba or numpy, got {args.env_backend!r}")
     if args.vec_env not in ("auto", "native", "dummy"):
         raise ValueError(f"`vec_env` must be auto, native or dummy, got {args.vec_env!r}")
     if args.vec_env == "native" and args.action_power != 1.0:
@@ -312,7 +316,7 @@ def make_native_vec_env(args: Args, n_envs: int):
     from chained_env.wrappers import VectorMultiScaleObservation, VectorResidualAction
     from train.policies import make_base_policy
 
-    venv = ChainedTrackingVectorEnv(n_envs, autoreset_mode="SameStep", **env_kwargs(args))
+    venv = ChainedTrackingVectorEnv(n_envs, autoreset_mode="SameStep", backend=args.env_backend, **env_kwargs(args))
     if args.mode == "residual":
         base = make_base_policy(base_name(args), venv)
         venv = VectorResidualAction(

@@ -7,7 +7,8 @@
 # Throughput (issue 14): 8 envs (train.train runs them as one batched native vector env, the expert
 # batched inside VectorResidualAction; rl-zoo3 as a DummyVecEnv), a 128x128 network for the
 # 23-feature observation (16 multiscale error features, 5 reference/time, 2 base action), and
-# 2 gradient steps per 8 env steps (update-to-data ratio 0.25).
+# one gradient step on a batch of 512 per 8 env steps (update-to-data ratio 1/8: 64 replayed samples
+# per env step, against 256 before; a gradient step costs about the same at 256 or 512 here).
 # Today's settings before that: sac_residual_legacy.yml. Table: docs/training.md, "Throughput".
 ChainedTracking-v0:
   n_timesteps: 100000
@@ -15,12 +16,12 @@ ChainedTracking-v0:
   policy: MlpPolicy
   learning_rate: 0.0003
   buffer_size: 200000
-  batch_size: 256
+  batch_size: 512
   learning_starts: 2000
   gamma: 0.99
   tau: 0.005
   train_freq: 1
-  gradient_steps: 2
+  gradient_steps: 1
   ent_coef: auto_0.01
   policy_kwargs: "dict(net_arch=[128, 128])"
   env_wrapper:
