@@ -26,14 +26,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _vector_and_singles(n, **kw):
+    # numpy backends throughout: no JIT compile in the test (the numba paths equal them bitwise)
     ve = ChainedTrackingVectorEnv(n, autoreset_mode="SameStep", **kw)
-    w = VectorMultiScaleObservation(
-        VectorResidualAction(ve, make_base_policy("implicit", ve), scale=20, append_base_action=True, t_off=0.1)
-    )
+    base = make_base_policy("implicit", ve, backend="numpy")
+    w = VectorMultiScaleObservation(VectorResidualAction(ve, base, scale=20, append_base_action=True, t_off=0.1))
     singles = []
     for _ in range(n):
         e = gym.make("ChainedTracking-v0", **kw)
-        b = make_base_policy("implicit", e)
+        b = make_base_policy("implicit", e, backend="numpy")
         singles.append(MultiScaleObservation(ResidualAction(e, b, scale=20, append_base_action=True, t_off=0.1)))
     return w, singles
 
@@ -41,7 +41,7 @@ def _vector_and_singles(n, **kw):
 def test_vector_residual_matches_wrapped_single_envs_bitwise():
     """Env i of the batched stack follows the single wrapped env seeded i, through autoresets."""
     n = 2
-    w, singles = _vector_and_singles(n, horizon=0.2)
+    w, singles = _vector_and_singles(n, horizon=0.2, backend="numpy")  # numpy: no JIT compile in the test
     obs, _ = w.reset(seed=list(range(n)))
     assert obs.shape == (n, 23) and w.single_observation_space.shape == (23,)
     ref = np.stack([s.reset(seed=i)[0] for i, s in enumerate(singles)])

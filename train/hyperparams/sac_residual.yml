@@ -8,7 +8,7 @@
 # batched inside VectorResidualAction; rl-zoo3 as a DummyVecEnv), a 128x128 network for the
 # 23-feature observation (16 multiscale error features, 5 reference/time, 2 base action), and
 # one gradient step on a batch of 512 per 8 env steps (update-to-data ratio 1/8: 64 replayed samples
-# per env step, against 256 before; a gradient step costs about the same at 256 or 512 here).
+# per env step, against 256 before).
 # Today's settings before that: sac_residual_legacy.yml. Table: docs/training.md, "Throughput".
 ChainedTracking-v0:
   n_timesteps: 100000
