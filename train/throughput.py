@@ -102,8 +102,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         med0 = med if med0 is None else med0
         utd = r0["gradient_steps"] / (r0["train_freq"] * r0["n_envs"])
         print(
-            f"| {cfg} | {r0['n_envs']} | {r0['vec_env']} | {r0['net_arch']} | {utd:g} | {med:.0f} "
-            f"({med / med0:.1f}x) | {v.min():.0f} - {v.max():.0f} |"
+            f"| {cfg} | {r0['n_envs']} | {r0['vec_env']} | {r0['net_arch']} | {utd:g} | {med:.1f} "
+            f"({med / med0:.1f}x) | {v.min():.1f} - {v.max():.1f} |"
         )
     if a.out:
         Path(a.out).write_text(json.dumps(runs, indent=2) + "\n")
