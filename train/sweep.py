@@ -256,7 +256,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
             f"`--n-trials` must be >= 0, `--total-timesteps` > 0 and `--eval-freq` >= 0, got "
             f"{a.n_trials}, {a.total_timesteps}, {a.eval_freq}"
         )
-    if a.study == "residual-seeds" and not a.save_prefix:
+    if a.study == "residual-seeds" and not a.save_prefix and not a.report:
         raise ValueError("`--save-prefix` is required with --study residual-seeds (models go to <prefix>_s<seed>)")
     return a
 
