@@ -107,6 +107,10 @@ def card(folder: str | Path) -> str:
     """The markdown card of one model folder (``config.json`` and, if present, ``eval.json``)."""
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
+    if cfg.get("loader") == "imitation":  # train.imitation's direct policies describe themselves (issue 14)
+        from train.imitation import card as imitation_card
+
+        return imitation_card(folder)
     ev = json.loads((folder / "eval.json").read_text()) if (folder / "eval.json").is_file() else {}
     rel = f"models/{folder.name}"
     name, mode, algo = cfg["name"], cfg["mode"], cfg["algo"].upper()

@@ -378,6 +378,10 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
 
     path = Path(path)
     config = check_model_folder(path)
+    if config.get("loader") == "imitation":  # a direct policy with its own memory (train.imitation, issue 14)
+        from train.imitation import load_imitation_policy
+
+        return load_imitation_policy(path, env, device=device, inference=inference)
     model = _algo_class(config["algo"]).load(path / config["model_file"], device=device)
     vecnorm = None
     if config["normalize"]["obs"]:
