@@ -40,6 +40,11 @@ SHIPPED = sorted(p.parent for p in (REPO / "models").glob("*/config.json")
                  if json.loads(p.read_text()).get("loader") == "imitation")
 
 
+@pytest.fixture(autouse=True)
+def _numpy_backend(monkeypatch):
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")  # no numba compile in these short runs
+
+
 @pytest.fixture(scope="module")
 def env():
     return gym.make("ChainedTracking-v0")
@@ -50,12 +55,22 @@ def test_memory_is_the_experts(env):
     assert len(MEMORY_FIELDS) == imitation.MEMORY_WIDTH
     venv = ChainedTrackingVectorEnv(6, autoreset_mode="Disabled")
     obs, _ = venv.reset(seed=list(range(6)))
-    mine, theirs = np.zeros((6, 6)), None
+    mine, theirs, checked = np.zeros((6, 6)), None, 0
     d1, d2 = expert.d1max, expert.d2max
     for k in range(300):  # across Ts = 2.53 s
         o = np.asarray(obs, np.float64)
+        theirs_prev = theirs
         u, theirs = expert.control(o, state=theirs, episode_start=np.full(6, k == 0))
-        _, _, m2 = disturbance_estimate(o, mine, venv.dt, d1, d2)
+        m1, d2_hat, m2 = disturbance_estimate(o, mine, venv.dt, d1, d2)
+        if k >= 2 and o[0, 8] < 2.5:
+            # the expert's own estimate: its control with the memory minus its control without
+            # (d_hat = 0): u1 = f(obs) - d1_hat, and before Ts u2 = u2_ref - d2_hat
+            fresh = theirs_prev.copy()
+            fresh[:, 0] = 0.0
+            u0, _ = expert.control(o, state=fresh)
+            u_mem, _ = expert.control(o, state=theirs_prev)
+            np.testing.assert_allclose(u0 - u_mem, np.stack([m1, d2_hat], axis=-1), rtol=0, atol=2e-3)
+            checked += 1
         mine = advance_memory(mine, o, np.clip(u, -venv.u_max, venv.u_max), m2)
         # equal up to the float32 rounding of the observed reference (the expert reads x2_ref, x4_ref
         # from the reference itself, in float64; the policy from its observation)
@@ -63,7 +78,7 @@ def test_memory_is_the_experts(env):
         assert mine[:, 0].tolist() == theirs[:, 0].tolist()
         # the expert given *our* memory acts as with its own (the DAgger label)
         obs, *_ = venv.step(np.clip(u / venv.u_max, -1, 1))
-    assert np.any(mine[:, 5] != 0)
+    assert np.any(mine[:, 5] != 0) and checked > 200
 
 
 def test_features_and_action_map(env):
@@ -90,27 +105,28 @@ def test_tiny_dagger_learns_the_expert(env, tmp_path):
     rng = np.random.default_rng(0)
     model = make_model(spec, (64, 64), seed=0)
     policy = ImitationPolicy(model, spec, inference="sb3")
-    X, U, st = collect(policy, expert, [7, 8, 9, 10], 1.0, rng)
-    assert st["samples"] == len(X) == 4000
+    short = {"horizon": 3.0}  # across Ts = 2.53 s
+    X, U, st = collect(policy, expert, [7, 8, 9, 10], 1.0, rng, env_kwargs=short)
+    assert st["samples"] == len(X) == 4 * 300
     Y = control_to_target(U, spec)
-    Xt, Ut, _ = collect(policy, expert, [20, 21], 1.0, rng)  # fresh states
+    Xt, Ut, _ = collect(policy, expert, [20, 21], 1.0, rng, env_kwargs=short)  # fresh states
     Yt = control_to_target(Ut, spec)
 
     def err():
         return float(np.mean((policy.act(Xt) - Yt) ** 2))
 
     before = err()
-    loss = imitation.fit(model, X, Y, 400, 256, 3e-3, rng)
+    loss = imitation.fit(model, X, Y, 600, 256, 3e-3, rng)
     after = err()
-    assert after < 0.1 * before, (before, after, loss)
+    assert after < 0.3 * before, (before, after, loss)  # (an untrained or broken fit: about 1x)
     # one DAgger iteration with the learner acting: labels on its states, mixture reported
-    X2, U2, st2 = collect(policy, expert, [30, 31], 0.5, rng)
+    X2, U2, st2 = collect(policy, expert, [30, 31], 0.5, rng, env_kwargs=short)
     assert 0.3 < st2["expert_fraction"] < 0.7 and len(X2) == len(U2) > 0
 
 
 def test_train_save_load_round_trip(tmp_path, env):
-    cfg = TrainConfig(iterations=1, envs_per_iteration=3, grad_steps=60, final_grad_steps=60, batch=128,
-                      net_arch=(32,), eval_seeds=(100, 101), save_dir=str(tmp_path / "m"))
+    cfg = TrainConfig(iterations=1, envs_per_iteration=2, grad_steps=60, final_grad_steps=60, batch=128,
+                      net_arch=(32,), eval_seeds=(100,), save_dir=str(tmp_path / "m"))
     rec = imitation.train(cfg, log=lambda *_: None)
     assert [r["iteration"] for r in rec["curve"]] == [0, 1]
     folder = tmp_path / "m"

@@ -635,6 +635,14 @@ def main(argv: list[str] | None = None) -> dict:
         md = seed_report(ra.folders, ra.md, ra.png)
         print(md)
         return {"report": md}
+    if argv[:1] == ["teachers"]:
+        r = argparse.ArgumentParser(prog="python -m train.imitation teachers",
+                                    description="the implicit expert's variants (teachers, and without memory) on some seeds")
+        r.add_argument("--seeds", type=int, nargs="+", default=list(range(100, 120)))
+        ra = r.parse_args(argv[1:])
+        md = teachers_table(ra.seeds)
+        print(md)
+        return {"teachers": md}
     p = argparse.ArgumentParser(prog="python -m train.imitation", description="DAgger from the implicit expert: a direct policy")
     d = TrainConfig()
     p.add_argument("--seed", type=int, default=d.seed)
@@ -726,3 +734,25 @@ def seed_report(folders, out_md: str | None = None, out_png: str | None = None, 
         fig.savefig(out_png, dpi=110)
         plt.close(fig)
     return md
+
+
+#: The implicit expert's variants :func:`teachers_table` compares (keywords of ImplicitFixedTimeExpert).
+TEACHERS = ({}, {"estimate": False}, {"first_stage": "closed"}, {"extrapolate_d2": False})
+
+
+def teachers_table(seeds) -> str:
+    """Success, ISE and RMS after T of the implicit expert's variants on ``ChainedTracking-v0`` seeds:
+    the default, without memory (``estimate=False``: what a memoryless policy of the observation
+    could at best copy), and the candidate teachers."""
+    import gymnasium as gym
+
+    import chained_env  # noqa: F401
+    from baselines.implicit import ImplicitFixedTimeExpert
+
+    env = gym.make("ChainedTracking-v0")
+    lines = ["| implicit expert keywords | success | ISE | RMS after T | peak u2 | TV rate u2 [1/s] |", "|---|---|---|---|---|---|"]
+    for kw in TEACHERS:
+        a = _evaluate(ImplicitFixedTimeExpert.for_env(env, **kw), seeds)
+        lines.append(f"| {json.dumps(kw) if kw else '(default)'} | {a['success']:.0%} | {a['ise']:.3g} | {a['rms_after_T']:.2g} | "
+                     f"{a['peak_u2']:.3g} | {a['tv_rate_u2']:.3g} |")
+    return "\n".join(lines)
