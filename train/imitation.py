@@ -44,6 +44,7 @@ import argparse
 import csv
 import json
 import math
+import shlex
 import sys
 import time
 import warnings
@@ -519,7 +520,7 @@ def save(record: dict, cfg: TrainConfig, command: str | None = None) -> Path:
                                                                 for k, v in asdict(spec).items()},
                       "memory": "one-step disturbance estimate (baselines.implicit.MEMORY_FIELDS layout)"},
         "args": args,
-        "command": command or " ".join(["python -m train.imitation", *sys.argv[1:]]),
+        "command": command or shlex.join(["python", "-m", "train.imitation", *sys.argv[1:]]),
         "seed": cfg.seed, "total_timesteps": record["env_steps"], "grad_steps": record["grad_steps"],
         "wall_time_s": round(record["wall_time_s"], 1), "versions": _versions(),
         "selected": "best DAgger iteration on eval_seeds (success rate, then ISE)",
@@ -581,7 +582,8 @@ def card(folder) -> str:
          "and its previous applied action (memory through `predict`'s `state`)."), "",
         f"- env: `{cfg['env_id']}` (dt = {im['spec']['dt']} s, u_max = {tuple(cfg['u_max'])})",
         "- role in `python -m train.compare`: learned direct",
-        (f"- training: {a.get('iterations', '?')} DAgger iterations x {a.get('envs_per_iteration', '?')} episodes, "
+        (f"- training: the teacher's rollouts then {a.get('iterations', '?')} DAgger iterations, "
+         f"{a.get('envs_per_iteration', '?')} episodes each, "
          f"{cfg.get('total_timesteps', '?')} labelled env steps, {cfg.get('grad_steps', '?')} gradient steps, seed "
          f"{cfg.get('seed', '?')}, {cfg.get('wall_time_s', float('nan')) / 60:.1f} min wall"),
         f"- network: MLP {a.get('net_arch')} ({a.get('activation')}), tanh output, env action = sign(a)|a|^{im['spec']['power']:g}",
@@ -592,7 +594,7 @@ def card(folder) -> str:
         "## Load it", "",
         "```python", "import gymnasium as gym", "import chained_env", "from train.policies import load_policy", "",
         f"env = gym.make({cfg['env_id']!r})",
-        f"policy = load_policy({rel!r}, env)        # an train.imitation.ImitationPolicy",
+        f"policy = load_policy({rel!r}, env)        # a train.imitation.ImitationPolicy",
         "obs, _ = env.reset(seed=1000)",
         "state, start, done = None, True, False",
         "while not done:  # state: the policy's own disturbance-estimate memory",
