@@ -679,9 +679,6 @@ def main(argv: list[str] | None = None) -> dict:
     return {"best": rec["best"], "curve": rec["curve"]}
 
 
-if __name__ == "__main__":
-    main()
-
 
 # -- seed-level results and learning curves ---------------------------------------------------------------
 def seed_report(folders, out_md: str | None = None, out_png: str | None = None, metrics=("success", "ise", "rms_after_T")) -> str:
@@ -758,3 +755,7 @@ def teachers_table(seeds) -> str:
         lines.append(f"| {json.dumps(kw) if kw else '(default)'} | {a['success']:.0%} | {a['ise']:.3g} | {a['rms_after_T']:.2g} | "
                      f"{a['peak_u2']:.3g} | {a['tv_rate_u2']:.3g} |")
     return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
