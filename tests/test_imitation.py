@@ -126,7 +126,7 @@ def test_tiny_dagger_learns_the_expert(env, tmp_path):
 
 def test_train_save_load_round_trip(tmp_path, env):
     cfg = TrainConfig(iterations=1, envs_per_iteration=2, grad_steps=60, final_grad_steps=60, batch=128,
-                      net_arch=(32,), eval_seeds=(100,), save_dir=str(tmp_path / "m"))
+                      net_arch=(32,), eval_seeds=(100,), env_kwargs={"horizon": 3.0}, save_dir=str(tmp_path / "m"))
     rec = imitation.train(cfg, log=lambda *_: None)
     assert [r["iteration"] for r in rec["curve"]] == [0, 1]
     folder = tmp_path / "m"

@@ -385,6 +385,7 @@ class TrainConfig:
     phase_feature: bool = True
     e0_norm_wide: float = 0.0
     teacher_kwargs: dict = field(default_factory=dict)
+    env_kwargs: dict = field(default_factory=dict)
     max_samples: int = 1_500_000
     eval_seeds: tuple[int, ...] = tuple(range(100, 120))
     save_dir: str = ""
@@ -404,10 +405,10 @@ def _train_seeds(seed: int, iteration: int, n: int) -> list[int]:
     return [1_000_000 + 100_000 * seed + 1_000 * iteration + i for i in range(n)]
 
 
-def _evaluate(policy, seeds) -> dict:
+def _evaluate(policy, seeds, env_kwargs: dict | None = None) -> dict:
     from train.policies import aggregate, evaluate_control
 
-    rows = evaluate_control(policy, seeds)
+    rows = evaluate_control(policy, seeds, env_kwargs=env_kwargs or None)
     return aggregate(rows)
 
 
@@ -423,7 +424,7 @@ def train(cfg: TrainConfig, log=print) -> dict:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     start = time.time()
-    env = gym.make("ChainedTracking-v0")
+    env = gym.make("ChainedTracking-v0", **cfg.env_kwargs)
     spec = FeatureSpec.for_env(env, scales=tuple(cfg.scales), power=cfg.power, zeta_features=cfg.zeta_features,
                                phase_feature=cfg.phase_feature)
     expert = ImplicitFixedTimeExpert.for_env(env, **cfg.teacher_kwargs)  # the teacher (labels)
@@ -433,8 +434,9 @@ def train(cfg: TrainConfig, log=print) -> dict:
     X_all = np.zeros((0, spec.dim), np.float32)
     Y_all = np.zeros((0, 2), np.float32)
     curve, best, best_state = [], None, None
-    teacher_eval = {"name": f"teacher: implicit {cfg.teacher_kwargs or '(default)'}", **_evaluate(expert, cfg.eval_seeds)}
-    expert_eval = ({"name": "implicit (default)", **_evaluate(ImplicitFixedTimeExpert.for_env(env), cfg.eval_seeds)}
+    ekw = cfg.env_kwargs
+    teacher_eval = {"name": f"teacher: implicit {cfg.teacher_kwargs or '(default)'}", **_evaluate(expert, cfg.eval_seeds, ekw)}
+    expert_eval = ({"name": "implicit (default)", **_evaluate(ImplicitFixedTimeExpert.for_env(env), cfg.eval_seeds, ekw)}
                    if cfg.teacher_kwargs else {**teacher_eval, "name": "implicit (default)"})
     log(f"teacher {cfg.teacher_kwargs or 'default'} on eval seeds: success {teacher_eval['success']:.0%}, "
         f"ISE {teacher_eval['ise']:.3g}; default expert: {expert_eval['success']:.0%}, ISE {expert_eval['ise']:.3g}")
@@ -446,12 +448,11 @@ def train(cfg: TrainConfig, log=print) -> dict:
             break
         beta = 1.0 if it == 0 else cfg.beta0 ** it
         policy._actor = None  # act through torch while training
-        e0 = None
         seeds = _train_seeds(cfg.seed, it, cfg.envs_per_iteration)
-        X, U, st = collect(policy, expert, seeds, beta, rng)
+        X, U, st = collect(policy, expert, seeds, beta, rng, env_kwargs=ekw)
         if cfg.e0_norm_wide > 0:  # a share of wider starts (curriculum lever)
             Xw, Uw, _ = collect(policy, expert, [s + 500 for s in seeds[: cfg.envs_per_iteration // 4]], beta, rng,
-                                e0_norm=(0.01, cfg.e0_norm_wide))
+                                env_kwargs=ekw, e0_norm=(0.01, cfg.e0_norm_wide))
             X, U = np.concatenate([X, Xw]), np.concatenate([U, Uw])
         env_steps += len(X)
         X_all = np.concatenate([X_all, X])
@@ -466,7 +467,7 @@ def train(cfg: TrainConfig, log=print) -> dict:
         from train.inference import numpy_actor
 
         policy._actor = numpy_actor(model)
-        ev = _evaluate(policy, cfg.eval_seeds)
+        ev = _evaluate(policy, cfg.eval_seeds, ekw)
         # (the columns of train.train's evaluations.csv first, so train.plot_curves reads it; then DAgger's own)
         row = {"timesteps": env_steps, "wall_s": round(time.time() - start, 1),
                **{k: ev[k] for k in CURVE_METRICS}, "terminated": ev["terminated"],
@@ -508,7 +509,7 @@ def save(record: dict, cfg: TrainConfig, command: str | None = None) -> Path:
     args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
     args["save_dir"] = str(folder)
     config = {
-        "schema": SCHEMA, "name": folder.name, "env_id": "ChainedTracking-v0", "env_kwargs": {}, "algo": "td3",
+        "schema": SCHEMA, "name": folder.name, "env_id": "ChainedTracking-v0", "env_kwargs": dict(cfg.env_kwargs), "algo": "td3",
         "mode": "direct", "model_file": "model.zip", "u_max": list(spec.u_max), "obs_high": list(spec.obs_high),
         "observation": {"wrapper": "raw", "scales": []},
         "action": {"power": spec.power},
