@@ -8,7 +8,7 @@ import pytest
 import chained_env  # noqa: F401  (registers the ids)
 from baselines import worst_case
 from baselines.implicit import KALMAN_FIELDS, LEGACY_OPTIONS, MEMORY_FIELDS, ImplicitFixedTimeExpert
-from chained_env import ChainedTrackingVectorEnv, _fused
+from chained_env import ChainedTrackingVectorEnv, jit
 from chained_env.disturbances import (
     INBOUND_FAMILIES,
     CasesDisturbance,
@@ -152,7 +152,7 @@ def test_observer_settles_under_the_suites_noise_where_the_one_step_estimate_doe
     assert _noisy_success({"observer": "one_step"}, n=6) <= 0.2
 
 
-@pytest.mark.skipif(not _fused.AVAILABLE, reason="numba is not installed")
+@pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed")
 def test_observer_numba_equals_numpy_bitwise():
     n, runs = 16, []
     for backend in ("numba", "numpy"):
