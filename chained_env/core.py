@@ -477,7 +477,9 @@ class TrackingCore:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        st = self._state  # (the views must see the copied blocks)
+        # Pickle and deepcopy copy views as separate arrays: rebuild the views on the copied blocks.
+        block, ints = self._state.block, self._state.ints
+        self._state = st = State(block, ints, block[0:4], block[4:6], block[6:], ints[0])
         self.X, self.A_prev, self._k = st.X, st.A_prev, st.K
         if self._G is not None:
             self._G = st.G
