@@ -64,15 +64,15 @@ def test_vector_residual_matches_wrapped_single_envs_bitwise():
 
 
 def test_vector_wrappers_refuse_bad_input():
-    ve = ChainedTrackingVectorEnv(2)  # NextStep autoreset
+    ve = ChainedTrackingVectorEnv(2, backend="numpy")  # NextStep autoreset
     with pytest.raises(ValueError, match="SameStep"):
-        VectorResidualAction(ve, make_base_policy("implicit", ve))
-    ve = ChainedTrackingVectorEnv(2, autoreset_mode="SameStep")
+        VectorResidualAction(ve, make_base_policy("implicit", ve, backend="numpy"))
+    ve = ChainedTrackingVectorEnv(2, autoreset_mode="SameStep", backend="numpy")
     with pytest.raises(TypeError, match="base_policy"):
         VectorResidualAction(ve, object())
     with pytest.raises(ValueError, match="scale"):
-        VectorResidualAction(ve, make_base_policy("implicit", ve), scale=-1.0)
-    w = VectorResidualAction(ve, make_base_policy("implicit", ve))
+        VectorResidualAction(ve, make_base_policy("implicit", ve, backend="numpy"), scale=-1.0)
+    w = VectorResidualAction(ve, make_base_policy("implicit", ve, backend="numpy"))
     w.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         w.step(np.zeros((3, 2)))
@@ -80,9 +80,11 @@ def test_vector_wrappers_refuse_bad_input():
         VectorMultiScaleObservation(ve, scales=(0.0,))
 
 
-def test_fast_default_configuration_end_to_end(tmp_path):
-    """The shipped default YAML (8 envs, native vector env, 128x128, UTD 0.5), a few hundred steps."""
+def test_fast_default_configuration_end_to_end(tmp_path, monkeypatch):
+    """The shipped default YAML (8 envs, native vector env, 128x128, UTD 1/8), a few hundred steps."""
     import yaml
+
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")  # no numba compiles for a tiny run
 
     from train.policies import load_policy
     from train.train import main
