@@ -129,7 +129,7 @@ def test_two_sweep_workers_share_one_journal(tmp_path):
     procs = [subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
     for p in procs:
-        out, err = p.communicate(timeout=120)
+        _out, err = p.communicate(timeout=120)
         assert p.returncode == 0, err[-2000:]
     study = optuna.load_study(study_name="synthetic", storage=make_storage(str(journal)))
     trials = study.get_trials()

@@ -5,6 +5,11 @@
     python -m train.train --algo ppo --mode direct --bc-dataset data/expert.npz   # BC warm start
     python -m train.train --help
 
+With more than one env (the residual SAC default: 8) the envs run as one batched
+``ChainedTrackingVectorEnv`` under ``VectorResidualAction`` (the expert called once per vector step
+on the whole batch) and ``VectorMultiScaleObservation``: :func:`make_native_vec_env`
+(``--vec-env dummy``: SB3's ``DummyVecEnv`` of :func:`make_env` envs).
+
 Reads top to bottom, CleanRL style: one dataclass :class:`Args` (every field documented and
 settable as ``--field-name``), the whole wrapper stack in :func:`make_env`, algorithm
 hyperparameters from the rl-zoo3 YAML in ``train/hyperparams/`` (the same file
