@@ -172,7 +172,8 @@ def test_observer_numba_equals_numpy_bitwise():
 
 
 def test_shipped_residual_models_keep_the_expert_they_were_trained_on():
-    """Their configs pin the pre-issue-13 options; a config without ``base_defaults`` gets them too."""
+    """Pre-issue-13 configs pin the old options (a config without ``base_defaults`` gets them too);
+    the issue-14 residuals (``base_defaults`` recorded) use the default expert."""
     import json
     from pathlib import Path
 
@@ -183,7 +184,8 @@ def test_shipped_residual_models_keep_the_expert_they_were_trained_on():
     residual = [r for r in residual if r]
     assert residual
     for r in residual:
-        assert base_kwargs_of(r) == LEGACY_OPTIONS
+        assert base_kwargs_of(r) == ({} if r.get("base_defaults") == BASE_DEFAULTS else LEGACY_OPTIONS)
+    assert any(r.get("base_defaults") is None for r in residual)
     assert base_kwargs_of({"base_policy": "implicit", "base_kwargs": {}}) == LEGACY_OPTIONS
     assert base_kwargs_of({"base_policy": "implicit", "base_kwargs": {}, "base_defaults": BASE_DEFAULTS}) == {}
     assert base_kwargs_of({"base_policy": "fixed_time", "base_kwargs": {}}) == {}
