@@ -139,6 +139,11 @@ class ChainedTrackingVectorEnv(VectorEnv):
                 raise ValueError(f"reset option `reset_mask` must be {n} booleans (one per env), got {mask!r:.80}")
             mask = m.astype(bool)
         rows = np.arange(n) if mask is None else np.flatnonzero(mask)
+        if not len(rows) and self._never_reset.all():
+            raise ValueError(
+                "reset option `reset_mask` selects no env, and no env has been reset yet: the first reset must "
+                "reset at least one env (call reset() without a mask)"
+            )
         per_env = {}
         for k, v in options.items():
             if np.ndim(v) == 2:

@@ -293,6 +293,10 @@ def test_vector_reset_masks_and_per_env_options_are_validated():
     venv = ChainedTrackingVectorEnv(3)
     venv.reset(seed=0)
     obs, _ = venv.reset(options={"reset_mask": np.zeros(3, bool)})  # found by the fuzz: crashed
+    for kw in ({}, {"disturbance": "ou"}):  # (found by the fuzz: an all-false first reset crashed with OU)
+        fresh = ChainedTrackingVectorEnv(2, **kw)
+        with pytest.raises(ValueError, match="reset_mask.*no env has been reset"):
+            fresh.reset(seed=0, options={"reset_mask": np.zeros(2, bool)})
     assert obs.shape == (3, 9)
     for bad, name in (({"reset_mask": [True]}, "reset_mask"), ({"reset_mask": np.ones(4, bool)}, "reset_mask"),
                       ({"e0": np.zeros((2, 4))}, "e0"), ({"x0": np.zeros((4, 4))}, "x0")):
