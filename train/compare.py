@@ -151,7 +151,8 @@ class Args:
     full: bool = False
     """Also print the full table (every policy, scenario and headline metric with its CI); it is always in table.md."""
     seed_groups: bool = False
-    """Compare the model folders <base>_s<k> given (two or more with one base) as one policy each: a seed group."""
+    """Compare the model folders <base>_s<k> given (two or more with one base) as one policy each: a seed group
+    (always on for the default policies, i.e. without --policies)."""
 
 
 
@@ -190,8 +191,9 @@ def plan(args: Args) -> Plan:
     if args.torch_threads < 1 or args.workers < 0:
         raise ValueError(f"`torch_threads` must be >= 1 and `workers` >= 0, got {args.torch_threads} and {args.workers}")
     scenarios = get_scenarios(args.scenarios or (QUICK if args.quick else None))
-    names = args.policies or default_policies()
-    policies = resolve_policies(group_seeds(names) if args.seed_groups else names, args.device)
+    names = args.policies or default_policies(quick=args.quick)
+    grouped = args.seed_groups or not args.policies  # (the default policies: each family's seeds as one row)
+    policies = resolve_policies(group_seeds(names) if grouped else names, args.device)
     if not policies:
         raise ValueError("no policies to compare")
     return Plan(scenarios, policies, args.seeds or (3 if args.quick else None))

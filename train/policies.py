@@ -445,10 +445,17 @@ def shipped_models() -> list[Path]:
     return [d for root in _model_roots() for d in _model_dirs(root)]
 
 
-def default_policies() -> list[str]:
-    """The experts (``fixed_time``, ``implicit``) and every shipped model folder."""
+HEADLINE_FAMILIES = ("sac_residual_v3", "dagger_direct")
+"""The shipped model families (``<family>_s<k>``, five training seeds each) that ``--quick`` compares."""
+
+
+def default_policies(quick: bool = False) -> list[str]:
+    """The experts (``fixed_time``, ``implicit``) and every shipped model folder; with ``quick``, only
+    the folders of :data:`HEADLINE_FAMILIES` (train.compare groups each family's seeds into one row)."""
     names = [n for n in EXPERTS if n in available_policies()]
-    return names + [str(p) for p in shipped_models()]
+    models = [p for p in shipped_models() if not quick or SEED_SUFFIX.match(p.name)
+              and SEED_SUFFIX.match(p.name)["base"] in HEADLINE_FAMILIES]
+    return names + [str(p) for p in models]
 
 
 class _DirectZipPolicy:

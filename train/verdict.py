@@ -322,7 +322,7 @@ def format_verdict(pairs: list[PairVerdict], reference: str, seeds_note: str, wi
     heads = [h for _, h, _ in DECIDING]
     pw = max(len(ref_name), max(len(_label_of(p)) for p in pairs))
     sw = max(8, max(len(p.scenario) for p in pairs))
-    rw = 9
+    rw = 8
     cw = 10
     head = f"{'scenario':<{sw}} {'policy':<{pw}} {'role':<{rw}} " + "".join(f"{h:>{cw}}" for h in heads) + "  verdict"
     lines += ["", head[:width], "-" * min(width, len(head))]
