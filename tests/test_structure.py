@@ -13,7 +13,7 @@ MAX_POSITIONAL = 10
 
 #: Files still allowed more positional parameters (being rewritten elsewhere; empty this list once
 #: they follow the rule). chained_env/ is checked without exceptions.
-POSITIONAL_EXEMPT = ["baselines/fixed_time.py"]  # fixed_time_law (22): wt16b rewrites it on records
+POSITIONAL_EXEMPT: list[str] = []  # (files allowed more than MAX_POSITIONAL; none since issue 16)
 
 
 def _functions(path: Path):
