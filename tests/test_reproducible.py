@@ -23,7 +23,7 @@ from train.evaluate import benchmark_T, rollout_group
 REPO = Path(__file__).resolve().parent.parent
 COMMITTED = REPO / "docs/results/compare_quick.json"
 SUBSET_SCENARIOS = ("nominal", "dt_5e-2")
-SUBSET_POLICIES = ("implicit", "fixed_time", "models/sac_residual_s0", "models/ppo_direct_s0")
+SUBSET_POLICIES = ("implicit", "fixed_time", "models/sac_residual_v3_s0", "models/dagger_direct_s0")  # (one member of each seed group)
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +81,8 @@ def _block(path: Path, tag: str) -> str:
 def test_readme_and_docs_show_the_committed_numbers(committed):
     names = [p["name"] for p in committed["policies"]]
     roles = {p["name"]: p["role"] for p in committed["policies"]}
+    groups = {p["name"]: p["members"] for p in committed["policies"] if p.get("members")}
+    roles |= {m: roles[g] for g, members in groups.items() for m in members}
     scen = [s["name"] for s in committed["suite"]["scenarios"]]
     table = compare.markdown_table(_summary(committed), names, scen, roles)
     from train.report import compute_verdicts
@@ -92,7 +94,7 @@ def test_readme_and_docs_show_the_committed_numbers(committed):
             self.metrics = {k: _num(v) for k, v in r.items()}
             self.u_max = (r["u_max1"], r["u_max2"])
 
-    ref, pairs = compute_verdicts([_Ep(r) for r in committed["episodes"]], names, roles, scen, 2000)
+    ref, pairs = compute_verdicts([_Ep(r) for r in committed["episodes"]], names, roles, scen, 2000, groups=groups)
     verdict = verdict_markdown(pairs, ref)
     for doc in (REPO / "README.md", REPO / "docs/comparison.md"):
         assert table in _block(doc, "compare-table"), doc
