@@ -122,6 +122,25 @@ def _params(env: gym.Env):
     return base
 
 
+
+def _residual_settings(wrapper, base_policy, scale, *, append_base_action, t_off, t_fade) -> None:
+    """Validate a residual wrapper's settings (scalar and vector alike) and set them on ``wrapper``."""
+    if not (hasattr(base_policy, "control") or hasattr(base_policy, "predict")):
+        raise TypeError(f"`base_policy` must have control() or predict(), got {type(base_policy).__name__}")
+    sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), (2,))
+    if sc.shape != (2,) or not np.all(np.isfinite(sc)) or np.any(sc < 0):
+        raise ValueError(f"`scale` must be a number or 2 numbers, finite and >= 0, got {scale!r}")
+    if t_off is not None and not (np.isfinite(t_off) and t_off >= 0):
+        raise ValueError(f"`t_off` must be None or a finite time >= 0 s, got {t_off!r}")
+    if not (np.isfinite(t_fade) and t_fade >= 0):
+        raise ValueError(f"`t_fade` must be a finite duration >= 0 s, got {t_fade!r}")
+    wrapper.base_policy = base_policy
+    wrapper.scale = sc.copy()
+    wrapper.append_base_action = bool(append_base_action)
+    wrapper.t_off = None if t_off is None else float(t_off)
+    wrapper.t_fade = float(t_fade)
+
+
 class ResidualAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Residual control on top of a base policy: ``u = clip(u_base(obs) + g(t) * scale * a, +-u_max)``.
 
@@ -163,20 +182,7 @@ class ResidualAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
             t_fade=t_fade,
         )
         gym.Wrapper.__init__(self, env)
-        if not (hasattr(base_policy, "control") or hasattr(base_policy, "predict")):
-            raise TypeError(f"`base_policy` must have control() or predict(), got {type(base_policy).__name__}")
-        sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), (2,))
-        if sc.shape != (2,) or not np.all(np.isfinite(sc)) or np.any(sc < 0):
-            raise ValueError(f"`scale` must be a number or 2 numbers, finite and >= 0, got {scale!r}")
-        if t_off is not None and not (np.isfinite(t_off) and t_off >= 0):
-            raise ValueError(f"`t_off` must be None or a finite time >= 0 s, got {t_off!r}")
-        if not (np.isfinite(t_fade) and t_fade >= 0):
-            raise ValueError(f"`t_fade` must be a finite duration >= 0 s, got {t_fade!r}")
-        self.base_policy = base_policy
-        self.scale = sc.copy()
-        self.append_base_action = bool(append_base_action)
-        self.t_off = None if t_off is None else float(t_off)
-        self.t_fade = float(t_fade)
+        _residual_settings(self, base_policy, scale, append_base_action=append_base_action, t_off=t_off, t_fade=t_fade)
         self.u_max = np.asarray(_params(env).u_max, dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         if self.append_base_action:
@@ -328,20 +334,7 @@ class VectorResidualAction(gym.vector.VectorWrapper):
     ):
         super().__init__(env)
         _same_step(env)
-        if not (hasattr(base_policy, "control") or hasattr(base_policy, "predict")):
-            raise TypeError(f"`base_policy` must have control() or predict(), got {type(base_policy).__name__}")
-        sc = np.broadcast_to(np.asarray(scale, dtype=np.float64), (2,))
-        if sc.shape != (2,) or not np.all(np.isfinite(sc)) or np.any(sc < 0):
-            raise ValueError(f"`scale` must be a number or 2 numbers, finite and >= 0, got {scale!r}")
-        if t_off is not None and not (np.isfinite(t_off) and t_off >= 0):
-            raise ValueError(f"`t_off` must be None or a finite time >= 0 s, got {t_off!r}")
-        if not (np.isfinite(t_fade) and t_fade >= 0):
-            raise ValueError(f"`t_fade` must be a finite duration >= 0 s, got {t_fade!r}")
-        self.base_policy = base_policy
-        self.scale = sc.copy()
-        self.append_base_action = bool(append_base_action)
-        self.t_off = None if t_off is None else float(t_off)
-        self.t_fade = float(t_fade)
+        _residual_settings(self, base_policy, scale, append_base_action=append_base_action, t_off=t_off, t_fade=t_fade)
         self.u_max = np.asarray(env.unwrapped.u_max, dtype=np.float64)
         n = self.num_envs
         self.single_action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
