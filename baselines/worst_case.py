@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from chained_env.disturbances import INBOUND_FAMILIES, INBOUND_PARAMS, InBoundDisturbance, _family_selector
+from chained_env.disturbances import INBOUND_FAMILIES, INBOUND_PARAMS, InBoundDisturbance, family_selector
 
 __all__ = ["Candidate", "episode_cost", "evaluate_params", "main", "report", "search_family"]
 
@@ -72,7 +72,7 @@ def _unit_to_params(family: str, x: np.ndarray) -> np.ndarray:
     k = FREE[family]
     m = x.shape[0]
     u = np.full((m, 2, INBOUND_PARAMS), 0.5)
-    u[:, :, 0] = _family_selector(family)
+    u[:, :, 0] = family_selector(family)
     u[:, :, 1 : 1 + k] = np.clip(x.reshape(m, 2, k), 0.0, 1.0)
     return u
 

@@ -660,7 +660,7 @@ DISTURBANCES.update(
         "sines_other": other_sines_disturbance,
     }
 )
-__all__ += ["ScaledDisturbance", "SquareWave", "Chirp", "OrnsteinUhlenbeck", "other_sines_disturbance"]
+__all__ += ["family_selector", "ScaledDisturbance", "SquareWave", "Chirp", "OrnsteinUhlenbeck", "other_sines_disturbance"]
 
 
 # -- In-bound families, parametrised for the worst-case search (baselines.worst_case) ---------------
@@ -688,7 +688,7 @@ def _inbound_unit(u: np.ndarray, t: np.ndarray) -> np.ndarray:
     return np.select([kind == 0, kind == 1, kind == 2, kind == 3], [const, step, sines, bang], drift)
 
 
-def _family_selector(family: str) -> float:
+def family_selector(family: str) -> float:
     """The selector value (first parameter) of a named family: the middle of its interval."""
     return (INBOUND_FAMILIES.index(family) + 0.5) / len(INBOUND_FAMILIES)
 
@@ -746,7 +746,7 @@ class InBoundDisturbance(Disturbance):
     def _draw(self, rng) -> np.ndarray:
         u = rng.random((2, INBOUND_PARAMS))
         if self.family is not None:
-            u[:, 0] = _family_selector(self.family)
+            u[:, 0] = family_selector(self.family)
         return u
 
     def realize(self, rng, batch_shape=()):

@@ -93,13 +93,12 @@ def test_no_import_circles_in_chained_env():
 
 def test_baselines_use_only_the_public_jit_module():
     """Baselines compile through the public chained_env.jit: no private modules of chained_env
-    (``_fused``, ``_rng``), nothing private of its JIT and model modules."""
-    toolkit = {"chained_env.jit", "chained_env.model", "chained_env.core", "chained_env"}
+    (``_fused``, ``_rng``), and no private name of any of its modules."""
     bad = []
     for path in sorted((ROOT / "baselines").glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("chained_env"):
-                private = [a.name for a in node.names if a.name.startswith("_") and node.module in toolkit]
+                private = [a.name for a in node.names if a.name.startswith("_")]
                 if private or any(part.startswith("_") for part in node.module.split(".")):
                     bad.append(f"{path.name}: from {node.module} import {private or '...'}")
     assert not bad, bad
