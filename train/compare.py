@@ -129,7 +129,8 @@ class Args:
     scenarios: tuple[str, ...] = ()
     """Scenario names (default: all of the suite, or the quick subset with --quick)."""
     policies: tuple[str, ...] = ()
-    """Policy names or model paths (default: the experts and every model folder under models/)."""
+    """Policy names or model paths (default: the experts and every model folder under models/, each family of
+    training seeds <base>_s<k> as one row; with --quick only the five-seed families sac_residual_v3 and dagger_direct)."""
     seeds: int = 0
     """Episodes per scenario: its first N seeds (0: 3 with --quick, else all 10; deterministic scenarios run 1)."""
     out: str = ""
