@@ -250,6 +250,12 @@ class FixedTimeBase(ChainedPolicy):
         """Settling time bound ``2 Ts`` in s (eq. 15): the paper's 'T = 4.5 s' does not follow from it."""
         return 2.0 * self._Ts
 
+    def _compiled_batch(self, obs) -> bool:
+        """Whether ``predict`` takes the compiled row loop for ``obs`` (a float32/64 array of one or
+        more observations on the numba backend; anything else is validated and converted by the base class)."""
+        return (self.backend == "numba" and type(obs) is np.ndarray and obs.ndim in (1, 2)
+                and obs.shape[-1] >= OBS_DIM and obs.dtype in (np.float32, np.float64))
+
     @classmethod
     def _from_facts(cls, facts: EnvFacts) -> dict[str, Any]:
         return bounded_facts(facts)
@@ -326,10 +332,7 @@ class FixedTimeExpert(FixedTimeBase):
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation
-        if (
-            self.backend == "numba" and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM
-            and obs.dtype in (np.float32, np.float64)  # (other dtypes: validated and converted by the base class)
-        ):
+        if self._compiled_batch(obs):
             batch = obs.reshape(-1, obs.shape[-1])
             _, a = self._rows(batch)  # the law and the clip in one pass
             check_actions_finite(a, obs)

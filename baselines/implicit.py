@@ -65,7 +65,7 @@ from chained_env.jit import AVAILABLE, compiled, jitable, resolve_backend
 from chained_env.references import Reference
 
 from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation
-from .policy import OBS_DIM, EnvFacts, check_actions_finite, check_episode_start, unpack_obs
+from .policy import EnvFacts, check_actions_finite, check_episode_start, unpack_obs
 
 __all__ = [
     "DEFAULT_FIRST_STAGE", "FIRST_STAGES", "KALMAN_FIELDS", "LEGACY_OPTIONS", "MEMORY_FIELDS", "OBSERVERS",
@@ -1057,10 +1057,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation
-        if (
-            self.backend == "numba" and type(obs) is np.ndarray and obs.ndim in (1, 2) and obs.shape[-1] >= OBS_DIM
-            and obs.dtype in (np.float32, np.float64)  # (other dtypes: validated and converted by the base class)
-        ):
+        if self._compiled_batch(obs):
             batch = obs.reshape(-1, obs.shape[-1])
             start = check_episode_start(episode_start, batch.shape[0])
             _, new, a = self._run(batch, state, start)

@@ -229,6 +229,12 @@ def t_off_value(args: Args, base) -> float | None:
     return float(args.residual_t_off)
 
 
+def residual_kwargs(args: Args, base) -> dict[str, Any]:
+    """The residual wrapper's settings from ``args`` (the scalar and the vector wrapper take the same)."""
+    return {"scale": args.residual_scale, "append_base_action": args.append_base_action,
+            "t_off": t_off_value(args, base), "t_fade": args.residual_t_fade}
+
+
 def base_name(args: Args) -> str:
     from train.policies import default_base_policy
 
@@ -248,14 +254,7 @@ def make_env(args: Args, seed: int):
         env = gym.make(args.env_id, **env_kwargs(args))
         if args.mode == "residual":
             base = make_base_policy(base_name(args), env)
-            env = ResidualAction(
-                env,
-                base,
-                scale=args.residual_scale,
-                append_base_action=args.append_base_action,
-                t_off=t_off_value(args, base),
-                t_fade=args.residual_t_fade,
-            )
+            env = ResidualAction(env, base, **residual_kwargs(args, base))
         if args.action_power != 1.0:
             env = PowerAction(env, args.action_power)
         if args.obs_wrapper == "multiscale":
@@ -294,14 +293,7 @@ def make_native_vec_env(args: Args, n_envs: int):
     venv = ChainedTrackingVectorEnv(n_envs, autoreset_mode="SameStep", backend=args.env_backend, **env_kwargs(args))
     if args.mode == "residual":
         base = make_base_policy(base_name(args), venv)
-        venv = VectorResidualAction(
-            venv,
-            base,
-            scale=args.residual_scale,
-            append_base_action=args.append_base_action,
-            t_off=t_off_value(args, base),
-            t_fade=args.residual_t_fade,
-        )
+        venv = VectorResidualAction(venv, base, **residual_kwargs(args, base))
     if args.obs_wrapper == "multiscale":
         venv = VectorMultiScaleObservation(venv)
     sb3_env = GymnasiumVecEnvToSB3(venv)
