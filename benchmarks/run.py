@@ -28,7 +28,9 @@ minutes, with the numpy and implicit closed loops the slowest).
    allocations (tracemalloc) over many steps, to show that nothing grows per step.
 6. Start-up: fresh processes, from before ``import gymnasium`` to the return of the first step of a
    scalar env (``gym.make``) and, separately, of a vector env: with the on-disk cache warm (median
-   of three) and cold (an empty ``NUMBA_CACHE_DIR``: the compilation, once per machine).
+   of three) and cold (an empty ``NUMBA_CACHE_DIR``: the compilation, once per machine); and, as
+   the floor in the same run, a fresh process that makes the same imports and calls one trivial
+   cached numba function (:func:`numba_floor_seconds`).
 
 Sections 1-3 run each case with the default backend (numba when installed) and with
 ``backend="numpy"``, so the table shows what the compiled paths earn.
@@ -269,6 +271,43 @@ print(json.dumps({"first_step_s": time.perf_counter() - t0}))
 """
 
 
+_FLOOR_CHILD = r"""
+import time
+t0 = time.perf_counter()
+import json, sys
+import numpy as np
+import gymnasium as gym
+sys.path.insert(0, sys.argv[1])
+import floor_kernel  # one trivial cached numba function: `import numba` + numba's target set-up + a cache load
+floor_kernel.one(1.0)
+print(json.dumps({"first_step_s": time.perf_counter() - t0}))
+"""
+
+_FLOOR_KERNEL = "import numba\n\n@numba.njit(cache=True)\ndef one(x):\n    return x + 1.0\n"
+
+
+def numba_floor_seconds(repeats: int = 3) -> float | None:
+    """Seconds from a fresh process's start to the return of ONE trivial cached numba function
+    (after ``import gymnasium``, as the env's start-up is timed): what any cached numba code costs
+    to start in this environment, before any of chained-env's own work (median of ``repeats``
+    warm runs). With SciPy installed, numba's target set-up imports ``scipy.linalg``
+    (``numba.np.arraymath`` checks for BLAS), about 0.4 s of it."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        with open(os.path.join(d, "floor_kernel.py"), "w") as f:
+            f.write(_FLOOR_KERNEL)
+        runs = []
+        for _ in range(repeats + 1):  # the first run fills the cache
+            try:
+                out = subprocess.run([sys.executable, "-c", _FLOOR_CHILD, d], capture_output=True, text=True, check=True,
+                                     env=dict(os.environ, NUMBA_CACHE_DIR=os.path.join(d, "cache")), cwd=ROOT)
+            except subprocess.CalledProcessError:  # numba not installed
+                return None
+            runs.append(json.loads(out.stdout.strip().splitlines()[-1])["first_step_s"])
+    return float(np.median(runs[1:]))
+
+
 def first_step_seconds(kind: str, backend: str = "numba", cache_dir: str | None = None) -> float | None:
     """Seconds from a fresh process's start (before ``import gymnasium``) to its first ``kind``
     (``"scalar"`` or ``"vector"``) step's return; ``cache_dir``: numba's cache there (empty: cold)."""
@@ -295,6 +334,9 @@ def bench_first_step(res: Results, cold: bool = True, repeats: int = 3) -> None:
                 entry["cold_s"] = first_step_seconds(kind, cache_dir=d)
         entry["numpy_s"] = first_step_seconds(kind, backend="numpy")
         res.memory[f"first {kind} step"] = entry
+    floor = numba_floor_seconds(repeats)
+    if floor is not None:
+        res.memory["numba floor"] = {"warm_median_s": floor}
 
 
 def bench_accuracy(res: Results, n: int) -> None:
@@ -470,6 +512,11 @@ def to_markdown(res: Results, argv: list[str]) -> str:
                     f"- {k} of a fresh process (from before `import gymnasium` to the step's return): warm cache "
                     f"{v['warm_median_s']:.2f} s (median; {v['warm_min_s']:.2f}-{v['warm_max_s']:.2f}){cold}{numpy_s}."
                 )
+            elif k == "numba floor":
+                lines.append(
+                    f"- numba's own start-up floor: a fresh process, the same imports, then ONE trivial cached numba "
+                    f"function: {v['warm_median_s']:.2f} s (median). No cached numba code starts faster here."
+                )
             elif not k.startswith("rss"):
                 lines.append(
                     f"- {k}, {v['steps']} steps under tracemalloc: live traced allocations between "
@@ -536,6 +583,12 @@ def summary_markdown(res: Results, sizes) -> str:
             f"| start-up: a fresh process to its first vector / scalar step, warm cache{cold} "
             f"| {fv['warm_median_s']:.2f} s / {fsc['warm_median_s']:.2f} s | {numpy_s} |"
         )
+        floor = res.memory.get("numba floor")
+        if floor:
+            lines.append(
+                "| start-up floor: a fresh process to the return of one trivial cached numba function "
+                f"(same imports; numba's own start) | {floor['warm_median_s']:.2f} s | |"
+            )
     return "\n".join(lines) + "\n"
 
 

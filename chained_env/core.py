@@ -428,7 +428,7 @@ class TrackingCore:
         if numba_wanted and self.tabulated and self._noise is None and model.step_envs is not None:
             self._kernel = model.step_envs
             self._rec = consts_record(self.consts, static=p.substeps * max(self.consts.ns, 1) <= _MAX_UNROLL)
-            self._Tg = np.empty((p.substeps, self.consts.C, n))  # the kernel's scratch (each env's table rows)
+            self._Tg = np.empty((p.substeps + 1, self.consts.C, n))  # the kernel's scratch (each env's table rows)
             self._ones = np.ones(n, dtype=np.uint8)
             self._zeros_u8 = np.zeros(n, dtype=np.uint8)
             self._zero_actions = np.zeros(2 * n)

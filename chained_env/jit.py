@@ -25,7 +25,7 @@ import numpy as np
 
 __all__ = [
     "AVAILABLE", "BACKENDS", "compiled", "compile_with", "inline_jit", "jitable", "noalias_options", "resolve_backend", "sources_stamp",
-    "where",
+    "static_tuple", "where",
 ]
 
 BACKENDS = ("auto", "numba", "numpy")
@@ -167,6 +167,27 @@ if numba is not None:  # pragma: no cover - exercised when numba is installed
     @_overload(where)
     def _where_scalar(cond, a, b):
         return lambda cond, a, b: a if cond else b
+
+
+def static_tuple(a):
+    """The entries of a 1-d array as a tuple. In compiled code, for a record's array field (whose
+    length is part of its type), a tuple of that length: loop-invariant values in registers, not
+    loads inside a loop (which LLVM must assume a store in the loop may change, and which stop the
+    loop from vectorising), and a length that is a compile-time constant."""
+    return tuple(a.tolist()) if isinstance(a, np.ndarray) else tuple(a)
+
+
+if numba is not None:  # pragma: no cover - exercised when numba is installed
+    from numba.core import types as _types
+
+    @_overload(static_tuple)
+    def _static_tuple_nested(a):
+        if isinstance(a, _types.NestedArray) and a.ndim == 1:
+            items = "".join(f"a[{i}], " for i in range(a.shape[0]))
+            scope: dict = {}
+            exec(f"def f(a):\n    return ({items})\n", scope)
+            return scope["f"]
+        return None
 
 
 _NOALIAS = []

@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .jit import AVAILABLE, compiled, jitable, noalias_options, where
+from .jit import AVAILABLE, compiled, jitable, noalias_options, static_tuple, where
 
 __all__ = [
     "Consts", "State", "Out", "EnvOut", "OUT_ROWS", "env_step", "advance", "finish", "zoh_update", "step_rows",
@@ -109,6 +109,24 @@ def consts_record(c: Consts, static: bool):
     for name, v in zip(Consts._fields, values):
         rec[name][0] = v
     return rec
+
+
+_TUPLE_FIELDS = ("u_max", "scales", "w_e", "tag_S", "tag_ns", "tag_mode")
+
+
+def _make_unpack():
+    """``unpack_consts(r)``: the :class:`Consts` of a compiled record (one element of
+    :func:`consts_record`) as a record of scalars and fixed-length tuples, built once before a
+    compiled loop (its fields are then values, not loads from memory inside the loop)."""
+    args = ", ".join(f"static_tuple(r.{f})" if f in _TUPLE_FIELDS else f"r.{f}" for f in Consts._fields)
+    scope = {"Consts": Consts, "static_tuple": static_tuple}
+    exec(f"def unpack_consts(r):\n    return Consts({args})\n", scope)
+    fn = scope["unpack_consts"]
+    fn.__doc__ = _make_unpack.__doc__.split("``: ", 1)[1]
+    return jitable(fn)
+
+
+unpack_consts = _make_unpack()
 
 
 class State(NamedTuple):
@@ -465,7 +483,7 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
 
     ``cst``: the :func:`consts_record`; ``block, ints``: the :class:`State` blocks (written in
     place); ``action (2 n)`` float64, env-major; ``active (n)`` uint8 (0: held); ``f, obs, flags``:
-    the :class:`Out` blocks; ``Tg (S, C, n)`` scratch. Returns ``(bad_actions, ended, k_max,
+    the :class:`Out` blocks; ``Tg (S + 1, C, n)`` scratch (the gathered table rows, then row ``S``: ``x_ref`` at the new step count, so that the arithmetic loop reads no array it writes). Returns ``(bad_actions, ended, k_max,
     n_done)``; with ``bad_actions`` (non-finite entries) nothing is written. ``ints[1, :n_done]``
     are the envs whose episode ended.
 
@@ -474,7 +492,7 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     in it is a two-way one (selects, not branches); with the counts static in ``cst``'s type
     (:func:`consts_record`) its inner loops unroll away. Lanes do the same IEEE operations.
     """
-    c = cst[0]
+    c = unpack_consts(cst[0])
     n = block.shape[1]
     mode, S, ns = _counts(c)
     C = 9 if mode == 0 else 4 * ns
@@ -494,35 +512,38 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
                 Tg[s, ch, i] = tabs[base + ch]
         rb = off_R + kn * 9
         for m in range(4):
-            f[OUT_XREF + m, i] = tabs[rb + m]
+            Tg[S, m, i] = f[OUT_XREF + m, i] = tabs[rb + m]
         for m in range(5):
             obs[4 + m, i] = tabs[rb + 4 + m]
         f[OUT_T, i] = kn * dt
         ints[0, i] = kn
         k_max = max(k_max, kn)
     ended = 0
-    for i in range(np.uint64(n)):  # the arithmetic (unsigned index: no wraparound to analyse)
-        x = (block[0, i], block[1, i], block[2, i], block[3, i])
-        ap = (block[4, i], block[5, i])
-        xr = (f[OUT_XREF, i], f[OUT_XREF + 1, i], f[OUT_XREF + 2, i], f[OUT_XREF + 3, i])
-        act = ((action[2 * i], action[2 * i + 1]), ap)
-        res = env_step(c, tabs, Tg, block, (i, i), x, act, (xr, ints[0, i]), active[i] != 0, NO_NOISE)
-        for j in range(4):
-            block[j, i] = res.x[j]
-            f[OUT_X + j, i] = res.x[j]
-            f[OUT_E + j, i] = res.e[j]
-            obs[j, i] = res.obs_e[j]
-        for j in range(2):
-            block[4 + j, i] = res.a_prev[j]
-            f[OUT_U + j, i] = res.u[j]
-            f[OUT_D + j, i] = res.d[j]
-        f[OUT_REWARD, i] = res.reward
-        flags[0, i] = res.terminated
-        flags[1, i] = res.truncated
-        flags[2, i] = res.why
-        ended += res.terminated
+    for v in range(np.uint64(n)):  # the arithmetic (unsigned index: no wraparound to analyse)
+        x = (block[0, v], block[1, v], block[2, v], block[3, v])
+        ap = (block[4, v], block[5, v])
+        xr = (Tg[S, 0, v], Tg[S, 1, v], Tg[S, 2, v], Tg[S, 3, v])
+        act = ((action[2 * v], action[2 * v + 1]), ap)
+        res = env_step(c, tabs, Tg, block, (v, v), x, act, (xr, ints[0, v]), active[v] != 0, NO_NOISE)
+        # (each tuple entry by a constant index: a loop index into a tuple compiles to a switch,
+        # which stops the loop over envs from vectorising)
+        x1, x2, x3, x4 = res.x
+        block[0, v], block[1, v], block[2, v], block[3, v] = x1, x2, x3, x4
+        f[OUT_X, v], f[OUT_X + 1, v], f[OUT_X + 2, v], f[OUT_X + 3, v] = x1, x2, x3, x4
+        e1, e2, e3, e4 = res.e
+        f[OUT_E, v], f[OUT_E + 1, v], f[OUT_E + 2, v], f[OUT_E + 3, v] = e1, e2, e3, e4
+        o1, o2, o3, o4 = res.obs_e
+        obs[0, v], obs[1, v], obs[2, v], obs[3, v] = o1, o2, o3, o4
+        block[4, v], block[5, v] = res.a_prev
+        f[OUT_U, v], f[OUT_U + 1, v] = res.u
+        f[OUT_D, v], f[OUT_D + 1, v] = res.d
+        f[OUT_REWARD, v] = res.reward
+        flags[0, v] = res.terminated
+        flags[1, v] = res.truncated
+        flags[2, v] = res.why
     n_done = 0
     for i in range(n):  # the envs whose episode ended, in order
+        ended += flags[0, i]
         if flags[0, i] | flags[1, i]:
             ints[1, n_done] = i
             n_done += 1
