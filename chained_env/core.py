@@ -348,7 +348,7 @@ class _Recycler:
 
     @staticmethod
     def _refs(owners) -> tuple[int, ...]:
-        return tuple(sys.getrefcount(a) for a in owners)
+        return tuple(map(sys.getrefcount, owners))
 
     def take(self):
         for item, owners, base in self._items:
@@ -382,6 +382,7 @@ class TrackingCore:
             raise ValueError(f"`batch_shape` must be () or (n,) with n >= 1, got {batch_shape!r}")
         numba_wanted = resolve_backend(backend) == "numba"  # (validates the argument)
         self._single = self.batch_shape == ()
+        self._action_shape = self.batch_shape + (2,)
         self._n = n = 1 if self._single else self.batch_shape[0]
         self.reference = make_reference(p.reference)
         self.reference.check_feasible(p.horizon + p.dt, p.x2_ref_min)
@@ -428,7 +429,7 @@ class TrackingCore:
         if numba_wanted and self.tabulated and self._noise is None and model.step_envs is not None:
             self._kernel = model.step_envs
             self._rec = consts_record(self.consts, static=p.substeps * max(self.consts.ns, 1) <= _MAX_UNROLL)
-            self._Tg = np.empty((p.substeps + 1, self.consts.C, n))  # the kernel's scratch (each env's table rows)
+            self._Tg = np.empty((p.substeps, self.consts.C, n))  # the kernel's scratch (each env's table rows)
             self._ones = np.ones(n, dtype=np.uint8)
             self._zeros_u8 = np.zeros(n, dtype=np.uint8)
             self._zero_actions = np.zeros(2 * n)
@@ -770,12 +771,10 @@ class TrackingCore:
         """The returned ``obs, reward, terminated, truncated, info`` (new views of ``out``'s blocks)."""
         f, flags = out.f, out.flags
         if self._single:
-            why = int(flags[2, 0])
-            info = {
-                "t": float(f[OUT_T, 0]), "x": f[1:5, 0], "x_ref": f[5:9, 0], "e": f[9:13, 0], "u": f[13:15, 0],
-                "d": f[15:17, 0], "termination_reason": _REASONS[why],
-            }
-            return out.obs[:, 0], float(f[OUT_REWARD, 0]), bool(flags[0, 0]), bool(flags[1, 0]), info
+            obs, x, x_ref, e, u, d = out.single
+            term, trunc, why = flags.ravel().tolist()
+            info = {"t": f.item(OUT_T), "x": x, "x_ref": x_ref, "e": e, "u": u, "d": d, "termination_reason": REASONS[why]}
+            return obs, f.item(OUT_REWARD), term != 0, trunc != 0, info
         reason = self._reason_array(out, self.done_rows)
         info = {
             "t": f[OUT_T], "x": f[1:5].T, "x_ref": f[5:9].T, "e": f[9:13].T, "u": f[13:15].T, "d": f[15:17].T,
@@ -817,14 +816,11 @@ class TrackingCore:
             self.done_rows = np.flatnonzero(out.flags[0] | out.flags[1])
         return self._outputs(out, len(self.done_rows))
 
-    @property
-    def _action_shape(self) -> tuple[int, ...]:
-        return self.batch_shape + (2,)
 
 
 def _out_and_owners(n: int):
     out = Out.empty(n)
-    return out, (out.f, out.obs, out.flags)
+    return out, (out.f, out.obs, out.flags, *out.single)  # (a caller may hold any of the views)
 
 
 def _reason_and_owner(n: int):

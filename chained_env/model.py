@@ -172,16 +172,21 @@ class Out(NamedTuple):
     terminated: np.ndarray  # bool views of flags[0], flags[1]
     truncated: np.ndarray
     why: np.ndarray  # reason codes (REASONS)
+    single: tuple = ()  # n = 1: the one env's 1-d views (obs, x, x_ref, e, u, d), made once
 
     @classmethod
     def empty(cls, n: int) -> Out:
         f = np.empty((OUT_ROWS, n))
         obs = np.empty((9, n), dtype=np.float32)
         flags = np.empty((3, n), dtype=np.uint8)
+        single = ()
+        if n == 1:
+            single = (obs[:, 0], f[OUT_X:OUT_X + 4, 0], f[OUT_XREF:OUT_XREF + 4, 0], f[OUT_E:OUT_E + 4, 0],
+                      f[OUT_U:OUT_U + 2, 0], f[OUT_D:OUT_D + 2, 0])
         return cls(
             f, obs, flags, f[OUT_T], f[OUT_X:OUT_X + 4], f[OUT_XREF:OUT_XREF + 4], f[OUT_E:OUT_E + 4],
             f[OUT_U:OUT_U + 2], f[OUT_D:OUT_D + 2], f[OUT_REWARD], flags[0].view(np.bool_), flags[1].view(np.bool_),
-            flags[2],
+            flags[2], single,
         )
 
 
@@ -478,19 +483,58 @@ def step_rows(c: Consts, tabs: np.ndarray, st: State, A: np.ndarray, active, out
 
 
 # -- executor 2: numba, one loop over the envs --------------------------------------------------------
+def _arith_py(c, tabs, Tg, block, inputs, rows):
+    """The arithmetic loop of :func:`_step_envs_py`: :func:`env_step` for every env.
+
+    ``inputs = (x_ref rows (4), k, action, active)`` are only read, as are ``Tg`` (the gathered
+    tables) and ``block`` (for the sum-of-sines coefficient rows, from 6); ``rows`` holds, each as
+    its own 1-d array, every row written (or read and written): ``x (4), a_prev (2)`` of the state,
+    then the outputs ``x, e, obs_e (4 each), u, d (2 each)``, reward, terminated, truncated, reason.
+
+    Why a function of its own: compiled with every array argument marked ``noalias``, separate row
+    arrays tell LLVM that no row overlaps another (rows of one 2-d block would need a run-time
+    overlap check for every pair, more than LLVM's limit: the loop stayed scalar), and without
+    reference counting (``_nrt=False``; nothing here allocates), no call to NRT is left in the loop
+    for the vectoriser to give up on. The loop then runs 4 envs per AVX2 instruction.
+    """
+    X1, X2, X3, X4, A1, A2, FX1, FX2, FX3, FX4, E1, E2, E3, E4, O1, O2, O3, O4, U1, U2, D1, D2, R, TE, TR, WH = rows
+    (R1, R2, R3, R4), k, action, active = inputs
+    for v in range(np.uint64(k.shape[0])):  # (unsigned index: no wraparound to analyse)
+        x = (X1[v], X2[v], X3[v], X4[v])
+        act = ((action[2 * v], action[2 * v + 1]), (A1[v], A2[v]))
+        res = env_step(c, tabs, Tg, block, (v, v), x, act, ((R1[v], R2[v], R3[v], R4[v]), k[v]), active[v] != 0, NO_NOISE)
+        # (tuple entries by constant indices: a loop index into a tuple compiles to a switch)
+        x1, x2, x3, x4 = res.x
+        X1[v], X2[v], X3[v], X4[v] = x1, x2, x3, x4
+        FX1[v], FX2[v], FX3[v], FX4[v] = x1, x2, x3, x4
+        E1[v], E2[v], E3[v], E4[v] = res.e
+        O1[v], O2[v], O3[v], O4[v] = res.obs_e
+        A1[v], A2[v] = res.a_prev
+        U1[v], U2[v] = res.u
+        D1[v], D2[v] = res.d
+        R[v] = res.reward
+        TE[v] = res.terminated
+        TR[v] = res.truncated
+        WH[v] = res.why
+
+
 def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     """The compiled executor: one step of every env (callable as plain Python for debugging).
 
     ``cst``: the :func:`consts_record`; ``block, ints``: the :class:`State` blocks (written in
     place); ``action (2 n)`` float64, env-major; ``active (n)`` uint8 (0: held); ``f, obs, flags``:
-    the :class:`Out` blocks; ``Tg (S + 1, C, n)`` scratch (the gathered table rows, then row ``S``: ``x_ref`` at the new step count, so that the arithmetic loop reads no array it writes). Returns ``(bad_actions, ended, k_max,
+    the :class:`Out` blocks; ``Tg (S, C, n)`` scratch. Returns ``(bad_actions, ended, k_max,
     n_done)``; with ``bad_actions`` (non-finite entries) nothing is written. ``ints[1, :n_done]``
     are the envs whose episode ended.
 
-    Shaped for LLVM's loop vectoriser: the gathers at each env's own step count run in a loop of
-    their own; the arithmetic loop reads and writes only rows indexed by the env and every choice
-    in it is a two-way one (selects, not branches); with the counts static in ``cst``'s type
-    (:func:`consts_record`) its inner loops unroll away. Lanes do the same IEEE operations.
+    Shaped for LLVM's loop vectoriser: the constants are unpacked into values first
+    (:func:`unpack_consts`); the gathers at each env's own step count run in a loop of their own;
+    the arithmetic loop (:func:`_arith_py`, a function of its own for its ``noalias`` row
+    arguments) reads and writes only entries indexed by the env, and every choice in it is a
+    two-way one (selects, not branches); with the counts static in ``cst``'s type
+    (:func:`consts_record`) its inner loops unroll away. Lanes do the same IEEE operations, so the
+    numbers equal the numpy executor's bitwise. Compiled without reference counting
+    (``_nrt=False``): it only indexes and slices the arrays it is given.
     """
     c = unpack_consts(cst[0])
     n = block.shape[1]
@@ -512,35 +556,21 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
                 Tg[s, ch, i] = tabs[base + ch]
         rb = off_R + kn * 9
         for m in range(4):
-            Tg[S, m, i] = f[OUT_XREF + m, i] = tabs[rb + m]
+            f[OUT_XREF + m, i] = tabs[rb + m]
         for m in range(5):
             obs[4 + m, i] = tabs[rb + 4 + m]
         f[OUT_T, i] = kn * dt
         ints[0, i] = kn
         k_max = max(k_max, kn)
     ended = 0
-    for v in range(np.uint64(n)):  # the arithmetic (unsigned index: no wraparound to analyse)
-        x = (block[0, v], block[1, v], block[2, v], block[3, v])
-        ap = (block[4, v], block[5, v])
-        xr = (Tg[S, 0, v], Tg[S, 1, v], Tg[S, 2, v], Tg[S, 3, v])
-        act = ((action[2 * v], action[2 * v + 1]), ap)
-        res = env_step(c, tabs, Tg, block, (v, v), x, act, (xr, ints[0, v]), active[v] != 0, NO_NOISE)
-        # (each tuple entry by a constant index: a loop index into a tuple compiles to a switch,
-        # which stops the loop over envs from vectorising)
-        x1, x2, x3, x4 = res.x
-        block[0, v], block[1, v], block[2, v], block[3, v] = x1, x2, x3, x4
-        f[OUT_X, v], f[OUT_X + 1, v], f[OUT_X + 2, v], f[OUT_X + 3, v] = x1, x2, x3, x4
-        e1, e2, e3, e4 = res.e
-        f[OUT_E, v], f[OUT_E + 1, v], f[OUT_E + 2, v], f[OUT_E + 3, v] = e1, e2, e3, e4
-        o1, o2, o3, o4 = res.obs_e
-        obs[0, v], obs[1, v], obs[2, v], obs[3, v] = o1, o2, o3, o4
-        block[4, v], block[5, v] = res.a_prev
-        f[OUT_U, v], f[OUT_U + 1, v] = res.u
-        f[OUT_D, v], f[OUT_D + 1, v] = res.d
-        f[OUT_REWARD, v] = res.reward
-        flags[0, v] = res.terminated
-        flags[1, v] = res.truncated
-        flags[2, v] = res.why
+    rows = (  # every row the arithmetic writes (or reads and writes) as its own array
+        block[0], block[1], block[2], block[3], block[4], block[5],
+        f[OUT_X], f[OUT_X + 1], f[OUT_X + 2], f[OUT_X + 3], f[OUT_E], f[OUT_E + 1], f[OUT_E + 2], f[OUT_E + 3],
+        obs[0], obs[1], obs[2], obs[3], f[OUT_U], f[OUT_U + 1], f[OUT_D], f[OUT_D + 1], f[OUT_REWARD],
+        flags[0], flags[1], flags[2],
+    )
+    xr = (f[OUT_XREF], f[OUT_XREF + 1], f[OUT_XREF + 2], f[OUT_XREF + 3])
+    step_arith(c, tabs, Tg, block, (xr, ints[0], action, active), rows)
     n_done = 0
     for i in range(n):  # the envs whose episode ended, in order
         ended += flags[0, i]
@@ -587,7 +617,8 @@ def start_state(x0_ref, z, norm, r, scale):
 
 
 if AVAILABLE:
-    step_envs = compiled(_step_envs_py, cache=True, **noalias_options())
+    step_arith = compiled(_arith_py, cache=True, _nrt=False, **noalias_options())
+    step_envs = compiled(_step_envs_py, cache=True, _nrt=False, **noalias_options())
     reset_fill = compiled(_reset_fill_py, cache=True)
 else:  # pragma: no cover
-    step_envs = reset_fill = None
+    step_arith = step_envs = reset_fill = None

@@ -22,6 +22,7 @@ its terminal observation, flags and info again with reward -1 (cost 1), as the s
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
@@ -30,13 +31,23 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .core import POST_END_WARNING, TrackingCore, check_action, post_end_outputs
+from .core import POST_END_WARNING, TrackingCore, _Recycler, check_action, post_end_outputs
 from .params import PRESETS, EnvParams
 
 __all__ = ["ChainedTrackingVectorEnv"]
 
 _INFO_KEYS = ("t", "x", "x_ref", "e", "u", "d", "termination_reason")
 _INFO_KEY_SET = frozenset(_INFO_KEYS)
+
+
+_MASK_KEYS = tuple(f"_{k}" for k in _INFO_KEYS)
+
+
+def _mask_block(n: int):
+    """All-true masks for every info key, as ``({"_t": mask, ...}, owners)`` for :class:`_Recycler`
+    (the masks are the owners: a caller holding one keeps the set from being reused)."""
+    masks = tuple(np.ones((len(_INFO_KEYS), n), dtype=bool))
+    return dict(zip(_MASK_KEYS, masks)), masks
 
 
 class ChainedTrackingVectorEnv(VectorEnv):
@@ -93,6 +104,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self._autoreset = np.zeros(self.num_envs, dtype=bool)  # NextStep: the envs this step resets
         self._reset_next = np.zeros(0, dtype=np.int64)  # (their indices)
         self._never_reset = np.ones(self.num_envs, dtype=bool)
+        self._masks = _Recycler(functools.partial(_mask_block, self.num_envs))
         self._started = False  # every env reset at least once: step() may run
         self._ended = np.zeros(self.num_envs, dtype=bool)  # Disabled: envs whose episode ended, not reset
         self._any_ended = False
@@ -238,8 +250,16 @@ class ChainedTrackingVectorEnv(VectorEnv):
 
     def _with_masks(self, info: dict[str, Any], present: np.ndarray | None = None) -> dict[str, Any]:
         keys = _INFO_KEYS if info.keys() >= _INFO_KEY_SET else [k for k in _INFO_KEYS if k in info]
-        # One allocation: a row per key (separate memory, so the masks are independent arrays).
-        masks = np.ones((len(keys), self.num_envs), dtype=bool) if present is None else np.tile(present, (len(keys), 1))
+        # One block, a row per key (separate memory, so the masks are independent arrays); the
+        # all-true block comes from a pool: reused once nothing refers to it (fresh memory costs
+        # page faults on every step).
+        if present is None and len(keys) == len(_INFO_KEYS):
+            info.update(self._masks.take())
+            return info
+        if present is None:
+            masks = np.ones((len(keys), self.num_envs), dtype=bool)
+        else:
+            masks = np.tile(present, (len(keys), 1))
         for k, m in zip(keys, masks):
             info[f"_{k}"] = m
         return info
