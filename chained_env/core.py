@@ -47,7 +47,7 @@ from .disturbances import Disturbance, SumOfSines, make_disturbance
 from .dynamics import zoh_moments, zoh_step
 from .jit import resolve_backend
 from .model import (
-    OUT_REWARD, OUT_T, REASONS, Consts, Out, State, consts_record, cost, error_terms, finish, sq_norm4, start_state,
+    OUT_REWARD, OUT_T, REASONS, Consts, Out, State, consts_record, cost, error_terms, finish, sq_norm4, start_state, step_one,
     step_rows, store_rows,
 )
 from .params import EnvParams
@@ -195,6 +195,13 @@ def check_action(action, batch_shape: tuple[int, ...]) -> np.ndarray:
     if a.shape != want:
         raise ValueError(f"action must have shape {want} (normalised u1, u2 in [-1, 1]), got shape {a.shape}")
     a = a.astype(np.float64)
+    if a.size == 2:  # one env: on Python floats (two numpy reductions cost more than the rest)
+        a1, a2 = a.tolist()
+        if not (math.isfinite(a1) and math.isfinite(a2)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        if not (-1.0 <= a1 <= 1.0 and -1.0 <= a2 <= 1.0):
+            np.clip(a, -1.0, 1.0, out=a)
+        return a
     # min/max propagate NaN, so two reductions decide both "finite" and "needs clipping".
     lo, hi = (a.min(), a.max()) if a.size else (0.0, 0.0)
     if not (-np.inf < lo and hi < np.inf) and not np.all(np.isfinite(a)):
@@ -407,6 +414,7 @@ class TrackingCore:
         self._e0_scale = np.asarray(p.e0_scale)
         self.tabulated = d.mode is not None and bool(self._ref.n_rows)
         self.consts, self._tabs = self._model_constants()
+        self._tabs_list = None  # (the tables as a list of floats, for one env on numpy: made when first used)
 
         self._state = st = State.empty(n, 4 * d.ns if phases else 0)
         self.X, self.A_prev, self._k = st.X, st.A_prev, st.K  # views of the state blocks (updated in place)
@@ -474,10 +482,11 @@ class TrackingCore:
         # pools hold what a copy's caller may still use: a copy starts with its own.
         state = self.__dict__.copy()
         state["_addr_keep"] = state["_addrs"] = None
+        state["_tabs_list"] = None  # (made again when used)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state)
+        self.__dict__.update({"_tabs_list": None, **state})
         # Pickle and deepcopy copy views as separate arrays: rebuild the views on the copied blocks.
         block, ints = self._state.block, self._state.ints
         self._state = st = State(block, ints, block[0:4], block[4:6], block[6:], ints[0])
@@ -730,8 +739,16 @@ class TrackingCore:
         nz = model.NO_NOISE if noise is None else (True, (noise[0], noise[1], noise[2], noise[3]))
         held = active is not None and not active.any()
         if self.tabulated and self._in_tables(active):
-            step_rows(self.consts, self._tabs, st, A, active, out, nz)
-            self._k_bound = int(self._k.max())
+            if self._single:  # one env: the model on Python floats (a numpy call per operation costs ~15x)
+                if self._tabs_list is None:
+                    self._tabs_list = self._tabs.tolist()
+                nz1 = nz if noise is None else (True, tuple(float(v[0]) for v in nz[1]))
+                go = active is None or bool(active[0])
+                step_one(self.consts, self._tabs_list, st, (float(A[0, 0]), float(A[1, 0])), go, out, nz1)
+                self._k_bound = int(self._k[0])
+            else:
+                step_rows(self.consts, self._tabs, st, A, active, out, nz)
+                self._k_bound = int(self._k.max())
             return out
         k0 = self._k
         kn = k0 + 1 if active is None else k0 + active

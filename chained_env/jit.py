@@ -156,7 +156,7 @@ def where(cond, a, b):
     in compiled code the two-way choice ``a if cond else b`` on scalars, which LLVM turns into a
     select (no branch), so that a loop over envs keeps vectorising. The same source serves both
     executors (:mod:`chained_env.model`)."""
-    if type(cond) is bool:
+    if type(cond) is bool or type(cond) is np.bool_:  # (one env on floats: model.step_one)
         return a if cond else b
     return np.where(cond, a, b)
 

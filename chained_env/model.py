@@ -32,7 +32,7 @@ import numpy as np
 from .jit import AVAILABLE, compiled, jitable, noalias_options, static_tuple, where
 
 __all__ = [
-    "Consts", "State", "Out", "EnvOut", "OUT_ROWS", "env_step", "advance", "finish", "zoh_update", "step_rows",
+    "Consts", "State", "Out", "EnvOut", "OUT_ROWS", "env_step", "advance", "finish", "zoh_update", "step_rows", "step_one",
     "step_envs", "reset_fill", "consts_record", "REASONS",
 ]
 
@@ -396,9 +396,11 @@ def finish(c, x, y, d, act, xr, kn, go, noise):
     f = (error_terms(ae1, c.scales), error_terms(ae2, c.scales), error_terms(ae3, c.scales), error_terms(ae4, c.scales))
     rew = -cost(f, a, (a[0] - ap[0], a[1] - ap[1]), (c.w_e, c.w_u, c.w_r))
     rew = where(ok, rew, -(1.0 + c.n_steps - kn))
-    term = go & np.logical_not(ok)
+    # (``ok ^ True`` is "not ok" and ``v - v == 0`` "v is finite" alike for Python bools and floats,
+    # arrays and compiled scalars: no numpy call on a float in the one-env path, model.step_one)
+    term = go & (ok ^ True)
     trunc = go & ok & (kn >= c.n_steps)
-    finite = np.isfinite(x1) & np.isfinite(x2) & np.isfinite(x3) & np.isfinite(x4)
+    finite = (x1 - x1 == 0.0) & (x2 - x2 == 0.0) & (x3 - x3 == 0.0) & (x4 - x4 == 0.0)
     why = where(term, where(finite, 1, 2), 0)
     lo, hi = c.e_lo, c.e_hi
     noisy, z = noise
@@ -480,6 +482,34 @@ def step_rows(c: Consts, tabs: np.ndarray, st: State, A: np.ndarray, active, out
         res = env_step(c, tabs, T, st.block, (slice(None), slice(None)), x, act, ((R[0], R[1], R[2], R[3]), kn), go, noise)
     st.K[:] = kn
     store_rows(st, out, res, slice(None))
+
+
+def step_one(c: Consts, tabs: list, st: State, a: tuple, go: bool, out: Out, noise=NO_NOISE) -> None:
+    """The numpy executor for one env: :func:`env_step` once on Python floats (the one-env numpy
+    path: a step on 1-element arrays costs a numpy call per operation, about 15x more).
+
+    ``tabs``: the flat tables as a list (``tabs.tolist()``); ``a``: the validated, clipped action
+    ``(a1, a2)``; ``go``: false for a held env (just reset: it reports its reset observation);
+    ``noise``: as :func:`finish` takes it, with floats. The gathered table rows and the
+    coefficient rows are dicts keyed like the arrays they stand for (``T[s, ch, 0]``,
+    ``block[r, 0]``), so :func:`moments` reads them unchanged. The same IEEE operations in the same
+    order as on arrays: the numbers are bitwise those of :func:`step_rows` (tests/test_fused.py)."""
+    S, C = c.S, c.C
+    k0 = int(st.K[0])
+    kn = k0 + 1 if go else k0
+    base = c.off_T + k0 * S * C
+    T = {(s, ch, 0): tabs[base + s * C + ch] for s in range(S) for ch in range(C)}
+    blk = {(6 + m, 0): v for m, v in enumerate(st.block[6:, 0].tolist())}
+    rb = c.off_R + kn * 9
+    R = tabs[rb:rb + 9]
+    x = tuple(st.X[:, 0].tolist())
+    ap = tuple(st.A_prev[:, 0].tolist())
+    res = env_step(c, tabs, T, blk, (0, 0), x, (a, ap), ((R[0], R[1], R[2], R[3]), kn), go, noise)
+    out.t[0] = kn * c.dt
+    out.x_ref[:, 0] = R[:4]
+    out.obs[4:, 0] = R[4:]
+    st.K[0] = kn
+    store_rows(st, out, res, 0)
 
 
 # -- executor 2: numba, one loop over the envs --------------------------------------------------------

@@ -291,12 +291,13 @@ def test_huge_errors_end_with_clipped_observations(u_max, reason):
     np.testing.assert_array_equal(np.abs(out[0][0][[0, 1, 3], 1]), np.float32(1e30))  # e2 at the bound
 
 
-@pytest.mark.xfail(reason="issue 16: the env loop of model.step_envs no longer vectorises (docs/speed.md)", strict=False)
 def test_kernel_choice_and_vectorisation():
     """Configs up to 8 substeps x sinusoids get a compiled record with the counts in its type (a kernel
-    of their own), others the generic one; the default config's arithmetic loop compiles to packed
-    (SIMD) divisions on x86-64 (a branch or an env-major store in that loop would make LLVM give up
-    vectorising it, silently: about 2x slower)."""
+    of their own), others the generic one; the default config's arithmetic loop
+    (:func:`chained_env.model._arith_py`) compiles to packed (SIMD) divisions on x86-64. Silent ways
+    to lose that (about 1.6x slower): a call left in the loop (reference counting of an array passed
+    to a callee), rows of one 2-d block written in the loop (more run-time overlap checks than LLVM
+    allows), a branch, or a loop index into a tuple (a switch)."""
     import platform
 
     def tags(**kw):
@@ -311,10 +312,11 @@ def test_kernel_choice_and_vectorisation():
     env.step(np.zeros((8, 2)))
     if platform.machine().lower() not in ("x86_64", "amd64"):
         pytest.skip("the packed-division check reads x86-64 assembly")
-    kernel = model.step_envs
-    sig = next(s for s in kernel.signatures if s[0].dtype == numba_record(env._core._rec))
-    asm = kernel.inspect_asm(sig)
-    assert re.search(r"\bv?divpd\b", asm), "the vector step's arithmetic loop is no longer vectorised"
+    kernel = model.step_arith
+    asms = [kernel.inspect_asm(sig) for sig in kernel.signatures]
+    if not any(re.search(r"\bv?div[sp]d\b", a) for a in asms):  # loaded from numba's cache: no assembly kept
+        pytest.skip("the kernel was loaded from numba's on-disk cache, which keeps no assembly to inspect")
+    assert any(re.search(r"\bv?divpd\b", a) for a in asms), "the vector step's arithmetic loop is no longer vectorised"
 
 
 def numba_record(rec):
