@@ -24,7 +24,7 @@ import os
 import numpy as np
 
 __all__ = [
-    "AVAILABLE", "BACKENDS", "compiled", "compile_with", "inline_jit", "jitable", "noalias_options", "resolve_backend", "sources_stamp",
+    "AVAILABLE", "BACKENDS", "compiled", "jitable", "noalias_options", "resolve_backend", "sources_stamp",
     "static_tuple", "where",
 ]
 
@@ -60,16 +60,18 @@ def resolve_backend(backend: str | None) -> str:
 
 def jitable(fn=None, *, inline: bool = False):
     """``fn`` unchanged as a Python function, and callable from compiled code (compiled once per
-    signature and linked into its callers, where LLVM inlines it if small). ``inline=True``: inlined
-    at numba's IR level instead (for large bodies that LLVM would keep as calls, which stop a loop
-    from vectorising; each inlined call site costs compile time).
+    signature and linked into its callers, where LLVM inlines it if small). ``inline=True``: always
+    inlined by LLVM (numba's ``forceinline``, LLVM's ``alwaysinline``), for large bodies LLVM would
+    keep as calls (a call stops a loop from vectorising). Not numba's ``inline="always"``, which
+    inlines at numba's IR level and re-types the callee at every call site: the same machine code
+    here, about 3x the compile time (45 s against 15 s for the env kernel).
 
     Without numba it is just ``fn``."""
     if fn is None:
         return functools.partial(jitable, inline=inline)
     if _register_jitable is None:
         return fn
-    return _register_jitable(inline="always")(fn) if inline else _register_jitable(fn)
+    return _register_jitable(forceinline=True)(fn) if inline else _register_jitable(fn)
 
 
 def compiled(fn, *, cache: bool = True, **options):
@@ -213,24 +215,3 @@ def noalias_options() -> dict:
         except Exception:  # pragma: no cover - depends on numba's internals
             _NOALIAS.append({})
     return dict(_NOALIAS[0])
-
-
-# -- legacy helpers for baselines (uncached: globals rebound per call site) -------------------------------
-def inline_jit(fn):
-    """``fn`` compiled to be inlined into its compiled callers (not cached); ``None`` without numba."""
-    if numba is None:
-        return None
-    return numba.njit(nogil=True, error_model="numpy", inline="always")(fn)
-
-
-def compile_with(fn, inline: bool = False, jit=None, **kernels):
-    """``fn`` compiled with the global names in ``kernels`` bound to compiled functions (or constants).
-
-    Legacy: functions compiled this way cannot use numba's on-disk cache (their globals are made per
-    call). New code writes its callees with :func:`jitable` and compiles with :func:`compiled`."""
-    if numba is None:
-        return None
-    rebound = type(fn)(fn.__code__, {**fn.__globals__, **kernels}, fn.__name__, fn.__defaults__)
-    if inline:
-        return inline_jit(rebound)
-    return (jit or numba.njit(cache=False, nogil=True, error_model="numpy"))(rebound)
