@@ -85,11 +85,15 @@ def test_sources_stamp_changes_with_any_file_of_the_package(tmp_path):
 
 
 def test_one_step_function_serves_both_executors():
-    """The numba executor compiles the same function objects the numpy executor calls."""
+    """The numba executor compiles the same function objects the numpy executors call: its loop over
+    the envs (``_arith_py``, called by ``_step_envs_py``) calls ``env_step`` as ``step_rows`` (rows of
+    arrays) and ``step_one`` (one env on floats) do."""
     from chained_env import core, model
 
-    assert model.step_envs.py_func is model._step_envs_py
-    assert "env_step(" in _source(model._step_envs_py) and "env_step(" in _source(model.step_rows)
+    assert model.step_envs.py_func is model._step_envs_py and model.step_arith.py_func is model._arith_py
+    assert "step_arith(" in _source(model._step_envs_py)
+    for fn in (model._arith_py, model.step_rows, model.step_one):
+        assert "env_step(" in _source(fn), fn.__name__
     assert not hasattr(core, "FastScalarCore")
 
 
