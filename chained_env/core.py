@@ -196,7 +196,7 @@ def check_action(action, batch_shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"action must have shape {want} (normalised u1, u2 in [-1, 1]), got shape {a.shape}")
     a = a.astype(np.float64)
     if a.size == 2:  # one env: on Python floats (two numpy reductions cost more than the rest)
-        a1, a2 = a.tolist()
+        a1, a2 = a.ravel().tolist()  # (shape (2,) or (1, 2))
         if not (math.isfinite(a1) and math.isfinite(a2)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
         if not (-1.0 <= a1 <= 1.0 and -1.0 <= a2 <= 1.0):
