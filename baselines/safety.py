@@ -252,22 +252,28 @@ class SafetyFilter:
     def predict_errors(self, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``e+ (N, 4)``: the errors one control period on, with the physical control ``u (N, 2)``
         held (clipped to ``u_max``) and no disturbance: the expert's exact sampled model."""
+        return self._predict_errors(obs, [u])[0]
+
+    def _predict_errors(self, obs: np.ndarray, controls: list[np.ndarray]) -> list[np.ndarray]:
+        """:meth:`predict_errors` of the same observations under each of ``controls``, in one
+        evaluation of the reference and one prediction on the stacked columns (row-wise: each
+        column gets the bits of its own call)."""
         o = unpack_obs(obs.astype(np.float64))
         _, x2r, x4r, R2, R4, J1, J3 = self.fallback._reference_increments(o)
-        n = obs.shape[0]
+        n, m = obs.shape[0], len(controls)
         zero = np.zeros(n)
-        Z = np.stack([o["e1"], o["e2"], zero, zero, o["e3"], o["e4"], zero, zero])
-        U = np.clip(np.asarray(u, dtype=np.float64), -self.u_max, self.u_max).T
-        P = np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3))
+        Z = np.tile(np.stack([o["e1"], o["e2"], zero, zero, o["e3"], o["e4"], zero, zero]), (1, m))
+        U = np.clip(np.concatenate([np.asarray(u, dtype=np.float64) for u in controls]), -self.u_max, self.u_max).T
+        P = np.tile(np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3)), (1, m))
         out = np.empty_like(Z)
         with np.errstate(over="ignore", invalid="ignore"):
             _observer_predict(Z, U, P, self.fallback.dt, out)
-        return np.stack([out[0], out[1], out[4], out[5]], axis=-1)
+        e = np.stack([out[0], out[1], out[4], out[5]], axis=-1)
+        return [e[j * n : (j + 1) * n] for j in range(m)]
 
     def predicted_violation(self, obs: np.ndarray, u_learned: np.ndarray, u_expert: np.ndarray) -> np.ndarray:
         """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b))."""
-        e_l = np.abs(self.predict_errors(obs, u_learned))
-        e_x = np.abs(self.predict_errors(obs, u_expert))
+        e_l, e_x = (np.abs(e) for e in self._predict_errors(obs, [u_learned, u_expert]))
         late = (np.asarray(obs[:, OBS_INDEX["t"]], dtype=np.float64) >= self.t_late - 1e-9)[:, None]
         trust = np.where(late, self.e_trust_late, self.e_trust)
         bound = np.maximum(trust, (1.0 + self.rel_slack) * e_x + self.abs_slack)

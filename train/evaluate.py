@@ -367,6 +367,7 @@ class PolicyGroup:
 
     def __init__(self, policies: list[Any], n: int):
         self.policies, self.n = list(policies), int(n)
+        self._rows = [np.arange(i * self.n, (i + 1) * self.n) for i in range(len(self.policies))]
         nets: dict[str, list[int]] = {}
         for i, p in enumerate(self.policies):
             key = _net_key(p)
@@ -375,30 +376,55 @@ class PolicyGroup:
         #: policies whose safety nets have the same parameters: one ``certify_action`` per step for all.
         self.shared_nets = [members for members in nets.values() if len(members) > 1]
         in_shared_net = {i for members in self.shared_nets for i in members}
-        #: ``(policy index, expert, "base" | "fallback")`` of every shareable expert.
-        self.experts: list[tuple[int, Any, str]] = []
+        #: ``(policy indices, expert, "base" | "fallback")`` of every shareable expert: a policy's
+        #: own or its base (``"base"``), or the fallback of its safety net, or of a shared net (all
+        #: its policies' rows, the net's ``certify_action`` calls it once for them).
+        self.experts: list[tuple[tuple[int, ...], Any, str]] = []
         for i, p in enumerate(self.policies):
             base = _base_of(p)
             if base is not None:
-                self.experts.append((i, base, "base"))
+                self.experts.append(((i,), base, "base"))
             fallback = getattr(getattr(p, "safety", None), "fallback", None)
             if (fallback is not None and fallback is not base and i not in in_shared_net
                     and _share_key(fallback) is not None):
-                self.experts.append((i, fallback, "fallback"))
+                self.experts.append(((i,), fallback, "fallback"))
+        for members in self.shared_nets:
+            fallback = self.policies[members[0]].safety.fallback
+            if _share_key(fallback) is not None and all(fallback is not _base_of(self.policies[i]) for i in members):
+                self.experts.append((tuple(members), fallback, "fallback"))
         groups: dict[str, list[int]] = {}
         for k, (_, expert, _) in enumerate(self.experts):  # (found once: the key is a repr of every parameter)
             groups.setdefault(_share_key(expert), []).append(k)
         self.shared = [members for members in groups.values() if len(members) > 1]
+        #: ``(members, stacked actor)`` of the families: policies of one class and every setting but
+        #: their network's weights (a seed group), run as one call per step (``predict_many`` or
+        #: ``propose_many`` of their class, one :class:`train.inference.StackedActor`).
+        self.families: list[tuple[list[int], Any]] = []
+        fams: dict[str, list[int]] = {}
+        for i, p in enumerate(self.policies):
+            key = _family_key(p)
+            if key is not None:
+                fams.setdefault(key, []).append(i)
+        from train.inference import stack_actors
 
-    def _memory(self, k: int, states: list[Any]) -> Any:
-        """The memory the ``k``-th shareable expert would be called with this step (``None``: fresh)."""
-        i, expert, kind = self.experts[k]
-        if kind == "base":
-            return _base_memory(self.policies[i], states[i])
-        net_state = None if states[i] is None else states[i][1]  # LoadedPolicy: (base memory, filter memory)
-        if net_state is None or not expert.estimate:
-            return None
-        return np.asarray(net_state, dtype=np.float64)[:, :-1]  # SafetyFilter: (fallback memory, latch)
+        for members in fams.values():
+            actor = stack_actors([self.policies[i]._actor for i in members]) if len(members) > 1 else None
+            if actor is not None:
+                self.families.append((members, actor))
+
+    def _memory(self, k: int, states: list[Any]) -> np.ndarray:
+        """The memory rows the ``k``-th shareable expert is called with this step (fresh rows where
+        its policy has no state yet)."""
+        owners, expert, kind = self.experts[k]
+        mems = []
+        for i in owners:
+            if kind == "base":
+                x = _base_memory(self.policies[i], states[i])
+            else:
+                net_state = None if states[i] is None else states[i][1]  # LoadedPolicy: (base memory, filter memory)
+                x = None if net_state is None or not expert.estimate else np.asarray(net_state, dtype=np.float64)[:, :-1]
+            mems.append(expert.initial_state(self.n) if x is None else np.asarray(x, np.float64))  # (SafetyFilter: (fallback memory, latch))
+        return mems[0] if len(mems) == 1 else np.concatenate(mems)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         n, k = self.n, len(self.policies)
@@ -409,24 +435,37 @@ class PolicyGroup:
         try:
             for members in self.shared:
                 expert0 = self.experts[members[0]][1]
-                rows = np.concatenate([np.arange(self.experts[m][0] * n, (self.experts[m][0] + 1) * n) for m in members])
-                mems = [self._memory(m, states) for m in members]
-                mem = np.concatenate([expert0.initial_state(n) if x is None else np.asarray(x, np.float64) for x in mems])
+                rows = np.concatenate([self._rows[i] for m in members for i in self.experts[m][0]])
+                mem = np.concatenate([self._memory(m, states) for m in members])
                 u, new = expert0.control(np.asarray(obs[rows], dtype=np.float64), mem, starts[rows])
-                for j, m in enumerate(members):
-                    sl = slice(j * n, (j + 1) * n)
-                    expert = self.experts[m][1]
+                at = 0
+                for m in members:
+                    owners, expert = self.experts[m][:2]
+                    sl = slice(at, at + len(owners) * n)
+                    at = sl.stop
                     expert.control = _Cached(u[sl], None if new is None else new[sl])
                     cached.append(expert)
             actions: list[Any] = [None] * k
             out_states: list[Any] = [None] * k
+            proposed: dict[int, tuple[Any, Any]] = {}  # policy -> (its actions before its safety net, base memory)
+            if deterministic:
+                for members, actor in self.families:
+                    self._propose_family(members, actor, obs, states, starts, proposed)
             for members in self.shared_nets:
-                self._certify_together(members, obs, states, starts, deterministic, actions, out_states)
+                self._certify_together(members, obs, states, starts, deterministic, actions, out_states, proposed)
             for i, p in enumerate(self.policies):
                 if actions[i] is not None:
                     continue
                 sl = slice(i * n, (i + 1) * n)
-                a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
+                if i in proposed:
+                    a, s = proposed[i]
+                    net = getattr(p, "safety", None)
+                    if net is not None:  # LoadedPolicy.predict: propose, then certify
+                        net_state = None if states[i] is None else states[i][1]
+                        a, net_state = net.certify_action(obs[sl], a, net_state, starts[sl])
+                        s = (s, net_state)
+                else:
+                    a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
                 actions[i] = np.asarray(a, dtype=np.float64).reshape(n, 2)
                 out_states[i] = s
         finally:
@@ -434,17 +473,37 @@ class PolicyGroup:
                 vars(expert).pop("control", None)
         return np.concatenate(actions), out_states
 
+    def _propose_family(self, members, actor, obs, states, starts, proposed) -> None:
+        """A family's actions in one call: ``predict_many`` (a policy without a safety net and
+        without ``propose``) or ``propose_many`` (the actions its safety net then certifies)."""
+        n = self.n
+        rows = np.concatenate([np.arange(i * n, (i + 1) * n) for i in members])
+        first = self.policies[members[0]]
+        if callable(getattr(first, "propose", None)):
+            netted = getattr(first, "safety", None) is not None
+            base = [None if states[i] is None else (states[i][0] if netted else states[i]) for i in members]
+            act, new = type(first).propose_many([self.policies[i] for i in members], actor, obs[rows], base, starts[rows])
+        else:
+            act, new = type(first).predict_many([self.policies[i] for i in members], actor, obs[rows],
+                                                [states[i] for i in members], starts[rows])
+        act = np.asarray(act, dtype=np.float64).reshape(-1, 2)
+        for j, i in enumerate(members):
+            proposed[i] = (act[j * n : (j + 1) * n], new[j])
 
-    def _certify_together(self, members, obs, states, starts, deterministic, actions, out_states) -> None:
+    def _certify_together(self, members, obs, states, starts, deterministic, actions, out_states, proposed) -> None:
         """Policies ``members`` (their nets interchangeable): each proposes its actions
-        (``LoadedPolicy.propose``), the first net certifies all their rows in one call (row-wise:
-        the same bits per row), and each net gets its own rows' statistics and history."""
+        (``LoadedPolicy.propose``, or its family's call in ``proposed``), the first net certifies all
+        their rows in one call (row-wise: the same bits per row), and each net gets its own rows'
+        statistics and history."""
         n = self.n
         rows = [np.arange(i * n, (i + 1) * n) for i in members]
         proposals, net_states = [], []
         for i, r in zip(members, rows):
             base_state, net_state = (None, None) if states[i] is None else states[i]
-            act, base_state = self.policies[i].propose(np.asarray(obs[r]), base_state, starts[r], deterministic)
+            if i in proposed:
+                act, base_state = proposed[i]
+            else:
+                act, base_state = self.policies[i].propose(np.asarray(obs[r]), base_state, starts[r], deterministic)
             proposals.append((act, base_state))
             net_states.append(self.policies[i].safety.initial_state(n) if net_state is None
                               else np.asarray(net_state, dtype=np.float64))
@@ -462,6 +521,17 @@ class PolicyGroup:
                             starts[rows[j]])
             actions[i] = out[sl]
             out_states[i] = (proposals[j][1], new[sl])
+
+
+def _family_key(policy: Any) -> str | None:
+    """A policy's family (``policy.family_key()``: policies with one key differ only in their
+    network's weights), or ``None``."""
+    key = getattr(policy, "family_key", None)
+    if not callable(key) or not (callable(getattr(type(policy), "propose_many", None))
+                                 or callable(getattr(type(policy), "predict_many", None))):
+        return None
+    k = key()
+    return None if k is None else f"{type(policy).__module__}.{type(policy).__qualname__}:{k}"
 
 
 def _record_certify(net: Any, info: dict[str, np.ndarray], state_in: np.ndarray, starts: np.ndarray) -> None:

@@ -41,6 +41,7 @@ writes ``config.json`` (schema ``chained-env/model/v1`` plus an ``imitation`` bl
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import math
@@ -252,6 +253,31 @@ class ImitationPolicy:
             mem = np.where(np.broadcast_to(np.asarray(episode_start, bool), (n,))[:, None], 0.0, mem)
         d1, d2, m2 = disturbance_estimate(obs, mem, self.dt, *self.spec.d_max)
         return features(obs, d1, d2, self.spec, self.dt), m2, mem
+
+    def family_key(self) -> str | None:
+        """What makes policies of this class one family that :meth:`predict_many` runs in one call
+        (every setting but the network's weights); ``None``: not stackable (no float64 actor)."""
+        if self._actor is None or not hasattr(self._actor, "signature"):
+            return None
+        return repr((type(self).__qualname__, self.spec, self.u_max.tolist(), self.dt, self._actor.signature()))
+
+    @staticmethod
+    def predict_many(members: list[ImitationPolicy], actor, obs: np.ndarray, states: list, episode_start: np.ndarray):
+        """:meth:`predict` of a family (same :meth:`family_key`) on their stacked rows in one call:
+        ``obs (k n, 9)``, member ``j`` on rows ``[j n, (j + 1) n)`` with its memory ``states[j]``
+        (``None``: fresh), ``actor`` their :func:`train.inference.stack_actors`. Returns
+        ``(actions (k n, 2), [memory of member j])``; every row gets the bits of its member's own
+        call (the estimate, features and action map are row-wise)."""
+        k = len(members)
+        n = obs.shape[0] // k
+        first = members[0]
+        mem = None
+        if any(s is not None for s in states):
+            mem = np.concatenate([first.initial_state(n) if s is None else np.asarray(s, dtype=np.float64) for s in states])
+        stacked = copy.copy(first)
+        stacked._actor = actor
+        act, new = stacked.predict(obs, mem, episode_start)
+        return act, [new[j * n : (j + 1) * n] for j in range(k)]
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(observation, dtype=np.float64)

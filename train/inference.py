@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NumpyActor", "numpy_actor"]
+__all__ = ["NumpyActor", "StackedActor", "numpy_actor", "stack_actors"]
 
 
 def _activation(module) -> tuple[str, float] | None:
@@ -79,6 +79,12 @@ class NumpyActor:
         self.low = np.asarray(low, dtype=np.float64)
         self.high = np.asarray(high, dtype=np.float64)
         self.n_in = next(layer[1].shape[0] for layer in layers if layer[0] == "linear")
+
+    def signature(self) -> tuple:
+        """What two actors must share to run as one :class:`StackedActor`: the layer kinds, shapes and
+        parameters, the squashing and the action bounds (everything but the weights)."""
+        kinds = tuple((layer[0], layer[1].shape, layer[2].shape) if layer[0] == "linear" else layer for layer in self.layers)
+        return (kinds, self.squash, tuple(self.low.tolist()), tuple(self.high.tolist()))
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
         x = np.asarray(features, dtype=np.float64).reshape(-1, self.n_in)
@@ -144,3 +150,57 @@ def numpy_actor(model: Any) -> NumpyActor | None:
     if not layers:
         return None
     return NumpyActor(layers, bool(getattr(policy, "squash_output", False)), space.low, space.high)
+
+
+class StackedActor:
+    """Several :class:`NumpyActor` of one architecture (a family of training seeds) as one call:
+    ``actor(features (k n, n_in)) -> actions (k n, m)``, rows ``[j n, (j + 1) n)`` through actor ``j``.
+
+    Each linear layer is one ``np.matmul`` of the stacked ``(k, n, in) @ (k, in, out)``, which runs
+    the same BLAS call per actor as the actor's own ``x @ W`` on its rows (so each block equals its
+    actor's output bitwise; ``tests/test_compare.py`` checks it); activations are elementwise.
+    Build it with :func:`stack_actors`.
+    """
+
+    def __init__(self, actors: list[NumpyActor]):
+        first = actors[0]
+        self.k = len(actors)
+        self.squash, self.low, self.high, self.n_in = first.squash, first.low, first.high, first.n_in
+        self.layers: list[tuple] = []
+        for j, layer in enumerate(first.layers):
+            if layer[0] == "linear":
+                W = np.ascontiguousarray(np.stack([a.layers[j][1] for a in actors]))
+                b = np.stack([a.layers[j][2] for a in actors])[:, None, :]
+                self.layers.append(("linear", W, b))
+            else:
+                self.layers.append(layer)
+
+    def __call__(self, features: np.ndarray) -> np.ndarray:
+        x = np.asarray(features, dtype=np.float64).reshape(self.k, -1, self.n_in)
+        for layer in self.layers:
+            kind = layer[0]
+            if kind == "linear":
+                x = np.matmul(x, layer[1]) + layer[2]
+            elif kind == "relu":
+                x = np.maximum(x, 0.0)
+            elif kind == "tanh":
+                x = np.tanh(x)
+            elif kind == "leaky_relu":
+                x = np.where(x >= 0.0, x, layer[1] * x)
+            elif kind == "elu":
+                x = np.where(x > 0.0, x, layer[1] * np.expm1(np.minimum(x, 0.0)))
+        x = x.reshape(-1, x.shape[-1])
+        if self.squash:
+            x = np.tanh(x)
+            return self.low + 0.5 * (x + 1.0) * (self.high - self.low)
+        return np.clip(x, self.low, self.high)
+
+
+def stack_actors(actors: list[Any]) -> StackedActor | None:
+    """One :class:`StackedActor` of two or more :class:`NumpyActor` with one :meth:`~NumpyActor.signature`;
+    ``None`` if there are fewer, one is not a ``NumpyActor`` or their architectures differ."""
+    if len(actors) < 2 or not all(isinstance(a, NumpyActor) for a in actors):
+        return None
+    if len({a.signature() for a in actors}) != 1:
+        return None
+    return StackedActor(list(actors))

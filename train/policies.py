@@ -41,6 +41,7 @@ on top of the one controller table (:mod:`train.registry`) and the one evaluatio
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import glob
 import json
@@ -214,6 +215,32 @@ class LoadedPolicy:
             state = (state, safety_state)
         return (act[0] if single else act), state
 
+    def family_key(self) -> str | None:
+        """What makes loaded policies one family that :meth:`propose_many` runs in one call: every
+        setting of :meth:`propose` but the network's weights and the base expert object (each
+        member keeps its own); ``None``: not stackable (no float64 actor, or a VecNormalize)."""
+        if self._actor is None or self.vecnormalize is not None or not hasattr(self._actor, "signature"):
+            return None
+        return repr((type(self).__qualname__, self.mode, self.u_max_train.tolist(), self.u_max.tolist(),
+                     self.obs_high.tolist(), self.multiscale, self.scales, self.power, self.residual,
+                     type(self.base_policy).__qualname__, self._actor.signature()))
+
+    @staticmethod
+    def propose_many(members: list[LoadedPolicy], actor, obs: np.ndarray, states: list, starts: np.ndarray):
+        """:meth:`propose` (deterministic) of a family (same :meth:`family_key`) on their stacked rows
+        in one call: ``obs (k n, 9)``, member ``j`` on rows ``[j n, (j + 1) n)`` with its base memory
+        ``states[j]``, ``actor`` their :func:`train.inference.stack_actors`. Each member's base expert
+        computes its own rows. Returns ``(actions (k n, 2), [base memory of member j])``, every row
+        with the bits of its member's own call (features and residual composition are row-wise)."""
+        k = len(members)
+        n = obs.shape[0] // k
+        stacked = copy.copy(members[0])
+        stacked._actor, stacked.safety = actor, None
+        if stacked.mode == "residual":
+            stacked.base_policy = _StackedBase([m.base_policy for m in members], n, stacked.u_max)
+        act, new = stacked.propose(obs, list(states), starts, True)
+        return act, (new if stacked.mode == "residual" else list(states))
+
     def propose(self, obs: np.ndarray, state, starts: np.ndarray, deterministic: bool = True):
         """The action before the safety net: ``(actions (N, 2), base memory)`` for raw observations
         ``(N, 9)``, the base controller's memory ``state`` and ``starts (N,)``. :meth:`predict` is
@@ -236,6 +263,23 @@ class LoadedPolicy:
         else:
             act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
         return act, state
+
+
+class _StackedBase:
+    """The base experts of a :meth:`LoadedPolicy.propose_many` family as one base: each computes its
+    member's rows with its member's memory (``state``: the list of them)."""
+
+    def __init__(self, bases: list, n: int, u_max: np.ndarray):
+        self.bases, self.n, self.u_max = bases, n, u_max
+
+    def control(self, obs, state, episode_start):
+        n, us, new = self.n, [], []
+        for j, base in enumerate(self.bases):
+            sl = slice(j * n, (j + 1) * n)
+            u, s = base_control(base, obs[sl], state[j], episode_start[sl], self.u_max)
+            us.append(u)
+            new.append(s)
+        return np.concatenate(us), new
 
 
 #: The ``residual["base_defaults"]`` that ``train.train`` writes: the base expert's defaults it trained on.
