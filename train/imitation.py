@@ -570,10 +570,12 @@ def save(record: dict, cfg: TrainConfig, command: str | None = None) -> Path:
 
 
 # -- loading ----------------------------------------------------------------------------------------------
-def load_imitation_policy(path, env: Any = None, device: str = "cpu", inference: str = "float64", **_: Any) -> ImitationPolicy:
+def load_imitation_policy(path, env: Any = None, device: str = "cpu", inference: str = "float64", model: Any = None,
+                          **_: Any) -> ImitationPolicy:
     """A model folder written by :func:`save` as an :class:`ImitationPolicy` acting in ``env``
     (``None``: the training env). ``train.policies.load_policy`` dispatches here for
-    ``"loader": "imitation"``. The zip is a pickle: load only folders you trust."""
+    ``"loader": "imitation"``; ``model``: the folder's TD3 model already loaded (``None``: load it).
+    The zip is a pickle: load only folders you trust."""
     from stable_baselines3 import TD3
 
     from baselines.policy import env_facts
@@ -581,7 +583,8 @@ def load_imitation_policy(path, env: Any = None, device: str = "cpu", inference:
     path = Path(path)
     config = json.loads((path / "config.json").read_text())
     spec = FeatureSpec.from_dict(config["imitation"]["spec"])
-    model = TD3.load(path / config["model_file"], device=device)
+    if model is None:
+        model = TD3.load(path / config["model_file"], device=device)
     if env is None:
         u_max, dt = spec.u_max, spec.dt
     else:

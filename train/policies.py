@@ -100,6 +100,7 @@ __all__ = [
     "evaluate_control",
     "expert_times",
     "group_seeds",
+    "load_model",
     "load_policy",
     "load_zip",
     "make_base_policy",
@@ -371,8 +372,17 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
 SAFETY_DEFAULT = "default"
 
 
+def load_model(path: str | Path, device: str = "cpu"):
+    """The SB3 model of a model folder (checked first, :func:`check_model_folder`), for
+    :func:`load_policy`'s ``model`` (one load for policies built for several envs). A pickle: load
+    only folders you trust."""
+    path = Path(path)
+    config = check_model_folder(path)
+    return algo_class(config["algo"]).load(path / config["model_file"], device=device)
+
+
 def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safety: Any = SAFETY_DEFAULT,
-                inference: str = "float64") -> LoadedPolicy:
+                inference: str = "float64", model: Any = None) -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
     The folder is checked first (:func:`check_model_folder`: a ``ValueError`` names what does not
@@ -390,6 +400,9 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
         built by :func:`safety_filter` for ``env`` and the model's training env): ``"default"``
         (on, default options), a dict of :meth:`SafetyFilter.for_env` keywords (on, those options),
         or ``None`` (off). Direct models never get one.
+    :param model: the folder's SB3 model already loaded (:func:`load_model`; the comparison loads
+        each model once per process and builds its policy for every scenario's env from it), or
+        ``None``: load it. Predicting does not change it, so policies may share it.
     """
     import gymnasium as gym
 
@@ -400,8 +413,9 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
     if config.get("loader") == "imitation":  # a direct policy with its own memory (train.imitation, issue 14)
         from train.imitation import load_imitation_policy
 
-        return load_imitation_policy(path, env, device=device, inference=inference)
-    model = algo_class(config["algo"]).load(path / config["model_file"], device=device)
+        return load_imitation_policy(path, env, device=device, inference=inference, model=model)
+    if model is None:
+        model = algo_class(config["algo"]).load(path / config["model_file"], device=device)
     vecnorm = load_vecnormalize(path / config["normalize"]["file"]) if config["normalize"]["obs"] else None
     own_env = env is None
     if own_env:
@@ -558,11 +572,24 @@ def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
     if cfg_file.is_file():
         cfg = check_model_folder(folder)
         desc = f"{cfg.get('algo', '?')} {cfg.get('mode', '?')} model ({folder})"
-        return PolicySpec(name, desc, lambda env: load_policy(folder, env, device=device), str(folder))
+        return PolicySpec(name, desc, _folder_maker(folder, device), str(folder))
     if path.suffix != ".zip" or not path.is_file():
         raise ValueError(f"{path}: not a model folder (no config.json) nor a .zip file")
     zip_algo(path)  # an SB3 save whose algorithm can be told, or ValueError
     return PolicySpec(name, f"SB3 zip, direct ({path})", lambda env: load_zip(path, env, device), str(path))
+
+
+def _folder_maker(folder: Path, device: str) -> Callable[[Any], Any]:
+    """``env -> load_policy(folder, env)``, loading the SB3 model once (on the first call) for
+    every env it is called with: a comparison builds each policy once per scenario."""
+    loaded: list[Any] = []
+
+    def make(env):
+        if not loaded:
+            loaded.append(load_model(folder, device))
+        return load_policy(folder, env, device=device, model=loaded[0])
+
+    return make
 
 
 def _is_glob(text: str) -> bool:
