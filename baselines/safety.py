@@ -57,7 +57,9 @@ from chained_env import OBS_INDEX
 from chained_env.params import EnvParams
 from chained_env.references import make_reference
 
-from .implicit import ImplicitFixedTimeExpert, _observer_predict
+from chained_env.jit import compiled
+
+from .implicit import ImplicitFixedTimeExpert, KalmanState, Period, _clip, _kalman_predict, _observer_predict
 from .policy import EnvFacts, env_facts, unpack_obs
 
 __all__ = ["SafetyFilter", "TrainingRegion"]
@@ -272,7 +274,21 @@ class SafetyFilter:
         return [e[j * n : (j + 1) * n] for j in range(m)]
 
     def predicted_violation(self, obs: np.ndarray, u_learned: np.ndarray, u_expert: np.ndarray) -> np.ndarray:
-        """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b))."""
+        """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b)).
+
+        With the fallback's numba backend, one compiled pass over the rows (:func:`_violation_rows_py`:
+        the same operations per row, so the same booleans as the numpy passes, which
+        ``tests/test_safety.py`` checks)."""
+        if self.fallback.backend == "numba":
+            obs = np.asarray(obs, dtype=np.float64)
+            _, x2r, x4r, R2, R4, J1, J3 = self.fallback._reference_increments(unpack_obs(obs))
+            P = np.ascontiguousarray(np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3), axis=1))
+            out = np.empty(obs.shape[0], dtype=bool)
+            _compiled_violation()(np.ascontiguousarray(obs), np.ascontiguousarray(u_learned, dtype=np.float64),
+                                  np.ascontiguousarray(u_expert, dtype=np.float64), P, float(self.fallback.dt),
+                                  self.u_max, self.e_trust, self.e_trust_late, float(self.t_late),
+                                  float(self.rel_slack), self.abs_slack, out)
+            return out
         e_l, e_x = (np.abs(e) for e in self._predict_errors(obs, [u_learned, u_expert]))
         late = (np.asarray(obs[:, OBS_INDEX["t"]], dtype=np.float64) >= self.t_late - 1e-9)[:, None]
         trust = np.where(late, self.e_trust_late, self.e_trust)
@@ -336,3 +352,38 @@ class SafetyFilter:
         mem = np.zeros((n, 0)) if mem is None else mem
         new_state = np.concatenate([mem, new_latch[:, None].astype(np.float64)], axis=1)
         return (out[0] if single else out), new_state
+
+
+def _violation_rows_py(obs, ul, ux, P, dt, u_max, e_trust, e_late, t_late, rel_slack, abs_slack, out):
+    """:meth:`SafetyFilter.predicted_violation` compiled whole: for every row ``i``, the one-step
+    predictions (:func:`baselines.implicit._kalman_predict`, no disturbance) under the learned and
+    the expert's physical controls ``ul[i]``, ``ux[i]`` (clipped to ``u_max``) with the period's
+    reference terms ``P[i] = (x2_ref, x4_ref, R2, R4, J1, J3)``, and whether some component leaves
+    ``max(trust, (1 + rel_slack) |e+_expert| + abs_slack)`` (NaN counts as leaving); into ``out[i]``."""
+    for i in range(obs.shape[0]):
+        p = Period(0.0, P[i, 0], P[i, 1], P[i, 2], P[i, 3], P[i, 4], P[i, 5])
+        z = KalmanState(obs[i, 0], obs[i, 1], 0.0, 0.0, obs[i, 2], obs[i, 3], 0.0, 0.0)
+        a = _kalman_predict(z, _clip(ul[i, 0], -u_max[0], u_max[0]), _clip(ul[i, 1], -u_max[1], u_max[1]), p, dt)
+        b = _kalman_predict(z, _clip(ux[i, 0], -u_max[0], u_max[0]), _clip(ux[i, 1], -u_max[1], u_max[1]), p, dt)
+        late = obs[i, 8] >= t_late - 1e-9
+        el = (a.e1, a.e2, a.e3, a.e4)
+        ex = (b.e1, b.e2, b.e3, b.e4)
+        bad = False
+        for j in range(4):
+            trust = e_late[j] if late else e_trust[j]
+            x = (1.0 + rel_slack) * abs(ex[j]) + abs_slack[j]
+            bound = x if (x != x or x > trust) else trust  # np.maximum(trust, x): NaN propagates
+            if not (abs(el[j]) <= bound):
+                bad = True
+        out[i] = bad
+
+
+_VIOLATION = None
+
+
+def _compiled_violation():
+    """The compiled :func:`_violation_rows_py` (made on first use; from numba's disk cache when warm)."""
+    global _VIOLATION
+    if _VIOLATION is None:
+        _VIOLATION = compiled(_violation_rows_py)
+    return _VIOLATION

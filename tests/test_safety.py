@@ -209,3 +209,33 @@ def test_out_of_region_env_is_exactly_the_expert(kwargs):
     assert all(r["intervention_rate"] == 1.0 for r in net)
     for a, b in zip(net, expert):
         np.testing.assert_equal({k: v for k, v in a.items() if k != "intervention_rate"}, b)  # NaN == NaN
+
+
+def test_compiled_prediction_check_equals_the_numpy_one(env):
+    """The numba pass of ``predicted_violation`` (one compiled loop over the rows) gives the numpy
+    passes' booleans, row for row: near the bound, saturated, early and late, and with NaN."""
+    pytest.importorskip("numba")
+    region = TrainingRegion.from_env(env)
+    fast = SafetyFilter.for_env(env, region, fallback_kwargs={"backend": "numba"})
+    slow = SafetyFilter.for_env(env, region, **FAST)
+    assert fast.fallback.backend == "numba" and slow.fallback.backend == "numpy"
+    rng = np.random.default_rng(3)
+    obs0, _ = env.reset(seed=0)
+    n = 400
+    obs = np.repeat(np.asarray(obs0, np.float64)[None], n, axis=0)
+    obs[:, :4] = rng.normal(0, 1, (n, 4)) * rng.choice([1e-4, 1e-2, 0.3, 3.0], (n, 1))
+    obs[:, 8] = rng.choice([0.0, 1.0, fast.t_late - 1e-12, fast.t_late + 0.5], n)
+    u_max = fast.u_max
+    u_x = rng.normal(0, 1, (n, 2)) * u_max * 0.3
+    u_l = u_x + rng.normal(0, 1, (n, 2)) * u_max * rng.choice([0.0, 1e-3, 0.1, 2.0], (n, 1))
+    u_l[:5] = np.nan
+    u_x[5:8] = np.nan
+    obs[8:10, 1] = np.nan
+    for t in (None, 1.0):  # rows at different times, and all at one time (the reference evaluated once)
+        o = obs.copy()
+        if t is not None:
+            o[:, 8] = t
+        got, want = fast.predicted_violation(o, u_l, u_x), slow.predicted_violation(o, u_l, u_x)
+        np.testing.assert_array_equal(got, want)
+        assert got.any() and not got.all()
+    assert got[:10].all()  # NaN counts as a violation
