@@ -281,8 +281,7 @@ class SafetyFilter:
         ``tests/test_safety.py`` checks)."""
         if self.fallback.backend == "numba":
             obs = np.asarray(obs, dtype=np.float64)
-            _, x2r, x4r, R2, R4, J1, J3 = self.fallback._reference_increments(unpack_obs(obs))
-            P = np.ascontiguousarray(np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3), axis=1))
+            P = np.ascontiguousarray(self.fallback._periods(obs))  # the expert's own table: one row if t is shared
             out = np.empty(obs.shape[0], dtype=bool)
             _compiled_violation()(np.ascontiguousarray(obs), np.ascontiguousarray(u_learned, dtype=np.float64),
                                   np.ascontiguousarray(u_expert, dtype=np.float64), P, float(self.fallback.dt),
@@ -358,10 +357,13 @@ def _violation_rows_py(obs, ul, ux, P, dt, u_max, e_trust, e_late, t_late, rel_s
     """:meth:`SafetyFilter.predicted_violation` compiled whole: for every row ``i``, the one-step
     predictions (:func:`baselines.implicit._kalman_predict`, no disturbance) under the learned and
     the expert's physical controls ``ul[i]``, ``ux[i]`` (clipped to ``u_max``) with the period's
-    reference terms ``P[i] = (x2_ref, x4_ref, R2, R4, J1, J3)``, and whether some component leaves
-    ``max(trust, (1 + rel_slack) |e+_expert| + abs_slack)`` (NaN counts as leaving); into ``out[i]``."""
+    reference terms ``P[i]`` (:meth:`ImplicitFixedTimeExpert._periods`: one row shared by all, or
+    one per row), and whether some component leaves ``max(trust, (1 + rel_slack) |e+_expert| +
+    abs_slack)`` (NaN counts as leaving); into ``out[i]``."""
+    sp = 0 if P.shape[0] == 1 else 1
     for i in range(obs.shape[0]):
-        p = Period(0.0, P[i, 0], P[i, 1], P[i, 2], P[i, 3], P[i, 4], P[i, 5])
+        r = i * sp
+        p = Period(P[r, 0], P[r, 1], P[r, 2], P[r, 3], P[r, 4], P[r, 5], P[r, 6])
         z = KalmanState(obs[i, 0], obs[i, 1], 0.0, 0.0, obs[i, 2], obs[i, 3], 0.0, 0.0)
         a = _kalman_predict(z, _clip(ul[i, 0], -u_max[0], u_max[0]), _clip(ul[i, 1], -u_max[1], u_max[1]), p, dt)
         b = _kalman_predict(z, _clip(ux[i, 0], -u_max[0], u_max[0]), _clip(ux[i, 1], -u_max[1], u_max[1]), p, dt)

@@ -231,10 +231,10 @@ def test_compiled_prediction_check_equals_the_numpy_one(env):
     u_l[:5] = np.nan
     u_x[5:8] = np.nan
     obs[8:10, 1] = np.nan
-    for t in (None, 1.0):  # rows at different times, and all at one time (the reference evaluated once)
+    for t in (None, 0.0, 1.0, 2.53, 7.31):  # rows at different times, and all at one (one period row)
         o = obs.copy()
         if t is not None:
-            o[:, 8] = t
+            o[:, 8] = np.float32(t)
         got, want = fast.predicted_violation(o, u_l, u_x), slow.predicted_violation(o, u_l, u_x)
         np.testing.assert_array_equal(got, want)
         assert got.any() and not got.all()

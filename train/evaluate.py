@@ -354,6 +354,9 @@ def _base_of(policy: Any) -> Any:
     return None
 
 
+_ChainedPolicy = None  # baselines.policy.ChainedPolicy, imported on first use
+
+
 class PolicyGroup:
     """Several policies as one batched policy over ``len(policies) * n`` envs: policy ``i`` acts on
     rows ``[i n, (i + 1) n)``, with its own memory.
@@ -427,11 +430,14 @@ class PolicyGroup:
         return mems[0] if len(mems) == 1 else np.concatenate(mems)
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        global _ChainedPolicy
+        if _ChainedPolicy is None:
+            from baselines.policy import ChainedPolicy as _ChainedPolicy
         n, k = self.n, len(self.policies)
         obs = np.asarray(observation)
         starts = np.ones(n * k, bool) if episode_start is None else np.asarray(episode_start, bool)
         states = [None] * k if state is None else list(state)
-        cached = []
+        cached: dict[int, Any] = {}  # id -> expert whose control is the shared call's rows this step
         try:
             for members in self.shared:
                 expert0 = self.experts[members[0]][1]
@@ -444,7 +450,7 @@ class PolicyGroup:
                     sl = slice(at, at + len(owners) * n)
                     at = sl.stop
                     expert.control = _Cached(u[sl], None if new is None else new[sl])
-                    cached.append(expert)
+                    cached[id(expert)] = expert
             actions: list[Any] = [None] * k
             out_states: list[Any] = [None] * k
             proposed: dict[int, tuple[Any, Any]] = {}  # policy -> (its actions before its safety net, base memory)
@@ -464,12 +470,14 @@ class PolicyGroup:
                         net_state = None if states[i] is None else states[i][1]
                         a, net_state = net.certify_action(obs[sl], a, net_state, starts[sl])
                         s = (s, net_state)
+                elif id(p) in cached:  # an expert policy whose law ran in the shared call: its action from that
+                    a, s = _ChainedPolicy.predict(p, obs[sl], states[i], starts[sl], deterministic)
                 else:
                     a, s = p.predict(obs[sl], states[i], starts[sl], deterministic)
                 actions[i] = np.asarray(a, dtype=np.float64).reshape(n, 2)
                 out_states[i] = s
         finally:
-            for expert in cached:
+            for expert in cached.values():
                 vars(expert).pop("control", None)
         return np.concatenate(actions), out_states
 
@@ -515,10 +523,9 @@ class PolicyGroup:
                                        np.concatenate([a for a, _ in proposals]), state_in, starts[all_rows])
         info = net0.last_info
         net0.history, net0.stats = kept
+        _record_certify_blocks([self.policies[i].safety for i in members], info, state_in, starts[all_rows], n)
         for j, i in enumerate(members):
             sl = slice(j * n, (j + 1) * n)
-            _record_certify(self.policies[i].safety, {key: v[sl] for key, v in info.items()}, state_in[sl],
-                            starts[rows[j]])
             actions[i] = out[sl]
             out_states[i] = (proposals[j][1], new[sl])
 
@@ -534,21 +541,29 @@ def _family_key(policy: Any) -> str | None:
     return None if k is None else f"{type(policy).__module__}.{type(policy).__qualname__}:{k}"
 
 
-def _record_certify(net: Any, info: dict[str, np.ndarray], state_in: np.ndarray, starts: np.ndarray) -> None:
+def _record_certify_blocks(nets: list[Any], info: dict[str, np.ndarray], state_in: np.ndarray, starts: np.ndarray,
+                           n: int) -> None:
     """What ``SafetyFilter.certify_action`` records about its rows (history, counters, ``last_info``),
-    for the rows of one policy certified in a shared call. Mirrors the bookkeeping at the end of
-    ``baselines.safety.SafetyFilter.certify_action``; ``tests/test_compare.py`` checks the episodes'
-    intervention rates against separate rollouts."""
-    replace = info["intervened"]
+    for the nets of a shared call, net ``j`` on rows ``[j n, (j + 1) n)`` (the counts of all blocks
+    in one pass). Mirrors the bookkeeping at the end of ``baselines.safety.SafetyFilter.certify_action``;
+    ``tests/test_compare.py`` checks the episodes' intervention rates and each net's counters
+    against separate rollouts."""
+    m = len(nets)
+    replace = info["intervened"].copy()
     latched = (state_in[:, -1] > 0.5) & ~starts  # the latch flag is the memory's last column
-    if all(starts):
-        net.history = []
-    net.history.append(replace.copy())
-    net.stats["steps"] += replace.shape[0]
-    net.stats["interventions"] += int(replace.sum())
-    net.stats["region"] += int((info["region"] & ~latched).sum())
-    net.stats["predicted"] += int((info["predicted"] & ~latched).sum())
-    net.last_info = info
+    counts = np.stack([replace, info["region"] & ~latched, info["predicted"] & ~latched]).reshape(3, m, n).sum(axis=2)
+    fresh = starts.reshape(m, n).all(axis=1)
+    for j, net in enumerate(nets):
+        sl = slice(j * n, (j + 1) * n)
+        if fresh[j]:
+            net.history = []
+        net.history.append(replace[sl])
+        stats = net.stats
+        stats["steps"] += n
+        stats["interventions"] += int(counts[0, j])
+        stats["region"] += int(counts[1, j])
+        stats["predicted"] += int(counts[2, j])
+        net.last_info = {key: v[sl] for key, v in info.items()}
 
 
 def _net_key(policy: Any) -> str | None:
