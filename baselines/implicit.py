@@ -820,6 +820,7 @@ def _compiled_rows():
     return _ROWS
 
 
+_LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t), (1, 7) table) of the last _shared_period
 _NO_GAINS = np.zeros(12)
 _FRESH_ROW = np.zeros((1, 1))  # the memory of rows that all start afresh
 
@@ -1017,7 +1018,19 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
 
     def _shared_period(self, t: float) -> np.ndarray:
         """:meth:`_reference_increments` for one time ``t``, on floats, as a ``(1, 7)`` table (the
-        same operations; one evaluation of the reference at ``[t, t + dt]``)."""
+        same operations; one evaluation of the reference at ``[t, t + dt]``). The last table is
+        kept (callers must not write to it) for the next expert asking with the same reference object, ``dt``,
+        ``snap_time`` and ``t``: in lockstep, the experts of a step (a policy, residual bases,
+        safety nets) all ask for the same period."""
+        key = (self.reference, self.dt, self.snap_time, t)
+        last = _LAST_PERIOD[0]
+        if last is not None and last[0][0] is key[0] and last[0][1:] == key[1:]:
+            return last[1]
+        table = self._compute_shared_period(t)  # (callers only read it)
+        _LAST_PERIOD[0] = (key, table)
+        return table
+
+    def _compute_shared_period(self, t: float) -> np.ndarray:
         dt = self.dt
         if self.snap_time:
             k = float(np.rint(t / dt))

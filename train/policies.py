@@ -248,18 +248,23 @@ class LoadedPolicy:
         this, then ``safety.certify_action`` (``train.evaluate.PolicyGroup`` certifies several
         policies' proposals in one call)."""
         n = obs.shape[0]
-        u_base = None
+        u_base = gate = None
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
+            r = self.residual
+            gate = residual_gate(obs[:, OBS_INDEX["t"]].astype(np.float64), r["t_off"], r["t_fade"])
         x = self._features(obs, u_base)
         if self._actor is not None and deterministic:
-            a = self._actor(x)
+            if gate is not None and not gate.any() and np.isfinite(x).all():
+                # The residual is off on every row (t past t_off): a finite action adds gate * a = 0,
+                # so the network is not evaluated (the same actions: the base's, clipped).
+                a = np.zeros((n, 2))
+            else:
+                a = self._actor(x)
         else:
             a, _ = self.model.predict(x, deterministic=deterministic)
         a = np.asarray(a, dtype=np.float64).reshape(n, 2)
         if self.mode == "residual":
-            r = self.residual
-            gate = residual_gate(obs[:, OBS_INDEX["t"]].astype(np.float64), r["t_off"], r["t_fade"])
             act = residual_control(u_base, a, np.asarray(r["scale"]), self.u_max, gate)
         else:
             act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
