@@ -232,3 +232,55 @@ def test_lockstep_shares_the_safety_nets_bitwise(monkeypatch):
         if getattr(p, "safety", None) is not None:
             assert p.safety.stats == p1.safety.stats, spec.name
     assert any(ep.policy_stats and ep.policy_stats["intervention_rate"] > 0 for eps in grouped for ep in eps)
+
+
+def test_lockstep_runs_seed_families_as_one_call_bitwise(monkeypatch):
+    """The quick run's seed families (DAgger actors with their own memory; residuals behind
+    interchangeable safety nets) run as one stacked call per step (``PolicyGroup.families``,
+    ``train.inference.StackedActor``); every episode, intervention rate and net counter equals its
+    separate rollout, and a residual whose gate is off skips its network with the same actions."""
+    import dataclasses
+    from pathlib import Path
+
+    from chained_env import OBS_INDEX
+    from chained_env.scenarios import SUITE
+    from chained_env.wrappers import base_control, residual_control, residual_gate
+    from train.evaluate import PolicyGroup, run_policies
+
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
+    models = Path(__file__).resolve().parent.parent / "models"
+    names = ["implicit", *(f"dagger_direct_s{k}" for k in range(2)), *(f"sac_residual_v3_s{k}" for k in range(2))]
+    specs = compare.resolve_policies([n if n == "implicit" else str(models / n) for n in names])
+    nominal = SUITE["nominal"]  # in the training region: the residuals' own actions are applied
+    scen, seeds = dataclasses.replace(nominal, kwargs={**nominal.kwargs, "horizon": 6.0}), (0, 1)  # past T and t_off
+    env = scen.make_vec(len(seeds) * len(specs))
+    policies = [s.make(env) for s in specs]
+    group = PolicyGroup(policies, len(seeds))
+    assert [m for m, _ in group.families] == [[1, 2], [3, 4]] and group.shared_nets == [[3, 4]]
+    grouped = run_policies(policies, env, seeds, [s.name for s in specs], scen.name)
+    env.close()
+    for spec, p, eps in zip(specs, policies, grouped):
+        env1 = scen.make_vec(len(seeds))
+        p1 = spec.make(env1)
+        (alone,) = run_policies([p1], env1, seeds, [spec.name], scen.name)
+        env1.close()
+        for a, b in zip(alone, eps):
+            assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
+            assert a.policy_stats == b.policy_stats, spec.name
+        if getattr(p, "safety", None) is not None:
+            assert p.safety.stats == p1.safety.stats, spec.name
+    assert all(ep.policy_stats["intervention_rate"] < 1 for eps in grouped[3:] for ep in eps)
+    # The network skipped past t_off gives the actions it would give evaluated.
+    res = policies[3]
+    env2 = scen.make_vec(2)
+    o, _ = env2.reset(seed=[0, 1])
+    env2.close()
+    o = np.array(o, dtype=np.float64)
+    o[:, OBS_INDEX["t"]] = res.residual["t_off"] + 0.1
+    starts = np.ones(2, bool)
+    act, _ = res.propose(o, None, starts)
+    u_base, _ = base_control(res.base_policy, o, None, starts, res.u_max)
+    a = res._actor(res._features(o, u_base))
+    gate = residual_gate(o[:, OBS_INDEX["t"]], res.residual["t_off"], res.residual["t_fade"])
+    assert not gate.any() and np.any(a != 0)
+    np.testing.assert_array_equal(act, residual_control(u_base, a, np.asarray(res.residual["scale"]), res.u_max, gate))
