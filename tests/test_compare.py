@@ -284,3 +284,16 @@ def test_lockstep_runs_seed_families_as_one_call_bitwise(monkeypatch):
     gate = residual_gate(o[:, OBS_INDEX["t"]], res.residual["t_off"], res.residual["t_fade"])
     assert not gate.any() and np.any(a != 0)
     np.testing.assert_array_equal(act, residual_control(u_base, a, np.asarray(res.residual["scale"]), res.u_max, gate))
+
+
+def test_work_units_split_a_big_scenario_only_between_seed_groups():
+    from chained_env.scenarios import get_scenarios
+    from train.compare_run import work_units
+
+    scen = get_scenarios(["paper", "nominal"])  # paper (10,000 steps) outweighs nominal: split in two
+    units = work_units(scen, 12, 1, 2, blocks=[1, 1, 5, 5])
+    assert [u for u in units if u[0] == 0] == [(0, slice(0, 7)), (0, slice(7, 12))]  # not inside a group of 5
+    assert work_units(scen, 12, 1, 2)[:2] == [(0, slice(0, 6)), (0, slice(6, 12))]
+    assert work_units(scen, 12, 1, 1, blocks=[1, 1, 5, 5]) == [(0, slice(0, 12)), (1, slice(0, 12))]
+    with pytest.raises(ValueError, match="blocks"):
+        work_units(scen, 12, 1, 2, blocks=[1, 1, 5])

@@ -55,23 +55,29 @@ def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, t
 _evaluate_scenario = _evaluate_unit  # (its name before units could be parts of a scenario)
 
 
-def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: int) -> list[tuple[int, slice]]:
+def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: int,
+               blocks: list[int] | None = None) -> list[tuple[int, slice]]:
     """``(scenario index, policy slice)`` units of work, the costliest first (for a greedy schedule).
 
-    A scenario is one unit (its policies in lockstep share the implicit expert's law per step),
-    unless it alone costs more than the rest of the run spread over the other workers (the
-    10,000-step ``paper`` scenario of ``--quick``): then its policies are split into ``workers``
-    contiguous blocks, so that the workers finish together. Every row of a lockstep batch equals
-    its separate rollout bitwise, so the split changes no result.
+    A scenario is one unit (its policies in lockstep share the implicit expert's law per step, and
+    a seed group's members run as one stacked call), unless it alone costs more than the rest of
+    the run spread over the other workers: then its policies are split into up to ``workers``
+    contiguous parts at the boundaries of ``blocks`` (the sizes of the units that stay together, a
+    seed group's members; default: every policy alone), so that the workers finish together.
+    Every row of a lockstep batch equals its separate rollout bitwise, so the split changes no result.
     """
+    blocks = [1] * n_policies if blocks is None else list(blocks)
+    if sum(blocks) != n_policies:
+        raise ValueError(f"`blocks` must add up to n_policies = {n_policies}, got {blocks}")
+    edges = list(itertools.accumulate(blocks, initial=0))
     costs = [_scenario_cost(s, n_seeds) for s in scenarios]
     total = sum(costs)
     units = []
     for j, c in enumerate(costs):
         parts = 1
-        if workers > 1 and n_policies > 1 and c > (total - c) / (workers - 1):
-            parts = min(workers, n_policies)
-        bounds = [round(k * n_policies / parts) for k in range(parts + 1)]
+        if workers > 1 and len(blocks) > 1 and c > (total - c) / (workers - 1):
+            parts = min(workers, len(blocks))
+        bounds = sorted({min(edges, key=lambda e: abs(e - k * n_policies / parts)) for k in range(parts + 1)})
         units += [(j, slice(a, b), c * (b - a) / n_policies) for a, b in itertools.pairwise(bounds)]
     units.sort(key=lambda u: -u[2])
     return [(j, sl) for j, sl, _ in units]
@@ -98,10 +104,11 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
 
     from .report import Progress
 
+    blocks = [len(p.members) if p.members else 1 for p in policies]
     policies = flat_policies(policies)
     workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
     workers = max(1, min(workers, len(scenarios) * len(policies)))
-    units = work_units(scenarios, len(policies), n_seeds, workers)
+    units = work_units(scenarios, len(policies), n_seeds, workers, blocks)
     parts: dict[int, dict[int, list[list[Episode]]]] = {j: {} for j in range(len(scenarios))}
     n_parts = {j: sum(1 for jj, _ in units if jj == j) for j in range(len(scenarios))}
     per_scenario: dict[int, list[list[Episode]]] = {}
