@@ -283,10 +283,10 @@ class SafetyFilter:
             obs = np.asarray(obs, dtype=np.float64)
             P = np.ascontiguousarray(self.fallback._periods(obs))  # the expert's own table: one row if t is shared
             out = np.empty(obs.shape[0], dtype=bool)
+            consts = np.array([self.fallback.dt, self.t_late, self.rel_slack, self.u_max[0], self.u_max[1]], dtype=np.float64)
+            bounds = np.stack([self.e_trust, self.e_trust_late, self.abs_slack])
             _compiled_violation()(np.ascontiguousarray(obs), np.ascontiguousarray(u_learned, dtype=np.float64),
-                                  np.ascontiguousarray(u_expert, dtype=np.float64), P, float(self.fallback.dt),
-                                  self.u_max, self.e_trust, self.e_trust_late, float(self.t_late),
-                                  float(self.rel_slack), self.abs_slack, out)
+                                  np.ascontiguousarray(u_expert, dtype=np.float64), P, consts, bounds, out)
             return out
         e_l, e_x = (np.abs(e) for e in self._predict_errors(obs, [u_learned, u_expert]))
         late = (np.asarray(obs[:, OBS_INDEX["t"]], dtype=np.float64) >= self.t_late - 1e-9)[:, None]
@@ -353,13 +353,17 @@ class SafetyFilter:
         return (out[0] if single else out), new_state
 
 
-def _violation_rows_py(obs, ul, ux, P, dt, u_max, e_trust, e_late, t_late, rel_slack, abs_slack, out):
+def _violation_rows_py(obs, ul, ux, P, consts, bounds, out):
     """:meth:`SafetyFilter.predicted_violation` compiled whole: for every row ``i``, the one-step
     predictions (:func:`baselines.implicit._kalman_predict`, no disturbance) under the learned and
     the expert's physical controls ``ul[i]``, ``ux[i]`` (clipped to ``u_max``) with the period's
     reference terms ``P[i]`` (:meth:`ImplicitFixedTimeExpert._periods`: one row shared by all, or
     one per row), and whether some component leaves ``max(trust, (1 + rel_slack) |e+_expert| +
-    abs_slack)`` (NaN counts as leaving); into ``out[i]``."""
+    abs_slack)`` (NaN counts as leaving); into ``out[i]``. ``consts = (dt, t_late, rel_slack,
+    u1_max, u2_max)``; ``bounds`` rows: ``e_trust``, ``e_trust_late``, ``abs_slack``."""
+    dt, t_late, rel_slack = consts[0], consts[1], consts[2]
+    u_max = (consts[3], consts[4])
+    e_trust, e_late, abs_slack = bounds[0], bounds[1], bounds[2]
     sp = 0 if P.shape[0] == 1 else 1
     for i in range(obs.shape[0]):
         r = i * sp
