@@ -366,7 +366,13 @@ class PolicyGroup:
     per step on all their rows, each row with its own memory: the expert's law is row-wise
     (elementwise arithmetic and row-by-row solves), so each row gets the bits it would get alone
     (``tests/test_compare.py`` checks it against separate rollouts, residuals with their safety
-    nets included)."""
+    nets included). An expert policy whose law ran in that call takes its action from it.
+
+    A *family* (policies with one ``family_key()``: the same class and settings, different network
+    weights, e.g. a seed group) runs as one call per step on all its rows: its class's
+    ``predict_many`` or ``propose_many`` with the members' networks stacked
+    (:class:`train.inference.StackedActor`); only with ``deterministic=True``. Interchangeable
+    safety nets certify all their policies' rows in one ``certify_action`` call."""
 
     def __init__(self, policies: list[Any], n: int):
         self.policies, self.n = list(policies), int(n)
