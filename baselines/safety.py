@@ -57,7 +57,9 @@ from chained_env import OBS_INDEX
 from chained_env.params import EnvParams
 from chained_env.references import make_reference
 
-from .implicit import ImplicitFixedTimeExpert, _observer_predict
+from chained_env.jit import compiled
+
+from .implicit import ImplicitFixedTimeExpert, KalmanState, Period, _clip, _kalman_predict, _observer_predict
 from .policy import EnvFacts, env_facts, unpack_obs
 
 __all__ = ["SafetyFilter", "TrainingRegion"]
@@ -252,22 +254,41 @@ class SafetyFilter:
     def predict_errors(self, obs: np.ndarray, u: np.ndarray) -> np.ndarray:
         """``e+ (N, 4)``: the errors one control period on, with the physical control ``u (N, 2)``
         held (clipped to ``u_max``) and no disturbance: the expert's exact sampled model."""
+        return self._predict_errors(obs, [u])[0]
+
+    def _predict_errors(self, obs: np.ndarray, controls: list[np.ndarray]) -> list[np.ndarray]:
+        """:meth:`predict_errors` of the same observations under each of ``controls``, in one
+        evaluation of the reference and one prediction on the stacked columns (row-wise: each
+        column gets the bits of its own call)."""
         o = unpack_obs(obs.astype(np.float64))
         _, x2r, x4r, R2, R4, J1, J3 = self.fallback._reference_increments(o)
-        n = obs.shape[0]
+        n, m = obs.shape[0], len(controls)
         zero = np.zeros(n)
-        Z = np.stack([o["e1"], o["e2"], zero, zero, o["e3"], o["e4"], zero, zero])
-        U = np.clip(np.asarray(u, dtype=np.float64), -self.u_max, self.u_max).T
-        P = np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3))
+        Z = np.tile(np.stack([o["e1"], o["e2"], zero, zero, o["e3"], o["e4"], zero, zero]), (1, m))
+        U = np.clip(np.concatenate([np.asarray(u, dtype=np.float64) for u in controls]), -self.u_max, self.u_max).T
+        P = np.tile(np.stack(np.broadcast_arrays(x2r, x4r, R2, R4, J1, J3)), (1, m))
         out = np.empty_like(Z)
         with np.errstate(over="ignore", invalid="ignore"):
             _observer_predict(Z, U, P, self.fallback.dt, out)
-        return np.stack([out[0], out[1], out[4], out[5]], axis=-1)
+        e = np.stack([out[0], out[1], out[4], out[5]], axis=-1)
+        return [e[j * n : (j + 1) * n] for j in range(m)]
 
     def predicted_violation(self, obs: np.ndarray, u_learned: np.ndarray, u_expert: np.ndarray) -> np.ndarray:
-        """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b))."""
-        e_l = np.abs(self.predict_errors(obs, u_learned))
-        e_x = np.abs(self.predict_errors(obs, u_expert))
+        """Rows where the learned control's predicted next error leaves the trusted bound (module docstring, (b)).
+
+        With the fallback's numba backend, one compiled pass over the rows (:func:`_violation_rows_py`:
+        the same operations per row, so the same booleans as the numpy passes, which
+        ``tests/test_safety.py`` checks)."""
+        if self.fallback.backend == "numba":
+            obs = np.asarray(obs, dtype=np.float64)
+            P = np.ascontiguousarray(self.fallback._periods(obs))  # the expert's own table: one row if t is shared
+            out = np.empty(obs.shape[0], dtype=bool)
+            consts = np.array([self.fallback.dt, self.t_late, self.rel_slack, self.u_max[0], self.u_max[1]], dtype=np.float64)
+            bounds = np.stack([self.e_trust, self.e_trust_late, self.abs_slack])
+            _compiled_violation()(np.ascontiguousarray(obs), np.ascontiguousarray(u_learned, dtype=np.float64),
+                                  np.ascontiguousarray(u_expert, dtype=np.float64), P, consts, bounds, out)
+            return out
+        e_l, e_x = (np.abs(e) for e in self._predict_errors(obs, [u_learned, u_expert]))
         late = (np.asarray(obs[:, OBS_INDEX["t"]], dtype=np.float64) >= self.t_late - 1e-9)[:, None]
         trust = np.where(late, self.e_trust_late, self.e_trust)
         bound = np.maximum(trust, (1.0 + self.rel_slack) * e_x + self.abs_slack)
@@ -330,3 +351,45 @@ class SafetyFilter:
         mem = np.zeros((n, 0)) if mem is None else mem
         new_state = np.concatenate([mem, new_latch[:, None].astype(np.float64)], axis=1)
         return (out[0] if single else out), new_state
+
+
+def _violation_rows_py(obs, ul, ux, P, consts, bounds, out):
+    """:meth:`SafetyFilter.predicted_violation` compiled whole: for every row ``i``, the one-step
+    predictions (:func:`baselines.implicit._kalman_predict`, no disturbance) under the learned and
+    the expert's physical controls ``ul[i]``, ``ux[i]`` (clipped to ``u_max``) with the period's
+    reference terms ``P[i]`` (:meth:`ImplicitFixedTimeExpert._periods`: one row shared by all, or
+    one per row), and whether some component leaves ``max(trust, (1 + rel_slack) |e+_expert| +
+    abs_slack)`` (NaN counts as leaving); into ``out[i]``. ``consts = (dt, t_late, rel_slack,
+    u1_max, u2_max)``; ``bounds`` rows: ``e_trust``, ``e_trust_late``, ``abs_slack``."""
+    dt, t_late, rel_slack = consts[0], consts[1], consts[2]
+    u_max = (consts[3], consts[4])
+    e_trust, e_late, abs_slack = bounds[0], bounds[1], bounds[2]
+    sp = 0 if P.shape[0] == 1 else 1
+    for i in range(obs.shape[0]):
+        r = i * sp
+        p = Period(P[r, 0], P[r, 1], P[r, 2], P[r, 3], P[r, 4], P[r, 5], P[r, 6])
+        z = KalmanState(obs[i, 0], obs[i, 1], 0.0, 0.0, obs[i, 2], obs[i, 3], 0.0, 0.0)
+        a = _kalman_predict(z, _clip(ul[i, 0], -u_max[0], u_max[0]), _clip(ul[i, 1], -u_max[1], u_max[1]), p, dt)
+        b = _kalman_predict(z, _clip(ux[i, 0], -u_max[0], u_max[0]), _clip(ux[i, 1], -u_max[1], u_max[1]), p, dt)
+        late = obs[i, 8] >= t_late - 1e-9
+        el = (a.e1, a.e2, a.e3, a.e4)
+        ex = (b.e1, b.e2, b.e3, b.e4)
+        bad = False
+        for j in range(4):
+            trust = e_late[j] if late else e_trust[j]
+            x = (1.0 + rel_slack) * abs(ex[j]) + abs_slack[j]
+            bound = x if (x != x or x > trust) else trust  # np.maximum(trust, x): NaN propagates
+            if not (abs(el[j]) <= bound):
+                bad = True
+        out[i] = bad
+
+
+_VIOLATION = None
+
+
+def _compiled_violation():
+    """The compiled :func:`_violation_rows_py` (made on first use; from numba's disk cache when warm)."""
+    global _VIOLATION
+    if _VIOLATION is None:
+        _VIOLATION = compiled(_violation_rows_py)
+    return _VIOLATION

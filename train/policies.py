@@ -41,6 +41,7 @@ on top of the one controller table (:mod:`train.registry`) and the one evaluatio
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import glob
 import json
@@ -99,6 +100,7 @@ __all__ = [
     "evaluate_control",
     "expert_times",
     "group_seeds",
+    "load_model",
     "load_policy",
     "load_zip",
     "make_base_policy",
@@ -214,28 +216,76 @@ class LoadedPolicy:
             state = (state, safety_state)
         return (act[0] if single else act), state
 
+    def family_key(self) -> str | None:
+        """What makes loaded policies one family that :meth:`propose_many` runs in one call: every
+        setting of :meth:`propose` but the network's weights and the base expert object (each
+        member keeps its own); ``None``: not stackable (no float64 actor, or a VecNormalize)."""
+        if self._actor is None or self.vecnormalize is not None or not hasattr(self._actor, "signature"):
+            return None
+        return repr((type(self).__qualname__, self.mode, self.u_max_train.tolist(), self.u_max.tolist(),
+                     self.obs_high.tolist(), self.multiscale, self.scales, self.power, self.residual,
+                     type(self.base_policy).__qualname__, self._actor.signature()))
+
+    @staticmethod
+    def propose_many(members: list[LoadedPolicy], actor, obs: np.ndarray, states: list, starts: np.ndarray):
+        """:meth:`propose` (deterministic) of a family (same :meth:`family_key`) on their stacked rows
+        in one call: ``obs (k n, 9)``, member ``j`` on rows ``[j n, (j + 1) n)`` with its base memory
+        ``states[j]``, ``actor`` their :func:`train.inference.stack_actors`. Each member's base expert
+        computes its own rows. Returns ``(actions (k n, 2), [base memory of member j])``, every row
+        with the bits of its member's own call (features and residual composition are row-wise)."""
+        k = len(members)
+        n = obs.shape[0] // k
+        stacked = copy.copy(members[0])
+        stacked._actor, stacked.safety = actor, None
+        if stacked.mode == "residual":
+            stacked.base_policy = _StackedBase([m.base_policy for m in members], n, stacked.u_max)
+        act, new = stacked.propose(obs, list(states), starts, True)
+        return act, (new if stacked.mode == "residual" else list(states))
+
     def propose(self, obs: np.ndarray, state, starts: np.ndarray, deterministic: bool = True):
         """The action before the safety net: ``(actions (N, 2), base memory)`` for raw observations
         ``(N, 9)``, the base controller's memory ``state`` and ``starts (N,)``. :meth:`predict` is
         this, then ``safety.certify_action`` (``train.evaluate.PolicyGroup`` certifies several
         policies' proposals in one call)."""
         n = obs.shape[0]
-        u_base = None
+        u_base = gate = None
         if self.mode == "residual":
             u_base, state = base_control(self.base_policy, obs, state, starts, self.u_max)
+            r = self.residual
+            gate = residual_gate(obs[:, OBS_INDEX["t"]].astype(np.float64), r["t_off"], r["t_fade"])
         x = self._features(obs, u_base)
         if self._actor is not None and deterministic:
-            a = self._actor(x)
+            if gate is not None and not gate.any() and np.isfinite(x).all():
+                # The residual is off on every row (t past t_off): a finite action adds gate * a = 0,
+                # so the network is not evaluated (the same actions: the base's, clipped).
+                a = np.zeros((n, 2))
+            else:
+                a = self._actor(x)
         else:
             a, _ = self.model.predict(x, deterministic=deterministic)
         a = np.asarray(a, dtype=np.float64).reshape(n, 2)
         if self.mode == "residual":
-            r = self.residual
-            gate = residual_gate(obs[:, OBS_INDEX["t"]].astype(np.float64), r["t_off"], r["t_fade"])
             act = residual_control(u_base, a, np.asarray(r["scale"]), self.u_max, gate)
         else:
             act = np.clip(power_action(a, self.power) * self.u_max_train / self.u_max, -1.0, 1.0)
         return act, state
+
+
+class _StackedBase:
+    """The base experts of a :meth:`LoadedPolicy.propose_many` family as one base: each computes its
+    member's rows with its member's memory (``state``: the list of them)."""
+
+    def __init__(self, bases: list, n: int, u_max: np.ndarray):
+        self.bases, self.n, self.u_max = bases, n, u_max
+
+    def control(self, obs, state, episode_start):
+        n, us, new = self.n, [], []
+        for j, base in enumerate(self.bases):
+            sl = slice(j * n, (j + 1) * n)
+            u, s = base_control(base, obs[sl], state[j], episode_start[sl], self.u_max)
+            us.append(u)
+            new.append(s)
+        return np.concatenate(us), new
 
 
 #: The ``residual["base_defaults"]`` that ``train.train`` writes: the base expert's defaults it trained on.
@@ -327,8 +377,17 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
 SAFETY_DEFAULT = "default"
 
 
+def load_model(path: str | Path, device: str = "cpu"):
+    """The SB3 model of a model folder (checked first, :func:`check_model_folder`), for
+    :func:`load_policy`'s ``model`` (one load for policies built for several envs). A pickle: load
+    only folders you trust."""
+    path = Path(path)
+    config = check_model_folder(path)
+    return algo_class(config["algo"]).load(path / config["model_file"], device=device)
+
+
 def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safety: Any = SAFETY_DEFAULT,
-                inference: str = "float64") -> LoadedPolicy:
+                inference: str = "float64", model: Any = None) -> LoadedPolicy:
     """Load ``models/<name>/`` (``config.json``, ``model.zip``, ``vecnormalize.pkl``) as a policy.
 
     The folder is checked first (:func:`check_model_folder`: a ``ValueError`` names what does not
@@ -346,6 +405,9 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
         built by :func:`safety_filter` for ``env`` and the model's training env): ``"default"``
         (on, default options), a dict of :meth:`SafetyFilter.for_env` keywords (on, those options),
         or ``None`` (off). Direct models never get one.
+    :param model: the folder's SB3 model already loaded (:func:`load_model`; the comparison loads
+        each model once per process and builds its policy for every scenario's env from it), or
+        ``None``: load it. Predicting does not change it, so policies may share it.
     """
     import gymnasium as gym
 
@@ -356,8 +418,9 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
     if config.get("loader") == "imitation":  # a direct policy with its own memory (train.imitation, issue 14)
         from train.imitation import load_imitation_policy
 
-        return load_imitation_policy(path, env, device=device, inference=inference)
-    model = algo_class(config["algo"]).load(path / config["model_file"], device=device)
+        return load_imitation_policy(path, env, device=device, inference=inference, model=model)
+    if model is None:
+        model = algo_class(config["algo"]).load(path / config["model_file"], device=device)
     vecnorm = load_vecnormalize(path / config["normalize"]["file"]) if config["normalize"]["obs"] else None
     own_env = env is None
     if own_env:
@@ -514,11 +577,24 @@ def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
     if cfg_file.is_file():
         cfg = check_model_folder(folder)
         desc = f"{cfg.get('algo', '?')} {cfg.get('mode', '?')} model ({folder})"
-        return PolicySpec(name, desc, lambda env: load_policy(folder, env, device=device), str(folder))
+        return PolicySpec(name, desc, _folder_maker(folder, device), str(folder))
     if path.suffix != ".zip" or not path.is_file():
         raise ValueError(f"{path}: not a model folder (no config.json) nor a .zip file")
     zip_algo(path)  # an SB3 save whose algorithm can be told, or ValueError
     return PolicySpec(name, f"SB3 zip, direct ({path})", lambda env: load_zip(path, env, device), str(path))
+
+
+def _folder_maker(folder: Path, device: str) -> Callable[[Any], Any]:
+    """``env -> load_policy(folder, env)``, loading the SB3 model once (on the first call) for
+    every env it is called with: a comparison builds each policy once per scenario."""
+    loaded: list[Any] = []
+
+    def make(env):
+        if not loaded:
+            loaded.append(load_model(folder, device))
+        return load_policy(folder, env, device=device, model=loaded[0])
+
+    return make
 
 
 def _is_glob(text: str) -> bool:
