@@ -206,7 +206,7 @@ def test_lockstep_shares_the_safety_nets_bitwise(monkeypatch):
     from pathlib import Path
 
     from chained_env.scenarios import SUITE
-    from train.evaluate import PolicyGroup, run_policies
+    from train.evaluate import PolicyGroup
 
     monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
     models = Path(__file__).resolve().parent.parent / "models"
@@ -219,18 +219,7 @@ def test_lockstep_shares_the_safety_nets_bitwise(monkeypatch):
     group = PolicyGroup(policies, len(seeds))
     assert group.shared_nets == [[1, 2]]  # s0 and s1 were trained in the same region; rate_s0's reward differs
     assert any(len(m) > 1 for m in group.shared)  # rate_s0's fallback shares the implicit expert's call
-    grouped = run_policies(policies, env, seeds, [s.name for s in specs], scen.name)
-    env.close()
-    for spec, p, eps in zip(specs, policies, grouped):
-        env1 = scen.make_vec(len(seeds))
-        p1 = spec.make(env1)
-        (alone,) = run_policies([p1], env1, seeds, [spec.name], scen.name)
-        env1.close()
-        for a, b in zip(alone, eps):
-            assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
-            assert a.policy_stats == b.policy_stats, spec.name
-        if getattr(p, "safety", None) is not None:
-            assert p.safety.stats == p1.safety.stats, spec.name
+    grouped = _lockstep_equals_alone(specs, policies, env, scen, seeds)
     assert any(ep.policy_stats and ep.policy_stats["intervention_rate"] > 0 for eps in grouped for ep in eps)
 
 
@@ -245,7 +234,7 @@ def test_lockstep_runs_seed_families_as_one_call_bitwise(monkeypatch):
     from chained_env import OBS_INDEX
     from chained_env.scenarios import SUITE
     from chained_env.wrappers import base_control, residual_control, residual_gate
-    from train.evaluate import PolicyGroup, run_policies
+    from train.evaluate import PolicyGroup
 
     monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
     models = Path(__file__).resolve().parent.parent / "models"
@@ -257,18 +246,7 @@ def test_lockstep_runs_seed_families_as_one_call_bitwise(monkeypatch):
     policies = [s.make(env) for s in specs]
     group = PolicyGroup(policies, len(seeds))
     assert [m for m, _ in group.families] == [[1, 2], [3, 4]] and group.shared_nets == [[3, 4]]
-    grouped = run_policies(policies, env, seeds, [s.name for s in specs], scen.name)
-    env.close()
-    for spec, p, eps in zip(specs, policies, grouped):
-        env1 = scen.make_vec(len(seeds))
-        p1 = spec.make(env1)
-        (alone,) = run_policies([p1], env1, seeds, [spec.name], scen.name)
-        env1.close()
-        for a, b in zip(alone, eps):
-            assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
-            assert a.policy_stats == b.policy_stats, spec.name
-        if getattr(p, "safety", None) is not None:
-            assert p.safety.stats == p1.safety.stats, spec.name
+    grouped = _lockstep_equals_alone(specs, policies, env, scen, seeds)
     assert all(ep.policy_stats["intervention_rate"] < 1 for eps in grouped[3:] for ep in eps)
     # The network skipped past t_off gives the actions it would give evaluated.
     res = policies[3]
@@ -297,3 +275,24 @@ def test_work_units_split_a_big_scenario_only_between_seed_groups():
     assert work_units(scen, 12, 1, 1, blocks=[1, 1, 5, 5]) == [(0, slice(0, 12)), (1, slice(0, 12))]
     with pytest.raises(ValueError, match="blocks"):
         work_units(scen, 12, 1, 2, blocks=[1, 1, 5])
+
+
+def _lockstep_equals_alone(specs, policies, env, scen, seeds):
+    """Run ``policies`` in lockstep on ``env`` (closed after), then each alone on ``seeds``: every
+    episode (metrics, controls, policy stats) and every safety net's counters must be equal.
+    Returns the lockstep episodes."""
+    from train.evaluate import run_policies
+
+    grouped = run_policies(policies, env, seeds, [s.name for s in specs], scen.name)
+    env.close()
+    for spec, p, eps in zip(specs, policies, grouped):
+        env1 = scen.make_vec(len(seeds))
+        p1 = spec.make(env1)
+        (alone,) = run_policies([p1], env1, seeds, [spec.name], scen.name)
+        env1.close()
+        for a, b in zip(alone, eps):
+            assert a.metrics == b.metrics and np.array_equal(a.u, b.u), spec.name
+            assert a.policy_stats == b.policy_stats, spec.name
+        if getattr(p, "safety", None) is not None:
+            assert p.safety.stats == p1.safety.stats, spec.name
+    return grouped

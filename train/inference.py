@@ -65,6 +65,20 @@ def _layers(modules) -> list[tuple] | None:
     return out
 
 
+def _apply_activation(layer: tuple, x: np.ndarray) -> np.ndarray:
+    """One activation layer of :func:`_layers` (``(kind, parameter)``) on ``x``, in float64."""
+    kind = layer[0]
+    if kind == "relu":
+        return np.maximum(x, 0.0)
+    if kind == "tanh":
+        return np.tanh(x)
+    if kind == "leaky_relu":
+        return np.where(x >= 0.0, x, layer[1] * x)
+    if kind == "elu":
+        return np.where(x > 0.0, x, layer[1] * np.expm1(np.minimum(x, 0.0)))
+    return x
+
+
 class NumpyActor:
     """``act(features) -> actions`` of one SB3 policy, in float64 numpy (see the module docstring).
 
@@ -89,17 +103,7 @@ class NumpyActor:
     def __call__(self, features: np.ndarray) -> np.ndarray:
         x = np.asarray(features, dtype=np.float64).reshape(-1, self.n_in)
         for layer in self.layers:
-            kind = layer[0]
-            if kind == "linear":
-                x = x @ layer[1] + layer[2]
-            elif kind == "relu":
-                x = np.maximum(x, 0.0)
-            elif kind == "tanh":
-                x = np.tanh(x)
-            elif kind == "leaky_relu":
-                x = np.where(x >= 0.0, x, layer[1] * x)
-            elif kind == "elu":
-                x = np.where(x > 0.0, x, layer[1] * np.expm1(np.minimum(x, 0.0)))
+            x = x @ layer[1] + layer[2] if layer[0] == "linear" else _apply_activation(layer, x)
         if self.squash:
             x = np.tanh(x)
             return self.low + 0.5 * (x + 1.0) * (self.high - self.low)
@@ -178,17 +182,7 @@ class StackedActor:
     def __call__(self, features: np.ndarray) -> np.ndarray:
         x = np.asarray(features, dtype=np.float64).reshape(self.k, -1, self.n_in)
         for layer in self.layers:
-            kind = layer[0]
-            if kind == "linear":
-                x = np.matmul(x, layer[1]) + layer[2]
-            elif kind == "relu":
-                x = np.maximum(x, 0.0)
-            elif kind == "tanh":
-                x = np.tanh(x)
-            elif kind == "leaky_relu":
-                x = np.where(x >= 0.0, x, layer[1] * x)
-            elif kind == "elu":
-                x = np.where(x > 0.0, x, layer[1] * np.expm1(np.minimum(x, 0.0)))
+            x = np.matmul(x, layer[1]) + layer[2] if layer[0] == "linear" else _apply_activation(layer, x)
         x = x.reshape(-1, x.shape[-1])
         if self.squash:
             x = np.tanh(x)
