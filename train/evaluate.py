@@ -311,12 +311,12 @@ def mean_metrics(rows: list[dict[str, Any]]) -> dict[str, float]:
         if k in TIME_METRICS:
             out[k] = float(np.median(v))
         else:
+            finite = np.isfinite(v)
             with np.errstate(invalid="ignore"):
-                out[k] = (
-                    float(np.mean(v))
-                    if np.all(np.isfinite(v)) or k in ("success", "terminated")
-                    else float(np.nanmean(np.where(np.isfinite(v), v, np.nan)))
-                )
+                if finite.all() or k in ("success", "terminated"):
+                    out[k] = float(np.mean(v))
+                else:  # the mean over the finite values (NaN when there are none, without a warning)
+                    out[k] = float(np.nanmean(np.where(finite, v, np.nan))) if finite.any() else float("nan")
     out["n_episodes"] = len(rows)
     return out
 
