@@ -8,8 +8,10 @@ the action clip, the outcome, the cost with the "ending never pays" rule, the re
 observed-error clip), returning one named record (:class:`EnvOut`). Two executors run that one
 function:
 
-- :func:`step_rows` (numpy): the function once, on rows of all the envs at once (arrays);
-- :data:`step_envs` (numba): a compiled loop over the envs calling it on scalars (cached on disk).
+- :func:`step_rows` (numpy): the function once, on rows of all the envs at once (arrays), or
+  :func:`step_one` for one env, on Python floats;
+- :data:`step_envs` (numba): a gather loop, then a compiled, SIMD-vectorised loop over the envs
+  (:func:`_arith_py`) calling it on scalars (cached on disk).
 
 The scalar env is the ``n = 1`` case of whichever executor its backend picks. Every piece here is
 written with arithmetic and :func:`chained_env.jit.where` only, so it runs on floats, on arrays and
