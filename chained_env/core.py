@@ -834,7 +834,6 @@ class TrackingCore:
         return self._outputs(out, len(self.done_rows))
 
 
-
 def _out_and_owners(n: int):
     out = Out.empty(n)
     return out, (out.f, out.obs, out.flags, *out.single)  # (a caller may hold any of the views)
