@@ -34,7 +34,7 @@ from .dt_map import UNSATURATED, random_initial_errors, rollout
 from .fixed_time import FixedTimeExpert
 from .implicit import ImplicitFixedTimeExpert
 
-__all__ = ["Target", "main", "measure_targets"]
+__all__ = ["Target", "main", "measure_targets", "vector_rate"]
 
 PAPER_X0 = np.array([10.0, 1.0, 3.0, 1.0])
 HORIZON = 10.0
@@ -378,7 +378,7 @@ def _inbound_and_noise_report(n: int, seed: int = 0) -> list[Target]:
 
 
 # -- speed (issue 16) ----------------------------------------------------------------------------------------
-def _vector_rate(env, actions) -> float:
+def vector_rate(env, actions) -> float:
     """Env-steps per second of ``env`` (a vector env) stepped with ``actions``."""
     env.reset(seed=0)
     t = time.perf_counter()
@@ -451,10 +451,10 @@ def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int 
         obs_late = ours.step(explicit.predict(obs_late)[0])[0]
     out = {k: [] for k in ("cartpole", "implicit", "fixed_time", "ratio", "ratio_fixed_time", "predict_us", "scalar_us")}
     for r in range(repeats):
-        cp = _vector_rate(peer, a_peer)
+        cp = vector_rate(peer, a_peer)
         im = _closed_loop_rate(ours, implicit, steps, warmup)
         ex = _closed_loop_rate(ours, explicit, steps, warmup)
-        cp2 = _vector_rate(peer, a_peer)  # CartPole before and after: the ratio's reference is their mean
+        cp2 = vector_rate(peer, a_peer)  # CartPole before and after: the ratio's reference is their mean
         ref = 0.5 * (cp + cp2)
         t = time.perf_counter()
         for _ in range(steps):

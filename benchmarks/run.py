@@ -101,14 +101,6 @@ def _scalar_rate(env, actions) -> float:
     return len(actions) / (time.perf_counter() - t)
 
 
-def _vector_rate(env, actions) -> float:
-    env.reset(seed=0)
-    t = time.perf_counter()
-    for a in actions:
-        env.step(a)
-    return len(actions) * env.num_envs / (time.perf_counter() - t)
-
-
 CLOSED_LOOP_WARMUP = 300  # untimed steps (3 s at dt = 0.01) before a closed loop is timed
 
 
@@ -188,6 +180,7 @@ def bench_single(res: Results, steps: int, repeats: int) -> None:
 
 def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
     from baselines import FixedTimeExpert
+    from baselines.bench_implicit import vector_rate
 
     try:
         from baselines import ImplicitFixedTimeExpert
@@ -206,11 +199,11 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
         a_peer = [peer.action_space.sample() for _ in range(steps)]
         experts = {"fixed_time": FixedTimeExpert.for_env(ours), "fixed_time_numpy": FixedTimeExpert.for_env(ours, backend="numpy")}
         fns = {
-            "random": lambda e=ours, a=a_ours: _vector_rate(e, a),
-            "zero": lambda e=ours, a=a_zero: _vector_rate(e, a),
-            "peer": lambda e=peer, a=a_peer: _vector_rate(e, a),
-            "numpy": lambda e=slow, a=a_ours[:slow_steps]: _vector_rate(e, a),
-            "numpy_zero": lambda e=slow, a=a_zero[:slow_steps]: _vector_rate(e, a),
+            "random": lambda e=ours, a=a_ours: vector_rate(e, a),
+            "zero": lambda e=ours, a=a_zero: vector_rate(e, a),
+            "peer": lambda e=peer, a=a_peer: vector_rate(e, a),
+            "numpy": lambda e=slow, a=a_ours[:slow_steps]: vector_rate(e, a),
+            "numpy_zero": lambda e=slow, a=a_zero[:slow_steps]: vector_rate(e, a),
             "fixed_time": lambda e=ours, s=slow_steps: _closed_loop_rate(e, experts["fixed_time"], s),
             "fixed_time_numpy": lambda e=slow, s=slow_steps: _closed_loop_rate(e, experts["fixed_time_numpy"], s),
         }

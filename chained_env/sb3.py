@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 from gymnasium.error import DependencyNotInstalled
-from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector import VectorEnv
 
 try:
     from stable_baselines3.common.vec_env.base_vec_env import VecEnv
@@ -35,6 +35,7 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
     ) from err
 
 from .vector_env import ChainedTrackingVectorEnv
+from .wrappers import autoresets_in_same_step
 
 __all__ = ["GymnasiumVecEnvToSB3", "make_sb3_vec_env"]
 
@@ -54,11 +55,7 @@ class GymnasiumVecEnvToSB3(VecEnv):
 
     def __init__(self, venv: VectorEnv, info_keys: Iterable[str] = ()):
         mode = venv.metadata.get("autoreset_mode")
-        try:
-            same_step = AutoresetMode(mode) == AutoresetMode.SAME_STEP
-        except ValueError:
-            same_step = False
-        if not same_step:
+        if not autoresets_in_same_step(venv):
             raise ValueError(
                 f"the vector env must use autoreset_mode='SameStep' (SB3's semantics), got {mode!r}; "
                 "build it with autoreset_mode='SameStep' or use make_sb3_vec_env"

@@ -35,6 +35,7 @@ __all__ = [
     "ResidualAction",
     "VectorMultiScaleObservation",
     "VectorResidualAction",
+    "autoresets_in_same_step",
     "base_control",
     "multiscale_features",
     "power_action",
@@ -277,15 +278,19 @@ class PowerAction(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
 
 # -- the same transforms on a batched vector env -----------------------------------------------------
-def _same_step(env) -> None:
+def autoresets_in_same_step(env) -> bool:
+    """Whether the vector env ``env`` declares ``autoreset_mode`` SameStep in its metadata."""
     from gymnasium.vector import AutoresetMode
 
-    mode = env.metadata.get("autoreset_mode")
     try:
-        ok = AutoresetMode(mode) == AutoresetMode.SAME_STEP
+        return AutoresetMode(env.metadata.get("autoreset_mode")) == AutoresetMode.SAME_STEP
     except ValueError:
-        ok = False
-    if not ok:
+        return False
+
+
+def _same_step(env) -> None:
+    mode = env.metadata.get("autoreset_mode")
+    if not autoresets_in_same_step(env):
         raise ValueError(
             f"the vector env must use autoreset_mode='SameStep' (an env that ends is reset in the same step, "
             f"its last observation in info['final_obs']), got {mode!r}"

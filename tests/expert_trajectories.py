@@ -46,13 +46,18 @@ def _make(cls, env, kw, backend):
     return cls.for_env(env, backend=backend, **kw)
 
 
+def _variants(noisy):
+    """``(expert class, name, keywords)`` of every expert variant run (the explicit law without noise only)."""
+    variants = [(ImplicitFixedTimeExpert, k, v) for k, v in IMPLICIT.items()]
+    if not noisy:
+        variants += [(FixedTimeExpert, k, v) for k, v in EXPLICIT.items()]
+    return variants
+
+
 def _scalar_runs(out, backend, seeds=(0, 1, 2)):
     for noisy in (False, True):
         env_kw = {"obs_noise": NOISE} if noisy else {}
-        variants = [(ImplicitFixedTimeExpert, k, v) for k, v in IMPLICIT.items()]
-        if not noisy:
-            variants += [(FixedTimeExpert, k, v) for k, v in EXPLICIT.items()]
-        for cls, name, kw in variants:
+        for cls, name, kw in _variants(noisy):
             env = gym.make("ChainedTracking-v0", **env_kw)
             pol = _make(cls, env, kw, backend)
             for seed in seeds:
@@ -77,10 +82,7 @@ def _scalar_runs(out, backend, seeds=(0, 1, 2)):
 def _vector_runs(out, backend, n=64, steps=1000):
     for noisy in (False, True):
         env_kw = {"obs_noise": NOISE} if noisy else {}
-        variants = [(ImplicitFixedTimeExpert, k, v) for k, v in IMPLICIT.items()]
-        if not noisy:
-            variants += [(FixedTimeExpert, k, v) for k, v in EXPLICIT.items()]
-        for cls, name, kw in variants:
+        for cls, name, kw in _variants(noisy):
             env = ChainedTrackingVectorEnv(n, **env_kw)
             pol = _make(cls, env, kw, backend)
             obs, _ = env.reset(seed=100)
