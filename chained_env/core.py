@@ -81,6 +81,7 @@ TABLE_ROWS_MAX = 1 << 17
 _COMPILED_RESETS_FROM = 4
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
 _REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
+_NO_ROWS = np.zeros(0, dtype=np.int64)
 _TWO_PI = 2.0 * np.pi
 
 
@@ -691,11 +692,11 @@ class TrackingCore:
         """
         out = None
         if self._kernel is not None and self._in_tables(self._zeros_u8):
-            out, _ = self._run_kernel(self._zero_actions, self._zeros_u8)
+            out = self._run_kernel(self._zero_actions, self._zeros_u8)[0]
         if out is None:
             out = self._run_numpy(np.zeros((2, self._n)), np.zeros(self._n, dtype=bool), rngs, noise_rows)
         self.done_rows = np.zeros(0, dtype=np.int64)
-        return self._outputs(out, 0)[0::4]
+        return self._outputs(out, _NO_ROWS)[0::4]
 
     def observe_rows(self, rows, rngs) -> tuple[np.ndarray, dict[str, Any]]:
         """Observation ``(m, 9)`` and info of the envs at ``rows`` only (each draws its own noise)."""
@@ -720,15 +721,16 @@ class TrackingCore:
         return kn < self._ref.n_rows and (k0 + 1) * S <= self._dist.n_rows
 
     def _run_kernel(self, flat: np.ndarray, act: np.ndarray):
-        """One compiled step (:func:`chained_env.model.step_envs`); ``(out, n_done)``, ``out`` ``None``
+        """One compiled step (:func:`chained_env.model.step_envs`); ``(out, n_done, n_term)`` (the
+        numbers of envs that ended and terminated, in ``ints[1]`` and ``ints[2]``), ``out`` ``None``
         on a non-finite action (nothing changed)."""
         out = self._outs.take()
         st = self._state
-        bad, ended, k_max, n_done = self._kernel(self._rec, self._tabs, st.block, st.ints, flat, act, out.f, out.obs, out.flags, self._Tg)
+        bad, n_term, k_max, n_done = self._kernel(self._rec, self._tabs, st.block, st.ints, flat, act, out.f, out.obs, out.flags, self._Tg)
         if bad:
-            return None, 0
+            return None, 0, 0
         self._k_bound = k_max
-        return out, n_done
+        return out, n_done, n_term
 
     def _run_numpy(self, A: np.ndarray, active, rngs, noise_rows) -> Out:
         """One step with numpy (:func:`chained_env.model.step_rows` inside the tables, else the
@@ -772,27 +774,27 @@ class TrackingCore:
         return out
 
     def _reason_array(self, out: Out, rows: np.ndarray) -> np.ndarray:
-        """``termination_reason`` (object array, ``None`` but where terminated), from a pool."""
+        """``termination_reason`` (object array, ``None`` but where terminated), from a pool.
+        ``rows``: the envs that terminated (each has a reason code)."""
         slot = self._reasons.take()  # [array, the rows it holds a reason at]
         reason, old = slot
         if len(old):
             reason[old] = None
         if len(rows):
-            why = out.flags[2].take(rows)
-            rows = rows[why != 0]
-            reason[rows] = _REASONS[why[why != 0]]
-        slot[1] = rows
+            reason[rows] = _REASONS[out.flags[2].take(rows)]
+        slot[1] = rows.copy()  # (rows may be scratch)
         return reason
 
-    def _outputs(self, out: Out, n_done: int):
-        """The returned ``obs, reward, terminated, truncated, info`` (new views of ``out``'s blocks)."""
+    def _outputs(self, out: Out, term_rows: np.ndarray):
+        """The returned ``obs, reward, terminated, truncated, info`` (new views of ``out``'s blocks);
+        ``term_rows``: the envs that terminated (their ``termination_reason``)."""
         f, flags = out.f, out.flags
         if self._single:
             obs, x, x_ref, e, u, d = out.single
             term, trunc, why = flags.ravel().tolist()
             info = {"t": f.item(OUT_T), "x": x, "x_ref": x_ref, "e": e, "u": u, "d": d, "termination_reason": REASONS[why]}
             return obs, f.item(OUT_REWARD), term != 0, trunc != 0, info
-        reason = self._reason_array(out, self.done_rows)
+        reason = self._reason_array(out, term_rows)
         info = {
             "t": f[OUT_T], "x": f[1:5].T, "x_ref": f[5:9].T, "e": f[9:13].T, "u": f[13:15].T, "d": f[15:17].T,
             "termination_reason": reason,
@@ -812,7 +814,7 @@ class TrackingCore:
         """
         if self._kernel is not None and type(action) is np.ndarray and action.dtype.kind == "f" and self._in_tables(active):
             if action.shape == self._action_shape:
-                flat = action if action.dtype is _F64 else action.astype(np.float64)
+                flat = action if action.dtype is _F64 or action.dtype is _F32 else action.astype(np.float64)
                 flat = flat.reshape(-1) if flat.flags.c_contiguous else np.ascontiguousarray(flat).reshape(-1)
                 if active is None:
                     act = self._ones
@@ -820,18 +822,19 @@ class TrackingCore:
                     act = active.view(np.uint8)
                 else:
                     act = np.ascontiguousarray(active, dtype=np.uint8)
-                out, n_done = self._run_kernel(flat, act)
+                out, n_done, n_term = self._run_kernel(flat, act)
                 if out is None:
                     check_action(action, self.batch_shape)  # raises with the usual message
                 if not self._single:
                     self.done_rows = self._state.ints[1, :n_done].copy()
-                return self._outputs(out, n_done)
+                return self._outputs(out, self._state.ints[2, :n_term])
         a = check_action(action, self.batch_shape)
         A = np.ascontiguousarray(a.reshape(self._n, 2).T)
         out = self._run_numpy(A, active, rngs, noise_rows)
-        if not self._single:
-            self.done_rows = np.flatnonzero(out.flags[0] | out.flags[1])
-        return self._outputs(out, len(self.done_rows))
+        if self._single:
+            return self._outputs(out, _NO_ROWS)
+        self.done_rows = np.flatnonzero(out.flags[0] | out.flags[1])
+        return self._outputs(out, np.flatnonzero(out.flags[0]))
 
 
 def _out_and_owners(n: int):

@@ -133,10 +133,11 @@ unpack_consts = _make_unpack()
 
 class State(NamedTuple):
     """The batched state, component-major views of two blocks (``block (6 + 4 ns, n)`` float64 and
-    ``ints (2, n)`` int64, what the executors take): plant state ``X (4, n)``, last clipped
+    ``ints (3, n)`` int64, what the executors take): plant state ``X (4, n)``, last clipped
     actions ``A_prev (2, n)``, the sum-of-sines coefficients ``G (4 ns, n)`` (``cos p`` then ``sin p``
-    of the phases; no rows for a fixed table), the step counts ``K (n,)``; ``ints[1]`` is scratch
-    (the envs whose episode the last step ended)."""
+    of the phases; no rows for a fixed table), the step counts ``K (n,)``; ``ints[1]`` and
+    ``ints[2]`` are scratch (the envs whose episode the last compiled step ended, and those of them
+    that terminated)."""
 
     block: np.ndarray
     ints: np.ndarray
@@ -148,7 +149,7 @@ class State(NamedTuple):
     @classmethod
     def empty(cls, n: int, g_rows: int) -> State:
         block = np.zeros((6 + g_rows, n))
-        ints = np.zeros((2, n), dtype=np.int64)
+        ints = np.zeros((3, n), dtype=np.int64)
         return cls(block, ints, block[0:4], block[4:6], block[6:], ints[0])
 
 
@@ -533,7 +534,8 @@ def _arith_py(c, tabs, Tg, block, inputs, rows):
     (R1, R2, R3, R4), k, action, active = inputs
     for v in range(np.uint64(k.shape[0])):  # (unsigned index: no wraparound to analyse)
         x = (X1[v], X2[v], X3[v], X4[v])
-        act = ((action[2 * v], action[2 * v + 1]), (A1[v], A2[v]))
+        a1, a2 = np.float64(action[2 * v]), np.float64(action[2 * v + 1])  # (float32 or float64 actions)
+        act = ((a1, a2), (A1[v], A2[v]))
         res = env_step(c, tabs, Tg, block, (v, v), x, act, ((R1[v], R2[v], R3[v], R4[v]), k[v]), active[v] != 0, NO_NOISE)
         # (tuple entries by constant indices: a loop index into a tuple compiles to a switch)
         x1, x2, x3, x4 = res.x
@@ -554,13 +556,15 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     """The compiled executor: one step of every env (callable as plain Python for debugging).
 
     ``cst``: the :func:`consts_record`; ``block, ints``: the :class:`State` blocks (written in
-    place); ``action (2 n)`` float64, env-major; ``active (n)`` uint8 (0: held); ``f, obs, flags``:
-    the :class:`Out` blocks; ``Tg (S, C, n)`` scratch. Returns ``(bad_actions, ended, k_max,
-    n_done)``; with ``bad_actions`` (non-finite entries) nothing is written. ``ints[1, :n_done]``
-    are the envs whose episode ended.
+    place); ``action (2 n)`` float64 or float32 (read as float64: exact), env-major; ``active (n)``
+    uint8 (0: held); ``f, obs, flags``: the :class:`Out` blocks; ``Tg (S, C, n)`` scratch.
+    Returns ``(bad_actions, n_term, k_max, n_done)``; with ``bad_actions`` (non-finite entries)
+    nothing is written. ``ints[1, :n_done]`` are the envs whose episode ended, ``ints[2, :n_term]``
+    those of them that terminated.
 
     Shaped for LLVM's loop vectoriser: the constants are unpacked into values first
-    (:func:`unpack_consts`); the gathers at each env's own step count run in a loop of their own;
+    (:func:`unpack_consts`); the gathers at each env's own step count run in a loop of their own
+    (unsigned indices: no negative-index wraparound code);
     the arithmetic loop (:func:`_arith_py`, a function of its own for its ``noalias`` row
     arguments) reads and writes only entries indexed by the env, and every choice in it is a
     two-way one (selects, not branches); with the counts static in ``cst``'s type
@@ -573,24 +577,24 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     mode, S, ns = _counts(c)
     C = 9 if mode == 0 else 4 * ns
     bad = 0
-    for i in range(n):
-        bad += not (np.isfinite(action[2 * i]) & np.isfinite(action[2 * i + 1]))
+    for i in range(2 * n):
+        bad += action[i] - action[i] != 0.0  # (not finite: NaN or inf)
     if bad:
         return bad, 0, 0, 0
     k_max = 0
     dt, off_T, off_R = c.dt, c.off_T, c.off_R
-    for i in range(n):  # the gathers
+    for i in range(n):  # the gathers (unsigned indices: all inside the tables, no wraparound)
         k0 = ints[0, i]
         kn = k0 + (active[i] != 0)
         for s in range(S):
-            base = off_T + (k0 * S + s) * C
+            base = np.uint64(off_T + (k0 * S + s) * C)
             for ch in range(C):
-                Tg[s, ch, i] = tabs[base + ch]
-        rb = off_R + kn * 9
+                Tg[s, ch, i] = tabs[base + np.uint64(ch)]
+        rb = np.uint64(off_R + kn * 9)
         for m in range(4):
-            f[OUT_XREF + m, i] = tabs[rb + m]
+            f[OUT_XREF + m, i] = tabs[rb + np.uint64(m)]
         for m in range(5):
-            obs[4 + m, i] = tabs[rb + 4 + m]
+            obs[4 + m, i] = tabs[rb + np.uint64(4 + m)]
         f[OUT_T, i] = kn * dt
         ints[0, i] = kn
         k_max = max(k_max, kn)
@@ -604,11 +608,13 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     xr = (f[OUT_XREF], f[OUT_XREF + 1], f[OUT_XREF + 2], f[OUT_XREF + 3])
     step_arith(c, tabs, Tg, block, (xr, ints[0], action, active), rows)
     n_done = 0
-    for i in range(n):  # the envs whose episode ended, in order
-        ended += flags[0, i]
+    for i in range(n):  # the envs whose episode ended, in order, and those that terminated
         if flags[0, i] | flags[1, i]:
             ints[1, n_done] = i
             n_done += 1
+            if flags[0, i]:
+                ints[2, ended] = i
+                ended += 1
     return bad, ended, k_max, n_done
 
 
