@@ -128,7 +128,7 @@ class ImplicitConstants(NamedTuple):
     saturation_aware: bool
 
 
-@jitable
+@jitable(inline=True)
 def _constants_from(v) -> ImplicitConstants:
     """:class:`ImplicitConstants` from its fields as a float64 vector (how the compiled call takes it:
     numba types an array argument in C, a record of 18 fields in Python, which costs more than the
@@ -193,7 +193,7 @@ _SQR_CBRT2 = 1.5874010519681994748
 _CBRT_FACTOR = np.array([1.0 / _SQR_CBRT2, 1.0 / _CBRT2, 1.0, _CBRT2, _SQR_CBRT2])
 
 
-@jitable
+@jitable(inline=True)
 def _cbrt_poly(xm):
     return (0.354895765043919860 + ((1.50819193781584896 + ((-2.11499494167371287 + ((2.44693122563534430 + (
         (-1.83469277483613086 + (0.784932344976639262 - 0.145263899385486377 * xm) * xm) * xm)) * xm)) * xm)) * xm))
@@ -227,6 +227,11 @@ def _cbrt(x):
     """The cube root both executors use: glibc's algorithm (numpy's ``np.cbrt`` where the probe
     finds it equal, else :func:`_cbrt_glibc`; compiled: the inline version below)."""
     return np.cbrt(x) if _NP_CBRT_IS_GLIBC else _cbrt_glibc(x)
+
+
+def _sqrt(x):
+    """``np.sqrt`` (compiled: LLVM's sqrt intrinsic, correctly rounded like libm's, and vectorisable)."""
+    return np.sqrt(x)
 
 
 def _falses(x):
@@ -291,10 +296,19 @@ if AVAILABLE:
         y = (ym if x > 0.0 else -ym) * _from_bits((q + 1023) << 52)  # ldexp: an exact power of 2 (no subnormal result)
         return x + x if special else y
 
-    overload(_cbrt)(lambda x: _cbrt_scalar)
+    overload(_cbrt, jit_options={"forceinline": True})(lambda x: _cbrt_scalar)
+
+    @intrinsic
+    def _sqrt_intr(typingctx, x):
+        def codegen(context, builder, sig, args):
+            fn = builder.module.declare_intrinsic("llvm.sqrt", [args[0].type])
+            return builder.call(fn, args)
+        return _nbtypes.float64(_nbtypes.float64), codegen
+
+    overload(_sqrt)(lambda x: (lambda x: _sqrt_intr(x)) if isinstance(x, _nbtypes.Float) else None)
 
 
-@jitable
+@jitable(inline=True)
 def _observation(O) -> Observation:
     """:class:`~baselines.fixed_time.Observation` from ``O`` indexable by component: ``obs.T``
     (numpy columns) or ``obs[i]`` (one compiled row, float32 or float64)."""
@@ -302,42 +316,42 @@ def _observation(O) -> Observation:
                        _f64(O[7]), _f64(O[8]))
 
 
-@jitable
+@jitable(inline=True)
 def _period(P) -> Period:
     """:class:`Period` from ``P`` indexable by field: a row of the period table, or its transpose."""
     return Period(P[0], P[1], P[2], P[3], P[4], P[5], P[6])
 
 
 # -- the two scalar problems -------------------------------------------------------------------------------
-@jitable
+@jitable(inline=True)
 def _sig_half(z):
     """``sig(z)^(1/2)`` with ``sqrt`` (correctly rounded: batched and single results agree)."""
-    return np.sign(z) * np.sqrt(np.abs(z))
+    return np.sign(z) * _sqrt(np.abs(z))
 
 
-@jitable
+@jitable(inline=True)
 def surface_exact(a, b, alpha1: float, beta1: float):
     """``s(a, b)`` of eq. (14), signed, with only ``+ - * sqrt`` (bit-identical across batch sizes)."""
     return b + _sig_half(b * np.abs(b) + a * (alpha1 + beta1 * a * a))
 
 
-@jitable
+@jitable(inline=True)
 def _target_step(z, r, dt, alpha2, beta2):
     """One Newton step of :func:`implicit_sign_target` (arrays or floats)."""
     z2 = z * z
     z4b = beta2 * (z2 * z2)
-    q = np.sqrt(alpha2 + z4b)
+    q = _sqrt(alpha2 + z4b)
     # F'(z) >= dt sqrt(alpha2) > 0: no guard needed; the max keeps z >= 0 under round-off.
     return np.maximum(z - (z2 + dt * z * q - r) / (2.0 * z + dt * (q + 2.0 * z4b / q)), 0.0)
 
 
-@jitable
+@jitable(inline=True)
 def _at_roundoff(new, old):
     """Whether an iterate moved by at most 4 ulps (Newton at round-off); arrays or floats."""
     return np.abs(new - old) <= 8.9e-16 * np.abs(old)
 
 
-@jitable
+@jitable(inline=True)
 def _target_iter(z, done, r, dt, alpha2, beta2):
     """One Newton step of :func:`implicit_sign_target` where not ``done``: ``(z, done)``."""
     z_next = _target_step(z, r, dt, alpha2, beta2)
@@ -345,7 +359,7 @@ def _target_iter(z, done, r, dt, alpha2, beta2):
     return _select(done, z, z_next), done
 
 
-@jitable
+@jitable(inline=True)
 def _target(s, K, dt, alpha2, beta2, iters):
     """:func:`implicit_sign_target` on arrays (numpy) or floats (compiled). A row stops once its
     Newton step is at round-off, and the loop once every row has: each row's result depends on its
@@ -356,9 +370,9 @@ def _target(s, K, dt, alpha2, beta2, iters):
     done = r <= 0.0  # not pos (r is 0 there, and positive elsewhere)
     if _all(done):  # no row to solve (near the surface): skip the start's cube root
         return _zeros(r)
-    sa, sb = np.sqrt(alpha2), np.sqrt(beta2)
+    sa, sb = _sqrt(alpha2), _sqrt(beta2)
     # Newton's start: the smallest of three upper bounds (glibc's cbrt on both executors: _cbrt).
-    z = np.minimum(np.minimum(np.sqrt(r), r / (dt * sa)), _cbrt(r / (dt * sb)))
+    z = np.minimum(np.minimum(_sqrt(r), r / (dt * sa)), _cbrt(r / (dt * sb)))
     # Six iterations written out, then a loop for more (the same steps either way).
     if iters > 0 and not _all(done):
         z, done = _target_iter(z, done, r, dt, alpha2, beta2)
@@ -401,7 +415,7 @@ def implicit_sign_target(
         return _target(s, K, float(dt), float(alpha2), float(beta2), int(iters))
 
 
-@jitable
+@jitable(inline=True)
 def _closed_form_b(c, k, sigma):
     """Root of the piecewise quadratic ``b|b| + (b - sigma)|b - sigma| + k b + c = 0``, ``k >= 0``.
 
@@ -415,29 +429,29 @@ def _closed_form_b(c, k, sigma):
     m2 = m * m
     # b >= sigma: 2 b^2 + B b + C = 0, larger root (C <= -k sigma <= 0 there).
     B, C = k - 2.0 * m, m2 + cc
-    q = np.sqrt(np.maximum(B * B - 8.0 * C, 0.0))
+    q = _sqrt(np.maximum(B * B - 8.0 * C, 0.0))
     above = _select(B >= 0.0, -2.0 * C / (B + q), 0.25 * (q - B))
     # b <= 0: 2 b^2 - B' b + C' = 0, smaller root (C' <= 0 there).
     Bp, Cp = 2.0 * m + k, m2 - cc
-    below = 2.0 * Cp / (Bp + np.sqrt(np.maximum(Bp * Bp - 8.0 * Cp, 0.0)))
+    below = 2.0 * Cp / (Bp + _sqrt(np.maximum(Bp * Bp - 8.0 * Cp, 0.0)))
     # 0 <= b <= sigma: linear.
     middle = (m2 - cc) / (2.0 * m + k)
     b = _select(m2 + k * m + cc <= 0.0, above, _select(cc >= m2, below, middle))
     return sg * _select(np.isfinite(b), b, 0.0)
 
 
-@jitable
+@jitable(inline=True)
 def _h(a, alpha1, beta1):
     """``h(a) = alpha1 a + beta1 a^3`` as :func:`solve_surface` evaluates it."""
     return a * (alpha1 + beta1 * a * a)
 
 
-@jitable
+@jitable(inline=True)
 def _surface_start(A, rho, sigma, cb, alpha1, beta1):
     """``(b, lo, hi)``: :func:`solve_surface`'s bracket and its better start (arrays or floats)."""
     m_lo, m_hi = np.minimum(sigma, 0.0), np.maximum(sigma, 0.0)
-    lo = m_lo - np.sqrt(np.maximum(_h(A + rho * m_lo, alpha1, beta1), 0.0))
-    hi = m_hi + np.sqrt(np.maximum(-_h(A + rho * m_hi, alpha1, beta1), 0.0))
+    lo = m_lo - _sqrt(np.maximum(_h(A + rho * m_lo, alpha1, beta1), 0.0))
+    hi = m_hi + _sqrt(np.maximum(-_h(A + rho * m_hi, alpha1, beta1), 0.0))
     # Two starts: the root with h linearised at A (exact for rho = 0) and the one where the cubic
     # dominates (cb). Both evaluations shrink the bracket; Newton starts from the one with the smaller |G|.
     c1 = _clip(_closed_form_b(_h(A, alpha1, beta1), rho * (alpha1 + 3.0 * beta1 * A * A), sigma), lo, hi)
@@ -454,7 +468,7 @@ def _surface_start(A, rho, sigma, cb, alpha1, beta1):
     return _select(np.abs(g2) < np.abs(g1), c2, c1), lo, hi
 
 
-@jitable
+@jitable(inline=True)
 def _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1):
     """One safeguarded Newton step of :func:`solve_surface`: ``(b_next, lo, hi)`` (arrays or floats)."""
     a = rho * b + A
@@ -472,7 +486,7 @@ def _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1):
     return _select((step >= lo) & (step <= hi), step, 0.5 * (lo + hi)), lo, hi
 
 
-@jitable
+@jitable(inline=True)
 def _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1):
     """One step of :func:`solve_surface` where not ``done``: ``(b, lo, hi, done)``."""
     b_next, lo, hi = _surface_step(b, lo, hi, A, rho, sigma, alpha1, beta1)
@@ -480,7 +494,7 @@ def _surface_iter(b, lo, hi, done, A, rho, sigma, alpha1, beta1):
     return _select(done, b, b_next), lo, hi, done
 
 
-@jitable
+@jitable(inline=True)
 def _surface(A, rho, sigma, alpha1, beta1, iters):
     """:func:`solve_surface` on arrays (numpy, broadcast) or floats (compiled); rows stop as in :func:`_target`."""
     # The second start's cbrt: a = A + rho b small, a = -cbrt(P(b)/beta1) at b = -A/rho.
@@ -635,7 +649,7 @@ def _kalman_gains(dt: float, noise: np.ndarray, d1max: float, d2max: float, band
     return np.concatenate([K1.reshape(-1), K2.reshape(-1), [L3]])
 
 
-@jitable
+@jitable(inline=True)
 def _kalman_correct(z, o, K) -> KalmanState:
     """Measurement update ``z + K (y - H z)`` of the observer, ``y`` the measured errors of the
     observation ``o``; ``K``: :func:`_kalman_gains` (floats or arrays)."""
@@ -654,7 +668,7 @@ def _kalman_correct(z, o, K) -> KalmanState:
     )
 
 
-@jitable
+@jitable(inline=True)
 def _kalman_predict(z, u1, u2, p, dt) -> KalmanState:
     """Time update: the a priori state at the next sample from the corrected ``z``, the applied
     controls ``u1``, ``u2`` and the reference terms ``p`` (:class:`Period`) of the period, as in the
@@ -690,7 +704,7 @@ def _observer_predict(Z, U, P, dt, out):
 
 
 # -- the law ---------------------------------------------------------------------------------------------
-@jitable
+@jitable(inline=True)
 def _implicit_law(c, K, o, p, m):
     """``(u1, u2, memory)`` of :class:`ImplicitFixedTimeExpert` (scheme of the module docstring):
     the controls and the new memory, nine values (:data:`KALMAN_FIELDS`, or :data:`MEMORY_FIELDS`
@@ -783,7 +797,12 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
     ``P[i]`` and the memory ``mem[i]`` (either may be one row shared by all), reset where
     ``start[i]``; writes ``u_out[i]``, the nine memory slots ``mem_out[i]`` and the action
-    ``act[i] = clip(u / u_max, -1, 1)``."""
+    ``act[i] = clip(u / u_max, -1, 1)``.
+
+    The row loop makes no calls: every piece of the law is inlined (``jitable(inline=True)``) and
+    square roots are LLVM's intrinsic (:func:`_sqrt`), about 20% less time per row than with calls
+    (N = 4096, interleaved). It stays scalar: the branches on the constants and the solves' early
+    exits make LLVM's cost model decline to vectorise it."""
     c = _constants_from(cv)
     sp = 0 if P.shape[0] == 1 else 1
     sm = 0 if mem.shape[0] == 1 else 1
