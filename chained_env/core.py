@@ -82,6 +82,7 @@ _COMPILED_RESETS_FROM = 4
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
 _REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
 _NO_ROWS = np.zeros(0, dtype=np.int64)
+_NO_PHASE = np.zeros((1, 1, 1))  # the compiled reset's phase argument without phases
 _TWO_PI = 2.0 * np.pi
 
 
@@ -326,7 +327,7 @@ class _DisturbanceTable:
 
     def coefficients(self, phase: np.ndarray) -> np.ndarray:
         """Per-env coefficients ``(4 ns, m)``: ``cos p`` then ``sin p`` of the phases ``(m, 2, ns)``."""
-        cs = np.stack([np.cos(phase), np.sin(phase)])  # (2, m, 2, ns)
+        cs = np.stack([model.libm(math.cos, phase), model.libm(math.sin, phase)])  # (2, m, 2, ns)
         return np.ascontiguousarray(cs.transpose(0, 2, 3, 1).reshape(4 * self.ns, phase.shape[0]))
 
 def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:
@@ -565,7 +566,7 @@ class TrackingCore:
     def _radius(self, u):
         """Log-uniform radius in ``e0_norm`` from uniforms ``u`` (as ``exp(rng.uniform(log lo, log hi))``)."""
         lo, hi = self._log_e0_norm
-        return np.exp(lo + (hi - lo) * u)
+        return model.libm(math.exp, lo + (hi - lo) * u)
 
     def initial_state(self, rng: np.random.Generator, options: dict[str, Any] | None) -> np.ndarray:
         """Draw (or read from ``options``) one env's initial plant state; validates the options."""
@@ -629,23 +630,17 @@ class TrackingCore:
         return self._addrs[rows]
 
     def _reset_compiled(self, rows: np.ndarray, rngs) -> bool:
-        """Random resets of ``rows`` in three compiled/numpy passes (draws, ``exp``/``cos``/``sin``, fill);
-        ``False`` (nothing done) when the generators are not all PCG64. Same numbers as :meth:`_draw_starts`."""
+        """Random resets of ``rows`` in one compiled call (:func:`chained_env.model.reset_envs`: the
+        draws, ``exp``/``cos``/``sin`` and the fill); ``False`` (nothing done) when the generators are
+        not all PCG64. Same numbers as :meth:`_draw_starts`."""
         addrs = self._state_addresses(rngs, rows)
         if addrs is None:
             return False
         lo, hi = self._log_e0_norm
-        z, w = _rng.draw_resets(addrs, 4, 1 + self._n_phase_draws, lo, hi - lo)
-        rad = np.exp(w[0])  # (= self._radius of the uniforms: the kernel has made them exponents)
-        ph = w[1:]
-        if self._n_phase_draws:
-            cp, sp = np.cos(ph), np.sin(ph)
-            phase = self._phase
-        else:
-            cp = sp = ph
-            phase = np.zeros((1, 1, 1))
         st = self._state
-        model.reset_fill(rows, (z, rad, ph, cp, sp), (self.x0_ref, self._e0_scale), st.block, st.ints, phase)
+        phase = self._phase if self._n_phase_draws else _NO_PHASE
+        model.reset_envs(addrs, rows, (lo, hi - lo, self._n_phase_draws), (self.x0_ref, self._e0_scale), st.block,
+                         st.ints, phase, _rng.FUNCTIONS)
         return True
 
     def reset_rows(self, rows, rngs, options=None) -> None:

@@ -20,22 +20,27 @@ compiled, with IEEE operations in the same order: the executors agree bitwise (t
 Symbols: ``x1..x4`` the plant state (paper eq. 5), ``x_ref`` the reference (eq. 6),
 ``e = x - x_ref`` (eq. 10); the moments ``I, J, K, P`` of :mod:`chained_env.dynamics`.
 
-The compiled entry points live in this file together with everything they call (numba's cache
-checks only the entry point's own file; tests/test_model.py checks that no compiled callee lives
-elsewhere), so an edit anywhere in their source invalidates the cache.
+The compiled entry points' cache is keyed on every source file of the package
+(:func:`chained_env.jit.compiled`; tests/test_model.py), so an edit to a callee in another file,
+such as the reset's draws in :mod:`chained_env._rng`, invalidates it too.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
 
+from ._rng import _TWO_PI
 from .jit import AVAILABLE, compiled, jitable, noalias_options, static_tuple, where
+
+if AVAILABLE:
+    from ._rng import _next_double, _normal, _prefetch
 
 __all__ = [
     "Consts", "State", "Out", "EnvOut", "OUT_ROWS", "env_step", "advance", "finish", "zoh_update", "step_rows", "step_one",
-    "step_envs", "reset_fill", "consts_record", "REASONS",
+    "step_envs", "reset_envs", "libm", "consts_record", "REASONS",
 ]
 
 #: ``termination_reason`` by reason code (:attr:`EnvOut.why`).
@@ -618,27 +623,52 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     return bad, ended, k_max, n_done
 
 
-def _reset_fill_py(rows, draws, start, block, ints, phase):
-    """Write the random resets of ``rows`` into the state blocks: ``x0 = x0_ref + r (z / |z|) scale``
-    (``|z|^2`` summed left to right), ``k = 0``, ``a_prev = 0``, and the phases with their
-    ``cos``/``sin`` (computed by numpy). ``draws = (z (m, 4), rad (m), ph, cp, sp (2 ns, m))``,
-    ``start = (x0_ref (4), scale (4))``; ``ph`` has no rows when no phases are drawn."""
-    z, rad, ph, cp, sp = draws
+def _reset_envs_py(addrs, rows, draw, start, block, ints, phase, fns):
+    """The random resets of the envs ``rows``, each from its own PCG64 state ``addrs[j]``
+    (:mod:`chained_env._rng`, the same stream as the generator's Python calls): ``z =
+    standard_normal(4)``, then ``random(1 + n_ph)``: the radius ``r = exp(lo + span u0)`` and the
+    phases ``2 pi u``. Writes ``x0 = x0_ref + r (z / |z|) scale`` (``|z|^2`` summed left to right),
+    ``k = 0``, ``a_prev = 0``, the phases and their ``cos``/``sin`` (the C library's ``exp``, ``cos``,
+    ``sin``, as the numpy path calls them, :func:`libm`). ``draw = (lo, span, n_ph)``, ``start =
+    (x0_ref (4), scale (4))``, ``fns``: :data:`chained_env._rng.FUNCTIONS`. The states are
+    prefetched first, all of them (a reset's state was last touched an episode ago), so their cache
+    misses overlap."""
+    lo, span, n_ph = draw
     x0_ref, scale = start
-    n_ph = ph.shape[0]
     ns = max(n_ph // 2, 1)
-    for j in range(rows.shape[0]):
-        i = rows[j]
-        norm = np.sqrt(sq_norm4(z[j, 0], z[j, 1], z[j, 2], z[j, 3]))
-        for m in range(4):
-            block[m, i] = start_state(x0_ref[m], z[j, m], norm, rad[j], scale[m])
+    m = rows.shape[0]
+    for j in range(m):
+        _prefetch(addrs[j], 0)
+    for j in range(m):
+        _prefetch(addrs[j], 1)
+    for j in range(m):
+        st, i = addrs[j], rows[j]
+        z0, z1, z2, z3 = _normal(st, fns), _normal(st, fns), _normal(st, fns), _normal(st, fns)
+        rad = math.exp(lo + span * _next_double(fns[1], st))
+        norm = np.sqrt(sq_norm4(z0, z1, z2, z3))
+        block[0, i] = start_state(x0_ref[0], z0, norm, rad, scale[0])
+        block[1, i] = start_state(x0_ref[1], z1, norm, rad, scale[1])
+        block[2, i] = start_state(x0_ref[2], z2, norm, rad, scale[2])
+        block[3, i] = start_state(x0_ref[3], z3, norm, rad, scale[3])
         ints[0, i] = 0
         block[4, i] = 0.0
         block[5, i] = 0.0
-        for m in range(n_ph):
-            phase[i, m // ns, m % ns] = ph[m, j]
-            block[6 + m, i] = cp[m, j]
-            block[6 + n_ph + m, i] = sp[m, j]
+        for q in range(n_ph):
+            p = _TWO_PI * _next_double(fns[1], st)
+            phase[i, q // ns, q % ns] = p
+            block[6 + q, i] = math.cos(p)
+            block[6 + n_ph + q, i] = math.sin(p)
+
+
+def libm(fn, x):
+    """``fn`` (``math.exp``, ``math.cos``, ``math.sin``) on a float or on every entry of an array:
+    the C library's functions, which compiled code calls too (:func:`_reset_envs_py`), so the two
+    executors' resets agree bitwise on every machine (numpy's own SIMD versions, in its AVX-512
+    builds, may round differently)."""
+    if isinstance(x, float):
+        return fn(x)
+    x = np.asarray(x, dtype=np.float64)
+    return np.fromiter(map(fn, x.ravel().tolist()), dtype=np.float64, count=x.size).reshape(x.shape)
 
 
 @jitable
@@ -657,6 +687,6 @@ def start_state(x0_ref, z, norm, r, scale):
 if AVAILABLE:
     step_arith = compiled(_arith_py, cache=True, _nrt=False, **noalias_options())
     step_envs = compiled(_step_envs_py, cache=True, _nrt=False, **noalias_options())
-    reset_fill = compiled(_reset_fill_py, cache=True)
+    reset_envs = compiled(_reset_envs_py, cache=True)
 else:  # pragma: no cover
-    step_arith = step_envs = reset_fill = None
+    step_arith = step_envs = reset_envs = None

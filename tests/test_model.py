@@ -16,7 +16,7 @@ pytestmark = pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installe
 
 _CHILD = r"""
 import json, numpy as np, gymnasium as gym, chained_env
-from chained_env import model, _rng
+from chained_env import model
 env = gym.make("ChainedTracking-v0")
 env.reset(seed=0)
 env.step(np.zeros(2, dtype=np.float32))
@@ -24,7 +24,7 @@ venv = gym.make_vec("ChainedTracking-v0", num_envs=4, vectorization_mode="vector
 venv.reset(seed=0)
 venv.step(np.zeros((4, 2), dtype=np.float32))
 stats = {name: (f.stats.cache_hits.total(), f.stats.cache_misses.total())
-         for name, f in (("step_envs", model.step_envs), ("reset_fill", model.reset_fill), ("draw", _rng._draw))}
+         for name, f in (("step_envs", model.step_envs), ("reset_envs", model.reset_envs))}
 print(json.dumps(stats))
 """
 
