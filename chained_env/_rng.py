@@ -57,6 +57,15 @@ def _normal_py(state, fns):
             return x
 
 
+def _prefetch_states_py(addrs):
+    """Prefetch every generator state at ``addrs`` (the struct, then what its first field points
+    to), all before the draws, so that their cache misses overlap."""
+    for j in range(addrs.shape[0]):
+        _prefetch(addrs[j], 0)
+    for j in range(addrs.shape[0]):
+        _prefetch(addrs[j], 1)
+
+
 def _draw_py(addrs, z, w, lohi, fns):
     """Env ``j``: ``z[j] = standard_normal(z.shape[1])``, then ``w[:, j] = random(w.shape[0])``, from
     state ``addrs[j]``, with ``w[0, j]`` made the radius' exponent ``lo + span u`` (``lohi = (lo,
@@ -64,12 +73,8 @@ def _draw_py(addrs, z, w, lohi, fns):
     ``sin`` on contiguous rows). The states are prefetched first, all of them (a reset's state was
     last touched an episode ago), so their cache misses overlap."""
     lo, span = lohi
-    m = addrs.shape[0]
-    for j in range(m):
-        _prefetch(addrs[j], 0)
-    for j in range(m):
-        _prefetch(addrs[j], 1)
-    for j in range(m):
+    _prefetch_states(addrs)
+    for j in range(addrs.shape[0]):
         st = addrs[j]
         for c in range(z.shape[1]):
             z[j, c] = _normal(st, fns)
@@ -126,6 +131,7 @@ if AVAILABLE:  # pragma: no cover - exercised when numba is installed
         return _types.void(_types.int64, level), codegen
 
     _normal = _register_jitable(_normal_py)
+    _prefetch_states = _register_jitable(_prefetch_states_py)
     _draw = compiled(_draw_py, cache=True)
 else:  # pragma: no cover
     _draw = None

@@ -36,7 +36,7 @@ from ._rng import _TWO_PI
 from .jit import AVAILABLE, compiled, jitable, noalias_options, static_tuple, where
 
 if AVAILABLE:
-    from ._rng import _next_double, _normal, _prefetch
+    from ._rng import _next_double, _normal, _prefetch_states
 
 __all__ = [
     "Consts", "State", "Out", "EnvOut", "OUT_ROWS", "env_step", "advance", "finish", "zoh_update", "step_rows", "step_one",
@@ -636,12 +636,8 @@ def _reset_envs_py(addrs, rows, draw, start, block, ints, phase, fns):
     lo, span, n_ph = draw
     x0_ref, scale = start
     ns = max(n_ph // 2, 1)
-    m = rows.shape[0]
-    for j in range(m):
-        _prefetch(addrs[j], 0)
-    for j in range(m):
-        _prefetch(addrs[j], 1)
-    for j in range(m):
+    _prefetch_states(addrs)
+    for j in range(rows.shape[0]):
         st, i = addrs[j], rows[j]
         z0, z1, z2, z3 = _normal(st, fns), _normal(st, fns), _normal(st, fns), _normal(st, fns)
         rad = math.exp(lo + span * _next_double(fns[1], st))
