@@ -151,9 +151,10 @@ SUITE: dict[str, Scenario] = _suite(
              {"disturbance": "inbound_random"}, seeds=tuple(range(20)), family="in-bound worst case"),
 )
 
-#: The ``--quick`` subset: one scenario per family, all at dt <= 1e-2 except the dt family's.
+#: The ``--quick`` subset: one scenario per family, all at dt = 1e-2 except the dt family's (the paper's
+#: case as ``paper_rl``, on the RL settings: ``paper`` at dt = 1e-3 is 10,000 steps, in the full suite only).
 QUICK: tuple[str, ...] = (
-    "paper", "nominal", "e0_large", "dist_x5", "square", "obs_noise", "ref_circle", "saturation", "dt_5e-2",
+    "paper_rl", "nominal", "e0_large", "dist_x5", "square", "obs_noise", "ref_circle", "saturation", "dt_5e-2",
     "inbound_worst",
 )
 
