@@ -92,13 +92,42 @@ def _drawing(policies, roles, out: Path, written: list[Path]):
     def caption(fig, text):
         fig.text(0.01, 0.005, text, fontsize=7, color="0.25", ha="left", va="bottom")
 
-    def save(fig, name):
+    def save(fig, name, keep=False):
         path = out / f"{name}.png"
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
+        fig.savefig(path, dpi=90, pil_kwargs={"compress_level": 3})  # (the same pixels, a third faster than zlib's 6)
+        if not keep:
+            plt.close(fig)
         written.append(path)
 
     return plt, sty, line_kw, legend, caption, save
+
+
+#: The scenario figures, kept from one scenario to the next (per kind): a scenario removes the last
+#: one's lines and texts and draws its own, on the same axes, whose tick objects and text layouts
+#: are then reused (the same pixels as a new figure, about a third less drawing time).
+_CANVASES: dict[str, tuple[Any, list[Any]]] = {}
+
+
+def _canvas(kind: str, figsize: tuple[float, float], nrows: int) -> tuple[Any, list[Any]]:
+    """The figure and axes of ``kind`` (``nrows`` rows, shared x), emptied of data lines, legends
+    and captions; made on first use (a plain Agg figure, not registered with pyplot)."""
+    if kind in _CANVASES:
+        fig, axes = _CANVASES[kind]
+        for ax in axes:
+            for artist in [*ax.lines, *ax.collections, *ax.patches]:
+                artist.remove()
+            ax.relim()
+        for artist in [*fig.legends, *fig.texts]:
+            artist.remove()
+        return fig, axes
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    axes = list(np.atleast_1d(fig.subplots(nrows, 1, sharex=True)))
+    _CANVASES[kind] = (fig, axes)
+    return fig, axes
 
 
 def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dict[str, str], seeds_desc: str = "") -> list[Path]:
@@ -116,7 +145,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     seed_note = f"scenario {s} (suite {SUITE_VERSION}), seed {eps[0].seed} (first of {seeds_desc or 'its seeds'})"
     dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
     band = default_band(float(dt))
-    fig, axes = plt.subplots(4, 1, figsize=(10.5, 8), sharex=True)
+    fig, axes = _canvas("errors", (10.5, 8), 4)
     for i, ax in enumerate(axes):
         for ep in eps:
             ax.semilogy(*_envelope(ep.t, np.maximum(np.abs(ep.e[:, i]), 1e-9)), **line_kw(ep.policy))
@@ -128,9 +157,9 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     axes[-1].set_xlabel("t [s]")
     fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
     caption(fig, seed_note)
-    save(fig, f"errors_{s}")
+    save(fig, f"errors_{s}", keep=True)
 
-    fig, axes = plt.subplots(2, 1, figsize=(10.5, 5), sharex=True)
+    fig, axes = _canvas("controls", (10.5, 5), 2)
     for j, ax in enumerate(axes):
         for ep in eps:
             tu, uu = _envelope(ep.t[:-1], ep.u[:, j])
@@ -142,9 +171,9 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     axes[-1].set_xlabel("t [s]")
     fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
     caption(fig, seed_note)
-    save(fig, f"controls_{s}")
+    save(fig, f"controls_{s}", keep=True)
 
-    fig, ax = plt.subplots(figsize=(9.5, 5))
+    fig, (ax,) = _canvas("paths", (9.5, 5), 1)
     ref = eps[0].x_ref
     ax.plot(ref[:, 0], ref[:, 2], color="0.6", ls="--", lw=2.5, label="reference", zorder=1)
     for ep in eps:
@@ -162,7 +191,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     legend(fig, ax)
     fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
     caption(fig, seed_note)
-    save(fig, f"paths_{s}")
+    save(fig, f"paths_{s}", keep=True)
 
     return written
 

@@ -576,15 +576,14 @@ def load_imitation_policy(path, env: Any = None, device: str = "cpu", inference:
     (``None``: the training env). ``train.policies.load_policy`` dispatches here for
     ``"loader": "imitation"``; ``model``: the folder's TD3 model already loaded (``None``: load it).
     The zip is a pickle: load only folders you trust."""
-    from stable_baselines3 import TD3
-
     from baselines.policy import env_facts
+    from train.registry import load_sb3
 
     path = Path(path)
     config = json.loads((path / "config.json").read_text())
     spec = FeatureSpec.from_dict(config["imitation"]["spec"])
     if model is None:
-        model = TD3.load(path / config["model_file"], device=device)
+        model = load_sb3("td3", path / config["model_file"], device)
     if env is None:
         u_max, dt = spec.u_max, spec.dt
     else:

@@ -76,6 +76,7 @@ from .registry import (
     available_controllers,
     check_sb3_zip,
     default_base_policy,
+    load_sb3,
     load_vecnormalize,
     make_base_policy,
     make_controller,
@@ -383,7 +384,7 @@ def load_model(path: str | Path, device: str = "cpu"):
     only folders you trust."""
     path = Path(path)
     config = check_model_folder(path)
-    return algo_class(config["algo"]).load(path / config["model_file"], device=device)
+    return load_sb3(config["algo"], path / config["model_file"], device)
 
 
 def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safety: Any = SAFETY_DEFAULT,
@@ -420,7 +421,7 @@ def load_policy(path: str | Path, env: Any = None, device: str = "cpu", *, safet
 
         return load_imitation_policy(path, env, device=device, inference=inference, model=model)
     if model is None:
-        model = algo_class(config["algo"]).load(path / config["model_file"], device=device)
+        model = load_sb3(config["algo"], path / config["model_file"], device)
     vecnorm = load_vecnormalize(path / config["normalize"]["file"]) if config["normalize"]["obs"] else None
     own_env = env is None
     if own_env:
@@ -554,7 +555,7 @@ def load_zip(path: str | Path, env: Any, device: str = "cpu") -> _DirectZipPolic
     from chained_env import EnvParams
 
     path = Path(path)
-    model = algo_class(zip_algo(path)).load(path, device=device)
+    model = load_sb3(zip_algo(path), path, device)
     stats = path.parent / "vecnormalize.pkl"
     vecnorm = load_vecnormalize(stats) if stats.is_file() else None
     return _DirectZipPolicy(model, vecnorm, EnvParams().u_max, env.unwrapped.params.u_max)

@@ -9,7 +9,8 @@
   ``config.json``'s ``residual.base_policy``), the same table.
 - The SB3 save format: :func:`algo_class` (``"sac"`` -> ``stable_baselines3.SAC``),
   :func:`check_sb3_zip`, :func:`zip_algo` (which algorithm saved a bare zip),
-  :func:`load_vecnormalize`. Zips and ``vecnormalize.pkl`` are pickles: load only files you trust.
+  :func:`load_vecnormalize`, :func:`load_sb3` (a zip loaded for inference, without importing
+  ``torch._dynamo``). Zips and ``vecnormalize.pkl`` are pickles: load only files you trust.
 
 Resolving a command-line name or path to a policy (model folders, bare zips, seed groups) is
 :func:`train.policies.resolve_policies`, on top of this table.
@@ -21,6 +22,7 @@ import functools
 import importlib
 import json
 import pickle
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -34,6 +36,7 @@ __all__ = [
     "RandomPolicy",
     "ZeroPolicy",
     "algo_class",
+    "load_sb3",
     "available_controllers",
     "check_sb3_zip",
     "controller_class",
@@ -166,6 +169,35 @@ def algo_class(algo: str):
     if algo not in classes:
         raise ValueError(f"`algo` must be one of {sorted([*classes, 'tqc'])}, got {algo!r}")
     return classes[algo]
+
+
+def load_sb3(algo: str, path: str | Path, device: str = "cpu"):
+    """``algo_class(algo).load(path, device=device)``, without importing ``torch._dynamo`` (about 3 s
+    of the ~7 s a fresh process spends loading the comparison's models).
+
+    SB3's load builds the model's optimizers; torch's ``Optimizer.add_param_group`` and
+    ``load_state_dict`` are wrapped so that their first call imports ``torch._dynamo`` to mark them
+    "not to be compiled". Nothing is compiled here, so during the load each wrapper is given its
+    own plain function as that mark, and the marks are removed after: the model (weights, optimizer
+    state) is the same, and later calls get torch's behaviour. If torch's wrappers ever look
+    different, this is a plain load.
+    """
+    cls = algo_class(algo)
+    marked = []
+    try:
+        import torch
+
+        if "torch._dynamo" not in sys.modules:
+            for name in ("add_param_group", "load_state_dict", "state_dict", "zero_grad"):
+                fn = getattr(getattr(torch.optim.Optimizer, name, None), "__wrapped__", None)
+                if callable(fn) and getattr(fn, "__dynamo_disable", None) is None:
+                    fn.__dynamo_disable = fn
+                    marked.append(fn)
+        return cls.load(path, device=device)
+    finally:
+        for fn in marked:
+            if getattr(fn, "__dynamo_disable", None) is fn:
+                del fn.__dynamo_disable
 
 
 def check_sb3_zip(path: str | Path) -> Path:
