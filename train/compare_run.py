@@ -156,11 +156,19 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     return episodes, timings
 
 
+#: Relative cost of a control period of a scenario whose disturbance the env evaluates per env and
+#: step instead of reading it from its tables (``chained_env.core``: a disturbance with parameters
+#: per env): ``inbound_worst`` took 8.1 s against 3.0-5.3 s for the other 1,000-step scenarios of
+#: the quick run (one process, warm cache, 2026-12-17).
+PER_ENV_DISTURBANCE_COST = {"worst_case_v1": 2.0, "inbound_random": 2.0}
+
+
 def _scenario_cost(scen, n_seeds: int | None) -> float:
-    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``. A step of a
-    batch costs about the same for 1 or 10 seeds (the Python around the arrays dominates), so the
-    10,000-step ``paper`` scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
+    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``, times
+    :data:`PER_ENV_DISTURBANCE_COST` for its disturbance. A step of a batch costs about the same
+    for 1 or 10 seeds (the Python around the arrays dominates), so the 10,000-step ``paper``
+    scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
     kw = dict(scen.kwargs)
     dt = float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
-    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
-
+    factor = PER_ENV_DISTURBANCE_COST.get(str(kw.get("disturbance", "")), 1.0)
+    return factor * (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
