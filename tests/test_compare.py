@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from chained_env.scenarios import SUITE as SUITE_
 from train import compare
+
+REPO_ = Path(__file__).resolve().parent.parent
 
 TINY = ["--scenarios", "dt_5e-2", "paper_rl", "--seeds", "2"]
 
@@ -262,6 +266,58 @@ def test_lockstep_runs_seed_families_as_one_call_bitwise(monkeypatch):
     gate = residual_gate(o[:, OBS_INDEX["t"]], res.residual["t_off"], res.residual["t_fade"])
     assert not gate.any() and np.any(a != 0)
     np.testing.assert_array_equal(act, residual_control(u_base, a, np.asarray(res.residual["scale"]), res.u_max, gate))
+
+
+def test_work_units_start_the_costliest_quick_scenario_first():
+    from chained_env.scenarios import QUICK, get_scenarios
+    from train.compare_run import _scenario_cost, work_units
+
+    scen = get_scenarios(QUICK)
+    # inbound_worst's disturbance is evaluated per env and step (not tabulated): about twice a
+    # tabulated 1,000-step scenario, so it is first, not the last unit that one worker runs alone.
+    assert scen[work_units(scen, 12, 3, 2, blocks=[1, 1, 5, 5])[0][0]].name == "inbound_worst"
+    assert _scenario_cost(SUITE_["inbound_worst"], 3) == 2 * _scenario_cost(SUITE_["nominal"], 3)
+    assert _scenario_cost(SUITE_["dt_5e-2"], 3) == _scenario_cost(SUITE_["nominal"], 3) / 5
+
+
+def test_load_sb3_does_not_import_dynamo_and_leaves_torch_as_it_was(tiny_zip):
+    import subprocess
+    import sys
+
+    # A fresh process: whether torch._dynamo is imported depends on what ran before.
+    code = ("import sys, torch\n"
+            "from train.registry import load_sb3, zip_algo\n"
+            f"m = load_sb3(zip_algo({str(tiny_zip)!r}), {str(tiny_zip)!r})\n"
+            "assert 'torch._dynamo' not in sys.modules, 'dynamo imported'\n"
+            "for n in ('add_param_group', 'load_state_dict', 'state_dict', 'zero_grad'):\n"
+            "    assert getattr(getattr(torch.optim.Optimizer, n).__wrapped__, '__dynamo_disable', None) is None, n\n"
+            "assert m.policy is not None and len(m.policy.optimizer.param_groups) == 1\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_)
+    assert res.returncode == 0, res.stderr[-2000:]
+
+
+def test_reused_figure_canvases_draw_the_same_pixels(tmp_path):
+    from PIL import Image
+
+    from train import compare_figures
+    from train.compare_figures import scenario_figures
+
+    T = compare.benchmark_T()
+    specs = compare.resolve_policies(["implicit", "pd"])
+    roles = compare.roles_of(specs)
+    names = [p.name for p in specs]
+    eps = {s: [ep for per in compare.rollout_group([p.make for p in specs], SUITE_[s], (0,), names, T) for ep in per]
+           for s in ("dt_5e-2", "saturation")}
+    compare_figures._CANVASES.clear()
+    (tmp_path / "fresh").mkdir()
+    (tmp_path / "reused").mkdir()
+    fresh = scenario_figures(eps["saturation"], "saturation", names, tmp_path / "fresh", T, roles)
+    scenario_figures(eps["dt_5e-2"], "dt_5e-2", names, tmp_path / "reused", T, roles)  # (then drawn over)
+    reused = scenario_figures(eps["saturation"], "saturation", names, tmp_path / "reused", T, roles)
+    compare_figures._CANVASES.clear()
+    assert [f.name for f in fresh] == [f.name for f in reused] == [f"{k}_saturation.png" for k in ("errors", "controls", "paths")]
+    for a, b in zip(fresh, reused):
+        assert np.array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b))), a.name
 
 
 def test_work_units_split_a_big_scenario_only_between_seed_groups():

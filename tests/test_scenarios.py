@@ -31,6 +31,16 @@ def test_every_scenario_builds_and_is_json_able():
     assert set(QUICK) <= set(SUITE)
 
 
+def test_quick_runs_the_papers_case_on_the_rl_settings():
+    # the quick subset's paper case is paper_rl (dt = 1e-2, 1,000 steps); `paper` (dt = 1e-3,
+    # 10,000 steps) is in the full suite only. No quick scenario is finer than dt = 1e-2.
+    assert "paper_rl" in QUICK and "paper" not in QUICK and "paper" in SUITE
+    for name in QUICK:
+        env = SUITE[name].make_env()
+        assert env.unwrapped.params.dt >= 1e-2, name
+        env.close()
+
+
 def test_families_cover_the_spec():
     families = {s.family for s in SUITE.values()}
     assert families >= {"nominal", "initial error", "disturbance size", "disturbance shape", "measurement noise",
