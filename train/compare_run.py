@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,11 +28,21 @@ def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
 
 
 def _set_torch_threads(n: int) -> None:
-    try:
-        import torch
-    except ImportError:
-        return
-    torch.set_num_threads(n)
+    """Torch's CPU threads, if torch is imported (a comparison of float64 actors never imports it)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def _threaded(make: Callable[[Any], Any], n: int) -> Callable[[Any], Any]:
+    """``make``, then torch's threads set to ``n`` if building the policy imported torch."""
+
+    def build(env):
+        policy = make(env)
+        _set_torch_threads(n)
+        return policy
+
+    return build
 
 
 @functools.cache
@@ -48,7 +59,7 @@ def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, t
     t0 = time.perf_counter()
     specs = [_worker_spec(k, device, torch_threads) for k in keys]
     t1 = time.perf_counter()
-    episodes = rollout_group([s.make for s in specs], SUITE[scenario], seeds, list(names), T)
+    episodes = rollout_group([_threaded(s.make, torch_threads) for s in specs], SUITE[scenario], seeds, list(names), T)
     return episodes, time.perf_counter() - t1, t1 - t0
 
 
@@ -129,12 +140,12 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
 
     with bar:
         if workers == 1:
-            if any(p.source != "builtin" for p in policies):
-                _set_torch_threads(args.torch_threads)
+            _set_torch_threads(args.torch_threads)
             for j, sl in units:
                 scen = scenarios[j]
                 t0 = time.perf_counter()
-                eps = rollout_group([p.make for p in policies[sl]], scen, scen.seeds_for(n_seeds), list(names[sl]), T)
+                eps = rollout_group([_threaded(p.make, args.torch_threads) for p in policies[sl]], scen,
+                                    scen.seeds_for(n_seeds), list(names[sl]), T)
                 done(j, sl, eps, time.perf_counter() - t0)
         else:
             import multiprocessing as mp

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["NumpyActor", "StackedActor", "numpy_actor", "stack_actors"]
+__all__ = ["InferenceModel", "NumpyActor", "StackedActor", "numpy_actor", "read_inference_model", "stack_actors"]
 
 
 def _activation(module) -> tuple[str, float] | None:
@@ -112,6 +112,8 @@ class NumpyActor:
 
 def numpy_actor(model: Any) -> NumpyActor | None:
     """The float64 actor of an SB3 model's deterministic action, or ``None`` if its policy is not supported."""
+    if isinstance(model, InferenceModel):
+        return model.actor
     try:
         from gymnasium import spaces
         from stable_baselines3.common.torch_layers import FlattenExtractor
@@ -198,3 +200,181 @@ def stack_actors(actors: list[Any]) -> StackedActor | None:
     if len({a.signature() for a in actors}) != 1:
         return None
     return StackedActor(list(actors))
+
+
+# -- an SB3 save read for its actor, without torch ---------------------------------------------------------
+#: The SB3 policy classes :func:`read_inference_model` reads (module, class name in the save).
+_READABLE_POLICIES = {"sac": ("stable_baselines3.sac.policies", "SACPolicy"),
+                      "td3": ("stable_baselines3.td3.policies", "TD3Policy")}
+#: ``policy_kwargs`` entries it understands (anything else: the save is loaded by SB3).
+_READABLE_KWARGS = {":type:", ":serialized:", "net_arch", "activation_fn", "use_sde", "n_critics",
+                    "share_features_extractor"}
+_ACTIVATIONS = {"<class 'torch.nn.modules.activation.ReLU'>": ("relu", 0.0),
+                "<class 'torch.nn.modules.activation.Tanh'>": ("tanh", 0.0)}
+
+
+class InferenceModel:
+    """An SB3 save as far as the float64 deterministic actor needs it: :attr:`actor` (the
+    :class:`NumpyActor` that :func:`numpy_actor` would build from the loaded model, from the same
+    float32 weights: the same arrays, the same actions bitwise), ``observation_space`` and
+    ``action_space``, read without importing torch or SB3 (:func:`read_inference_model`).
+
+    Anything else (``predict``, ``policy``, ``save``, ...) is the real SB3 model's, loaded on first
+    use (:func:`train.registry.load_sb3`), so the object stands in for the model everywhere.
+    """
+
+    def __init__(self, path, algo: str, device: str, actor: NumpyActor, observation_space, action_space):
+        self.path, self.algo, self.device = path, algo, device
+        self.actor, self.observation_space, self.action_space = actor, observation_space, action_space
+        self._sb3 = None
+
+    def sb3_model(self):
+        """The SB3 model itself (loaded once, on first use)."""
+        if self._sb3 is None:
+            from train.registry import load_sb3
+
+            self._sb3 = load_sb3(self.algo, self.path, self.device)
+        return self._sb3
+
+    def __getattr__(self, name: str):
+        if name.startswith("__") or name in ("_sb3", "path", "algo", "device", "actor"):
+            raise AttributeError(name)
+        return getattr(self.sb3_model(), name)
+
+
+class _StateDictUnpickler:
+    """Reads the ``state_dict`` pickle of a ``torch.save`` zip (``<archive>/data.pkl`` and its
+    ``data/<key>`` storages) into float32/float64 numpy arrays, refusing every other class."""
+
+    _DTYPES = {"FloatStorage": np.float32, "DoubleStorage": np.float64}
+
+    @classmethod
+    def load(cls, blob: bytes) -> dict[str, np.ndarray] | None:
+        import io
+        import pickle
+        import zipfile
+        from collections import OrderedDict
+
+        with zipfile.ZipFile(io.BytesIO(blob)) as z:
+            names = z.namelist()
+            pkl = [n for n in names if n.endswith("/data.pkl")]
+            if len(pkl) != 1:
+                return None
+            root = pkl[0][: -len("data.pkl")]
+            if root + "byteorder" in names and z.read(root + "byteorder").strip() != b"little":
+                return None
+            dtypes = cls._DTYPES
+
+            class _Unpickler(pickle.Unpickler):
+                def find_class(self, module, name):
+                    if (module, name) == ("collections", "OrderedDict"):
+                        return OrderedDict
+                    if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
+                        return _rebuild_tensor
+                    if module == "torch" and name in dtypes:
+                        return name
+                    raise pickle.UnpicklingError(f"{module}.{name}")
+
+                def persistent_load(self, pid):
+                    kind, storage, key, _location, numel = pid
+                    if kind != "storage" or storage not in dtypes:
+                        raise pickle.UnpicklingError(str(pid))
+                    data = np.frombuffer(z.read(f"{root}data/{key}"), dtype=np.dtype(dtypes[storage]).newbyteorder("<"))
+                    return data[: int(numel)]
+
+            try:
+                out = _Unpickler(io.BytesIO(z.read(pkl[0]))).load()
+            except (pickle.UnpicklingError, ValueError, KeyError, TypeError):
+                return None
+        return out if isinstance(out, dict) else None
+
+
+def _rebuild_tensor(storage, offset, size, stride, *_):
+    if not isinstance(storage, np.ndarray):
+        raise TypeError("not a storage")
+    item = storage.itemsize
+    view = np.lib.stride_tricks.as_strided(storage[int(offset):], shape=tuple(size),
+                                           strides=tuple(int(s) * item for s in stride))
+    return np.array(view)  # (a copy: owns its memory)
+
+
+def _linear_chain(sd: dict, prefix: str, act: tuple, final_activation: bool) -> list[tuple] | None:
+    """The :func:`_layers` chain of SB3's ``create_mlp`` Sequential at ``prefix`` (Linear at even
+    indices, the activation after each, none after the last unless ``final_activation``)."""
+    idx = sorted({int(k[len(prefix):].split(".")[0]) for k in sd if k.startswith(prefix)})
+    if idx != list(range(0, 2 * len(idx), 2)) or any(f"{prefix}{i}.{w}" not in sd for i in idx for w in ("weight", "bias")):
+        return None
+    out: list[tuple] = []
+    for j, i in enumerate(idx):
+        w = sd[f"{prefix}{i}.weight"].astype(np.float64)
+        b = sd[f"{prefix}{i}.bias"].astype(np.float64)
+        if w.ndim != 2 or b.shape != (w.shape[0],):
+            return None
+        out.append(("linear", np.ascontiguousarray(w.T), b))
+        if final_activation or j < len(idx) - 1:
+            out.append(act)
+    return out
+
+
+def read_inference_model(path, algo: str, device: str = "cpu") -> InferenceModel | None:
+    """An SB3 SAC or TD3 save (``MlpPolicy``: flattened Box observations, ReLU or Tanh, no gSDE) as an
+    :class:`InferenceModel`, read without torch; ``None`` for anything else (load it with SB3).
+    A pickle (the spaces): load only files you trust."""
+    import base64
+    import json
+    import pickle
+    import zipfile
+
+    if algo not in _READABLE_POLICIES:
+        return None
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+            blob = z.read("policy.pth")
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+    module, cls = _READABLE_POLICIES[algo]
+    pc = data.get("policy_class", {})
+    if not isinstance(pc, dict) or pc.get("__module__") != module:
+        return None
+    try:
+        pickled_class = base64.b64decode(pc.get(":serialized:", ""))
+    except ValueError:
+        return None
+    if module.encode() not in pickled_class or cls.encode() not in pickled_class or data.get("use_sde", False):
+        return None
+    kw = data.get("policy_kwargs", {}) or {}
+    if not isinstance(kw, dict) or set(kw) - _READABLE_KWARGS or kw.get("use_sde", False):
+        return None
+    act = _ACTIVATIONS.get(kw["activation_fn"]) if "activation_fn" in kw else ("relu", 0.0)  # (SAC's, TD3's default)
+    if act is None:
+        return None
+    try:
+        spaces_ = [pickle.loads(base64.b64decode(data[k][":serialized:"])) for k in ("observation_space", "action_space")]
+    except Exception:  # noqa: BLE001  (anything unreadable: SB3 loads it)
+        return None
+    from gymnasium import spaces
+
+    obs_space, act_space = spaces_
+    if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1 and isinstance(act_space, spaces.Box)):
+        return None
+    sd = _StateDictUnpickler.load(blob)
+    if sd is None:
+        return None
+    actor_keys = {k for k in sd if k.startswith("actor.")}
+    if algo == "sac":
+        layers = _linear_chain(sd, "actor.latent_pi.", act, final_activation=True)
+        if layers is None or "actor.mu.weight" not in sd or "actor.mu.bias" not in sd:
+            return None
+        known = {k for k in actor_keys if k.startswith(("actor.latent_pi.", "actor.log_std."))} | {"actor.mu.weight", "actor.mu.bias"}
+        layers = layers + [("linear", np.ascontiguousarray(sd["actor.mu.weight"].astype(np.float64).T),
+                            sd["actor.mu.bias"].astype(np.float64))]
+    else:  # TD3: mu = create_mlp(..., squash_output=True), its final Tanh is the squash
+        layers = _linear_chain(sd, "actor.mu.", act, final_activation=False)
+        known = {k for k in actor_keys if k.startswith("actor.mu.")}
+    if not layers or actor_keys != known:
+        return None
+    n_in = layers[0][1].shape[0]
+    if n_in != obs_space.shape[0] or layers[-1][1].shape[1] != act_space.shape[0]:
+        return None
+    return InferenceModel(path, algo, device, NumpyActor(layers, True, act_space.low, act_space.high), obs_space, act_space)

@@ -378,12 +378,23 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
 SAFETY_DEFAULT = "default"
 
 
-def load_model(path: str | Path, device: str = "cpu"):
+def load_model(path: str | Path, device: str = "cpu", *, for_inference: bool = False):
     """The SB3 model of a model folder (checked first, :func:`check_model_folder`), for
     :func:`load_policy`'s ``model`` (one load for policies built for several envs). A pickle: load
-    only folders you trust."""
+    only folders you trust.
+
+    ``for_inference=True``: where :func:`train.inference.read_inference_model` reads the save (SAC
+    and TD3 MLPs), a :class:`train.inference.InferenceModel` instead: the float64 actor and the
+    spaces, without importing torch or SB3 (about 3 s of a fresh process), the SB3 model loaded
+    only if something else of it is asked for; the same actions bitwise."""
     path = Path(path)
     config = check_model_folder(path)
+    if for_inference:
+        from train.inference import read_inference_model
+
+        light = read_inference_model(path / config["model_file"], config["algo"], device)
+        if light is not None:
+            return light
     return load_sb3(config["algo"], path / config["model_file"], device)
 
 
@@ -587,12 +598,13 @@ def _model_spec(path: Path, device: str, taken: set[str]) -> PolicySpec:
 
 def _folder_maker(folder: Path, device: str) -> Callable[[Any], Any]:
     """``env -> load_policy(folder, env)``, loading the SB3 model once (on the first call) for
-    every env it is called with: a comparison builds each policy once per scenario."""
+    every env it is called with: a comparison builds each policy once per scenario (its float64
+    actor read without torch where it can be, :func:`load_model`'s ``for_inference``)."""
     loaded: list[Any] = []
 
     def make(env):
         if not loaded:
-            loaded.append(load_model(folder, device))
+            loaded.append(load_model(folder, device, for_inference=True))
         return load_policy(folder, env, device=device, model=loaded[0])
 
     return make
