@@ -203,8 +203,19 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
     idx = _index(summary)
     width = 0.8 / max(1, len(policies))
     x = np.arange(len(scenarios))
+    fig = ax = None
     for metric in BAR_METRICS:
-        fig, ax = plt.subplots(figsize=(max(10, 0.9 * len(scenarios) + 6), 4.2))
+        if fig is None:  # one figure for all the metrics, cleared in between (the same pixels, less drawing)
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+
+            fig = Figure(figsize=(max(10, 0.9 * len(scenarios) + 6), 4.2))
+            FigureCanvasAgg(fig)
+            ax = fig.subplots()
+        else:
+            ax.cla()
+            for artist in [*fig.legends, *fig.texts]:
+                artist.remove()
         means_all = []
         for k, p in enumerate(policies):
             rows = [idx.get((p, s, metric)) for s in scenarios]
@@ -239,7 +250,7 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         legend(fig, ax)
         fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
-        save(fig, f"bars_{metric}")
+        save(fig, f"bars_{metric}", keep=True)
     return written
 
 
