@@ -268,6 +268,22 @@ def test_lockstep_runs_seed_families_as_one_call_bitwise(monkeypatch):
     np.testing.assert_array_equal(act, residual_control(u_base, a, np.asarray(res.residual["scale"]), res.u_max, gate))
 
 
+def test_the_summary_from_per_scenario_parts_equals_the_one_of_all_episodes():
+    from train.evaluate import aggregate, aggregate_seed_groups
+
+    specs = compare.resolve_policies(["pd", "zero", "implicit"])
+    names = [p.name for p in specs]
+    groups = {"g": ["pd", "zero"]}
+    per = {j: compare.rollout_group([p.make for p in specs], SUITE_[s], (0, 1), names, 5.06)
+           for j, s in enumerate(("dt_5e-2", "dt_2e-2"))}
+    parts = {j: (aggregate([e for es in pp for e in es], 200), aggregate_seed_groups([e for es in pp for e in es], groups, 200))
+             for j, pp in reversed(list(per.items()))}  # (in the order the scenarios complete)
+    episodes = [ep for i in range(len(names)) for j in range(2) for ep in per[j][i]]  # (train.compare_run's order)
+    want = aggregate(episodes, 200) + aggregate_seed_groups(episodes, groups, 200)
+    got = compare.summary_in_order(parts, names, list(groups))
+    assert json.dumps(got) == json.dumps(want)
+
+
 def test_work_units_start_the_costliest_quick_scenario_first():
     from chained_env.scenarios import QUICK, get_scenarios
     from train.compare_run import _scenario_cost, work_units

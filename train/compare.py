@@ -183,6 +183,21 @@ class Plan:
     n_seeds: int | None
 
 
+def summary_in_order(parts: dict[int, tuple[list, list]], names: list[str], group_names: list[str]) -> list[dict]:
+    """The rows of :func:`train.evaluate.aggregate` and then :func:`~train.evaluate.aggregate_seed_groups`
+    over every scenario's episodes (in the run's order: policy by policy, scenario by scenario), from
+    ``parts[j] = (aggregate, aggregate_seed_groups)`` of scenario ``j``'s episodes alone. Each row is a
+    function of one (policy, scenario)'s episodes, its bootstrap of a fixed seed: the same rows."""
+    def ordered(k: int, keys: list[str]) -> list[dict]:
+        by: dict[tuple[str, int], list[dict]] = {}
+        for j in sorted(parts):
+            for r in parts[j][k]:
+                by.setdefault((r["policy"], j), []).append(r)
+        return [r for name in keys for j in sorted(parts) for r in by.get((name, j), [])]
+
+    return ordered(0, names) + ordered(1, group_names)
+
+
 def plan(args: Args) -> Plan:
     """Resolve the scenario and policy names; ``ValueError`` (listing the valid ones) for unknown names."""
     if args.seeds < 0:
@@ -226,13 +241,21 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         scenario_figs[j] = scenario_figures(eps, snames[j], pnames, out, T, roles, seeds_desc)
         drawing[0] += time.perf_counter() - t0
 
+    parts: dict[int, tuple[list, list]] = {}
+
+    def scenario_done(j: int, per_policy: list[list[Episode]]) -> None:
+        """A scenario's rows of the summary and its figures, while the workers run the rest."""
+        eps = [ep for policy_eps in per_policy for ep in policy_eps]
+        parts[j] = (aggregate(eps, args.bootstrap), aggregate_seed_groups(eps, groups, args.bootstrap) if groups else [])
+        draw(j, per_policy)
+
     start = time.perf_counter()
-    episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=draw)
+    episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done)
     eval_time = time.perf_counter() - start
 
-    summary = aggregate(episodes, args.bootstrap)
-    if groups:  # one row per seed group: per-training-seed means, then across seeds
-        summary += aggregate_seed_groups(episodes, groups, args.bootstrap)
+    # = aggregate(episodes) + aggregate_seed_groups(episodes, groups) (one row per seed group:
+    # per-training-seed means, then across seeds), from the per-scenario parts
+    summary = summary_in_order(parts, [p.name for p in flat_policies(policies)], list(groups))
     rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1],
              **({"group": group_of.get(ep.policy, "")} if groups else {})} for ep in episodes]
     _write_csv(out / "episodes.csv", rows)
