@@ -125,7 +125,8 @@ _UNUSED_REEXPORTS = (_envelope, _first_episodes, _index, _pct, _scenario_cost, _
 @dataclass(frozen=True)
 class Args:
     quick: bool = False
-    """The quick subset of the suite (chained_env.scenarios.QUICK) with 3 seeds: a few minutes on 2 cores."""
+    """The quick subset of the suite (chained_env.scenarios.QUICK: one scenario per family, the paper's case as
+    paper_rl at dt = 1e-2) with 3 seeds: about half a minute to a minute on 2 cores."""
     scenarios: tuple[str, ...] = ()
     """Scenario names (default: all of the suite, or the quick subset with --quick)."""
     policies: tuple[str, ...] = ()

@@ -44,10 +44,6 @@ REPO = Path(__file__).resolve().parent.parent
 #: The figures ``--update-docs`` copies to docs/figures/ (as ``compare_<name>.png``).
 DOCS_FIGURES = ("errors_paper_rl", "controls_paper_rl", "paths_ref_circle", "bars_success", "bars_settling_time", "bars_rms_after_T")
 
-#: Columns of the terminal and markdown tables: (metric, header).
-REPO = Path(__file__).resolve().parent.parent
-#: The figures ``--update-docs`` copies to docs/figures/ (as ``compare_<name>.png``).
-DOCS_FIGURES = ("errors_paper_rl", "controls_paper_rl", "paths_ref_circle", "bars_success", "bars_settling_time", "bars_rms_after_T")
 
 #: Columns of the terminal and markdown tables: (metric, header).
 HEADLINE = (
