@@ -101,9 +101,16 @@ def test_the_quick_runs_models_build_without_importing_torch():
             "from train import compare\n"
             "from chained_env.scenarios import SUITE\n"
             "specs = compare.flat_policies(compare.plan(compare.parse_args(['--quick'])).policies)\n"
+            "from train.compare_run import _threaded\n"
             "env = SUITE['nominal'].make_vec(3)\n"
-            "pols = [s.make(env) for s in specs]\n"
+            "pols = [_threaded(s.make, 3)(env) for s in specs]\n"
             "assert len(pols) == 12, len(pols)\n"
-            "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules\n")
+            "assert 'torch' not in sys.modules and 'stable_baselines3' not in sys.modules\n"
+            # a stochastic action needs the SB3 model: loaded then, with torch's threads as asked
+            "res = [p for p in pols if getattr(p, 'mode', '') == 'residual'][0]\n"
+            "obs, _ = env.reset(seed=[0, 1, 2])\n"
+            "res.predict(obs, None, None, deterministic=False)\n"
+            "import torch\n"
+            "assert res.model._sb3 is not None and torch.get_num_threads() == 3, torch.get_num_threads()\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stderr[-2000:]

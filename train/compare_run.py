@@ -35,11 +35,16 @@ def _set_torch_threads(n: int) -> None:
 
 
 def _threaded(make: Callable[[Any], Any], n: int) -> Callable[[Any], Any]:
-    """``make``, then torch's threads set to ``n`` if building the policy imported torch."""
+    """``make``, then torch's threads set to ``n`` if building the policy imported torch (and by a
+    model read without torch, :class:`train.inference.InferenceModel`, if it ever loads SB3)."""
+    from .inference import InferenceModel
 
     def build(env):
         policy = make(env)
         _set_torch_threads(n)
+        model = getattr(policy, "model", None)
+        if isinstance(model, InferenceModel):
+            model.torch_threads = n
         return policy
 
     return build

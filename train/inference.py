@@ -220,12 +220,15 @@ class InferenceModel:
     ``action_space``, read without importing torch or SB3 (:func:`read_inference_model`).
 
     Anything else (``predict``, ``policy``, ``save``, ...) is the real SB3 model's, loaded on first
-    use (:func:`train.registry.load_sb3`), so the object stands in for the model everywhere.
+    use (:func:`train.registry.load_sb3`), so the object stands in for the model everywhere. Torch's
+    CPU threads are set to :attr:`torch_threads` then (when not ``None``; ``train.compare_run`` sets
+    it), as they would have been for a model loaded up front.
     """
 
     def __init__(self, path, algo: str, device: str, actor: NumpyActor, observation_space, action_space):
         self.path, self.algo, self.device = path, algo, device
         self.actor, self.observation_space, self.action_space = actor, observation_space, action_space
+        self.torch_threads: int | None = None
         self._sb3 = None
 
     def sb3_model(self):
@@ -233,11 +236,15 @@ class InferenceModel:
         if self._sb3 is None:
             from train.registry import load_sb3
 
+            if self.torch_threads is not None:
+                import torch
+
+                torch.set_num_threads(self.torch_threads)
             self._sb3 = load_sb3(self.algo, self.path, self.device)
         return self._sb3
 
     def __getattr__(self, name: str):
-        if name.startswith("__") or name in ("_sb3", "path", "algo", "device", "actor"):
+        if name.startswith("__") or name in ("_sb3", "path", "algo", "device", "actor", "torch_threads"):
             raise AttributeError(name)
         return getattr(self.sb3_model(), name)
 
