@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,11 +28,26 @@ def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
 
 
 def _set_torch_threads(n: int) -> None:
-    try:
-        import torch
-    except ImportError:
-        return
-    torch.set_num_threads(n)
+    """Torch's CPU threads, if torch is imported (a comparison of float64 actors never imports it)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+
+
+def _threaded(make: Callable[[Any], Any], n: int) -> Callable[[Any], Any]:
+    """``make``, then torch's threads set to ``n`` if building the policy imported torch (and by a
+    model read without torch, :class:`train.inference.InferenceModel`, if it ever loads SB3)."""
+    from .inference import InferenceModel
+
+    def build(env):
+        policy = make(env)
+        _set_torch_threads(n)
+        model = getattr(policy, "model", None)
+        if isinstance(model, InferenceModel):
+            model.torch_threads = n
+        return policy
+
+    return build
 
 
 @functools.cache
@@ -48,7 +64,7 @@ def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, t
     t0 = time.perf_counter()
     specs = [_worker_spec(k, device, torch_threads) for k in keys]
     t1 = time.perf_counter()
-    episodes = rollout_group([s.make for s in specs], SUITE[scenario], seeds, list(names), T)
+    episodes = rollout_group([_threaded(s.make, torch_threads) for s in specs], SUITE[scenario], seeds, list(names), T)
     return episodes, time.perf_counter() - t1, t1 - t0
 
 
@@ -129,12 +145,12 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
 
     with bar:
         if workers == 1:
-            if any(p.source != "builtin" for p in policies):
-                _set_torch_threads(args.torch_threads)
+            _set_torch_threads(args.torch_threads)
             for j, sl in units:
                 scen = scenarios[j]
                 t0 = time.perf_counter()
-                eps = rollout_group([p.make for p in policies[sl]], scen, scen.seeds_for(n_seeds), list(names[sl]), T)
+                eps = rollout_group([_threaded(p.make, args.torch_threads) for p in policies[sl]], scen,
+                                    scen.seeds_for(n_seeds), list(names[sl]), T)
                 done(j, sl, eps, time.perf_counter() - t0)
         else:
             import multiprocessing as mp
@@ -156,11 +172,19 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     return episodes, timings
 
 
+#: Relative cost of a control period of a scenario whose disturbance the env evaluates per env and
+#: step instead of reading it from its tables (``chained_env.core``: a disturbance with parameters
+#: per env): ``inbound_worst`` took 8.1 s against 3.0-5.3 s for the other 1,000-step scenarios of
+#: the quick run (one process, warm cache, 2026-12-17).
+PER_ENV_DISTURBANCE_COST = {"worst_case_v1": 2.0, "inbound_random": 2.0}
+
+
 def _scenario_cost(scen, n_seeds: int | None) -> float:
-    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``. A step of a
-    batch costs about the same for 1 or 10 seeds (the Python around the arrays dominates), so the
-    10,000-step ``paper`` scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
+    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``, times
+    :data:`PER_ENV_DISTURBANCE_COST` for its disturbance. A step of a batch costs about the same
+    for 1 or 10 seeds (the Python around the arrays dominates), so the 10,000-step ``paper``
+    scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
     kw = dict(scen.kwargs)
     dt = float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
-    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
-
+    factor = PER_ENV_DISTURBANCE_COST.get(str(kw.get("disturbance", "")), 1.0)
+    return factor * (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
