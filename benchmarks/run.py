@@ -120,7 +120,11 @@ MAX_STEPS = 4000  # timed steps per case and repeat (at most)
 
 
 def _interleaved(fns: dict, repeats: int) -> dict:
-    """Per case, the rates of all repeats (the cases interleaved within each repeat)."""
+    """Per case, the rates of all repeats (the cases interleaved within each repeat). Every case runs
+    once untimed first: compiling its code (or loading it from numba's cache) is not part of a
+    repeat (a run whose kernels were not cached yet read 0.01x in its first repeat)."""
+    for fn in fns.values():
+        fn()
     rates = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
