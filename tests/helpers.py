@@ -25,3 +25,17 @@ def batched_rollout(policy, n: int, seed: int = 0, options: dict | None = None, 
 def settle_time(t: np.ndarray, e: np.ndarray, eps) -> np.ndarray:
     """Per run ``e[i] (steps+1, k)``: :func:`chained_env.metrics.settling_time` in the band ``eps``."""
     return np.array([settling_time(t, in_band(ei, eps)) for ei in e])
+
+
+def run_python(code: str, cwd=None, env: dict | None = None, timeout: float = 600) -> str:
+    """``code`` run in a fresh Python process (what it imports then depends on nothing run before,
+    e.g. whether ``torch._dynamo`` or numba's cache was loaded); its stdout, after checking that it
+    exited with 0 (else the tail of its stderr). ``env`` adds to the environment."""
+    import os
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, cwd=cwd,
+                         timeout=timeout, env=None if env is None else {**os.environ, **env})
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res.stdout

@@ -297,8 +297,7 @@ def test_work_units_start_the_costliest_quick_scenario_first():
 
 
 def test_load_sb3_does_not_import_dynamo_and_leaves_torch_as_it_was(tiny_zip):
-    import subprocess
-    import sys
+    from tests.helpers import run_python
 
     # A fresh process: whether torch._dynamo is imported depends on what ran before.
     code = ("import sys, torch\n"
@@ -308,8 +307,7 @@ def test_load_sb3_does_not_import_dynamo_and_leaves_torch_as_it_was(tiny_zip):
             "for n in ('add_param_group', 'load_state_dict', 'state_dict', 'zero_grad'):\n"
             "    assert getattr(getattr(torch.optim.Optimizer, n).__wrapped__, '__dynamo_disable', None) is None, n\n"
             "assert m.policy is not None and len(m.policy.optimizer.param_groups) == 1\n")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO_)
-    assert res.returncode == 0, res.stderr[-2000:]
+    run_python(code, cwd=REPO_)
 
 
 def test_reused_figure_canvases_draw_the_same_pixels(tmp_path):

@@ -4,13 +4,12 @@ the same actor, bitwise, as the one built from the SB3 model; anything it does n
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.helpers import run_python
 from train.inference import InferenceModel, numpy_actor, read_inference_model
 from train.registry import load_sb3
 
@@ -112,5 +111,4 @@ def test_the_quick_runs_models_build_without_importing_torch():
             "res.predict(obs, None, None, deterministic=False)\n"
             "import torch\n"
             "assert res.model._sb3 is not None and torch.get_num_threads() == 3, torch.get_num_threads()\n")
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
-    assert res.returncode == 0, res.stderr[-2000:]
+    run_python(code, cwd=REPO)

@@ -4,13 +4,12 @@ every compiled callee of an entry point in the package whose sources key its cac
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import textwrap
 
 import pytest
 
 from chained_env import jit
+from tests.helpers import run_python
 
 pytestmark = pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed")
 
@@ -30,11 +29,7 @@ print(json.dumps(stats))
 
 
 def _run(code: str, **env) -> str:
-    import os
-
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env={**os.environ, **env})
-    assert out.returncode == 0, out.stderr[-3000:]
-    return out.stdout.strip().splitlines()[-1]
+    return run_python(code, env=env).strip().splitlines()[-1]
 
 
 def test_a_second_process_loads_the_compiled_step_from_the_cache():
