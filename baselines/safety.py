@@ -48,16 +48,16 @@ row per call: where the action was replaced).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
 import numpy as np
 
 from chained_env import OBS_INDEX
+from chained_env.jit import compiled
 from chained_env.params import EnvParams
 from chained_env.references import make_reference
-
-from chained_env.jit import compiled
 
 from .implicit import ImplicitFixedTimeExpert, KalmanState, Period, _clip, _kalman_predict, _observer_predict
 from .policy import EnvFacts, env_facts, unpack_obs
@@ -384,12 +384,7 @@ def _violation_rows_py(obs, ul, ux, P, consts, bounds, out):
         out[i] = bad
 
 
-_VIOLATION = None
-
-
+@functools.cache
 def _compiled_violation():
     """The compiled :func:`_violation_rows_py` (made on first use; from numba's disk cache when warm)."""
-    global _VIOLATION
-    if _VIOLATION is None:
-        _VIOLATION = compiled(_violation_rows_py)
-    return _VIOLATION
+    return compiled(_violation_rows_py)

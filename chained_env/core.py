@@ -76,9 +76,6 @@ RESET_OPTIONS = ("x0", "e0")
 
 #: Longest time grid that is tabulated (rows = (n_steps + 1) * substeps); beyond it, per-step evaluation.
 TABLE_ROWS_MAX = 1 << 17
-#: Resets of this many envs or more draw in the compiled loop (fewer: the generators' own calls, the
-#: same numbers; a scalar env then loads no reset kernel at start-up).
-_COMPILED_RESETS_FROM = 4
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
 _REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
 _NO_ROWS = np.zeros(0, dtype=np.int64)
@@ -649,7 +646,7 @@ class TrackingCore:
             rows, rngs = [0], [rngs]
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
         if (
-            self._kernel is not None and len(rows) >= _COMPILED_RESETS_FROM and not options and self.params.x0 is None
+            self._kernel is not None and len(rows) and not options and self.params.x0 is None
             and self._reset_compiled(rows, rngs)
         ):
             return

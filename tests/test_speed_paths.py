@@ -178,3 +178,15 @@ def test_benchmark_script_runs(tmp_path):
     subprocess.run(cmd, check=True, capture_output=True, text=True, timeout=600)
     text = out.read_text()
     assert "CartPole-v1" in text and "accuracy" in text.lower()
+
+
+def test_step_breakdown_accounts_for_the_step():
+    from benchmarks.breakdown import PARTS, breakdown
+
+    before = [getattr(cls, name) for cls, name, _ in PARTS]
+    res = breakdown(n=16, steps=40, repeats=1)
+    # every part was timed (a renamed method would be missing), none counted twice (rest >= 0)
+    assert {label for _, _, label in PARTS} <= res.keys()
+    assert all(res[k] > 0.0 for k in ("kernel", "resets", "outputs", "info masks")) and res["rest"] >= 0.0
+    assert res["termination_reason"] <= res["outputs"]  # a part of the outputs
+    assert [getattr(cls, name) for cls, name, _ in PARTS] == before  # the timers are removed again

@@ -23,13 +23,6 @@ __all__ = ["BAR_METRICS", "bar_figures", "scenario_figures", "write_figures"]
 BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
 
 
-def _colors(policies: list[str]) -> dict[str, Any]:
-    import matplotlib.pyplot as plt
-
-    cmap = plt.get_cmap("tab10")
-    return {p: cmap(i % 10) for i, p in enumerate(policies)}
-
-
 def _first_episodes(episodes: list[Episode], scenario: str, policies: list[str]) -> list[Episode]:
     first: dict[str, Episode] = {}
     for ep in episodes:
@@ -73,12 +66,7 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, r
 
 
 def _drawing(policies, roles, out: Path, written: list[Path]):
-    """Matplotlib (Agg) and the shared drawing helpers of the figures."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """The shared drawing helpers of the figures (plain Agg figures, :func:`_agg_figure`)."""
     sty = styles(policies, roles)
 
     def line_kw(p):
@@ -92,14 +80,22 @@ def _drawing(policies, roles, out: Path, written: list[Path]):
     def caption(fig, text):
         fig.text(0.01, 0.005, text, fontsize=7, color="0.25", ha="left", va="bottom")
 
-    def save(fig, name, keep=False):
+    def save(fig, name):
         path = out / f"{name}.png"
         fig.savefig(path, dpi=90, pil_kwargs={"compress_level": 3})  # (the same pixels, a third faster than zlib's 6)
-        if not keep:
-            plt.close(fig)
         written.append(path)
 
-    return plt, sty, line_kw, legend, caption, save
+    return sty, line_kw, legend, caption, save
+
+
+def _agg_figure(figsize: tuple[float, float]):
+    """A Matplotlib figure on an Agg canvas, not registered with pyplot (nothing to close)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
 
 
 #: The scenario figures, kept from one scenario to the next (per kind): a scenario removes the last
@@ -120,11 +116,7 @@ def _canvas(kind: str, figsize: tuple[float, float], nrows: int) -> tuple[Any, l
         for artist in [*fig.legends, *fig.texts]:
             artist.remove()
         return fig, axes
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize)
-    FigureCanvasAgg(fig)
+    fig = _agg_figure(figsize)
     axes = list(np.atleast_1d(fig.subplots(nrows, 1, sharex=True)))
     _CANVASES[kind] = (fig, axes)
     return fig, axes
@@ -137,7 +129,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     from chained_env.metrics import default_band
 
     written: list[Path] = []
-    plt, sty, line_kw, legend, caption, save = _drawing(policies, roles, out, written)
+    sty, line_kw, legend, caption, save = _drawing(policies, roles, out, written)
     eps = _first_episodes(episodes, s, policies)
     if not eps:
         return written
@@ -157,7 +149,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     axes[-1].set_xlabel("t [s]")
     fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
     caption(fig, seed_note)
-    save(fig, f"errors_{s}", keep=True)
+    save(fig, f"errors_{s}")
 
     fig, axes = _canvas("controls", (10.5, 5), 2)
     for j, ax in enumerate(axes):
@@ -171,7 +163,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     axes[-1].set_xlabel("t [s]")
     fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
     caption(fig, seed_note)
-    save(fig, f"controls_{s}", keep=True)
+    save(fig, f"controls_{s}")
 
     fig, (ax,) = _canvas("paths", (9.5, 5), 1)
     ref = eps[0].x_ref
@@ -191,7 +183,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     legend(fig, ax)
     fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
     caption(fig, seed_note)
-    save(fig, f"paths_{s}", keep=True)
+    save(fig, f"paths_{s}")
 
     return written
 
@@ -199,18 +191,14 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
 def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "") -> list[Path]:
     """``bars_<metric>.png`` for :data:`BAR_METRICS`: per-scenario means with their CIs."""
     written: list[Path] = []
-    plt, sty, _, legend, caption, save = _drawing(policies, roles, out, written)
+    sty, _, legend, caption, save = _drawing(policies, roles, out, written)
     idx = _index(summary)
     width = 0.8 / max(1, len(policies))
     x = np.arange(len(scenarios))
     fig = ax = None
     for metric in BAR_METRICS:
         if fig is None:  # one figure for all the metrics, cleared in between (the same pixels, less drawing)
-            from matplotlib.backends.backend_agg import FigureCanvasAgg
-            from matplotlib.figure import Figure
-
-            fig = Figure(figsize=(max(10, 0.9 * len(scenarios) + 6), 4.2))
-            FigureCanvasAgg(fig)
+            fig = _agg_figure((max(10, 0.9 * len(scenarios) + 6), 4.2))
             ax = fig.subplots()
         else:
             ax.cla()
@@ -250,7 +238,7 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         legend(fig, ax)
         fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
-        save(fig, f"bars_{metric}", keep=True)
+        save(fig, f"bars_{metric}")
     return written
 
 
