@@ -30,7 +30,8 @@ minutes, with the numpy and implicit closed loops the slowest).
    scalar env (``gym.make``) and, separately, of a vector env: with the on-disk cache warm (median
    of three) and cold (an empty ``NUMBA_CACHE_DIR``: the compilation, once per machine); and, as
    the floor in the same run, a fresh process that makes the same imports and calls one trivial
-   cached numba function (:func:`numba_floor_seconds`).
+   cached numba function (:func:`numba_floor_seconds`). The children keep Python's default
+   bytecode caching (``.pyc`` in a temporary ``PYTHONPYCACHEPREFIX``), as a normal install has.
 
 Sections 1-3 run each case with the default backend (numba when installed) and with
 ``backend="numpy"``, so the table shows what the compiled paths earn.
@@ -39,6 +40,7 @@ Sections 1-3 run each case with the default backend (numba when installed) and w
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -274,8 +276,11 @@ t0 = time.perf_counter()
 import json, sys
 import numpy as np
 import gymnasium as gym
+import chained_env
+from chained_env.jit import resolve_backend
+resolve_backend("numba")  # as making a compiled env does (it defers numba's BLAS probe)
 sys.path.insert(0, sys.argv[1])
-import floor_kernel  # one trivial cached numba function: `import numba` + numba's target set-up + a cache load
+import floor_kernel  # one trivial cached numba function: numba's target set-up + a cache load
 floor_kernel.one(1.0)
 print(json.dumps({"first_step_s": time.perf_counter() - t0}))
 """
@@ -285,10 +290,10 @@ _FLOOR_KERNEL = "import numba\n\n@numba.njit(cache=True)\ndef one(x):\n    retur
 
 def numba_floor_seconds(repeats: int = 3) -> float | None:
     """Seconds from a fresh process's start to the return of ONE trivial cached numba function
-    (after ``import gymnasium``, as the env's start-up is timed): what any cached numba code costs
-    to start in this environment, before any of chained-env's own work (median of ``repeats``
-    warm runs). With SciPy installed, numba's target set-up imports ``scipy.linalg``
-    (``numba.np.arraymath`` checks for BLAS), about 0.4 s of it."""
+    (after ``import gymnasium`` and ``import chained_env``, as the env's start-up is timed, and with
+    numba's BLAS probe deferred as a compiled env defers it: :func:`chained_env.jit._defer_blas_check`):
+    what any cached numba code costs to start in this environment, before the env is made and its
+    kernels are loaded (median of ``repeats`` warm runs)."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as d:
@@ -298,17 +303,37 @@ def numba_floor_seconds(repeats: int = 3) -> float | None:
         for _ in range(repeats + 1):  # the first run fills the cache
             try:
                 out = subprocess.run([sys.executable, "-c", _FLOOR_CHILD, d], capture_output=True, text=True, check=True,
-                                     env=dict(os.environ, NUMBA_CACHE_DIR=os.path.join(d, "cache")), cwd=ROOT)
+                                     env=_child_environ(NUMBA_CACHE_DIR=os.path.join(d, "cache")), cwd=ROOT)
             except subprocess.CalledProcessError:  # numba not installed
                 return None
             runs.append(json.loads(out.stdout.strip().splitlines()[-1])["first_step_s"])
     return float(np.median(runs[1:]))
 
 
+def _child_environ(**extra) -> dict:
+    """The environment of a start-up child: this one's, with Python's default bytecode caching (the
+    ``.pyc`` files a normal install has; a ``PYTHONDONTWRITEBYTECODE`` set here would make every
+    child compile this package's sources, about 0.08 s) kept in a temporary directory
+    (``PYTHONPYCACHEPREFIX``), not in the tree."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    return {**env, "PYTHONPYCACHEPREFIX": _pycache_prefix(), **extra}
+
+
+@functools.cache
+def _pycache_prefix() -> str:
+    import atexit
+    import shutil
+    import tempfile
+
+    d = tempfile.mkdtemp(prefix="chained_env_pycache_")
+    atexit.register(shutil.rmtree, d, ignore_errors=True)
+    return d
+
+
 def first_step_seconds(kind: str, backend: str = "numba", cache_dir: str | None = None) -> float | None:
     """Seconds from a fresh process's start (before ``import gymnasium``) to its first ``kind``
     (``"scalar"`` or ``"vector"``) step's return; ``cache_dir``: numba's cache there (empty: cold)."""
-    env = dict(os.environ, **({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {}))
+    env = _child_environ(**({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {}))
     try:
         out = subprocess.run([sys.executable, "-c", _FIRST_STEP_CHILD, kind, backend], capture_output=True, text=True,
                              check=True, env=env, cwd=ROOT)

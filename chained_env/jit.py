@@ -55,7 +55,49 @@ def resolve_backend(backend: str | None) -> str:
         backend = env if env != "auto" else ("numba" if AVAILABLE else "numpy")
     if backend == "numba" and not AVAILABLE:
         raise ValueError("`backend='numba'` needs numba: pip install 'chained-env[fast]' (or use backend='numpy')")
+    if backend == "numba":
+        _defer_blas_check()
     return backend
+
+
+@functools.cache
+def _defer_blas_check() -> None:
+    """Spare a process numba's import-time BLAS probe (0.4-0.5 s of its start-up).
+
+    When numba first sets up its CPU target (the first compiled call), ``numba.np.arraymath`` asks
+    ``numba.np.linalg.ensure_blas`` whether ``np.dot`` may call BLAS, and that imports
+    ``scipy.linalg`` (with SciPy's array-API layer and ``numpy.f2py``), which nothing here uses. For
+    that one import-time question, this answers with whether ``scipy.linalg`` can be found, without
+    importing it. numba's real check (the import and its LP64/ILP64 guard) still runs, unchanged,
+    when compiled code first uses BLAS (``numba.np.linalg._BLAS``). Nothing is done if numba's target
+    is already set up or its internals are not as expected."""
+    import sys
+
+    if numba is None or "numba.np.arraymath" in sys.modules:
+        return
+    try:
+        import importlib.util
+
+        from numba.np import linalg
+
+        real = linalg.ensure_blas
+    except Exception:  # pragma: no cover - depends on numba's internals
+        return
+
+    def probe():
+        if importlib.util.find_spec("scipy.linalg") is None:  # (ModuleNotFoundError without scipy)
+            raise ImportError("scipy 0.16+ is required for linear algebra")
+
+    linalg.ensure_blas = probe
+    try:
+        from numba.np import arraymath  # its import-time `_HAVE_BLAS = _check_blas()` calls probe
+
+        if getattr(arraymath, "ensure_blas", None) is probe:
+            arraymath.ensure_blas = real
+    except Exception:  # pragma: no cover - depends on numba's internals
+        pass
+    finally:
+        linalg.ensure_blas = real
 
 
 def jitable(fn=None, *, inline: bool = False):

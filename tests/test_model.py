@@ -96,3 +96,31 @@ def _source(fn) -> str:
     import inspect
 
     return inspect.getsource(fn)
+
+
+_BLAS_CHILD = r"""
+import json, sys, numpy as np, gymnasium as gym, chained_env, numba
+env = gym.make("ChainedTracking-v0")
+env.reset(seed=0)
+env.step(np.zeros(2, dtype=np.float32))
+from numba.np import arraymath
+first = {"scipy.linalg": "scipy.linalg" in sys.modules, "have_blas": arraymath._HAVE_BLAS}
+
+@numba.njit(cache=False)
+def dot(a, b):
+    return np.dot(a, b)
+
+a = np.arange(6.0).reshape(2, 3)
+first["dot"] = bool(np.array_equal(dot(a, a.T), a @ a.T))
+first["scipy.linalg after dot"] = "scipy.linalg" in sys.modules
+print(json.dumps(first))
+"""
+
+
+def test_start_up_defers_numbas_blas_probe_and_blas_still_works():
+    """A compiled env's start does not import ``scipy.linalg`` (numba's import-time BLAS probe, 0.4-0.5
+    s; :func:`chained_env.jit._defer_blas_check`), yet numba still sees BLAS and ``np.dot`` in compiled
+    code still imports it and runs numba's own check when first used."""
+    pytest.importorskip("scipy")
+    out = json.loads(_run(_BLAS_CHILD))
+    assert out == {"scipy.linalg": False, "have_blas": True, "dot": True, "scipy.linalg after dot": True}, out
