@@ -56,6 +56,7 @@ env, laid out as :data:`MEMORY_FIELDS`; ``None`` or ``episode_start[i]`` resets 
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -624,6 +625,15 @@ def _riccati_gain(F: np.ndarray, H: np.ndarray, Q: np.ndarray, R: np.ndarray, it
 
 
 def _kalman_gains(dt: float, noise: np.ndarray, d1max: float, d2max: float, bandwidth: float) -> np.ndarray:
+    """The observer's constant gains, one flat float64 array (see :func:`_observer_correct`): a
+    copy of :func:`_kalman_gains_of`'s, computed once per process for each set of arguments (the
+    Riccati iterations take about 40 ms, and every expert on one env asks for the same gains)."""
+    key = tuple(np.asarray(noise, dtype=np.float64).reshape(-1).tolist())
+    return _kalman_gains_of(float(dt), key, float(d1max), float(d2max), float(bandwidth)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _kalman_gains_of(dt: float, noise: tuple, d1max: float, d2max: float, bandwidth: float) -> np.ndarray:
     """The observer's constant gains, one flat float64 array (see :func:`_observer_correct`).
 
     Sigma1: state ``(e1, e2, d1, d1')``, measured ``(e1, e2)``; Sigma2: ``(e4, d2, d2')``, measured

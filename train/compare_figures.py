@@ -144,7 +144,10 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
         ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
         ax.axvline(T, color="gray", ls=":", lw=0.8)
         ax.set_ylabel(f"|e{i + 1}|")
-    axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9)
+    # y=1.0 on every title: a fixed position. matplotlib otherwise searches the tick labels of the
+    # axes for overlaps at every draw (a fifth of a bar chart's time); nothing is drawn above the
+    # axes here, so the pixels are the same.
+    axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9, y=1.0)
     legend(fig, axes[0])
     axes[-1].set_xlabel("t [s]")
     fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
@@ -158,7 +161,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
             ax.step(tu, uu, where="post", **line_kw(ep.policy))
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_ylabel(f"u{j + 1}")
-    axes[0].set_title(f"{s}: controls", fontsize=9)
+    axes[0].set_title(f"{s}: controls", fontsize=9, y=1.0)
     legend(fig, axes[0])
     axes[-1].set_xlabel("t [s]")
     fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
@@ -179,7 +182,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
     ax.set_xlabel("x1")
     ax.set_ylabel("x3")
-    ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9)
+    ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9, y=1.0)
     legend(fig, ax)
     fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
     caption(fig, seed_note)
@@ -234,7 +237,7 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
         desc, better = METRICS[metric]
         ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds; "
-                     f"a bar at 0 is drawn as a short dash)", fontsize=9)
+                     f"a bar at 0 is drawn as a short dash)", fontsize=9, y=1.0)
         legend(fig, ax)
         fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
