@@ -136,6 +136,31 @@ def test_bootstrap_and_iqm():
     assert benchmark_T() == pytest.approx(5.06, abs=5e-3)
 
 
+def test_batched_bootstrap_is_the_one_at_a_time_formula():
+    """``bootstrap_cis`` (what ``aggregate`` uses) gives, bit for bit, the percentile bootstrap of each
+    sample alone: a fresh fixed generator's draws, the resampled means, numpy's quantiles."""
+    from train.evaluate import bootstrap_cis
+
+    def one(x, n_boot=2000, level=0.95, seed=0):
+        if x.size == 0:
+            return (np.nan, np.nan)
+        if x.size == 1 or np.all(x == x[0]):
+            return (float(x[0]), float(x[0]))
+        means = x[np.random.default_rng(seed).integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+        lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+        return (float(lo), float(hi))
+
+    rng = np.random.default_rng(3)
+    samples = [rng.standard_normal(int(n)) * 10.0 ** int(e) for n, e in zip(rng.integers(0, 20, 400), rng.integers(-4, 4, 400))]
+    samples[5][:] = samples[5][0] if samples[5].size else 0.0  # a constant sample
+    samples[7] = np.array([1.0, np.nan, 2.0])
+    for kw in ({}, {"n_boot": 300, "level": 0.9, "seed": 4}):
+        got = bootstrap_cis(samples, **kw)
+        want = [one(x, **kw) for x in samples]
+        assert all(np.array_equal(g, w, equal_nan=True) for g, w in zip(got, want))
+        assert all(np.array_equal(bootstrap_ci(x, **kw), g, equal_nan=True) for x, g in zip(samples[:40], got[:40]))
+
+
 def test_registered_ids_match_scenarios():
     for s in SUITE.values():
         assert s.env_id in gym.registry

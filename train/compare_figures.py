@@ -18,7 +18,7 @@ from .compare_report import _index
 from .evaluate import Episode
 from .report import styles
 
-__all__ = ["BAR_METRICS", "bar_figures", "scenario_figures", "write_figures"]
+__all__ = ["BAR_METRICS", "bar_figures", "scenario_figures", "warm_up", "write_figures"]
 
 BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
 
@@ -86,6 +86,15 @@ def _drawing(policies, roles, out: Path, written: list[Path]):
         written.append(path)
 
     return sty, line_kw, legend, caption, save
+
+
+def warm_up() -> None:
+    """Import Matplotlib and render one small figure with text (fonts loaded, caches filled): a
+    worker that will draw figures does this first (``train.compare_run.worker_pool``), so that its
+    first real figure does not pay it at the end of the run."""
+    fig = _agg_figure((1.0, 1.0))
+    fig.text(0.5, 0.5, "0.1")
+    fig.canvas.draw()
 
 
 def _agg_figure(figsize: tuple[float, float]):
@@ -191,15 +200,28 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     return written
 
 
-def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "") -> list[Path]:
-    """``bars_<metric>.png`` for :data:`BAR_METRICS`: per-scenario means with their CIs."""
+def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "",
+                metrics: tuple[str, ...] = BAR_METRICS, pool: Any = None, workers: int = 2) -> list[Path]:
+    """``bars_<metric>.png`` for ``metrics`` (default :data:`BAR_METRICS`): per-scenario means with their CIs.
+
+    :param pool: an executor of ``workers`` processes (``train.compare_run.worker_pool``): the
+        metrics are then split between its workers and this process, which draw them at the same
+        time (the same files and pixels: a figure does not depend on what was drawn before it)."""
+    if pool is not None and len(metrics) > 1:
+        n = workers + 1
+        chunks = [metrics[k::n] for k in range(n) if metrics[k::n]]  # (the last, the smallest, drawn here)
+        futures = [pool.submit(bar_figures, summary, policies, scenarios, out, roles, seeds_desc, chunk) for chunk in chunks[:-1]]
+        paths = {p.name: p for p in bar_figures(summary, policies, scenarios, out, roles, seeds_desc, chunks[-1])}
+        for fut in futures:
+            paths.update((p.name, p) for p in fut.result())
+        return [paths[f"bars_{m}.png"] for m in metrics]
     written: list[Path] = []
     sty, _, legend, caption, save = _drawing(policies, roles, out, written)
     idx = _index(summary)
     width = 0.8 / max(1, len(policies))
     x = np.arange(len(scenarios))
     fig = ax = None
-    for metric in BAR_METRICS:
+    for metric in metrics:
         if fig is None:  # one figure for all the metrics, cleared in between (the same pixels, less drawing)
             fig = _agg_figure((max(10, 0.9 * len(scenarios) + 6), 4.2))
             ax = fig.subplots()

@@ -7,8 +7,10 @@ aggregates them (:func:`train.evaluate.aggregate_seed_groups`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -19,7 +21,7 @@ from chained_env.scenarios import SUITE
 from .evaluate import Episode, rollout_group
 from .policies import PolicySpec, resolve_policies
 
-__all__ = ["evaluate_all", "flat_policies", "work_units"]
+__all__ = ["evaluate_all", "flat_policies", "n_workers", "work_units", "worker_pool"]
 
 
 def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
@@ -99,8 +101,34 @@ def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: i
     return [(j, sl) for j, sl, _ in units]
 
 
+def n_workers(args: Any) -> int:
+    """The worker processes of a comparison: ``args.workers``, or 0 for ``min(2, cores)``."""
+    return min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int, figures: bool = False):
+    """A pool of ``workers`` processes (spawned: torch and BLAS threads do not survive a fork
+    reliably), or ``None`` for one worker (everything runs in this process). ``train.compare``
+    keeps it for the whole run: the workers evaluate the policies, then draw the bar figures.
+
+    :param figures: the workers will draw figures: each imports Matplotlib and loads its fonts as it
+        starts (:func:`train.compare_figures.warm_up`, about a second), not at the end of the run."""
+    if workers <= 1:
+        yield None
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    init = None
+    if figures:
+        from .compare_figures import warm_up as init
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=init) as pool:
+        yield pool
+
+
 def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Any,
-                 on_scenario: Callable[[int, list[list[Episode]]], None] | None = None):
+                 on_scenario: Callable[[int, list[list[Episode]]], None] | None = None, pool: Any = None):
     """Every (policy, scenario) pair, with progress; in ``args.workers`` processes if > 1.
 
     All policies of one scenario run in lockstep on one vector env (``train.evaluate.rollout_group``:
@@ -115,15 +143,14 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
 
     :param on_scenario: called as ``on_scenario(j, episodes per policy)`` when scenario ``j`` is
         complete (``train.compare`` draws its figures there, while the workers run the rest).
+    :param pool: the :func:`worker_pool` of :func:`n_workers` processes to run in (``None``: a pool
+        for this call, or this process for one worker).
     """
-    import os
-
     from .report import Progress
 
     blocks = [len(p.members) if p.members else 1 for p in policies]
     policies = flat_policies(policies)
-    workers = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
-    workers = max(1, min(workers, len(scenarios) * len(policies)))
+    workers = max(1, min(n_workers(args), len(scenarios) * len(policies)))
     units = work_units(scenarios, len(policies), n_seeds, workers, blocks)
     parts: dict[int, dict[int, list[list[Episode]]]] = {j: {} for j in range(len(scenarios))}
     n_parts = {j: sum(1 for jj, _ in units if jj == j) for j in range(len(scenarios))}
@@ -144,7 +171,7 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
             bar.update(name)
 
     with bar:
-        if workers == 1:
+        if workers == 1 and pool is None:
             _set_torch_threads(args.torch_threads)
             for j, sl in units:
                 scen = scenarios[j]
@@ -153,11 +180,9 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
                                     scen.seeds_for(n_seeds), list(names[sl]), T)
                 done(j, sl, eps, time.perf_counter() - t0)
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures import as_completed
 
-            # spawn, not fork: torch and BLAS threads do not survive a fork reliably.
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            with contextlib.nullcontext(pool) if pool is not None else worker_pool(workers) as pool:
                 futures = {
                     pool.submit(_evaluate_unit, keys[sl], names[sl], args.device, args.torch_threads, scenarios[j].name,
                                 scenarios[j].seeds_for(n_seeds), T): (j, sl)

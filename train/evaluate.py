@@ -21,6 +21,7 @@ the policy under test.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ __all__ = [
     "aggregate_seed_groups",
     "benchmark_T",
     "bootstrap_ci",
+    "bootstrap_cis",
     "evaluate_control",
     "iqm",
     "mean_metrics",
@@ -209,16 +211,42 @@ def iqm(x: np.ndarray) -> float:
 
 def bootstrap_ci(x: np.ndarray, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
     """Percentile bootstrap CI of the mean, with a fixed generator (same data, same interval)."""
-    x = np.asarray(x, dtype=np.float64)
-    if x.size == 0:
-        return (math.nan, math.nan)
-    if x.size == 1 or np.all(x == x[0]):
-        return (float(x[0]), float(x[0]))
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    return bootstrap_cis([x], n_boot, level, seed)[0]
+
+
+@functools.lru_cache(maxsize=64)
+def _resamples(size: int, n_boot: int, seed: int) -> np.ndarray:
+    """The bootstrap's index draws for a sample of ``size`` (read-only): a fixed generator's, so
+    the same for every sample of that size."""
+    idx = np.random.default_rng(seed).integers(0, size, size=(n_boot, size))
+    idx.flags.writeable = False
+    return idx
+
+
+def bootstrap_cis(samples: list[np.ndarray], n_boot: int = 2000, level: float = 0.95,
+                  seed: int = 0) -> list[tuple[float, float]]:
+    """:func:`bootstrap_ci` of each sample: the same numbers as one at a time, about three times
+    faster for the many small samples of a comparison (the index draws made once per size, one
+    quantile call along rows per size; each sample's means reduced on their own, as numpy's
+    summation order of a mean depends on the array's shape)."""
+    out: list[tuple[float, float] | None] = [None] * len(samples)
+    by_size: dict[int, list[int]] = {}
+    xs = [np.asarray(x, dtype=np.float64).reshape(-1) for x in samples]
+    for i, x in enumerate(xs):
+        if x.size == 0:
+            out[i] = (math.nan, math.nan)
+        elif x.size == 1 or np.all(x == x[0]):
+            out[i] = (float(x[0]), float(x[0]))
+        else:
+            by_size.setdefault(x.size, []).append(i)
     a = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [a, 1.0 - a])
-    return (float(lo), float(hi))
+    for size, rows in by_size.items():
+        idx = _resamples(size, n_boot, seed)
+        means = np.stack([xs[i][idx].mean(axis=1) for i in rows])
+        q = np.quantile(means, [a, 1.0 - a], axis=1)
+        for k, i in enumerate(rows):
+            out[i] = (float(q[0, k]), float(q[1, k]))
+    return out
 
 
 def _values(eps: list[Episode], metric: str) -> tuple[np.ndarray, int]:
@@ -249,9 +277,9 @@ def aggregate(episodes: list[Episode], n_boot: int = 2000) -> list[dict[str, Any
         groups.setdefault((ep.policy, ep.scenario), []).append(ep)
     out = []
     for (pol, scen), eps in groups.items():
-        for metric in METRICS:
-            v, censored = _values(eps, metric)
-            lo, hi = bootstrap_ci(v, n_boot)
+        values = {metric: _values(eps, metric) for metric in METRICS}
+        cis = bootstrap_cis([v for v, _ in values.values()], n_boot)
+        for (metric, (v, censored)), (lo, hi) in zip(values.items(), cis):
             out.append({
                 "policy": pol, "scenario": scen, "metric": metric,
                 "mean": float(np.mean(v)) if v.size else math.nan, "ci_lo": lo, "ci_hi": hi,
@@ -282,11 +310,12 @@ def aggregate_seed_groups(episodes: list[Episode], groups: dict[str, list[str]],
             per = [by[(m, scen)] for m in members if (m, scen) in by]
             if not per:
                 continue
-            for metric in METRICS:
-                vals = [_values(eps, metric) for eps in per]
-                means = np.array([float(np.mean(v)) for v, _ in vals if v.size])
+            by_metric = {metric: [_values(eps, metric) for eps in per] for metric in METRICS}
+            all_means = {metric: np.array([float(np.mean(v)) for v, _ in vals if v.size]) for metric, vals in by_metric.items()}
+            cis = bootstrap_cis(list(all_means.values()), n_boot)
+            for (metric, vals), (lo, hi) in zip(by_metric.items(), cis):
+                means = all_means[metric]
                 pooled = np.concatenate([v for v, _ in vals])
-                lo, hi = bootstrap_ci(means, n_boot)
                 out.append({
                     "policy": name, "scenario": scen, "metric": metric,
                     "mean": float(np.mean(means)) if means.size else math.nan, "ci_lo": lo, "ci_hi": hi,
