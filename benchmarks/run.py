@@ -536,8 +536,9 @@ def to_markdown(res: Results, argv: list[str]) -> str:
                 )
             elif k == "numba floor":
                 lines.append(
-                    f"- numba's own start-up floor: a fresh process, the same imports, then ONE trivial cached numba "
-                    f"function: {v['warm_median_s']:.2f} s (median). No cached numba code starts faster here."
+                    f"- numba's own start-up floor: a fresh process, the same imports and `import chained_env` (numba's "
+                    f"BLAS probe deferred, as a compiled env does), then ONE trivial cached numba function: "
+                    f"{v['warm_median_s']:.2f} s (median). No cached numba code starts faster here."
                 )
             elif not k.startswith("rss"):
                 lines.append(
@@ -609,7 +610,7 @@ def summary_markdown(res: Results, sizes) -> str:
         if floor:
             lines.append(
                 "| start-up floor: a fresh process to the return of one trivial cached numba function "
-                f"(same imports; numba's own start) | {floor['warm_median_s']:.2f} s | |"
+                f"(the same imports and `import chained_env`; numba's own start) | {floor['warm_median_s']:.2f} s | |"
             )
     return "\n".join(lines) + "\n"
 

@@ -334,6 +334,34 @@ def test_reused_figure_canvases_draw_the_same_pixels(tmp_path):
         assert np.array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b))), a.name
 
 
+def test_bar_figures_split_between_workers_draw_the_same_pixels(full_run, tmp_path):
+    """The bar charts drawn in chunks (some through an executor, as ``train.compare`` does with its
+    worker pool at the end of a run) are the files and pixels of drawing them all in one process."""
+    from concurrent.futures import Future
+
+    from PIL import Image
+
+    from train.compare_figures import BAR_METRICS, bar_figures
+
+    class Inline:  # an executor that runs each job at once (the process pool is run by full_run)
+        def submit(self, fn, *args):
+            fut = Future()
+            fut.set_result(fn(*args))
+            return fut
+
+    res = json.loads((full_run / "results.json").read_text())
+    names = [p["name"] for p in res["policies"]]
+    roles = {p["name"]: p["role"] for p in res["policies"]}
+    scen = [s["name"] for s in res["suite"]["scenarios"]]
+    (tmp_path / "one").mkdir()
+    (tmp_path / "split").mkdir()
+    one = bar_figures(res["summary"], names, scen, tmp_path / "one", roles, "2 seeds")
+    split = bar_figures(res["summary"], names, scen, tmp_path / "split", roles, "2 seeds", pool=Inline(), workers=2)
+    assert [f.name for f in one] == [f.name for f in split] == [f"bars_{m}.png" for m in BAR_METRICS]
+    for a, b in zip(one, split):
+        assert np.array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b))), a.name
+
+
 def test_work_units_split_a_big_scenario_only_between_seed_groups():
     from chained_env.scenarios import get_scenarios
     from train.compare_run import work_units
