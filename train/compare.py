@@ -250,7 +250,8 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         parts[j] = (aggregate(eps, args.bootstrap), aggregate_seed_groups(eps, groups, args.bootstrap) if groups else [])
         draw(j, per_policy)
 
-    with worker_pool(n_workers(args), figures=args.figures) as pool:  # the workers evaluate, then draw the bars
+    n_proc = max(1, min(n_workers(args), len(scenarios) * len(flat_policies(policies))))  # (as evaluate_all has it)
+    with worker_pool(n_proc, figures=args.figures) as pool:  # the workers evaluate, then draw the bars
         start = time.perf_counter()
         episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=pool)
         eval_time = time.perf_counter() - start
@@ -287,7 +288,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
 
         t0 = time.perf_counter()
         figures = ([f for j in range(len(scenarios)) for f in scenario_figs.get(j, [])]
-                   + bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=pool, workers=n_workers(args))
+                   + bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=pool, workers=n_proc)
                    ) if args.figures else []
         total = time.perf_counter() - start
         timings.update(evaluation=eval_time, total=total, figures=drawing[0] + time.perf_counter() - t0)
