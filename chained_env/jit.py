@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import threading
 
 import numpy as np
 
@@ -60,7 +61,9 @@ def resolve_backend(backend: str | None) -> str:
     return backend
 
 
-@functools.cache
+_BLAS_CHECK = threading.Lock()  # held while numba's probe is swapped (two threads must not nest the swap)
+
+
 def _defer_blas_check() -> None:
     """Spare a process numba's import-time BLAS probe (0.4-0.5 s of its start-up).
 
@@ -75,6 +78,13 @@ def _defer_blas_check() -> None:
 
     if numba is None or "numba.np.arraymath" in sys.modules:
         return
+    with _BLAS_CHECK:
+        if "numba.np.arraymath" not in sys.modules:
+            _swap_blas_probe()
+
+
+def _swap_blas_probe() -> None:
+    """:func:`_defer_blas_check`'s work (under its lock): import ``numba.np.arraymath`` with the probe."""
     try:
         import importlib.util
 

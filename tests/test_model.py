@@ -99,12 +99,17 @@ def _source(fn) -> str:
 
 
 _BLAS_CHILD = r"""
-import json, sys, numpy as np, gymnasium as gym, chained_env, numba
+import json, sys, threading, numpy as np, gymnasium as gym, chained_env, numba
+from chained_env.jit import resolve_backend
+threads = [threading.Thread(target=resolve_backend, args=("numba",)) for _ in range(8)]  # (at once: the swap is locked)
+for t in threads: t.start()
+for t in threads: t.join()
 env = gym.make("ChainedTracking-v0")
 env.reset(seed=0)
 env.step(np.zeros(2, dtype=np.float32))
-from numba.np import arraymath
-first = {"scipy.linalg": "scipy.linalg" in sys.modules, "have_blas": arraymath._HAVE_BLAS}
+from numba.np import arraymath, linalg
+first = {"scipy.linalg": "scipy.linalg" in sys.modules, "have_blas": arraymath._HAVE_BLAS,
+         "restored": linalg.ensure_blas.__module__ == "numba.np.linalg" and arraymath.ensure_blas is linalg.ensure_blas}
 
 @numba.njit(cache=False)
 def dot(a, b):
@@ -119,8 +124,10 @@ print(json.dumps(first))
 
 def test_start_up_defers_numbas_blas_probe_and_blas_still_works():
     """A compiled env's start does not import ``scipy.linalg`` (numba's import-time BLAS probe, 0.4-0.5
-    s; :func:`chained_env.jit._defer_blas_check`), yet numba still sees BLAS and ``np.dot`` in compiled
-    code still imports it and runs numba's own check when first used."""
+    s; :func:`chained_env.jit._defer_blas_check`, here asked by eight threads at once), yet numba still
+    sees BLAS, its own ``ensure_blas`` is back in place, and ``np.dot`` in compiled code still imports
+    ``scipy.linalg`` and runs numba's own check when first used."""
     pytest.importorskip("scipy")
     out = json.loads(_run(_BLAS_CHILD))
-    assert out == {"scipy.linalg": False, "have_blas": True, "dot": True, "scipy.linalg after dot": True}, out
+    assert out == {"scipy.linalg": False, "have_blas": True, "restored": True, "dot": True,
+                   "scipy.linalg after dot": True}, out
