@@ -91,8 +91,12 @@ def _drawing(policies, roles, out: Path, written: list[Path]):
 def warm_up() -> None:
     """Import Matplotlib and render one small figure with text (fonts loaded, caches filled): a
     worker that will draw figures does this first (``train.compare_run.worker_pool``), so that its
-    first real figure does not pay it at the end of the run."""
-    fig = _agg_figure((1.0, 1.0))
+    first real figure does not pay it at the end of the run. Without Matplotlib it does nothing
+    (drawing then fails in the main process, with Matplotlib's own ImportError)."""
+    try:
+        fig = _agg_figure((1.0, 1.0))
+    except ImportError:  # pragma: no cover - the plot extra is part of `all`
+        return
     fig.text(0.5, 0.5, "0.1")
     fig.canvas.draw()
 
