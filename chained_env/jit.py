@@ -73,7 +73,12 @@ def _defer_blas_check() -> None:
     that one import-time question, this answers with whether ``scipy.linalg`` can be found, without
     importing it. numba's real check (the import and its LP64/ILP64 guard) still runs, unchanged,
     when compiled code first uses BLAS (``numba.np.linalg._BLAS``). Nothing is done if numba's target
-    is already set up or its internals are not as expected."""
+    is already set up or its internals are not as expected.
+
+    Two differences from numba's own probe, both only for code that uses BLAS: a SciPy whose
+    ``scipy.linalg`` is found but whose ``cython_blas`` cannot be imported now fails when such code
+    compiles (numba's probe would have fallen back to a plain loop for ``np.dot`` of vectors); and a
+    SciPy of the wrong LAPACK integer width is reported there, not when numba's target is set up."""
     import sys
 
     if numba is None or "numba.np.arraymath" in sys.modules:
@@ -102,8 +107,13 @@ def _swap_blas_probe() -> None:
     try:
         from numba.np import arraymath  # its import-time `_HAVE_BLAS = _check_blas()` calls probe
 
-        if getattr(arraymath, "ensure_blas", None) is probe:
-            arraymath.ensure_blas = real
+        # numba's own name back where `from numba.np.linalg import ensure_blas` bound the probe: the
+        # module's namespace, and the one `_check_blas` reads (another module's where numba
+        # versions redirect `arraymath` to an implementation module).
+        check = getattr(arraymath, "_check_blas", None)
+        for ns in (getattr(arraymath, "__dict__", None), getattr(check, "__globals__", None)):
+            if ns is not None and ns.get("ensure_blas") is probe:
+                ns["ensure_blas"] = real
     except Exception:  # pragma: no cover - depends on numba's internals
         pass
     finally:

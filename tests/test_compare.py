@@ -336,12 +336,15 @@ def test_reused_figure_canvases_draw_the_same_pixels(tmp_path):
 
 def test_bar_figures_split_between_workers_draw_the_same_pixels(full_run, tmp_path):
     """The bar charts drawn in chunks (some through an executor, as ``train.compare`` does with its
-    worker pool at the end of a run) are the files and pixels of drawing them all in one process."""
+    worker pool at the end of a run) are the files and pixels of drawing them all in one process:
+    those of ``full_run`` (drawn by two worker processes and the main one) and of an executor here."""
     from concurrent.futures import Future
 
     from PIL import Image
 
+    from chained_env.scenarios import get_scenarios
     from train.compare_figures import BAR_METRICS, bar_figures
+    from train.compare_report import seeds_description
 
     class Inline:  # an executor that runs each job at once (the process pool is run by full_run)
         def submit(self, fn, *args):
@@ -353,13 +356,16 @@ def test_bar_figures_split_between_workers_draw_the_same_pixels(full_run, tmp_pa
     names = [p["name"] for p in res["policies"]]
     roles = {p["name"]: p["role"] for p in res["policies"]}
     scen = [s["name"] for s in res["suite"]["scenarios"]]
+    desc = seeds_description(get_scenarios(scen), 2)
     (tmp_path / "one").mkdir()
     (tmp_path / "split").mkdir()
-    one = bar_figures(res["summary"], names, scen, tmp_path / "one", roles, "2 seeds")
-    split = bar_figures(res["summary"], names, scen, tmp_path / "split", roles, "2 seeds", pool=Inline(), workers=2)
+    one = bar_figures(res["summary"], names, scen, tmp_path / "one", roles, desc)
+    split = bar_figures(res["summary"], names, scen, tmp_path / "split", roles, desc, pool=Inline(), workers=2)
     assert [f.name for f in one] == [f.name for f in split] == [f"bars_{m}.png" for m in BAR_METRICS]
     for a, b in zip(one, split):
-        assert np.array_equal(np.asarray(Image.open(a)), np.asarray(Image.open(b))), a.name
+        pixels = np.asarray(Image.open(a))
+        assert np.array_equal(pixels, np.asarray(Image.open(b))), a.name
+        assert np.array_equal(pixels, np.asarray(Image.open(full_run / a.name))), a.name  # (the workers' files)
 
 
 def test_work_units_split_a_big_scenario_only_between_seed_groups():

@@ -109,7 +109,8 @@ env.reset(seed=0)
 env.step(np.zeros(2, dtype=np.float32))
 from numba.np import arraymath, linalg
 first = {"scipy.linalg": "scipy.linalg" in sys.modules, "have_blas": arraymath._HAVE_BLAS,
-         "restored": linalg.ensure_blas.__module__ == "numba.np.linalg" and arraymath.ensure_blas is linalg.ensure_blas}
+         "restored": linalg.ensure_blas.__module__ == "numba.np.linalg" and arraymath.ensure_blas is linalg.ensure_blas
+                     and arraymath._check_blas.__globals__["ensure_blas"] is linalg.ensure_blas}
 
 @numba.njit(cache=False)
 def dot(a, b):
@@ -124,9 +125,10 @@ print(json.dumps(first))
 
 def test_start_up_defers_numbas_blas_probe_and_blas_still_works():
     """A compiled env's start does not import ``scipy.linalg`` (numba's import-time BLAS probe, 0.4-0.5
-    s; :func:`chained_env.jit._defer_blas_check`, here asked by eight threads at once), yet numba still
-    sees BLAS, its own ``ensure_blas`` is back in place, and ``np.dot`` in compiled code still imports
-    ``scipy.linalg`` and runs numba's own check when first used."""
+    s; :func:`chained_env.jit._defer_blas_check`), yet numba still sees BLAS, its own ``ensure_blas``
+    is back in place, and ``np.dot`` in compiled code still imports ``scipy.linalg`` and runs numba's
+    own check when first used. (Eight threads ask at once first: a smoke check of the locked swap,
+    which a race would only sometimes break.)"""
     pytest.importorskip("scipy")
     out = json.loads(_run(_BLAS_CHILD))
     assert out == {"scipy.linalg": False, "have_blas": True, "restored": True, "dot": True,

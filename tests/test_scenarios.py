@@ -158,7 +158,8 @@ def test_batched_bootstrap_is_the_one_at_a_time_formula():
         got = bootstrap_cis(samples, **kw)
         want = [one(x, **kw) for x in samples]
         assert all(np.array_equal(g, w, equal_nan=True) for g, w in zip(got, want))
-        assert all(np.array_equal(bootstrap_ci(x, **kw), g, equal_nan=True) for x, g in zip(samples[:40], got[:40]))
+    big = rng.standard_normal(200)  # (its draws are not kept: 400,000 indices)
+    assert bootstrap_cis([big, big[:3]]) == [one(big), one(big[:3])]
 
 
 def test_registered_ids_match_scenarios():

@@ -250,7 +250,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         parts[j] = (aggregate(eps, args.bootstrap), aggregate_seed_groups(eps, groups, args.bootstrap) if groups else [])
         draw(j, per_policy)
 
-    n_proc = max(1, min(n_workers(args), len(scenarios) * len(flat_policies(policies))))  # (as evaluate_all has it)
+    n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
     with worker_pool(n_proc, figures=args.figures) as pool:  # the workers evaluate, then draw the bars
         start = time.perf_counter()
         episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=pool)

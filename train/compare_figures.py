@@ -92,13 +92,14 @@ def warm_up() -> None:
     """Import Matplotlib and render one small figure with text (fonts loaded, caches filled): a
     worker that will draw figures does this first (``train.compare_run.worker_pool``), so that its
     first real figure does not pay it at the end of the run. Without Matplotlib it does nothing
-    (drawing then fails in the main process, with Matplotlib's own ImportError)."""
+    (drawing then fails in the main process, with Matplotlib's own error), nor if Matplotlib fails
+    to start: an initializer that raises would break the workers' pool."""
     try:
         fig = _agg_figure((1.0, 1.0))
-    except ImportError:  # pragma: no cover - the plot extra is part of `all`
+        fig.text(0.5, 0.5, "0.1")
+        fig.canvas.draw()
+    except Exception:  # pragma: no cover - a pool initializer must not raise (it would break the pool)
         return
-    fig.text(0.5, 0.5, "0.1")
-    fig.canvas.draw()
 
 
 def _agg_figure(figsize: tuple[float, float]):
@@ -157,9 +158,10 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
         ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
         ax.axvline(T, color="gray", ls=":", lw=0.8)
         ax.set_ylabel(f"|e{i + 1}|")
-    # y=1.0 on every title: a fixed position. matplotlib otherwise searches the tick labels of the
-    # axes for overlaps at every draw (a fifth of a bar chart's time); nothing is drawn above the
-    # axes here, so the pixels are the same.
+    # y=1.0: a fixed title position where nothing can be drawn above the axes (log and symlog y
+    # axes have no offset text such as "1e-7"); matplotlib otherwise searches the tick labels for
+    # overlaps at every draw (a fifth of a bar chart's time). Linear y axes keep the automatic
+    # position, which moves the title above an offset text.
     axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9, y=1.0)
     legend(fig, axes[0])
     axes[-1].set_xlabel("t [s]")
@@ -195,7 +197,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
     ax.set_xlabel("x1")
     ax.set_ylabel("x3")
-    ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9, y=1.0)
+    ax.set_title(f"{s}: plane path (x1, x3)", fontsize=9)
     legend(fig, ax)
     fig.subplots_adjust(left=0.08, right=0.72, top=0.93, bottom=0.14)
     caption(fig, seed_note)
@@ -263,7 +265,8 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         ax.set_xticks(x, scenarios, rotation=30, ha="right", fontsize=8)
         desc, better = METRICS[metric]
         ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds; "
-                     f"a bar at 0 is drawn as a short dash)", fontsize=9, y=1.0)
+                     f"a bar at 0 is drawn as a short dash)", fontsize=9,
+                     y=1.0 if ax.get_yscale() == "log" else None)  # (see scenario_figures)
         legend(fig, ax)
         fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")

@@ -101,9 +101,12 @@ def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: i
     return [(j, sl) for j, sl, _ in units]
 
 
-def n_workers(args: Any) -> int:
-    """The worker processes of a comparison: ``args.workers``, or 0 for ``min(2, cores)``."""
-    return min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
+def n_workers(args: Any, n_scenarios: int | None = None, n_policies: int | None = None) -> int:
+    """The worker processes of a comparison: ``args.workers``, or 0 for ``min(2, cores)``; with
+    ``n_scenarios`` and ``n_policies`` (every policy and seed-group member), at most one per pair
+    and at least one (1: everything runs in this process)."""
+    n = min(2, os.cpu_count() or 1) if args.workers == 0 else args.workers
+    return n if n_scenarios is None or n_policies is None else max(1, min(n, n_scenarios * n_policies))
 
 
 @contextlib.contextmanager
@@ -150,7 +153,7 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
 
     blocks = [len(p.members) if p.members else 1 for p in policies]
     policies = flat_policies(policies)
-    workers = max(1, min(n_workers(args), len(scenarios) * len(policies)))
+    workers = n_workers(args, len(scenarios), len(policies))
     units = work_units(scenarios, len(policies), n_seeds, workers, blocks)
     parts: dict[int, dict[int, list[list[Episode]]]] = {j: {} for j in range(len(scenarios))}
     n_parts = {j: sum(1 for jj, _ in units if jj == j) for j in range(len(scenarios))}

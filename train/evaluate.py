@@ -214,10 +214,21 @@ def bootstrap_ci(x: np.ndarray, n_boot: int = 2000, level: float = 0.95, seed: i
     return bootstrap_cis([x], n_boot, level, seed)[0]
 
 
-@functools.lru_cache(maxsize=64)
+#: Index draws up to this many entries are kept for reuse (0.8 MB each; a comparison's samples are
+#: 1-10 seeds times 2,000 resamples): a larger sample's are drawn afresh, as before.
+_RESAMPLES_KEPT = 100_000
+
+
 def _resamples(size: int, n_boot: int, seed: int) -> np.ndarray:
     """The bootstrap's index draws for a sample of ``size`` (read-only): a fixed generator's, so
     the same for every sample of that size."""
+    if size * n_boot <= _RESAMPLES_KEPT:
+        return _kept_resamples(size, n_boot, seed)
+    return np.random.default_rng(seed).integers(0, size, size=(n_boot, size))
+
+
+@functools.lru_cache(maxsize=64)
+def _kept_resamples(size: int, n_boot: int, seed: int) -> np.ndarray:
     idx = np.random.default_rng(seed).integers(0, size, size=(n_boot, size))
     idx.flags.writeable = False
     return idx
