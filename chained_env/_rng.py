@@ -11,7 +11,8 @@ numpy's ziggurat (``random_standard_normal`` in numpy/random/src/distributions/d
 
 The C functions' addresses are *arguments* (:data:`FUNCTIONS`), called through a small intrinsic:
 a compiled function that embedded them would hold a process's addresses and could not be cached.
-Everything the compiled entry point calls is in this file (numba's cache checks only this file).
+The env's resets call these draws inside :func:`chained_env.model.reset_envs`; :func:`draw_resets`
+runs them alone (tests/test_fused.py compares its streams with the generators' own calls).
 """
 
 from __future__ import annotations
@@ -139,7 +140,8 @@ else:  # pragma: no cover
 
 def draw_resets(addrs: np.ndarray, n_normal: int, n_uniform: int, lo: float, span: float) -> tuple[np.ndarray, np.ndarray]:
     """``(z (m, n_normal), w (n_uniform, m))`` drawn from the generators at ``addrs``, ``w[0]`` as the
-    radius' exponent and ``w[1:]`` as phases (see :func:`_draw_py`)."""
+    radius' exponent and ``w[1:]`` as phases (see :func:`_draw_py`): the draws of
+    :func:`chained_env.model.reset_envs` on their own, to check their streams."""
     z, w = np.empty((len(addrs), n_normal)), np.empty((n_uniform, len(addrs)))
     _draw(addrs, z, w, (float(lo), float(span)), FUNCTIONS)
     return z, w

@@ -251,7 +251,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         draw(j, per_policy)
 
     n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
-    with worker_pool(n_proc, figures=args.figures) as pool:  # the workers evaluate, then draw the bars
+    with worker_pool(n_proc, figures=args.figures) as pool:  # the workers evaluate, then draw the bar charts
         start = time.perf_counter()
         episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=pool)
         eval_time = time.perf_counter() - start
@@ -259,66 +259,67 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         # = aggregate(episodes) + aggregate_seed_groups(episodes, groups) (one row per seed group:
         # per-training-seed means, then across seeds), from the per-scenario parts
         summary = summary_in_order(parts, [p.name for p in flat_policies(policies)], list(groups))
-        rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1],
-                 **({"group": group_of.get(ep.policy, "")} if groups else {})} for ep in episodes]
-        _write_csv(out / "episodes.csv", rows)
-        _write_csv(out / "summary.csv", [{**r, "role": roles[r["policy"]]} for r in summary])
-        counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
-        seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
-        title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
-                 f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
-        if groups:
-            title += ("; a seed group's row: the mean over its training seeds of their per-seed means, CI over "
-                      "training seeds, n = training seeds")
-        ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
-        for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
-            print(line)
-        table_md = markdown_table(summary, pnames, snames, roles)
-        verdict_md = verdict_markdown(pairs, ref) if ref is not None else "No expert among the policies: no verdict."
-        solve_rows = solve_time_rows(episodes)
-        solve_md = f"\n\n## Solve time per control step\n\n{solve_time_markdown(solve_rows)}\n" if solve_rows else ""
-        if solve_rows:
-            print()
-            print(solve_time_markdown(solve_rows))
-        (out / "table.md").write_text(f"# {title}\n\n{table_md}\n{solve_md}")
-        (out / "verdict.md").write_text(f"# Verdict ({seeds_desc})\n\n{verdict_md}\n")
-        if args.full:
-            print()
-            print_table(summary, pnames, snames, title, roles)
-
         t0 = time.perf_counter()
-        figures = ([f for j in range(len(scenarios)) for f in scenario_figs.get(j, [])]
-                   + bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=pool, workers=n_proc)
-                   ) if args.figures else []
-        total = time.perf_counter() - start
-        timings.update(evaluation=eval_time, total=total, figures=drawing[0] + time.perf_counter() - t0)
-        results = {
-            "command": command_line(argv),
-            "args": dataclasses.asdict(args),
-            "suite": {"version": SUITE_VERSION, "fingerprint": suite_fingerprint(),
-                      "scenarios": [s.to_dict() for s in scenarios]},
-            "policies": [{"name": p.name, "role": roles[p.name], "description": p.description, "source": p.source,
-                          **({"members": [m.name for m in p.members]} if p.members else {})} for p in policies],
-            "verdict": {"reference": ref, "pairs": [v.to_dict() for v in pairs]},
-            "metrics": {"T": T, "band_at_dt_base": list(EPS_BASE), "dt_base": DT_BASE,
-                        "definitions": {k: {"description": d, "better": b} for k, (d, b) in METRICS.items()}},
-            "episodes": rows,
-            "summary": summary,
-            "solve_time": solve_rows,
-            "figures": [f.name for f in figures],
-            "timings_s": timings,
-            "versions": versions(),
-        }
-        (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
-        if args.update_docs:
-            update_docs(title, table_md, docs_command(argv), seeds_note, total, figures,
-                        verdict_md=verdict_md, results=results, repo=REPO, doc_figures=DOCS_FIGURES)
+        bars = bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=pool, workers=n_proc) if args.figures else []
+        drawing[0] += time.perf_counter() - t0
+
+    rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1],
+             **({"group": group_of.get(ep.policy, "")} if groups else {})} for ep in episodes]
+    _write_csv(out / "episodes.csv", rows)
+    _write_csv(out / "summary.csv", [{**r, "role": roles[r["policy"]]} for r in summary])
+    counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
+    seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
+    title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
+             f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
+    if groups:
+        title += ("; a seed group's row: the mean over its training seeds of their per-seed means, CI over "
+                  "training seeds, n = training seeds")
+    ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
+    for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
+        print(line)
+    table_md = markdown_table(summary, pnames, snames, roles)
+    verdict_md = verdict_markdown(pairs, ref) if ref is not None else "No expert among the policies: no verdict."
+    solve_rows = solve_time_rows(episodes)
+    solve_md = f"\n\n## Solve time per control step\n\n{solve_time_markdown(solve_rows)}\n" if solve_rows else ""
+    if solve_rows:
         print()
-        print(f"Written to {out}/:")
-        print(f"  table.md (the full table: every policy and headline metric with its 95% CI{'' if args.full else '; or --full'}),")
-        print(f"  verdict.md (the verdict with its intervals), episodes.csv, summary.csv, results.json, {len(figures)} figures")
-        print(f"Took {total:.1f} s wall ({timings['evaluation']:.1f} s evaluating the policies)")
-        return out
+        print(solve_time_markdown(solve_rows))
+    (out / "table.md").write_text(f"# {title}\n\n{table_md}\n{solve_md}")
+    (out / "verdict.md").write_text(f"# Verdict ({seeds_desc})\n\n{verdict_md}\n")
+    if args.full:
+        print()
+        print_table(summary, pnames, snames, title, roles)
+
+    figures = [f for j in range(len(scenarios)) for f in scenario_figs.get(j, [])] + bars
+    total = time.perf_counter() - start
+    timings.update(evaluation=eval_time, total=total, figures=drawing[0])
+    results = {
+        "command": command_line(argv),
+        "args": dataclasses.asdict(args),
+        "suite": {"version": SUITE_VERSION, "fingerprint": suite_fingerprint(),
+                  "scenarios": [s.to_dict() for s in scenarios]},
+        "policies": [{"name": p.name, "role": roles[p.name], "description": p.description, "source": p.source,
+                      **({"members": [m.name for m in p.members]} if p.members else {})} for p in policies],
+        "verdict": {"reference": ref, "pairs": [v.to_dict() for v in pairs]},
+        "metrics": {"T": T, "band_at_dt_base": list(EPS_BASE), "dt_base": DT_BASE,
+                    "definitions": {k: {"description": d, "better": b} for k, (d, b) in METRICS.items()}},
+        "episodes": rows,
+        "summary": summary,
+        "solve_time": solve_rows,
+        "figures": [f.name for f in figures],
+        "timings_s": timings,
+        "versions": versions(),
+    }
+    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=1))
+    if args.update_docs:
+        update_docs(title, table_md, docs_command(argv), seeds_note, total, figures,
+                    verdict_md=verdict_md, results=results, repo=REPO, doc_figures=DOCS_FIGURES)
+    print()
+    print(f"Written to {out}/:")
+    print(f"  table.md (the full table: every policy and headline metric with its 95% CI{'' if args.full else '; or --full'}),")
+    print(f"  verdict.md (the verdict with its intervals), episodes.csv, summary.csv, results.json, {len(figures)} figures")
+    print(f"Took {total:.1f} s wall ({timings['evaluation']:.1f} s evaluating the policies)")
+    return out
 
 
 def list_all() -> None:
