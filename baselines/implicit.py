@@ -101,11 +101,12 @@ SURFACE_ITERS = 6
 
 # -- records ---------------------------------------------------------------------------------------------
 # The law below is written once, on these records, with operations that mean the same on float64
-# arrays (the numpy executor: one entry per env, a column pass per operation) and on floats (the
-# compiled executor: one loop over the envs calling the same functions on one row). Everything the
-# compiled entry points call is defined in this file: numba's on-disk cache (``cache=True``) checks
-# the stamp of the compiled function's own file only, so a callee in another file could go stale
-# unnoticed. (The records are plain data; the one imported class, ``Observation``, has no code.)
+# arrays (the numpy executor: one entry per env, a column pass per operation), on floats, and on
+# four lanes of floats (the compiled executor: one loop over the envs, four rows per pass, calling the
+# same functions on :mod:`chained_env.lanes` values). Everything the compiled entry points call is
+# in this package or the JIT toolkit (chained_env.jit, chained_env.lanes), which is what their
+# on-disk cache is keyed on (:func:`chained_env.jit.sources_stamp`). (The records are plain data;
+# the one imported class, ``Observation``, has no code.)
 class ImplicitConstants(NamedTuple):
     """One expert's configuration, as the compiled law takes it (an argument, not a global)."""
 
@@ -253,13 +254,21 @@ def _f64(x):
 if AVAILABLE:
     from numba.extending import overload
 
-    overload(_select)(lambda cond, a, b: (lambda cond, a, b: a if cond else b))
+    from chained_env import lanes as _L
+
+    def _on_lanes(*ts):
+        """Whether a compiled call runs on four rows at once (:mod:`chained_env.lanes`), not on floats."""
+        return any(isinstance(t, (_L.F64x4, _L.Mask4)) for t in ts)
+
+    # each primitive: its meaning on one float, and on four lanes
+    overload(_select)(lambda cond, a, b: (lambda cond, a, b: _L.select(cond, a, b)) if _on_lanes(cond, a, b)
+                      else (lambda cond, a, b: a if cond else b))
     overload(_clip)(lambda x, lo, hi: (lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi)))
-    overload(_any)(lambda mask: (lambda mask: mask))
-    overload(_all)(lambda mask: (lambda mask: mask))
-    overload(_falses)(lambda x: (lambda x: False))
-    overload(_zeros)(lambda x: (lambda x: 0.0))
-    overload(_f64)(lambda x: (lambda x: np.float64(x)))
+    overload(_any)(lambda mask: (lambda mask: _L.any_lane(mask)) if _on_lanes(mask) else (lambda mask: mask))
+    overload(_all)(lambda mask: (lambda mask: _L.all_lanes(mask)) if _on_lanes(mask) else (lambda mask: mask))
+    overload(_falses)(lambda x: (lambda x: _L.falses_like(x)) if _on_lanes(x) else (lambda x: False))
+    overload(_zeros)(lambda x: (lambda x: _L.zeros_like(x)) if _on_lanes(x) else (lambda x: 0.0))
+    overload(_f64)(lambda x: (lambda x: x) if _on_lanes(x) else (lambda x: np.float64(x)))
 
     from numba.core import types as _nbtypes
     from numba.extending import intrinsic
@@ -278,7 +287,9 @@ if AVAILABLE:
             return builder.bitcast(args[0], context.get_value_type(_nbtypes.float64))
         return _nbtypes.float64(_nbtypes.int64), codegen
 
-    def _cbrt_scalar(x):
+    @jitable(inline=True)
+    def _cbrt_split(x):
+        """:func:`chained_env.lanes.cbrt_split` on a float: ``(xm, f, scale, special)``."""
         a = np.abs(x)
         special = not (a > 0.0 and a < np.inf)
         sub = a < 2.2250738585072014e-308  # subnormal: scale by 2^54 first (frexp's normalisation)
@@ -286,18 +297,25 @@ if AVAILABLE:
         bits = _bits(a)
         xe = ((bits >> 52) & 0x7FF) - 1022 - (54 if sub else 0)
         xm = _from_bits((bits & 0x000FFFFFFFFFFFFF) | (1022 << 52))
-        u = _cbrt_poly(xm)
-        t2 = u * u * u
         aq = np.abs(xe) // 3
         q = aq if xe >= 0 else -aq  # C's truncating xe / 3, and xe % 3
         rem = xe - 3 * q
         f = _SQR_CBRT2 if rem == 2 else (_CBRT2 if rem == 1 else (1.0 if rem == 0 else (
             1.0 / _CBRT2 if rem == -1 else 1.0 / _SQR_CBRT2)))
-        ym = u * (t2 + 2.0 * xm) / (2.0 * t2 + xm) * f
-        y = (ym if x > 0.0 else -ym) * _from_bits((q + 1023) << 52)  # ldexp: an exact power of 2 (no subnormal result)
-        return x + x if special else y
+        return xm, f, _from_bits((q + 1023) << 52), special  # 2^q exactly (no subnormal result)
 
-    overload(_cbrt, jit_options={"forceinline": True})(lambda x: _cbrt_scalar)
+    @jitable(inline=True)
+    def _cbrt_from(x, parts):
+        """glibc's cbrt from :func:`_cbrt_split`'s parts: the polynomial start, one Halley step, the
+        exact scalings (a float, or four lanes at once)."""
+        xm, f, scale, special = parts
+        u = _cbrt_poly(xm)
+        t2 = u * u * u
+        ym = u * (t2 + 2.0 * xm) / (2.0 * t2 + xm) * f
+        return _select(special, x + x, _select(x > 0.0, ym, -ym) * scale)
+
+    overload(_cbrt, jit_options={"forceinline": True})(
+        lambda x: (lambda x: _cbrt_from(x, _L.cbrt_split(x))) if _on_lanes(x) else (lambda x: _cbrt_from(x, _cbrt_split(x))))
 
     @intrinsic
     def _sqrt_intr(typingctx, x):
@@ -306,7 +324,8 @@ if AVAILABLE:
             return builder.call(fn, args)
         return _nbtypes.float64(_nbtypes.float64), codegen
 
-    overload(_sqrt)(lambda x: (lambda x: _sqrt_intr(x)) if isinstance(x, _nbtypes.Float) else None)
+    overload(_sqrt)(lambda x: (lambda x: _sqrt_intr(x)) if isinstance(x, _nbtypes.Float) else (
+        (lambda x: np.sqrt(x)) if _on_lanes(x) else None))
 
 
 @jitable(inline=True)
@@ -802,6 +821,12 @@ def _implicit_law(c, K, o, p, m):
     return u1, u2, memory
 
 
+@jitable(inline=True)
+def _gather(a, rows, k):
+    """Column ``k`` of four rows of ``a`` as lanes (compiled only)."""
+    return _pack(a[rows[0], k], a[rows[1], k], a[rows[2], k], a[rows[3], k])
+
+
 def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
     float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
@@ -809,36 +834,45 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     ``start[i]``; writes ``u_out[i]``, the nine memory slots ``mem_out[i]`` and the action
     ``act[i] = clip(u / u_max, -1, 1)``.
 
-    The row loop makes no calls: every piece of the law is inlined (``jitable(inline=True)``) and
-    square roots are LLVM's intrinsic (:func:`_sqrt`), about 20% less time per row than with calls
-    (N = 4096, interleaved). It stays scalar: the branches on the constants and the solves' early
-    exits make LLVM's cost model decline to vectorise it."""
+    Four rows at a time: the law runs on :mod:`chained_env.lanes` values, each operation on four rows
+    in one SIMD instruction, and a solve's early exit waits for all four (each row's result depends
+    on its own iterates only, so the bits are those of one row at a time). A last group of fewer than
+    four repeats its last row in the spare lanes, which are not written. The row loop makes no calls:
+    every piece of the law is inlined (``jitable(inline=True)``). One row at a time (LLVM declines to
+    vectorise the solves' loops) took about twice as long at N = 4096."""
     c = _constants_from(cv)
+    n = obs.shape[0]
     sp = 0 if P.shape[0] == 1 else 1
     sm = 0 if mem.shape[0] == 1 else 1
     w = mem.shape[1] - 1
-    for i in range(obs.shape[0]):
-        fresh = start[i]
-        r = i * sm
-        m = (_select(fresh, 0.0, mem[r, 0]), _select(fresh, 0.0, mem[r, min(1, w)]),
-             _select(fresh, 0.0, mem[r, min(2, w)]), _select(fresh, 0.0, mem[r, min(3, w)]),
-             _select(fresh, 0.0, mem[r, min(4, w)]), _select(fresh, 0.0, mem[r, min(5, w)]),
-             _select(fresh, 0.0, mem[r, min(6, w)]), _select(fresh, 0.0, mem[r, min(7, w)]),
-             _select(fresh, 0.0, mem[r, min(8, w)]))
-        o = Observation(_f64(obs[i, 0]), _f64(obs[i, 1]), _f64(obs[i, 2]), _f64(obs[i, 3]), _f64(obs[i, 4]),
-                        _f64(obs[i, 5]), _f64(obs[i, 6]), _f64(obs[i, 7]), _f64(obs[i, 8]))
-        ip = i * sp
-        p = Period(P[ip, 0], P[ip, 1], P[ip, 2], P[ip, 3], P[ip, 4], P[ip, 5], P[ip, 6])
+    for i in range(0, n, 4):
+        j = (i, min(i + 1, n - 1), min(i + 2, n - 1), min(i + 3, n - 1))
+        fresh = _pack_mask(start[j[0]], start[j[1]], start[j[2]], start[j[3]])
+        r = (j[0] * sm, j[1] * sm, j[2] * sm, j[3] * sm)
+        m = (_select(fresh, 0.0, _gather(mem, r, 0)), _select(fresh, 0.0, _gather(mem, r, min(1, w))),
+             _select(fresh, 0.0, _gather(mem, r, min(2, w))), _select(fresh, 0.0, _gather(mem, r, min(3, w))),
+             _select(fresh, 0.0, _gather(mem, r, min(4, w))), _select(fresh, 0.0, _gather(mem, r, min(5, w))),
+             _select(fresh, 0.0, _gather(mem, r, min(6, w))), _select(fresh, 0.0, _gather(mem, r, min(7, w))),
+             _select(fresh, 0.0, _gather(mem, r, min(8, w))))
+        o = Observation(_gather(obs, j, 0), _gather(obs, j, 1), _gather(obs, j, 2), _gather(obs, j, 3),
+                        _gather(obs, j, 4), _gather(obs, j, 5), _gather(obs, j, 6), _gather(obs, j, 7),
+                        _gather(obs, j, 8))
+        q = (j[0] * sp, j[1] * sp, j[2] * sp, j[3] * sp)
+        p = Period(_gather(P, q, 0), _gather(P, q, 1), _gather(P, q, 2), _gather(P, q, 3), _gather(P, q, 4),
+                   _gather(P, q, 5), _gather(P, q, 6))
         u1, u2, new = _implicit_law(c, K, o, p, m)
-        u_out[i, 0], u_out[i, 1] = u1, u2
-        mem_out[i, 0], mem_out[i, 1], mem_out[i, 2] = new[0], new[1], new[2]
-        mem_out[i, 3], mem_out[i, 4], mem_out[i, 5] = new[3], new[4], new[5]
-        mem_out[i, 6], mem_out[i, 7], mem_out[i, 8] = new[6], new[7], new[8]
-        act[i, 0] = _clip(u1 / c.u1max, -1.0, 1.0)
-        act[i, 1] = _clip(u2 / c.u2max, -1.0, 1.0)
+        a1 = _clip(u1 / c.u1max, -1.0, 1.0)
+        a2 = _clip(u2 / c.u2max, -1.0, 1.0)
+        for k in range(min(4, n - i)):
+            u_out[i + k, 0], u_out[i + k, 1] = _lane(u1, k), _lane(u2, k)
+            for f in range(9):
+                mem_out[i + k, f] = _lane(new[f], k)
+            act[i + k, 0], act[i + k, 1] = _lane(a1, k), _lane(a2, k)
 
 
 _ROWS = None
+if AVAILABLE:
+    from chained_env.lanes import lane as _lane, pack as _pack, pack_mask as _pack_mask
 
 
 def _compiled_rows():

@@ -157,14 +157,16 @@ def compiled(fn, *, cache: bool = True, **options):
 
 
 _KEYED: set = set()  # functions compiled with the package-keyed cache
+_TOOLKIT_FILES = tuple(os.path.join(os.path.dirname(os.path.abspath(__file__)), f) for f in ("jit.py", "lanes.py"))
 _LOCATOR: list = []
 
 
 def sources_stamp(py_file: str) -> str:
-    """A hash of every ``.py`` file of the package that holds ``py_file`` and of this module (the cache
-    key of :func:`compiled`); re-read when a file's size or time changes."""
+    """A hash of every ``.py`` file of the package that holds ``py_file`` and of the toolkit (this module
+    and :mod:`chained_env.lanes`, whose code generators compiled functions use): the cache key of
+    :func:`compiled`; re-read when a file's size or time changes."""
     pkg = os.path.dirname(os.path.abspath(py_file))
-    files = sorted({os.path.join(pkg, f) for f in os.listdir(pkg) if f.endswith(".py")} | {os.path.abspath(__file__)})
+    files = sorted({os.path.join(pkg, f) for f in os.listdir(pkg) if f.endswith(".py")} | set(_TOOLKIT_FILES))
     h = hashlib.sha256()
     for f in files:
         st = os.stat(f)

@@ -170,17 +170,50 @@ def test_cube_root_is_glibcs_on_both_executors():
 
     from baselines import implicit as imp
 
+    from chained_env import lanes
+
     @numba.njit(error_model="numpy")
     def rows(x, out):
         for i in range(x.shape[0]):
             out[i] = imp._cbrt(x[i])
 
+    @numba.njit(error_model="numpy")
+    def four_rows(x, out):  # the compiled law's executor: four rows per value
+        for i in range(0, x.shape[0], 4):
+            y = imp._cbrt(lanes.pack(x[i], x[i + 1], x[i + 2], x[i + 3]))
+            for k in range(4):
+                out[i + k] = lanes.lane(y, k)
+
     rng = np.random.default_rng(2)
     with np.errstate(over="ignore"):
         x = rng.standard_normal(200_000) * 10.0 ** rng.uniform(-320, 308, 200_000)
     x[:8] = (0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324, -2.2e-308, 1.7e308)
-    out = np.empty_like(x)
+    out, out4 = np.empty_like(x), np.empty_like(x)
     rows(x, out)
+    four_rows(x, out4)
     assert same_bits(out, imp._cbrt_glibc(x))
+    assert same_bits(out4, out)
     if imp._NP_CBRT_IS_GLIBC:
         assert same_bits(out, np.cbrt(x))
+
+
+@needs_numba
+@pytest.mark.parametrize("kw", [{}, {"observer": "kalman", "obs_noise": NOISE}, {"reference": None}])
+def test_implicit_compiled_batches_of_any_size_equal_numpy(kw):
+    """The compiled law runs four rows per pass; a batch whose size is not a multiple of four fills
+    the last pass with copies of its last row: every size gives the numpy executor's bits, and a
+    row's result does not depend on its neighbours (each row alone equals its batch row)."""
+    kw = {"reference": REF, **kw}
+    pols = [ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), backend=b, **kw) for b in ("numba", "numpy")]
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 5, 6, 7, 9, 13):
+        obs = _observations(rng, n, extreme=n == 13)
+        state = rng.standard_normal((n, len(pols[0].memory_fields))) * 0.1
+        state[:, 0] = rng.choice([0.0, 1.0, 2.0], n)
+        start = rng.random(n) < 0.3
+        with np.errstate(all="ignore"):
+            (u0, m0), (u1, m1) = (pol.control(obs, state, start) for pol in pols)
+            assert same_bits(u0, u1) and same_bits(m0, m1), n
+            for i in range(n):
+                ui, mi = pols[0].control(obs[i:i + 1], state[i:i + 1], start[i:i + 1])
+                assert same_bits(ui, u0[i:i + 1]) and same_bits(mi, m0[i:i + 1]), (n, i)
