@@ -831,8 +831,8 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
     float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
     ``P[i]`` and the memory ``mem[i]`` (either may be one row shared by all), reset where
-    ``start[i]``; writes ``u_out[i]``, the nine memory slots ``mem_out[i]`` and the action
-    ``act[i] = clip(u / u_max, -1, 1)``.
+    ``start[i]``; writes ``u_out[i]``, the first ``mem_out.shape[1]`` of the nine memory slots to
+    ``mem_out[i]`` and the action ``act[i] = clip(u / u_max, -1, 1)``.
 
     Four rows at a time: the law runs on :mod:`chained_env.lanes` values, each operation on four rows
     in one SIMD instruction, and a solve's early exit waits for all four (each row's result depends
@@ -865,7 +865,7 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
         a2 = _clip(u2 / c.u2max, -1.0, 1.0)
         for k in range(min(4, n - i)):
             u_out[i + k, 0], u_out[i + k, 1] = _lane(u1, k), _lane(u2, k)
-            for f in range(9):
+            for f in range(min(9, mem_out.shape[1])):
                 mem_out[i + k, f] = _lane(new[f], k)
             act[i + k, 0], act[i + k, 1] = _lane(a1, k), _lane(a2, k)
 
@@ -1110,16 +1110,16 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         P = self._periods(obs)
         width = len(self.memory_fields) if self.estimate else 0
         K = self._kalman if self._kalman is not None else _NO_GAINS
-        new = np.empty((n, 9))  # all nine memory slots; the policy's own width is returned
         if self.backend == "numba":
             if state is None or not self.estimate:
                 mem, start = _FRESH_ROW, np.ones(n, dtype=bool)
             else:
                 mem = np.ascontiguousarray(self._checked_state(state, n))
                 start = np.zeros(n, dtype=bool) if episode_start is None else np.broadcast_to(episode_start, (n,)).astype(bool)
-            u, action = np.empty((n, 2)), np.empty((n, 2))
+            u, action, new = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, width))  # the policy's own memory width
             _compiled_rows()(self._constant_vector, K, obs, P, mem, start, u, new, action)
-            return u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), action
+            return u, (new if self.estimate else None), action
+        new = np.empty((n, 9))  # all nine memory slots; the policy's own width is returned
         mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))
         obs = np.asarray(obs, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
