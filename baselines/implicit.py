@@ -62,7 +62,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from chained_env.jit import AVAILABLE, compiled, jitable, resolve_backend
+from chained_env.jit import AVAILABLE, compiled, jitable, noalias_options, resolve_backend
 from chained_env.references import Reference
 
 from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation
@@ -827,6 +827,67 @@ def _gather(a, rows, k):
     return _pack(a[rows[0], k], a[rows[1], k], a[rows[2], k], a[rows[3], k])
 
 
+@jitable(inline=True)
+def _store(out, i, k, values):
+    """Row ``i + k`` of the outputs ``out = (u, memory, action)`` from lane ``k`` of
+    ``values = (u1, u2, a1, a2, memory)`` (the memory's first ``memory.shape[1]`` slots, written out:
+    a tuple indexed by a loop variable costs a stack copy per row)."""
+    u_out, mem_out, act = out
+    u1, u2, a1, a2, new = values
+    u_out[i + k, 0], u_out[i + k, 1] = _lane(u1, k), _lane(u2, k)
+    act[i + k, 0], act[i + k, 1] = _lane(a1, k), _lane(a2, k)
+    w = mem_out.shape[1]
+    if w > 0:
+        mem_out[i + k, 0] = _lane(new[0], k)
+    if w > 1:
+        mem_out[i + k, 1] = _lane(new[1], k)
+    if w > 2:
+        mem_out[i + k, 2] = _lane(new[2], k)
+    if w > 3:
+        mem_out[i + k, 3] = _lane(new[3], k)
+    if w > 4:
+        mem_out[i + k, 4] = _lane(new[4], k)
+    if w > 5:
+        mem_out[i + k, 5] = _lane(new[5], k)
+    if w > 6:
+        mem_out[i + k, 6] = _lane(new[6], k)
+    if w > 7:
+        mem_out[i + k, 7] = _lane(new[7], k)
+    if w > 8:
+        mem_out[i + k, 8] = _lane(new[8], k)
+
+
+@jitable(inline=True)
+def _law_block(c, K, obs, P, mem, start, out, i):
+    """Rows ``i`` to ``i + 3`` of :func:`_implicit_rows_py` (fewer at the end of the batch)."""
+    n = obs.shape[0]
+    w = mem.shape[1] - 1
+    j = (i, min(i + 1, n - 1), min(i + 2, n - 1), min(i + 3, n - 1))
+    fresh = _pack_mask(start[j[0]], start[j[1]], start[j[2]], start[j[3]])
+    r = (j[0] * (mem.shape[0] > 1), j[1] * (mem.shape[0] > 1), j[2] * (mem.shape[0] > 1), j[3] * (mem.shape[0] > 1))
+    m = (_select(fresh, 0.0, _gather(mem, r, 0)), _select(fresh, 0.0, _gather(mem, r, min(1, w))),
+         _select(fresh, 0.0, _gather(mem, r, min(2, w))), _select(fresh, 0.0, _gather(mem, r, min(3, w))),
+         _select(fresh, 0.0, _gather(mem, r, min(4, w))), _select(fresh, 0.0, _gather(mem, r, min(5, w))),
+         _select(fresh, 0.0, _gather(mem, r, min(6, w))), _select(fresh, 0.0, _gather(mem, r, min(7, w))),
+         _select(fresh, 0.0, _gather(mem, r, min(8, w))))
+    o = Observation(_gather(obs, j, 0), _gather(obs, j, 1), _gather(obs, j, 2), _gather(obs, j, 3),
+                    _gather(obs, j, 4), _gather(obs, j, 5), _gather(obs, j, 6), _gather(obs, j, 7),
+                    _gather(obs, j, 8))
+    q = (j[0] * (P.shape[0] > 1), j[1] * (P.shape[0] > 1), j[2] * (P.shape[0] > 1), j[3] * (P.shape[0] > 1))
+    p = Period(_gather(P, q, 0), _gather(P, q, 1), _gather(P, q, 2), _gather(P, q, 3), _gather(P, q, 4),
+               _gather(P, q, 5), _gather(P, q, 6))
+    u1, u2, new = _implicit_law(c, K, o, p, m)
+    values = (u1, u2, _clip(u1 / c.u1max, -1.0, 1.0), _clip(u2 / c.u2max, -1.0, 1.0), new)
+    if i + 4 <= n:  # (constant lane numbers: four extracts, no loop)
+        _store(out, i, 0, values)
+        _store(out, i, 1, values)
+        _store(out, i, 2, values)
+        _store(out, i, 3, values)
+    else:
+        for k in range(n - i):
+            _store(out, i, k, values)
+
+
 def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
     float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
@@ -834,40 +895,16 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     ``start[i]``; writes ``u_out[i]``, the first ``mem_out.shape[1]`` of the nine memory slots to
     ``mem_out[i]`` and the action ``act[i] = clip(u / u_max, -1, 1)``.
 
-    Four rows at a time: the law runs on :mod:`chained_env.lanes` values, each operation on four rows
-    in one SIMD instruction, and a solve's early exit waits for all four (each row's result depends
-    on its own iterates only, so the bits are those of one row at a time). A last group of fewer than
-    four repeats its last row in the spare lanes, which are not written. The row loop makes no calls:
-    every piece of the law is inlined (``jitable(inline=True)``). One row at a time (LLVM declines to
-    vectorise the solves' loops) took about twice as long at N = 4096."""
+    Four rows at a time (:func:`_law_block`): the law runs on :mod:`chained_env.lanes` values, each
+    operation on four rows in one SIMD instruction, and a solve's early exit waits for all four
+    (each row's result depends on its own iterates only, so the bits are those of one row at a
+    time). A last group of fewer than four repeats its last row in the spare lanes, which are not
+    written. The loop makes no calls: every piece of the law is inlined (``jitable(inline=True)``).
+    One row at a time (LLVM declines to vectorise the solves' loops) took about 2.5x as long at
+    N = 4096. The arrays never overlap (the outputs are fresh), so it is compiled ``noalias``."""
     c = _constants_from(cv)
-    n = obs.shape[0]
-    sp = 0 if P.shape[0] == 1 else 1
-    sm = 0 if mem.shape[0] == 1 else 1
-    w = mem.shape[1] - 1
-    for i in range(0, n, 4):
-        j = (i, min(i + 1, n - 1), min(i + 2, n - 1), min(i + 3, n - 1))
-        fresh = _pack_mask(start[j[0]], start[j[1]], start[j[2]], start[j[3]])
-        r = (j[0] * sm, j[1] * sm, j[2] * sm, j[3] * sm)
-        m = (_select(fresh, 0.0, _gather(mem, r, 0)), _select(fresh, 0.0, _gather(mem, r, min(1, w))),
-             _select(fresh, 0.0, _gather(mem, r, min(2, w))), _select(fresh, 0.0, _gather(mem, r, min(3, w))),
-             _select(fresh, 0.0, _gather(mem, r, min(4, w))), _select(fresh, 0.0, _gather(mem, r, min(5, w))),
-             _select(fresh, 0.0, _gather(mem, r, min(6, w))), _select(fresh, 0.0, _gather(mem, r, min(7, w))),
-             _select(fresh, 0.0, _gather(mem, r, min(8, w))))
-        o = Observation(_gather(obs, j, 0), _gather(obs, j, 1), _gather(obs, j, 2), _gather(obs, j, 3),
-                        _gather(obs, j, 4), _gather(obs, j, 5), _gather(obs, j, 6), _gather(obs, j, 7),
-                        _gather(obs, j, 8))
-        q = (j[0] * sp, j[1] * sp, j[2] * sp, j[3] * sp)
-        p = Period(_gather(P, q, 0), _gather(P, q, 1), _gather(P, q, 2), _gather(P, q, 3), _gather(P, q, 4),
-                   _gather(P, q, 5), _gather(P, q, 6))
-        u1, u2, new = _implicit_law(c, K, o, p, m)
-        a1 = _clip(u1 / c.u1max, -1.0, 1.0)
-        a2 = _clip(u2 / c.u2max, -1.0, 1.0)
-        for k in range(min(4, n - i)):
-            u_out[i + k, 0], u_out[i + k, 1] = _lane(u1, k), _lane(u2, k)
-            for f in range(min(9, mem_out.shape[1])):
-                mem_out[i + k, f] = _lane(new[f], k)
-            act[i + k, 0], act[i + k, 1] = _lane(a1, k), _lane(a2, k)
+    for b in range((obs.shape[0] + 3) // 4):
+        _law_block(c, K, obs, P, mem, start, (u_out, mem_out, act), 4 * b)
 
 
 _ROWS = None
@@ -879,7 +916,7 @@ def _compiled_rows():
     """The compiled batched law (made on first use; loaded from numba's disk cache when warm)."""
     global _ROWS
     if _ROWS is None:
-        _ROWS = compiled(_implicit_rows_py)
+        _ROWS = compiled(_implicit_rows_py, **noalias_options())
     return _ROWS
 
 

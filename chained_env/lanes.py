@@ -238,13 +238,14 @@ _unary(np.sign, _sign_op)
 
 
 def _min_max(cmp):
-    """numba's (and numpy's) ``np.minimum``/``np.maximum`` of floats: a NaN operand is returned (the
-    first if both), else the first where ``a cmp b`` holds, else the second."""
+    """numba's ``np.minimum``/``np.maximum`` of floats: a NaN operand is returned (the first if both),
+    else the first where ``a cmp b`` holds, else the second. numba writes it as three compares and
+    three selects; the first operand is the result exactly when ``a cmp b`` (ordered: false with a
+    NaN) or ``a`` is NaN, which is two compares and one select."""
 
     def emit(builder, x, y):
-        x_nan = builder.fcmp_unordered("uno", x, x)
-        any_nan = builder.fcmp_unordered("uno", x, y)
-        return builder.select(any_nan, builder.select(x_nan, x, y), builder.select(builder.fcmp_ordered(cmp, x, y), x, y))
+        take_x = builder.or_(builder.fcmp_ordered(cmp, x, y), builder.fcmp_unordered("uno", x, x))
+        return builder.select(take_x, x, y)
 
     return _binary(emit, f64x4)
 
