@@ -877,7 +877,8 @@ def _law_block(c, K, obs, P, mem, start, out, i):
     p = Period(_gather(P, q, 0), _gather(P, q, 1), _gather(P, q, 2), _gather(P, q, 3), _gather(P, q, 4),
                _gather(P, q, 5), _gather(P, q, 6))
     u1, u2, new = _implicit_law(c, K, o, p, m)
-    values = (u1, u2, _clip(u1 / c.u1max, -1.0, 1.0), _clip(u2 / c.u2max, -1.0, 1.0), new)
+    a1, a2 = _clip(u1 / c.u1max, -1.0, 1.0), _clip(u2 / c.u2max, -1.0, 1.0)
+    values = (u1, u2, a1, a2, new)
     if i + 4 <= n:  # (constant lane numbers: four extracts, no loop)
         _store(out, i, 0, values)
         _store(out, i, 1, values)
@@ -886,6 +887,7 @@ def _law_block(c, K, obs, P, mem, start, out, i):
     else:
         for k in range(n - i):
             _store(out, i, k, values)
+    return not _all((a1 == a1) & (a2 == a2))  # a NaN action (spare lanes repeat a real row)
 
 
 def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
@@ -893,7 +895,7 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
     ``P[i]`` and the memory ``mem[i]`` (either may be one row shared by all), reset where
     ``start[i]``; writes ``u_out[i]``, the first ``mem_out.shape[1]`` of the nine memory slots to
-    ``mem_out[i]`` and the action ``act[i] = clip(u / u_max, -1, 1)``.
+    ``mem_out[i]`` and the action ``act[i] = clip(u / u_max, -1, 1)``; returns whether any action is NaN.
 
     Four rows at a time (:func:`_law_block`): the law runs on :mod:`chained_env.lanes` values, each
     operation on four rows in one SIMD instruction, and a solve's early exit waits for all four
@@ -903,8 +905,10 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     One row at a time (LLVM declines to vectorise the solves' loops) took about 2.5x as long at
     N = 4096. The arrays never overlap (the outputs are fresh), so it is compiled ``noalias``."""
     c = _constants_from(cv)
+    nan = False
     for b in range((obs.shape[0] + 3) // 4):
-        _law_block(c, K, obs, P, mem, start, (u_out, mem_out, act), 4 * b)
+        nan |= _law_block(c, K, obs, P, mem, start, (u_out, mem_out, act), 4 * b)
+    return nan
 
 
 _ROWS = None
@@ -1110,7 +1114,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         """The :class:`Period` table of a batch ``obs (N, >= 9)``: ``(1, 7)`` when the rows share it
         (a vector env in lockstep, with the reference object), else ``(N, 7)``."""
         t = obs[:, 8]
-        if self.reference is not None and (t.shape[0] == 1 or (t[0] == t[-1] and np.all(t == t[0]))):
+        if self.reference is not None and (t.shape[0] == 1 or (t[0] == t[-1] and (t == t[0]).all())):
             return self._shared_period(float(t[0]))
         else:
             terms = self._reference_increments(unpack_obs(np.asarray(obs, dtype=np.float64)))
@@ -1141,8 +1145,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         return np.array([[t, x2r, x4r, R2, R4, R1 - x2r * dt, R3 - x4r * x2r * dt]])
 
     def _run(self, obs, state, episode_start):
-        """``(u, new state, action)`` of a batch ``obs (N, >= 9)``: one compiled call (numba), or
-        the same law on numpy columns."""
+        """``(u, new state, action, nan)`` of a batch ``obs (N, >= 9)``: one compiled call (numba,
+        ``nan``: whether an action is NaN), or the same law on numpy columns (``nan`` is ``None``)."""
         n = obs.shape[0]
         P = self._periods(obs)
         width = len(self.memory_fields) if self.estimate else 0
@@ -1154,8 +1158,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
                 mem = np.ascontiguousarray(self._checked_state(state, n))
                 start = np.zeros(n, dtype=bool) if episode_start is None else np.broadcast_to(episode_start, (n,)).astype(bool)
             u, action, new = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, width))  # the policy's own memory width
-            _compiled_rows()(self._constant_vector, K, obs, P, mem, start, u, new, action)
-            return u, (new if self.estimate else None), action
+            nan = _compiled_rows()(self._constant_vector, K, obs, P, mem, start, u, new, action)
+            return u, (new if self.estimate else None), action, nan
         new = np.empty((n, 9))  # all nine memory slots; the policy's own width is returned
         mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))
         obs = np.asarray(obs, dtype=np.float64)
@@ -1166,15 +1170,16 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
                     new[:, j] = memory[j]
             u = np.stack(np.broadcast_arrays(u1, u2), axis=-1)
             action = np.clip(u / self.u_max, -1.0, 1.0)
-        return u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), action
+        return u, (np.ascontiguousarray(new[:, :width]) if self.estimate else None), action, None
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         obs = observation
         if self._compiled_batch(obs):
             batch = obs.reshape(-1, obs.shape[-1])
             start = check_episode_start(episode_start, batch.shape[0])
-            _, new, a = self._run(batch, state, start)
-            check_actions_finite(a, obs)
+            _, new, a, nan = self._run(batch, state, start)
+            if nan is not False:  # (the compiled law says; the numpy one is checked)
+                check_actions_finite(a, obs)
             return (a[0] if obs.ndim == 1 else a), new
         return super().predict(observation, state, episode_start, deterministic)
 
