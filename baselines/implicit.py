@@ -58,11 +58,13 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import threading
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from chained_env.jit import AVAILABLE, compiled, jitable, noalias_options, resolve_backend
+from chained_env.jit import AVAILABLE, compiled, jitable, noalias_options, prange, resolve_backend
 from chained_env.references import Reference
 
 from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation
@@ -911,7 +913,27 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     return nan
 
 
+def _implicit_rows_parallel_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
+    """:func:`_implicit_rows_py` with its groups of four rows shared between numba's threads (compiled
+    ``parallel=True``): bitwise the same outputs, rows being independent."""
+    nan = 0
+    for b in prange((obs.shape[0] + 3) // 4):
+        # (the constants made inside the loop: numba's parallel loops cannot take a NamedTuple in)
+        nan += int(_law_block(_constants_from(cv), K, obs, P, mem, start, (u_out, mem_out, act), 4 * b))
+    return nan > 0
+
+
+#: Batches of at least this many observations may run on numba's threads (``threads``): a parallel
+#: launch costs a few microseconds, a row about 0.15 us.
+PARALLEL_MIN_ROWS = 1024
+PARALLEL_CHUNK = 64  # groups of four rows per chunk of the parallel loop
+
 _ROWS = None
+_PARALLEL_ROWS = None
+_PARALLEL_LOCK = threading.Lock()  # one parallel launch at a time (numba's workqueue layer is not thread-safe)
+_FORKED = [False]  # a forked child: one thread (GNU OpenMP's pool does not survive fork)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=lambda: _FORKED.__setitem__(0, True))
 if AVAILABLE:
     from chained_env.lanes import lane as _lane, pack as _pack, pack_mask as _pack_mask
 
@@ -922,6 +944,42 @@ def _compiled_rows():
     if _ROWS is None:
         _ROWS = compiled(_implicit_rows_py, **noalias_options())
     return _ROWS
+
+
+def _compiled_parallel_rows():
+    """The compiled batched law on numba's threads (made on first use; cached on disk like the other)."""
+    global _PARALLEL_ROWS
+    if _PARALLEL_ROWS is None:
+        _PARALLEL_ROWS = compiled(_implicit_rows_parallel_py, parallel=True, **noalias_options())
+    return _PARALLEL_ROWS
+
+
+def _run_rows(threads, args) -> bool:
+    """One call of the compiled law on ``args`` (:func:`_implicit_rows_py`'s): on numba's threads when
+    the batch has at least :data:`PARALLEL_MIN_ROWS` rows, ``threads`` is not 1 and numba has more
+    than one (``threads=None``: as many as numba uses, ``numba.get_num_threads()``), else on one.
+    One parallel launch at a time: a second thread asking meanwhile runs on its own thread."""
+    n = args[2].shape[0]
+    if n >= PARALLEL_MIN_ROWS and threads != 1 and not _FORKED[0] and _PARALLEL_LOCK.acquire(blocking=False):
+        try:
+            import numba
+
+            have = numba.get_num_threads()
+            want = have if threads is None else min(threads, numba.config.NUMBA_NUM_THREADS)
+            if want > 1:
+                # chunks of 64 groups handed out as threads free up (a busy core gets fewer), not halves
+                chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK)
+                if want != have:
+                    numba.set_num_threads(want)
+                try:
+                    return _compiled_parallel_rows()(*args)
+                finally:
+                    numba.set_parallel_chunksize(chunk)
+                    if want != have:
+                        numba.set_num_threads(have)
+        finally:
+            _PARALLEL_LOCK.release()
+    return _compiled_rows()(*args)
 
 
 _LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t), (1, 7) table) of the last _shared_period
@@ -975,6 +1033,11 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         reference.
     :param backend: ``"auto"`` (numba when installed), ``"numba"`` or ``"numpy"``: how the two
         Newton solves run (row by row, compiled, or as numpy passes); bitwise the same actions.
+    :param threads: numba threads for a batch of at least :data:`PARALLEL_MIN_ROWS` observations
+        (numba backend): ``None`` (default) as many as numba uses (``numba.get_num_threads()``, set by
+        ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads``), an int >= 1 at most that many, ``1``
+        one thread. Bitwise the same actions whatever the number; smaller batches, and forked child
+        processes, always run on one thread.
     """
 
     def __init__(
@@ -1001,6 +1064,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         Ts: float | None = None,
         snap_time: bool = True,
         backend: str = "auto",
+        threads: int | None = None,
     ):
         if not (isinstance(dt, (int, float)) and math.isfinite(dt) and 0 < dt <= 1):
             raise ValueError(f"`dt` must be a number in (0, 1] s, got {dt!r}")
@@ -1041,6 +1105,9 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         self._kalman = _kalman_gains(self.dt, noise, self.d1max, self.d2max, self.observer_bandwidth) if self.observer == "kalman" else None
         self.snap_time = bool(snap_time)
         self.backend = resolve_backend(backend)
+        if threads is not None and not (isinstance(threads, (int, np.integer)) and not isinstance(threads, bool) and threads >= 1):
+            raise ValueError(f"`threads` must be None or an int >= 1, got {threads!r}")
+        self.threads = None if threads is None else int(threads)
         g = self.gains
         #: The law's constants (:class:`ImplicitConstants`), an argument of the compiled law.
         self.constants = ImplicitConstants(
@@ -1158,7 +1225,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
                 mem = np.ascontiguousarray(self._checked_state(state, n))
                 start = np.zeros(n, dtype=bool) if episode_start is None else np.broadcast_to(episode_start, (n,)).astype(bool)
             u, action, new = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, width))  # the policy's own memory width
-            nan = _compiled_rows()(self._constant_vector, K, obs, P, mem, start, u, new, action)
+            nan = _run_rows(self.threads, (self._constant_vector, K, obs, P, mem, start, u, new, action))
             return u, (new if self.estimate else None), action, nan
         new = np.empty((n, 9))  # all nine memory slots; the policy's own width is returned
         mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))

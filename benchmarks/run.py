@@ -19,7 +19,8 @@ minutes, with the numpy and implicit closed loops the slowest).
    episodes: the step itself).
 3. Closed loops, expert ``predict`` on the whole batch plus the env step, against CartPole's
    vector env with random actions: :class:`baselines.FixedTimeExpert` and, where it exists,
-   :class:`baselines.ImplicitFixedTimeExpert`. Timed after ``CLOSED_LOOP_WARMUP`` untimed steps
+   :class:`baselines.ImplicitFixedTimeExpert`, with its default (numba's threads on batches of
+   ``PARALLEL_MIN_ROWS`` rows or more) and with ``threads=1`` (one thread, as the peer). Timed after ``CLOSED_LOOP_WARMUP`` untimed steps
    (3 s of env time), past the experts' switching time ``Ts`` = 2.53 s, so that both subsystems'
    laws run (the implicit expert skips Sigma2's solve before ``Ts``).
 4. Physics accuracy at the default ``dt``: the relative one-step state error of the env's own step
@@ -104,6 +105,19 @@ def _scalar_rate(env, actions) -> float:
 
 
 CLOSED_LOOP_WARMUP = 300  # untimed steps (3 s at dt = 0.01) before a closed loop is timed
+
+
+def _threads_label(n: int) -> str:
+    """How many threads the implicit expert's default uses on a batch of ``n`` (numba's count from
+    ``PARALLEL_MIN_ROWS`` rows up, else one)."""
+    try:
+        import numba
+
+        from baselines.implicit import PARALLEL_MIN_ROWS
+    except ImportError:
+        return ""
+    k = numba.get_num_threads() if n >= PARALLEL_MIN_ROWS else 1
+    return f", {k} thread{'s' if k > 1 else ''}"
 
 
 def _closed_loop_rate(env, policy, steps: int, warmup: int = CLOSED_LOOP_WARMUP) -> float:
@@ -215,8 +229,10 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
         }
         if ImplicitFixedTimeExpert is not None:
             experts["implicit"] = ImplicitFixedTimeExpert.for_env(ours)
+            experts["implicit_1"] = ImplicitFixedTimeExpert.for_env(ours, threads=1)
             experts["implicit_numpy"] = ImplicitFixedTimeExpert.for_env(ours, backend="numpy")
             fns["implicit"] = lambda e=ours, s=slow_steps: _closed_loop_rate(e, experts["implicit"], s)
+            fns["implicit_1"] = lambda e=ours, s=slow_steps: _closed_loop_rate(e, experts["implicit_1"], s)
             fns["implicit_numpy"] = lambda e=slow, s=slow_steps: _closed_loop_rate(e, experts["implicit_numpy"], s)
         rates = _interleaved(fns, repeats)
         sec, peer_name, backend = f"vector env, N = {n}", "CartPole vector env", ours.unwrapped._core.backend
@@ -227,7 +243,10 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
         res.rows.append(_row(sec, f"FixedTimeExpert closed loop ({backend})", rates, "fixed_time", peer_name=peer_name))
         res.rows.append(_row(sec, "FixedTimeExpert closed loop (backend='numpy')", rates, "fixed_time_numpy", peer_name=peer_name))
         if "implicit" in rates:
-            res.rows.append(_row(sec, f"ImplicitFixedTimeExpert closed loop ({backend})", rates, "implicit", peer_name=peer_name))
+            res.rows.append(_row(sec, f"ImplicitFixedTimeExpert closed loop ({backend}{_threads_label(n)})", rates, "implicit",
+                                 peer_name=peer_name))
+            res.rows.append(_row(sec, f"ImplicitFixedTimeExpert closed loop, one thread ({backend}, threads=1)", rates,
+                                 "implicit_1", peer_name=peer_name))
             res.rows.append(
                 _row(sec, "ImplicitFixedTimeExpert closed loop (backend='numpy')", rates, "implicit_numpy", peer_name=peer_name)
             )
@@ -584,9 +603,13 @@ def summary_markdown(res: Results, sizes) -> str:
         f"| {_ratio(res, big, 'FixedTimeExpert closed loop (backend')} |"
     )
     lines.append(
-        f"| `ImplicitFixedTimeExpert` + vector env closed loop, N = {max(sizes)} "
+        f"| `ImplicitFixedTimeExpert` + vector env closed loop, N = {max(sizes)}{_threads_label(max(sizes))} (default) "
         f"| **{_ratio(res, big, 'ImplicitFixedTimeExpert closed loop (numba')}** "
         f"| {_ratio(res, big, 'ImplicitFixedTimeExpert closed loop (backend')} |"
+    )
+    lines.append(
+        f"| `ImplicitFixedTimeExpert(threads=1)` + vector env closed loop, N = {max(sizes)} (one thread, like the peer) "
+        f"| {_ratio(res, big, 'ImplicitFixedTimeExpert closed loop, one thread')} | |"
     )
     acc = " / ".join(f"{v['max']:.1e}" for v in res.accuracy.values())
     dts = " / ".join(f"{v['dt']:g}" for v in res.accuracy.values())

@@ -25,7 +25,7 @@ import threading
 import numpy as np
 
 __all__ = [
-    "AVAILABLE", "BACKENDS", "compiled", "jitable", "noalias_options", "resolve_backend", "sources_stamp",
+    "AVAILABLE", "BACKENDS", "compiled", "jitable", "noalias_options", "prange", "resolve_backend", "sources_stamp",
     "static_tuple", "where",
 ]
 
@@ -40,6 +40,10 @@ except ImportError:  # pragma: no cover
     numba = None
     _register_jitable = None
     AVAILABLE = False
+
+#: numba's parallel range (in a function compiled ``parallel=True``, its iterations are shared between
+#: numba's threads); ``range`` without numba.
+prange = numba.prange if numba is not None else range
 
 
 def resolve_backend(backend: str | None) -> str:

@@ -198,6 +198,50 @@ def test_cube_root_is_glibcs_on_both_executors():
 
 
 @needs_numba
+def test_implicit_threads_give_the_same_bits():
+    """A large batch runs on numba's threads by default (``threads=None``); ``threads=1`` and
+    ``threads=2`` and the numpy columns give the same bits, memory included, for a batch whose size
+    is not a multiple of the groups of four rows."""
+    import numba
+
+    from baselines import implicit as imp
+
+    n = imp.PARALLEL_MIN_ROWS + 27
+    rng = np.random.default_rng(8)
+    for kw in ({}, {"observer": "kalman", "obs_noise": NOISE}, {"reference": None, "first_stage": "closed"}):
+        kw = {"reference": REF, **kw}
+        pols = [ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), threads=t, **kw) for t in (None, 1, 2)]
+        pols.append(ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), backend="numpy", **kw))
+        obs = _observations(rng, n, extreme=True)
+        state = rng.standard_normal((n, len(pols[0].memory_fields))) * 0.1
+        state[:, 0] = rng.choice([0.0, 1.0, 2.0], n)
+        start = rng.random(n) < 0.3
+        with np.errstate(all="ignore"):
+            (u0, m0), *rest = (pol.control(obs, state, start) for pol in pols)
+        for u, m in rest:
+            assert same_bits(u, u0) and same_bits(m, m0), kw
+    assert numba.get_num_threads() >= 1  # (restored after threads=2)
+    with pytest.raises(ValueError, match="`threads` must be None or an int >= 1"):
+        ImplicitFixedTimeExpert(threads=0)
+    with pytest.raises(ValueError, match="`threads`"):
+        ImplicitFixedTimeExpert(threads=1.5)
+
+
+@needs_numba
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_implicit_forked_child_runs_on_one_thread():
+    """GNU OpenMP's thread pool does not survive fork: a forked child never launches the parallel law."""
+    from baselines import implicit as imp
+
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os._exit(0 if imp._FORKED[0] else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.WEXITSTATUS(status) == 0
+    assert not imp._FORKED[0]
+
+
+@needs_numba
 @pytest.mark.parametrize("kw", [{}, {"observer": "kalman", "obs_noise": NOISE}, {"reference": None}])
 def test_implicit_compiled_batches_of_any_size_equal_numpy(kw):
     """The compiled law runs four rows per pass; a batch whose size is not a multiple of four fills
