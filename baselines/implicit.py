@@ -1031,8 +1031,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
     :param snap_time: the observed ``t`` is float32; snap it to the nearest multiple of ``dt`` when
         within ``0.1 dt`` (the env's clock is ``k dt``), recovering the float64 time for the
         reference.
-    :param backend: ``"auto"`` (numba when installed), ``"numba"`` or ``"numpy"``: how the two
-        Newton solves run (row by row, compiled, or as numpy passes); bitwise the same actions.
+    :param backend: ``"auto"`` (numba when installed), ``"numba"`` or ``"numpy"``: how the law
+        runs (compiled whole, four rows per SIMD pass, or as numpy passes); bitwise the same actions.
     :param threads: numba threads for a batch of at least :data:`PARALLEL_MIN_ROWS` observations
         (numba backend): ``None`` (default) as many as numba uses (``numba.get_num_threads()``, set by
         ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads``), an int >= 1 at most that many, ``1``
