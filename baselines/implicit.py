@@ -60,6 +60,7 @@ import functools
 import math
 import os
 import threading
+import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -72,8 +73,8 @@ from .policy import EnvFacts, check_actions_finite, check_episode_start, unpack_
 
 __all__ = [
     "DEFAULT_FIRST_STAGE", "FIRST_STAGES", "KALMAN_FIELDS", "LEGACY_OPTIONS", "MEMORY_FIELDS", "OBSERVERS",
-    "ImplicitConstants", "ImplicitFixedTimeExpert", "KalmanState", "Period", "implicit_sign_target", "solve_surface",
-    "surface_exact",
+    "PARALLEL_MIN_ROWS", "ImplicitConstants", "ImplicitFixedTimeExpert", "KalmanState", "Period", "implicit_sign_target",
+    "solve_surface", "surface_exact", "thread_count",
 ]
 
 #: ``u2`` before ``Ts``: ``"literal"`` (the paper: ``u2_first``, open loop), ``"cancel"`` (``u2_first``
@@ -932,6 +933,7 @@ _ROWS = None
 _PARALLEL_ROWS = None
 _PARALLEL_LOCK = threading.Lock()  # one parallel launch at a time (numba's workqueue layer is not thread-safe)
 _FORKED = [False]  # a forked child: one thread (GNU OpenMP's pool does not survive fork)
+_PARALLEL_BROKEN = [False]  # the parallel law failed to compile or launch here: one thread
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=lambda: _FORKED.__setitem__(0, True))
 if AVAILABLE:
@@ -954,25 +956,57 @@ def _compiled_parallel_rows():
     return _PARALLEL_ROWS
 
 
-def _run_rows(threads, args) -> bool:
-    """One call of the compiled law on ``args`` (:func:`_implicit_rows_py`'s): on numba's threads when
-    the batch has at least :data:`PARALLEL_MIN_ROWS` rows, ``threads`` is not 1 and numba has more
-    than one (``threads=None``: as many as numba uses, ``numba.get_num_threads()``), else on one.
-    One parallel launch at a time: a second thread asking meanwhile runs on its own thread."""
-    n = args[2].shape[0]
-    if n >= PARALLEL_MIN_ROWS and threads != 1 and not _FORKED[0] and _PARALLEL_LOCK.acquire(blocking=False):
-        try:
-            import numba
+def _env_cap() -> int | None:
+    """The smallest of ``CHAINED_ENV_THREADS`` and ``OMP_NUM_THREADS`` that is set to a positive int
+    (numba's own count ignores ``OMP_NUM_THREADS``; who sets it to 1 to keep a process on one core
+    means this law too), else ``None``."""
+    caps = [int(v) for v in (os.environ.get(k, "") for k in ("CHAINED_ENV_THREADS", "OMP_NUM_THREADS"))
+            if v.isdigit() and int(v) > 0]
+    return min(caps) if caps else None
 
-            have = numba.get_num_threads()
-            want = have if threads is None else min(threads, numba.config.NUMBA_NUM_THREADS)
+
+def thread_count(threads: int | None) -> int:
+    """How many threads the compiled law uses on a batch of :data:`PARALLEL_MIN_ROWS` rows or more,
+    for the ``threads`` option (:class:`ImplicitFixedTimeExpert`): ``None`` numba's count
+    (``numba.get_num_threads()``: ``NUMBA_NUM_THREADS``, ``numba.set_num_threads``); an int, at most
+    that many (and at most ``NUMBA_NUM_THREADS``); either capped by ``CHAINED_ENV_THREADS`` and
+    ``OMP_NUM_THREADS`` when set. 1 without numba, in a forked child, or after the parallel law
+    failed in this process."""
+    if not AVAILABLE or _FORKED[0] or _PARALLEL_BROKEN[0] or threads == 1:
+        return 1
+    cap = _env_cap()
+    if cap == 1:
+        return 1
+    import numba
+
+    k = numba.get_num_threads() if threads is None else min(threads, numba.config.NUMBA_NUM_THREADS)
+    return max(1, min(k, cap) if cap else k)
+
+
+def _run_rows(threads, args) -> bool:
+    """One call of the compiled law on ``args`` (:func:`_implicit_rows_py`'s): on :func:`thread_count`
+    threads when the batch has at least :data:`PARALLEL_MIN_ROWS` rows and that count is above one,
+    else on one. One parallel launch at a time: a second thread asking meanwhile runs on its own
+    thread. If the parallel law cannot compile or launch (a threading layer missing), it warns once
+    and this process runs the law on one thread from then on (the same bits)."""
+    n = args[2].shape[0]
+    if n >= PARALLEL_MIN_ROWS and threads != 1 and _PARALLEL_LOCK.acquire(blocking=False):
+        try:
+            want = thread_count(threads)
             if want > 1:
+                import numba
+
+                have = numba.get_num_threads()
                 # chunks of 64 groups handed out as threads free up (a busy core gets fewer), not halves
                 chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK)
                 if want != have:
                     numba.set_num_threads(want)
                 try:
                     return _compiled_parallel_rows()(*args)
+                except Exception as exc:  # (a threading layer that cannot start, a failed compile)
+                    _PARALLEL_BROKEN[0] = True
+                    warnings.warn(f"the implicit expert's parallel law failed ({type(exc).__name__}: {exc}); "
+                                  "running it on one thread in this process", RuntimeWarning, stacklevel=4)
                 finally:
                     numba.set_parallel_chunksize(chunk)
                     if want != have:
@@ -1034,10 +1068,12 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
     :param backend: ``"auto"`` (numba when installed), ``"numba"`` or ``"numpy"``: how the law
         runs (compiled whole, four rows per SIMD pass, or as numpy passes); bitwise the same actions.
     :param threads: numba threads for a batch of at least :data:`PARALLEL_MIN_ROWS` observations
-        (numba backend): ``None`` (default) as many as numba uses (``numba.get_num_threads()``, set by
-        ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads``), an int >= 1 at most that many, ``1``
-        one thread. Bitwise the same actions whatever the number; smaller batches, and forked child
-        processes, always run on one thread.
+        (numba backend; :func:`thread_count`): ``None`` (default) as many as numba uses
+        (``numba.get_num_threads()``: ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads``); an int >= 1,
+        at most that many; either capped by the environment's ``CHAINED_ENV_THREADS`` and
+        ``OMP_NUM_THREADS`` when set; ``1``, one thread.
+        Bitwise the same actions whatever the number; smaller batches and forked child processes
+        always run on one thread. The first parallel call compiles (or loads) a second kernel.
     """
 
     def __init__(

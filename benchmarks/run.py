@@ -111,12 +111,10 @@ def _threads_label(n: int) -> str:
     """How many threads the implicit expert's default uses on a batch of ``n`` (numba's count from
     ``PARALLEL_MIN_ROWS`` rows up, else one)."""
     try:
-        import numba
-
-        from baselines.implicit import PARALLEL_MIN_ROWS
+        from baselines.implicit import PARALLEL_MIN_ROWS, thread_count
     except ImportError:
         return ""
-    k = numba.get_num_threads() if n >= PARALLEL_MIN_ROWS else 1
+    k = thread_count(None) if n >= PARALLEL_MIN_ROWS else 1
     return f", {k} thread{'s' if k > 1 else ''}"
 
 
@@ -264,7 +262,8 @@ def bench_vector(res: Results, sizes, steps_budget: int, repeats: int) -> None:
             t = time.perf_counter()
             for _ in range(reps):
                 pol.predict(obs, None, np.ones(n, dtype=bool), True)
-            res.rows.append(Row(sec, f"{name}.predict alone", reps * n / (time.perf_counter() - t), peer_rate, peer_name))
+            label = f"{name}.predict alone" + (f" ({_threads_label(n)[2:]})" if key == "implicit" else "")
+            res.rows.append(Row(sec, label, reps * n / (time.perf_counter() - t), peer_rate, peer_name))
         ours.close()
         peer.close()
 

@@ -11,8 +11,8 @@ frozen by a select, as the experts' solves do.
 
 Why: the implicit expert's Newton solves are a chain of dependent divisions and square roots per row,
 with data-dependent exits, which LLVM's loop vectoriser declines; written once on arrays and run here on
-lanes, the compiled law does four rows per pass (about 2x less time per row at ``N = 4096``, measured on
-this project's 2-core machine; see docs/speed.md).
+lanes, the compiled law does four rows per pass (about 2.5x less time per row at ``N = 4096``, measured
+on this project's 2-core machine; see docs/speed.md).
 
 Scalars mix with lanes (broadcast to all four); a float or int unifies with :data:`f64x4` (and a
 boolean with :data:`mask4`), so ``a if flag else b`` with one lane value and one float compiles.
@@ -271,6 +271,9 @@ _unary(np.isfinite, _isfinite)
 def select(typingctx, cond, a, b):
     """``a`` where ``cond`` else ``b``, lane by lane (``cond`` a mask or a boolean; ``a``, ``b`` lanes or numbers)."""
 
+    if not ((_is_mask(cond) or isinstance(cond, types.Boolean)) and all(_is_lanes(t) or _is_number(t) for t in (a, b))):
+        return None
+
     def codegen(context, builder, sig, args):
         return builder.select(_mask_of(builder, args[0]), _lanes_of(builder, args[1], sig.args[1]),
                               _lanes_of(builder, args[2], sig.args[2]))
@@ -312,6 +315,8 @@ def falses_like(typingctx, like):
 @intrinsic
 def pack(typingctx, a, b, c, d):
     """Four numbers (float32 widened exactly) as lanes 0-3."""
+    if not all(_is_number(t) for t in (a, b, c, d)):
+        return None
 
     def codegen(context, builder, sig, args):
         v = ir.Constant(_VT, ir.Undefined)
@@ -325,6 +330,8 @@ def pack(typingctx, a, b, c, d):
 @intrinsic
 def pack_mask(typingctx, a, b, c, d):
     """Four booleans as a mask."""
+    if not all(isinstance(t, types.Boolean) for t in (a, b, c, d)):
+        return None
 
     def codegen(context, builder, sig, args):
         v = ir.Constant(_MT, ir.Undefined)
@@ -340,6 +347,8 @@ def pack_mask(typingctx, a, b, c, d):
 @intrinsic
 def lane(typingctx, v, k):
     """Lane ``k`` (0-3) of ``v``, a float64."""
+    if not (_is_lanes(v) and isinstance(k, types.Integer)):
+        return None
 
     def codegen(context, builder, sig, args):
         k = args[1] if args[1].type == _I32 else builder.trunc(args[1], _I32)
@@ -355,6 +364,8 @@ def cbrt_split(typingctx, x):
     normalised), ``xe = 3 q + rem`` (C's truncating division), ``f = 2^(rem/3)`` as glibc's constants,
     ``scale = 2^q`` exactly, and ``special`` the lanes where ``cbrt(x) = x + x`` (zeros, inf, NaN).
     The polynomial and the Halley step on these are float arithmetic (``baselines.implicit._cbrt``)."""
+    if not _is_lanes(x):
+        return None
 
     def codegen(context, builder, sig, args):
         i64 = ir.IntType(64)

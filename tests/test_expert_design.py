@@ -208,6 +208,7 @@ def test_implicit_threads_give_the_same_bits():
 
     n = imp.PARALLEL_MIN_ROWS + 27
     rng = np.random.default_rng(8)
+    have, chunk = numba.get_num_threads(), numba.get_parallel_chunksize()
     for kw in ({}, {"observer": "kalman", "obs_noise": NOISE}, {"reference": None, "first_stage": "closed"}):
         kw = {"reference": REF, **kw}
         pols = [ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), threads=t, **kw) for t in (None, 1, 2)]
@@ -220,11 +221,46 @@ def test_implicit_threads_give_the_same_bits():
             (u0, m0), *rest = (pol.control(obs, state, start) for pol in pols)
         for u, m in rest:
             assert same_bits(u, u0) and same_bits(m, m0), kw
-    assert numba.get_num_threads() >= 1  # (restored after threads=2)
+    # numba's settings are restored, and (with two threads available) the parallel law did run
+    assert (numba.get_num_threads(), numba.get_parallel_chunksize()) == (have, chunk)
+    if imp.thread_count(2) > 1:
+        assert imp._PARALLEL_ROWS is not None and not imp._PARALLEL_BROKEN[0]
     with pytest.raises(ValueError, match="`threads` must be None or an int >= 1"):
         ImplicitFixedTimeExpert(threads=0)
     with pytest.raises(ValueError, match="`threads`"):
         ImplicitFixedTimeExpert(threads=1.5)
+
+
+@needs_numba
+@pytest.mark.parametrize("n, threads", [(5, None), (1031, 2), (1031, 1)])
+def test_implicit_compiled_law_reports_a_nan_action(n, threads, monkeypatch):
+    """The compiled law itself says whether an action is NaN (``predict`` checks the actions only
+    then): a NaN observation in the last, partial group of four, on one thread or several, is
+    reported with its row."""
+    monkeypatch.delenv("CHAINED_ENV_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    pol = ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), reference=REF, threads=threads)
+    obs = _observations(np.random.default_rng(1), n).astype(np.float32)
+    pol.predict(obs, None, np.ones(n, dtype=bool))  # finite: no error
+    obs[n - 1, 0] = np.nan
+    with pytest.raises(ValueError, match=rf"observation row\(s\) \[{n - 1}\]"):
+        pol.predict(obs, None, np.ones(n, dtype=bool))
+
+
+def test_implicit_thread_count_follows_the_environment(monkeypatch):
+    from baselines import implicit as imp
+
+    assert imp.thread_count(1) == 1
+    monkeypatch.setenv("CHAINED_ENV_THREADS", "1")
+    assert imp.thread_count(None) == 1 and imp.thread_count(2) == 1
+    monkeypatch.delenv("CHAINED_ENV_THREADS")
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert imp.thread_count(None) == 1
+    if AVAILABLE:
+        import numba
+
+        monkeypatch.setenv("OMP_NUM_THREADS", "junk")
+        assert imp.thread_count(None) == max(1, numba.get_num_threads())
 
 
 @needs_numba

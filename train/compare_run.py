@@ -123,11 +123,21 @@ def worker_pool(workers: int, figures: bool = False):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    init = None
-    if figures:
-        from .compare_figures import warm_up as init
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=init) as pool:
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=(figures,)) as pool:
         yield pool
+
+
+def _init_worker(figures: bool) -> None:
+    """A worker's start: the implicit expert's law on one thread (``CHAINED_ENV_THREADS=1``: the
+    workers already share the cores, and a large batch would otherwise use all of them in each), and
+    Matplotlib warmed up when the worker will draw figures (:func:`train.compare_figures.warm_up`,
+    which never raises)."""
+    os.environ["CHAINED_ENV_THREADS"] = "1"
+    if figures:
+        from .compare_figures import warm_up
+
+        warm_up()
 
 
 def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Any,
