@@ -1004,9 +1004,11 @@ def _run_rows(threads, args) -> bool:
                 try:
                     return _compiled_parallel_rows()(*args)
                 except Exception as exc:  # (a threading layer that cannot start, a failed compile)
+                    nan = _compiled_rows()(*args)  # (an error of the arguments themselves raises here)
                     _PARALLEL_BROKEN[0] = True
                     warnings.warn(f"the implicit expert's parallel law failed ({type(exc).__name__}: {exc}); "
                                   "running it on one thread in this process", RuntimeWarning, stacklevel=4)
+                    return nan
                 finally:
                     numba.set_parallel_chunksize(chunk)
                     if want != have:

@@ -247,6 +247,31 @@ def test_implicit_compiled_law_reports_a_nan_action(n, threads, monkeypatch):
         pol.predict(obs, None, np.ones(n, dtype=bool))
 
 
+@needs_numba
+def test_implicit_parallel_failure_falls_back_to_one_thread(monkeypatch):
+    """A parallel kernel that cannot launch (a threading layer missing) warns once and leaves the
+    process on one thread, with the same actions; an error of the arguments is not taken for one."""
+    from baselines import implicit as imp
+
+    monkeypatch.delenv("CHAINED_ENV_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+
+    def broken(*args):
+        raise RuntimeError("no threading layer")
+
+    monkeypatch.setattr(imp, "_compiled_parallel_rows", lambda: broken)
+    monkeypatch.setattr(imp, "_PARALLEL_BROKEN", [False])
+    n = imp.PARALLEL_MIN_ROWS + 3
+    obs = _observations(np.random.default_rng(4), n).astype(np.float32)
+    ref = ImplicitFixedTimeExpert(dt=1e-2, reference=REF, threads=1).predict(obs)[0]
+    pol = ImplicitFixedTimeExpert(dt=1e-2, reference=REF, threads=2)
+    if imp.thread_count(2) == 1:
+        pytest.skip("numba has one thread here")
+    with pytest.warns(RuntimeWarning, match="parallel law failed"):
+        a = pol.predict(obs)[0]
+    assert same_bits(a, ref) and imp._PARALLEL_BROKEN[0] and imp.thread_count(2) == 1
+
+
 def test_implicit_thread_count_follows_the_environment(monkeypatch):
     from baselines import implicit as imp
 
