@@ -992,30 +992,36 @@ def _run_rows(threads, args) -> bool:
     n = args[2].shape[0]
     if n >= PARALLEL_MIN_ROWS and threads != 1 and _PARALLEL_LOCK.acquire(blocking=False):
         try:
-            want = thread_count(threads)
-            if want > 1:
-                import numba
-
-                have = numba.get_num_threads()
-                # chunks of 64 groups handed out as threads free up (a busy core gets fewer), not halves
-                chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK)
-                if want != have:
-                    numba.set_num_threads(want)
-                try:
-                    return _compiled_parallel_rows()(*args)
-                except Exception as exc:  # (a threading layer that cannot start, a failed compile)
-                    nan = _compiled_rows()(*args)  # (an error of the arguments themselves raises here)
-                    _PARALLEL_BROKEN[0] = True
-                    warnings.warn(f"the implicit expert's parallel law failed ({type(exc).__name__}: {exc}); "
-                                  "running it on one thread in this process", RuntimeWarning, stacklevel=4)
-                    return nan
-                finally:
-                    numba.set_parallel_chunksize(chunk)
-                    if want != have:
-                        numba.set_num_threads(have)
+            return _run_parallel(threads, args)
+        except Exception as exc:  # (a threading layer that cannot start, a failed compile)
+            nan = _compiled_rows()(*args)  # (an error of the arguments themselves raises here)
+            _PARALLEL_BROKEN[0] = True
+            warnings.warn(f"the implicit expert's parallel law failed ({type(exc).__name__}: {exc}); "
+                          "running it on one thread in this process", RuntimeWarning, stacklevel=4)
+            return nan
         finally:
             _PARALLEL_LOCK.release()
     return _compiled_rows()(*args)
+
+
+def _run_parallel(threads, args) -> bool:
+    """:func:`_run_rows` on :func:`thread_count` threads (one if that is 1), numba's settings restored."""
+    want = thread_count(threads)  # (asking numba starts its threading layer)
+    if want <= 1:
+        return _compiled_rows()(*args)
+    import numba
+
+    have = numba.get_num_threads()
+    # chunks of 64 groups handed out as threads free up (a busy core gets fewer), not halves
+    chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK)
+    if want != have:
+        numba.set_num_threads(want)
+    try:
+        return _compiled_parallel_rows()(*args)
+    finally:
+        numba.set_parallel_chunksize(chunk)
+        if want != have:
+            numba.set_num_threads(have)
 
 
 _LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t), (1, 7) table) of the last _shared_period
