@@ -68,7 +68,7 @@ import numpy as np
 from chained_env.jit import AVAILABLE, compiled, jitable, noalias_options, prange, resolve_backend
 from chained_env.references import Reference
 
-from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation
+from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation, observation_record
 from .policy import EnvFacts, check_actions_finite, check_episode_start, unpack_obs
 
 __all__ = [
@@ -108,8 +108,8 @@ SURFACE_ITERS = 6
 # four lanes of floats (the compiled executor: one loop over the envs, four rows per pass, calling the
 # same functions on :mod:`chained_env.lanes` values). Everything the compiled entry points call is
 # in this package or the JIT toolkit (chained_env.jit, chained_env.lanes), which is what their
-# on-disk cache is keyed on (:func:`chained_env.jit.sources_stamp`). (The records are plain data;
-# the one imported class, ``Observation``, has no code.)
+# on-disk cache is keyed on (:func:`chained_env.jit.sources_stamp`). The numpy executor makes its
+# observation record with :func:`baselines.fixed_time.observation_record`.
 class ImplicitConstants(NamedTuple):
     """One expert's configuration, as the compiled law takes it (an argument, not a global)."""
 
@@ -249,11 +249,6 @@ def _zeros(x):
     return np.zeros(np.shape(x))
 
 
-def _f64(x):
-    """``x`` as float64 (numpy: no copy of a float64 array; compiled: a cast of a float32 or float64 value)."""
-    return np.asarray(x, dtype=np.float64)
-
-
 if AVAILABLE:
     from numba.extending import overload
 
@@ -271,7 +266,6 @@ if AVAILABLE:
     overload(_all)(lambda mask: (lambda mask: _L.all_lanes(mask)) if _on_lanes(mask) else (lambda mask: mask))
     overload(_falses)(lambda x: (lambda x: _L.falses_like(x)) if _on_lanes(x) else (lambda x: False))
     overload(_zeros)(lambda x: (lambda x: _L.zeros_like(x)) if _on_lanes(x) else (lambda x: 0.0))
-    overload(_f64)(lambda x: (lambda x: x) if _on_lanes(x) else (lambda x: np.float64(x)))
 
     from numba.core import types as _nbtypes
     from numba.extending import intrinsic
@@ -329,14 +323,6 @@ if AVAILABLE:
 
     overload(_sqrt)(lambda x: (lambda x: _sqrt_intr(x)) if isinstance(x, _nbtypes.Float) else (
         (lambda x: np.sqrt(x)) if _on_lanes(x) else None))
-
-
-@jitable(inline=True)
-def _observation(O) -> Observation:
-    """:class:`~baselines.fixed_time.Observation` from ``O`` indexable by component: ``obs.T``
-    (numpy columns) or ``obs[i]`` (one compiled row, float32 or float64)."""
-    return Observation(_f64(O[0]), _f64(O[1]), _f64(O[2]), _f64(O[3]), _f64(O[4]), _f64(O[5]), _f64(O[6]),
-                       _f64(O[7]), _f64(O[8]))
 
 
 @jitable(inline=True)
@@ -867,7 +853,8 @@ def _law_block(c, K, obs, P, mem, start, out, i):
     w = mem.shape[1] - 1
     j = (i, min(i + 1, n - 1), min(i + 2, n - 1), min(i + 3, n - 1))
     fresh = _pack_mask(start[j[0]], start[j[1]], start[j[2]], start[j[3]])
-    r = (j[0] * (mem.shape[0] > 1), j[1] * (mem.shape[0] > 1), j[2] * (mem.shape[0] > 1), j[3] * (mem.shape[0] > 1))
+    sm, sp = mem.shape[0] > 1, P.shape[0] > 1  # False: one row shared by all
+    r = (j[0] * sm, j[1] * sm, j[2] * sm, j[3] * sm)
     m = (_select(fresh, 0.0, _gather(mem, r, 0)), _select(fresh, 0.0, _gather(mem, r, min(1, w))),
          _select(fresh, 0.0, _gather(mem, r, min(2, w))), _select(fresh, 0.0, _gather(mem, r, min(3, w))),
          _select(fresh, 0.0, _gather(mem, r, min(4, w))), _select(fresh, 0.0, _gather(mem, r, min(5, w))),
@@ -876,7 +863,7 @@ def _law_block(c, K, obs, P, mem, start, out, i):
     o = Observation(_gather(obs, j, 0), _gather(obs, j, 1), _gather(obs, j, 2), _gather(obs, j, 3),
                     _gather(obs, j, 4), _gather(obs, j, 5), _gather(obs, j, 6), _gather(obs, j, 7),
                     _gather(obs, j, 8))
-    q = (j[0] * (P.shape[0] > 1), j[1] * (P.shape[0] > 1), j[2] * (P.shape[0] > 1), j[3] * (P.shape[0] > 1))
+    q = (j[0] * sp, j[1] * sp, j[2] * sp, j[3] * sp)
     p = Period(_gather(P, q, 0), _gather(P, q, 1), _gather(P, q, 2), _gather(P, q, 3), _gather(P, q, 4),
                _gather(P, q, 5), _gather(P, q, 6))
     u1, u2, new = _implicit_law(c, K, o, p, m)
@@ -1275,7 +1262,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))
         obs = np.asarray(obs, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            u1, u2, memory = _implicit_law(self.constants, K, _observation(obs.T), _period(P.T), mem.T)
+            u1, u2, memory = _implicit_law(self.constants, K, observation_record(obs.T), _period(P.T), mem.T)
             if self.estimate:
                 for j in range(width):
                     new[:, j] = memory[j]

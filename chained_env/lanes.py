@@ -222,7 +222,7 @@ _unary(np.abs, _llvm_unary("llvm.fabs"))
 _unary(np.sqrt, _llvm_unary("llvm.sqrt"))  # correctly rounded, as libm's and numpy's
 
 
-def _sign(builder, x, y):
+def _sign(builder, x):
     """numba's ``np.sign`` of a float: 1 if x > 0, -1 if x < 0, else x itself (zeros keep their sign, NaN stays)."""
     zero = ir.Constant(_VT, [0.0] * WIDTH)
     r = builder.select(builder.fcmp_ordered("<", x, zero), ir.Constant(_VT, [-1.0] * WIDTH), x)
@@ -231,7 +231,7 @@ def _sign(builder, x, y):
 
 @intrinsic
 def _sign_op(typingctx, a):
-    return f64x4(a), lambda context, builder, sig, args: _sign(builder, args[0], None)
+    return f64x4(a), lambda context, builder, sig, args: _sign(builder, args[0])
 
 
 _unary(np.sign, _sign_op)
