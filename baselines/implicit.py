@@ -880,12 +880,14 @@ def _law_block(c, K, obs, P, mem, start, out, i):
     return not _all((a1 == a1) & (a2 == a2))  # a NaN action (spare lanes repeat a real row)
 
 
-def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
-    """The batched law, compiled whole: for every row ``i`` of ``obs (N, >= 9)`` (float32 or
-    float64), :func:`_implicit_law` with the constants ``cv`` (:func:`_constants_from`), the period
-    ``P[i]`` and the memory ``mem[i]`` (either may be one row shared by all), reset where
-    ``start[i]``; writes ``u_out[i]``, the first ``mem_out.shape[1]`` of the nine memory slots to
-    ``mem_out[i]`` and the action ``act[i] = clip(u / u_max, -1, 1)``; returns whether any action is NaN.
+def _implicit_rows_py(cv, K, inputs, out, groups):
+    """The batched law, compiled whole: for the groups of four rows ``groups[0] <= b < groups[1]``
+    (rows ``4 b`` to ``4 b + 3``, fewer at the end) of ``inputs = (obs, P, mem, start)``, ``obs
+    (N, >= 9)`` float32 or float64, :func:`_implicit_law` on every row ``i`` with the constants
+    ``cv`` (:func:`_constants_from`), the period ``P[i]`` and the memory ``mem[i]`` (either may be
+    one row shared by all), reset where ``start[i]``; writes, in ``out = (u_out, mem_out, act)``,
+    ``u_out[i]``, the first ``mem_out.shape[1]`` of the nine memory slots to ``mem_out[i]`` and the
+    action ``act[i] = clip(u / u_max, -1, 1)``; returns whether any action is NaN.
 
     Four rows at a time (:func:`_law_block`): the law runs on :mod:`chained_env.lanes` values, each
     operation on four rows in one SIMD instruction, and a solve's early exit waits for all four
@@ -893,21 +895,26 @@ def _implicit_rows_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
     time). A last group of fewer than four repeats its last row in the spare lanes, which are not
     written. The loop makes no calls: every piece of the law is inlined (``jitable(inline=True)``).
     One row at a time (LLVM declines to vectorise the solves' loops) took about 2.5x as long at
-    N = 4096. The arrays never overlap (the outputs are fresh), so it is compiled ``noalias``."""
+    N = 4096. The arrays never overlap (the outputs are fresh), so it is compiled ``noalias``; and
+    without reference counting (``_nrt=False``; nothing here allocates): with it, every group paid
+    an atomic increment and decrement of each output array, about 15% of the kernel."""
+    obs, P, mem, start = inputs
     c = _constants_from(cv)
     nan = False
-    for b in range((obs.shape[0] + 3) // 4):
-        nan |= _law_block(c, K, obs, P, mem, start, (u_out, mem_out, act), 4 * b)
+    for b in range(groups[0], groups[1]):
+        nan |= _law_block(c, K, obs, P, mem, start, out, 4 * b)
     return nan
 
 
-def _implicit_rows_parallel_py(cv, K, obs, P, mem, start, u_out, mem_out, act):
-    """:func:`_implicit_rows_py` with its groups of four rows shared between numba's threads (compiled
-    ``parallel=True``): bitwise the same outputs, rows being independent."""
+def _implicit_rows_parallel_py(cv, K, inputs, out, chunk):
+    """:func:`_implicit_rows_py` on all the groups of four rows of ``inputs``, in chunks of ``chunk``
+    groups shared between numba's threads (compiled ``parallel=True``; each chunk one call of the
+    one-thread kernel, which pays no reference counting inside): bitwise the same outputs, rows
+    being independent."""
+    n_groups = (inputs[0].shape[0] + 3) // 4
     nan = 0
-    for b in prange((obs.shape[0] + 3) // 4):
-        # (the constants made inside the loop: numba's parallel loops cannot take a NamedTuple in)
-        nan += int(_law_block(_constants_from(cv), K, obs, P, mem, start, (u_out, mem_out, act), 4 * b))
+    for k in prange((n_groups + chunk - 1) // chunk):
+        nan += int(_ROWS(cv, K, inputs, out, (k * chunk, min(n_groups, (k + 1) * chunk))))
     return nan > 0
 
 
@@ -931,7 +938,7 @@ def _compiled_rows():
     """The compiled batched law (made on first use; loaded from numba's disk cache when warm)."""
     global _ROWS
     if _ROWS is None:
-        _ROWS = compiled(_implicit_rows_py, **noalias_options())
+        _ROWS = compiled(_implicit_rows_py, _nrt=False, **noalias_options())
     return _ROWS
 
 
@@ -939,6 +946,7 @@ def _compiled_parallel_rows():
     """The compiled batched law on numba's threads (made on first use; cached on disk like the other)."""
     global _PARALLEL_ROWS
     if _PARALLEL_ROWS is None:
+        _compiled_rows()  # (the parallel law calls it, by its global name)
         _PARALLEL_ROWS = compiled(_implicit_rows_parallel_py, parallel=True, **noalias_options())
     return _PARALLEL_ROWS
 
@@ -971,40 +979,47 @@ def thread_count(threads: int | None) -> int:
 
 
 def _run_rows(threads, args) -> bool:
-    """One call of the compiled law on ``args`` (:func:`_implicit_rows_py`'s): on :func:`thread_count`
-    threads when the batch has at least :data:`PARALLEL_MIN_ROWS` rows and that count is above one,
-    else on one. One parallel launch at a time: a second thread asking meanwhile runs on its own
-    thread. If the parallel law cannot compile or launch (a threading layer missing), it warns once
-    and this process runs the law on one thread from then on (the same bits)."""
-    n = args[2].shape[0]
+    """One call of the compiled law on ``args = (cv, K, inputs, out)`` (:func:`_implicit_rows_py`'s
+    but the groups): on :func:`thread_count` threads when the batch has at least
+    :data:`PARALLEL_MIN_ROWS` rows and that count is above one, else on one. One parallel launch
+    at a time: a second thread asking meanwhile runs on its own thread. If the parallel law cannot
+    compile or launch (a threading layer missing), it warns once and this process runs the law on
+    one thread from then on (the same bits)."""
+    n = args[2][0].shape[0]
     if n >= PARALLEL_MIN_ROWS and threads != 1 and _PARALLEL_LOCK.acquire(blocking=False):
         try:
             return _run_parallel(threads, args)
         except Exception as exc:  # (a threading layer that cannot start, a failed compile)
-            nan = _compiled_rows()(*args)  # (an error of the arguments themselves raises here)
+            nan = _one_thread(args)  # (an error of the arguments themselves raises here)
             _PARALLEL_BROKEN[0] = True
             warnings.warn(f"the implicit expert's parallel law failed ({type(exc).__name__}: {exc}); "
                           "running it on one thread in this process", RuntimeWarning, stacklevel=4)
             return nan
         finally:
             _PARALLEL_LOCK.release()
-    return _compiled_rows()(*args)
+    return _one_thread(args)
+
+
+def _one_thread(args) -> bool:
+    """The one-thread kernel on ``args = (cv, K, inputs, out)`` (:func:`_implicit_rows_py`'s), all the groups."""
+    return _compiled_rows()(*args, (0, (args[2][0].shape[0] + 3) // 4))
 
 
 def _run_parallel(threads, args) -> bool:
     """:func:`_run_rows` on :func:`thread_count` threads (one if that is 1), numba's settings restored."""
     want = thread_count(threads)  # (asking numba starts its threading layer)
     if want <= 1:
-        return _compiled_rows()(*args)
+        return _one_thread(args)
     import numba
 
     have = numba.get_num_threads()
-    # chunks of 64 groups handed out as threads free up (a busy core gets fewer), not halves
-    chunk = numba.set_parallel_chunksize(PARALLEL_CHUNK)
+    # chunks of PARALLEL_CHUNK groups handed out one by one as threads free up (a busy core gets
+    # fewer), not in halves
+    chunk = numba.set_parallel_chunksize(1)
     if want != have:
         numba.set_num_threads(want)
     try:
-        return _compiled_parallel_rows()(*args)
+        return _compiled_parallel_rows()(*args, PARALLEL_CHUNK)
     finally:
         numba.set_parallel_chunksize(chunk)
         if want != have:
@@ -1012,6 +1027,10 @@ def _run_parallel(threads, args) -> bool:
 
 
 _LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t), (1, 7) table) of the last _shared_period
+#: Steps per table of shared periods (:meth:`ImplicitFixedTimeExpert._period_at_step`); the last four
+#: tables are kept, as ``(reference, dt, first step, table)``.
+PERIOD_BLOCK = 64
+_PERIOD_BLOCKS: list = []
 _NO_GAINS = np.zeros(12)
 _FRESH_ROW = np.zeros((1, 1))  # the memory of rows that all start afresh
 
@@ -1236,11 +1255,41 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         dt = self.dt
         if self.snap_time:
             k = float(np.rint(t / dt))
-            t = k * dt if abs(t / dt - k) < 0.1 else t
+            if abs(t / dt - k) < 0.1:
+                row = self._period_at_step(int(k))
+                if row is not None:
+                    return row
+                t = k * dt
         x = self.reference.state(np.array([[t, t + dt]]))[0]
         x2r, x4r = float(x[0, 1]), float(x[0, 3])
         R1, R2, R3, R4 = (float(x[1, j] - x[0, j]) for j in range(4))
         return np.array([[t, x2r, x4r, R2, R4, R1 - x2r * dt, R3 - x4r * x2r * dt]])
+
+    def _period_at_step(self, k: int) -> np.ndarray | None:
+        """The ``(1, 7)`` period table at the snapped time ``k dt``, from a table of
+        :data:`PERIOD_BLOCK` steps from ``k`` evaluated at once (kept for the next steps; one
+        evaluation of the reference on a tiny array costs about as much as on a block of them), or
+        ``None`` where the block cannot be had (a reference that raises or is not finite somewhere in
+        it: then the step is evaluated alone, as before). The same operations, element by element, as
+        for one time: the same bits."""
+        dt = self.dt
+        for ref, step, k0, table in _PERIOD_BLOCKS:
+            if ref is self.reference and step == dt and k0 <= k < k0 + table.shape[0]:
+                return table[k - k0:k - k0 + 1]
+        T = np.arange(k, k + PERIOD_BLOCK, dtype=np.float64) * dt  # (each k dt exactly as a float's)
+        try:
+            with np.errstate(all="ignore"):
+                x = np.asarray(self.reference.state(np.stack([T, T + dt], axis=-1)), dtype=np.float64)
+        except Exception:  # (beyond a reference's table, say: the step alone decides)
+            return None
+        if x.shape != (PERIOD_BLOCK, 2, 4) or not np.isfinite(x).all():
+            return None
+        x2r, x4r = x[:, 0, 1], x[:, 0, 3]
+        R = x[:, 1] - x[:, 0]
+        table = np.stack([T, x2r, x4r, R[:, 1], R[:, 3], R[:, 0] - x2r * dt, R[:, 2] - x4r * x2r * dt], axis=1)
+        table.flags.writeable = False
+        _PERIOD_BLOCKS[:] = [(self.reference, dt, k, table)] + _PERIOD_BLOCKS[:3]
+        return table[:1]
 
     def _run(self, obs, state, episode_start):
         """``(u, new state, action, nan)`` of a batch ``obs (N, >= 9)``: one compiled call (numba,
@@ -1256,7 +1305,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
                 mem = np.ascontiguousarray(self._checked_state(state, n))
                 start = np.zeros(n, dtype=bool) if episode_start is None else np.broadcast_to(episode_start, (n,)).astype(bool)
             u, action, new = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, width))  # the policy's own memory width
-            nan = _run_rows(self.threads, (self._constant_vector, K, obs, P, mem, start, u, new, action))
+            nan = _run_rows(self.threads, (self._constant_vector, K, (obs, P, mem, start), (u, new, action)))
             return u, (new if self.estimate else None), action, nan
         new = np.empty((n, 9))  # all nine memory slots; the policy's own width is returned
         mem = self._memory(state, episode_start, n) if self.estimate else np.zeros((n, 1))

@@ -17,7 +17,7 @@ from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
 from baselines.fixed_time import FixedTimeConstants, Observation, fixed_time_law, observation_record
 from baselines.implicit import ImplicitConstants
 from chained_env.jit import AVAILABLE
-from chained_env.references import PaperReference
+from chained_env.references import BoundedSpeedReference, GeneratedReference, PaperReference
 from tests.expert_trajectories import same_bits
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +110,7 @@ import json, sys
 import numpy as np
 from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
 from baselines import fixed_time, implicit
-from chained_env.references import PaperReference
+from chained_env.references import BoundedSpeedReference, GeneratedReference, PaperReference
 
 rng = np.random.default_rng(0)
 obs = rng.standard_normal((8, 9)); obs[:, 4] += 3.0; obs[:, 8] = [0, 1, 2, 3, 4, 5, 6, 7]
@@ -322,3 +322,40 @@ def test_implicit_compiled_batches_of_any_size_equal_numpy(kw):
             for i in range(n):
                 ui, mi = pols[0].control(obs[i:i + 1], state[i:i + 1], start[i:i + 1])
                 assert same_bits(ui, u0[i:i + 1]) and same_bits(mi, m0[i:i + 1]), (n, i)
+
+
+def _u1_test(t):
+    return 2.0 + np.sin(t)
+
+
+def _u2_test(t):
+    return np.cos(0.5 * t)
+
+
+@pytest.mark.parametrize("ref", [PaperReference(), BoundedSpeedReference(slope=0.7),
+                                 GeneratedReference(_u1_test, _u2_test, (0.0, 2.0, 0.0, 0.0), t_max=3.0)],
+                         ids=["paper", "bounded", "generated"])
+def test_implicit_shared_period_table_equals_the_rows_path_bitwise(ref):
+    """In lockstep (one time for all rows, the scalar env too) the period comes from a table of
+    PERIOD_BLOCK steps evaluated at once: at every step it equals, bit for bit, the period each row
+    computes for itself; near the end of a generated reference's table, where a block would run past
+    it, the step is evaluated alone (the same bits), and past the end the reference still raises."""
+    from baselines import implicit as imp
+
+    pol = ImplicitFixedTimeExpert(dt=1e-2, reference=ref)
+    steps = [0, 1, 2, imp.PERIOD_BLOCK - 1, imp.PERIOD_BLOCK, imp.PERIOD_BLOCK + 1, 150, 251, 252, 295, 299]
+    obs = np.zeros((len(steps), 9), dtype=np.float32)
+    obs[:, 4] = 2.0
+    obs[:, 8] = np.array(steps) * 1e-2  # float32 times, snapped to k dt
+    rows = pol._periods(obs)  # the rows' own path (their times differ)
+    assert rows.shape == (len(steps), 7)
+    imp._PERIOD_BLOCKS.clear()
+    imp._LAST_PERIOD[0] = None
+    for i, k in enumerate(steps):
+        shared = pol._periods(np.repeat(obs[i:i + 1], 3, axis=0))
+        assert shared.shape == (1, 7) and same_bits(shared[0], rows[i]), k
+    assert imp._PERIOD_BLOCKS and imp._PERIOD_BLOCKS[0][0] is ref
+    if isinstance(ref, GeneratedReference):
+        assert pol._period_at_step(290) is None  # the block would pass t_max = 3 s
+        with pytest.raises(ValueError):
+            pol._periods(np.full((2, 9), 3.5, dtype=np.float32))
