@@ -1287,7 +1287,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         x2r, x4r = x[:, 0, 1], x[:, 0, 3]
         R = x[:, 1] - x[:, 0]
         table = np.stack([T, x2r, x4r, R[:, 1], R[:, 3], R[:, 0] - x2r * dt, R[:, 2] - x4r * x2r * dt], axis=1)
-        table.flags.writeable = False
+        # (left writeable, as every period table is: a read-only one is another type to numba, and
+        # the law would be compiled a second time for it)
         _PERIOD_BLOCKS[:] = [(self.reference, dt, k, table)] + _PERIOD_BLOCKS[:3]
         return table[:1]
 

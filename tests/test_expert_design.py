@@ -354,6 +354,7 @@ def test_implicit_shared_period_table_equals_the_rows_path_bitwise(ref):
     for i, k in enumerate(steps):
         shared = pol._periods(np.repeat(obs[i:i + 1], 3, axis=0))
         assert shared.shape == (1, 7) and same_bits(shared[0], rows[i]), k
+        assert shared.flags.writeable  # (a read-only table would be another type for the compiled law)
     assert imp._PERIOD_BLOCKS and imp._PERIOD_BLOCKS[0][0] is ref
     if isinstance(ref, GeneratedReference):
         assert pol._period_at_step(290) is None  # the block would pass t_max = 3 s
