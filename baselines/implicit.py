@@ -105,7 +105,7 @@ SURFACE_ITERS = 6
 # -- records ---------------------------------------------------------------------------------------------
 # The law below is written once, on these records, with operations that mean the same on float64
 # arrays (the numpy executor: one entry per env, a column pass per operation), on floats, and on
-# four lanes of floats (the compiled executor: one loop over the envs, four rows per pass, calling the
+# eight lanes of floats (the compiled executor: one loop over the envs, eight rows per pass, calling the
 # same functions on :mod:`chained_env.lanes` values). Everything the compiled entry points call is
 # in this package or the JIT toolkit (chained_env.jit, chained_env.lanes), which is what their
 # on-disk cache is keyed on (:func:`chained_env.jit.sources_stamp`). The numpy executor makes its
@@ -255,10 +255,10 @@ if AVAILABLE:
     from chained_env import lanes as _L
 
     def _on_lanes(*ts):
-        """Whether a compiled call runs on four rows at once (:mod:`chained_env.lanes`), not on floats."""
-        return any(isinstance(t, (_L.F64x4, _L.Mask4)) for t in ts)
+        """Whether a compiled call runs on eight rows at once (:mod:`chained_env.lanes`), not on floats."""
+        return any(isinstance(t, (_L.F64x8, _L.Mask8)) for t in ts)
 
-    # each primitive: its meaning on one float, and on four lanes
+    # each primitive: its meaning on one float, and on eight lanes
     overload(_select)(lambda cond, a, b: (lambda cond, a, b: _L.select(cond, a, b)) if _on_lanes(cond, a, b)
                       else (lambda cond, a, b: a if cond else b))
     overload(_clip)(lambda x, lo, hi: (lambda x, lo, hi: np.minimum(np.maximum(x, lo), hi)))
@@ -304,7 +304,7 @@ if AVAILABLE:
     @jitable(inline=True)
     def _cbrt_from(x, parts):
         """glibc's cbrt from :func:`_cbrt_split`'s parts: the polynomial start, one Halley step, the
-        exact scalings (a float, or four lanes at once)."""
+        exact scalings (a float, or eight lanes at once)."""
         xm, f, scale, special = parts
         u = _cbrt_poly(xm)
         t2 = u * u * u
@@ -812,8 +812,9 @@ def _implicit_law(c, K, o, p, m):
 
 @jitable(inline=True)
 def _gather(a, rows, k):
-    """Column ``k`` of four rows of ``a`` as lanes (compiled only)."""
-    return _pack(a[rows[0], k], a[rows[1], k], a[rows[2], k], a[rows[3], k])
+    """Column ``k`` of the eight rows ``rows`` of ``a`` as lanes (compiled only)."""
+    return _pack(a[rows[0], k], a[rows[1], k], a[rows[2], k], a[rows[3], k], a[rows[4], k], a[rows[5], k],
+                 a[rows[6], k], a[rows[7], k])
 
 
 @jitable(inline=True)
@@ -848,13 +849,15 @@ def _store(out, i, k, values):
 
 @jitable(inline=True)
 def _law_block(c, K, obs, P, mem, start, out, i):
-    """Rows ``i`` to ``i + 3`` of :func:`_implicit_rows_py` (fewer at the end of the batch)."""
+    """Rows ``i`` to ``i + 7`` of :func:`_implicit_rows_py` (fewer at the end of the batch)."""
     n = obs.shape[0]
     w = mem.shape[1] - 1
-    j = (i, min(i + 1, n - 1), min(i + 2, n - 1), min(i + 3, n - 1))
-    fresh = _pack_mask(start[j[0]], start[j[1]], start[j[2]], start[j[3]])
+    j = (i, min(i + 1, n - 1), min(i + 2, n - 1), min(i + 3, n - 1), min(i + 4, n - 1), min(i + 5, n - 1),
+         min(i + 6, n - 1), min(i + 7, n - 1))
+    fresh = _pack_mask(start[j[0]], start[j[1]], start[j[2]], start[j[3]], start[j[4]], start[j[5]], start[j[6]],
+                       start[j[7]])
     sm, sp = mem.shape[0] > 1, P.shape[0] > 1  # False: one row shared by all
-    r = (j[0] * sm, j[1] * sm, j[2] * sm, j[3] * sm)
+    r = (j[0] * sm, j[1] * sm, j[2] * sm, j[3] * sm, j[4] * sm, j[5] * sm, j[6] * sm, j[7] * sm)
     m = (_select(fresh, 0.0, _gather(mem, r, 0)), _select(fresh, 0.0, _gather(mem, r, min(1, w))),
          _select(fresh, 0.0, _gather(mem, r, min(2, w))), _select(fresh, 0.0, _gather(mem, r, min(3, w))),
          _select(fresh, 0.0, _gather(mem, r, min(4, w))), _select(fresh, 0.0, _gather(mem, r, min(5, w))),
@@ -863,17 +866,21 @@ def _law_block(c, K, obs, P, mem, start, out, i):
     o = Observation(_gather(obs, j, 0), _gather(obs, j, 1), _gather(obs, j, 2), _gather(obs, j, 3),
                     _gather(obs, j, 4), _gather(obs, j, 5), _gather(obs, j, 6), _gather(obs, j, 7),
                     _gather(obs, j, 8))
-    q = (j[0] * sp, j[1] * sp, j[2] * sp, j[3] * sp)
+    q = (j[0] * sp, j[1] * sp, j[2] * sp, j[3] * sp, j[4] * sp, j[5] * sp, j[6] * sp, j[7] * sp)
     p = Period(_gather(P, q, 0), _gather(P, q, 1), _gather(P, q, 2), _gather(P, q, 3), _gather(P, q, 4),
                _gather(P, q, 5), _gather(P, q, 6))
     u1, u2, new = _implicit_law(c, K, o, p, m)
     a1, a2 = _clip(u1 / c.u1max, -1.0, 1.0), _clip(u2 / c.u2max, -1.0, 1.0)
     values = (u1, u2, a1, a2, new)
-    if i + 4 <= n:  # (constant lane numbers: four extracts, no loop)
+    if i + GROUP <= n:  # (constant lane numbers: the extracts without a loop)
         _store(out, i, 0, values)
         _store(out, i, 1, values)
         _store(out, i, 2, values)
         _store(out, i, 3, values)
+        _store(out, i, 4, values)
+        _store(out, i, 5, values)
+        _store(out, i, 6, values)
+        _store(out, i, 7, values)
     else:
         for k in range(n - i):
             _store(out, i, k, values)
@@ -881,47 +888,51 @@ def _law_block(c, K, obs, P, mem, start, out, i):
 
 
 def _implicit_rows_py(cv, K, inputs, out, groups):
-    """The batched law, compiled whole: for the groups of four rows ``groups[0] <= b < groups[1]``
-    (rows ``4 b`` to ``4 b + 3``, fewer at the end) of ``inputs = (obs, P, mem, start)``, ``obs
+    """The batched law, compiled whole: for the groups of eight rows ``groups[0] <= b < groups[1]``
+    (rows ``8 b`` to ``8 b + 7``, fewer at the end) of ``inputs = (obs, P, mem, start)``, ``obs
     (N, >= 9)`` float32 or float64, :func:`_implicit_law` on every row ``i`` with the constants
     ``cv`` (:func:`_constants_from`), the period ``P[i]`` and the memory ``mem[i]`` (either may be
     one row shared by all), reset where ``start[i]``; writes, in ``out = (u_out, mem_out, act)``,
     ``u_out[i]``, the first ``mem_out.shape[1]`` of the nine memory slots to ``mem_out[i]`` and the
     action ``act[i] = clip(u / u_max, -1, 1)``; returns whether any action is NaN.
 
-    Four rows at a time (:func:`_law_block`): the law runs on :mod:`chained_env.lanes` values, each
-    operation on four rows in one SIMD instruction, and a solve's early exit waits for all four
-    (each row's result depends on its own iterates only, so the bits are those of one row at a
-    time). A last group of fewer than four repeats its last row in the spare lanes, which are not
-    written. The loop makes no calls: every piece of the law is inlined (``jitable(inline=True)``).
-    One row at a time (LLVM declines to vectorise the solves' loops) took about 2.5x as long at
-    N = 4096. The arrays never overlap (the outputs are fresh), so it is compiled ``noalias``; and
-    without reference counting (``_nrt=False``; nothing here allocates): with it, every group paid
-    an atomic increment and decrement of each output array, about 15% of the kernel."""
+    :data:`GROUP` = 8 rows at a time (:func:`_law_block`): the law runs on :mod:`chained_env.lanes`
+    values, each operation on eight rows at once (two AVX2 instructions, whose independent halves
+    fill each other's latency), and a solve's early exit waits for all eight (each row's result
+    depends on its own iterates only, so the bits are those of one row at a time). A last group of
+    fewer than eight repeats its last row in the spare lanes, which are not written. The loop makes
+    no calls: every piece of the law is inlined (``jitable(inline=True)``). One row at a time (LLVM
+    declines to vectorise the solves' loops) took about 3.5x as long at N = 4096 (1.43 ms a call),
+    four rows at a time about 15% longer than eight. The arrays never overlap (the outputs are
+    fresh), so it is compiled ``noalias``; and without reference counting (``_nrt=False``; nothing
+    here allocates): with it, every group paid an atomic increment and decrement of each output
+    array, about 15% of the kernel."""
     obs, P, mem, start = inputs
     c = _constants_from(cv)
     nan = False
     for b in range(groups[0], groups[1]):
-        nan |= _law_block(c, K, obs, P, mem, start, out, 4 * b)
+        nan |= _law_block(c, K, obs, P, mem, start, out, GROUP * b)
     return nan
 
 
 def _implicit_rows_parallel_py(cv, K, inputs, out, chunk):
-    """:func:`_implicit_rows_py` on all the groups of four rows of ``inputs``, in chunks of ``chunk``
+    """:func:`_implicit_rows_py` on all the groups of eight rows of ``inputs``, in chunks of ``chunk``
     groups shared between numba's threads (compiled ``parallel=True``; each chunk one call of the
     one-thread kernel, which pays no reference counting inside): bitwise the same outputs, rows
     being independent."""
-    n_groups = (inputs[0].shape[0] + 3) // 4
+    n_groups = (inputs[0].shape[0] + GROUP - 1) // GROUP
     nan = 0
     for k in prange((n_groups + chunk - 1) // chunk):
         nan += int(_ROWS(cv, K, inputs, out, (k * chunk, min(n_groups, (k + 1) * chunk))))
     return nan > 0
 
 
+#: Rows per pass of the compiled law (:data:`chained_env.lanes.WIDTH`).
+GROUP = 8
 #: Batches of at least this many observations may run on numba's threads (``threads``): a parallel
 #: launch costs a few microseconds, a row about 0.15 us.
 PARALLEL_MIN_ROWS = 1024
-PARALLEL_CHUNK = 64  # groups of four rows per chunk of the parallel loop
+PARALLEL_CHUNK = 32  # groups of eight rows per chunk of the parallel loop
 
 _ROWS = None
 _PARALLEL_ROWS = None
@@ -932,6 +943,8 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=lambda: _FORKED.__setitem__(0, True))
 if AVAILABLE:
     from chained_env.lanes import lane as _lane, pack as _pack, pack_mask as _pack_mask
+
+    assert GROUP == _L.WIDTH, (GROUP, _L.WIDTH)  # (_law_block and _gather spell the rows out)
 
 
 def _compiled_rows():
@@ -1002,7 +1015,7 @@ def _run_rows(threads, args) -> bool:
 
 def _one_thread(args) -> bool:
     """The one-thread kernel on ``args = (cv, K, inputs, out)`` (:func:`_implicit_rows_py`'s), all the groups."""
-    return _compiled_rows()(*args, (0, (args[2][0].shape[0] + 3) // 4))
+    return _compiled_rows()(*args, (0, (args[2][0].shape[0] + GROUP - 1) // GROUP))
 
 
 def _run_parallel(threads, args) -> bool:
@@ -1080,7 +1093,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         within ``0.1 dt`` (the env's clock is ``k dt``), recovering the float64 time for the
         reference.
     :param backend: ``"auto"`` (numba when installed), ``"numba"`` or ``"numpy"``: how the law
-        runs (compiled whole, four rows per SIMD pass, or as numpy passes); bitwise the same actions.
+        runs (compiled whole, eight rows per SIMD pass, or as numpy passes); bitwise the same actions.
     :param threads: numba threads for a batch of at least :data:`PARALLEL_MIN_ROWS` observations
         (numba backend; :func:`thread_count`): ``None`` (default) as many as numba uses
         (``numba.get_num_threads()``: ``NUMBA_NUM_THREADS`` or ``numba.set_num_threads``); an int >= 1,

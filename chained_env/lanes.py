@@ -1,21 +1,23 @@
-"""Four float64 lanes as one value in compiled code: kernels written for numpy arrays run four rows at once.
+"""Eight float64 lanes as one value in compiled code: kernels written for numpy arrays run eight rows at once.
 
 A kernel written on "arrays or floats" (the style of :mod:`chained_env.model` and the experts: ``+ - * /``,
 comparisons, ``& |`` on masks, ``np.abs``/``np.sign``/``np.minimum``/``np.maximum``/``np.isfinite`` and
-two-way selects) has a third meaning here: called in compiled code with :data:`f64x4` values, every
-operation acts on four rows at once, as one LLVM ``<4 x double>`` operation (AVX2 on x86-64). Each lane
-gets the same IEEE operations in the same order as a float would, so the four results are bitwise the
-scalar (and numpy) ones; a kernel's early exits (``if all rows are done``) become "if all four lanes are
-done" (:func:`all_lanes`), which leaves each row's result unchanged when its finished iterates are
-frozen by a select, as the experts' solves do.
+two-way selects) has a third meaning here: called in compiled code with :data:`f64x8` values, every
+operation acts on eight rows at once, as one LLVM ``<8 x double>`` operation (two AVX2 instructions on
+x86-64, one with AVX-512). Each lane gets the same IEEE operations in the same order as a float would,
+so the eight results are bitwise the scalar (and numpy) ones; a kernel's early exits (``if all rows are
+done``) become "if all eight lanes are done" (:func:`all_lanes`), which leaves each row's result
+unchanged when its finished iterates are frozen by a select, as the experts' solves do.
 
 Why: the implicit expert's Newton solves are a chain of dependent divisions and square roots per row,
 with data-dependent exits, which LLVM's loop vectoriser declines; written once on arrays and run here on
-lanes, the compiled law does four rows per pass (about 2.5x less time per row at ``N = 4096``, measured
-on this project's 2-core machine; see docs/speed.md).
+lanes, the compiled law does eight rows per pass. Eight, not four: a chain of dependent operations
+waits on each one's latency, and two independent AVX2 halves per operation fill those waits (about
+15% less time than four lanes on this project's 2-core machine at ``N = 4096``; sixteen were slower,
+see docs/speed.md).
 
-Scalars mix with lanes (broadcast to all four); a float or int unifies with :data:`f64x4` (and a
-boolean with :data:`mask4`), so ``a if flag else b`` with one lane value and one float compiles.
+Scalars mix with lanes (broadcast to all eight); a float or int unifies with :data:`f64x8` (and a
+boolean with :data:`mask8`), so ``a if flag else b`` with one lane value and one float compiles.
 Only for compiled code: importing this module needs numba, and its types mean nothing to numpy.
 """
 
@@ -30,11 +32,11 @@ from numba.core.imputils import lower_cast
 from numba.extending import intrinsic, models, overload, register_model
 
 __all__ = [
-    "WIDTH", "F64x4", "Mask4", "all_lanes", "any_lane", "cbrt_split", "f64x4", "falses_like", "lane", "mask4",
+    "WIDTH", "F64x8", "Mask8", "all_lanes", "any_lane", "cbrt_split", "f64x8", "falses_like", "lane", "mask8",
     "pack", "pack_mask", "select", "zeros_like",
 ]
 
-WIDTH = 4
+WIDTH = 8  # lanes per value
 
 _F64 = ir.DoubleType()
 _VT = ir.VectorType(_F64, WIDTH)
@@ -42,11 +44,11 @@ _MT = ir.VectorType(ir.IntType(1), WIDTH)
 _I32 = ir.IntType(32)
 
 
-class F64x4(types.Type):
-    """Four float64 lanes (LLVM ``<4 x double>``)."""
+class F64x8(types.Type):
+    """Eight float64 lanes (LLVM ``<8 x double>``)."""
 
     def __init__(self):
-        super().__init__(name="F64x4")
+        super().__init__(name="F64x8")
 
     def unify(self, typingctx, other):
         if isinstance(other, (types.Float, types.Integer)) and not isinstance(other, types.Boolean):
@@ -54,38 +56,38 @@ class F64x4(types.Type):
         return None
 
 
-class Mask4(types.Type):
-    """Four booleans, one per lane (LLVM ``<4 x i1>``): what comparing :data:`f64x4` values gives."""
+class Mask8(types.Type):
+    """Eight booleans, one per lane (LLVM ``<8 x i1>``): what comparing :data:`f64x8` values gives."""
 
     def __init__(self):
-        super().__init__(name="Mask4")
+        super().__init__(name="Mask8")
 
     def unify(self, typingctx, other):
         return self if isinstance(other, types.Boolean) else None
 
 
-f64x4 = F64x4()
-mask4 = Mask4()
+f64x8 = F64x8()
+mask8 = Mask8()
 
 
-@register_model(F64x4)
+@register_model(F64x8)
 class _LanesModel(models.PrimitiveModel):
     def __init__(self, dmm, fe_type):
         super().__init__(dmm, fe_type, _VT)
 
 
-@register_model(Mask4)
+@register_model(Mask8)
 class _MaskModel(models.PrimitiveModel):
     def __init__(self, dmm, fe_type):
         super().__init__(dmm, fe_type, _MT)
 
 
 def _is_lanes(t) -> bool:
-    return isinstance(t, F64x4)
+    return isinstance(t, F64x8)
 
 
 def _is_mask(t) -> bool:
-    return isinstance(t, Mask4)
+    return isinstance(t, Mask8)
 
 
 def _is_number(t) -> bool:
@@ -105,12 +107,12 @@ def _broadcast(builder, val, vtype):
 
 
 def _lanes_of(builder, val, ty):
-    """``val`` (lanes, or a scalar number broadcast to them) as ``<4 x double>``."""
+    """``val`` (lanes, or a scalar number broadcast to them) as ``<8 x double>``."""
     return val if _is_lanes(ty) else _broadcast(builder, _to_f64(builder, val, ty), _VT)
 
 
 def _mask_of(builder, val):
-    """``val`` (a mask, or a boolean broadcast to it) as ``<4 x i1>``."""
+    """``val`` (a mask, or a boolean broadcast to it) as ``<8 x i1>``."""
     if val.type == _MT:
         return val
     if val.type != ir.IntType(1):
@@ -118,13 +120,13 @@ def _mask_of(builder, val):
     return _broadcast(builder, val, _MT)
 
 
-@lower_cast(types.Float, F64x4)
-@lower_cast(types.Integer, F64x4)
+@lower_cast(types.Float, F64x8)
+@lower_cast(types.Integer, F64x8)
 def _cast_number(context, builder, fromty, toty, val):
     return _lanes_of(builder, val, fromty)
 
 
-@lower_cast(types.Boolean, Mask4)
+@lower_cast(types.Boolean, Mask8)
 def _cast_bool(context, builder, fromty, toty, val):
     return _mask_of(builder, val)
 
@@ -170,11 +172,11 @@ def _unary(fn, op, accepts=_is_lanes):
 
 # -- arithmetic and comparisons (IEEE, no fast-math: each lane as the float operation) ----------------------
 for _fn, _name in ((operator.add, "fadd"), (operator.sub, "fsub"), (operator.mul, "fmul"), (operator.truediv, "fdiv")):
-    _register(_fn, _binary(lambda b, x, y, _n=_name: getattr(b, _n)(x, y), f64x4), _lanes_operands)
+    _register(_fn, _binary(lambda b, x, y, _n=_name: getattr(b, _n)(x, y), f64x8), _lanes_operands)
 
 # numba's float comparisons are the ordered ones (false with a NaN operand), as here
 for _fn, _cmp in ((operator.lt, "<"), (operator.le, "<="), (operator.gt, ">"), (operator.ge, ">="), (operator.eq, "==")):
-    _register(_fn, _binary(lambda b, x, y, _c=_cmp: b.fcmp_ordered(_c, x, y), mask4), _lanes_operands)
+    _register(_fn, _binary(lambda b, x, y, _c=_cmp: b.fcmp_ordered(_c, x, y), mask8), _lanes_operands)
 
 
 def _mask_binary(name):
@@ -183,7 +185,7 @@ def _mask_binary(name):
         def codegen(context, builder, sig, args):
             return getattr(builder, name)(_mask_of(builder, args[0]), _mask_of(builder, args[1]))
 
-        return mask4(a, b), codegen
+        return mask8(a, b), codegen
 
     return op
 
@@ -194,12 +196,12 @@ _register(operator.or_, _mask_binary("or_"), _mask_operands)
 
 @intrinsic
 def _neg(typingctx, a):
-    return f64x4(a), lambda context, builder, sig, args: builder.fneg(args[0])
+    return f64x8(a), lambda context, builder, sig, args: builder.fneg(args[0])
 
 
 @intrinsic
 def _invert(typingctx, m):
-    return mask4(m), lambda context, builder, sig, args: builder.not_(args[0])
+    return mask8(m), lambda context, builder, sig, args: builder.not_(args[0])
 
 
 _unary(operator.neg, _neg)
@@ -213,7 +215,7 @@ def _llvm_unary(name):
             fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VT, [_VT]), f"{name}.v{WIDTH}f64")
             return builder.call(fn, args)
 
-        return f64x4(a), codegen
+        return f64x8(a), codegen
 
     return op
 
@@ -231,7 +233,7 @@ def _sign(builder, x):
 
 @intrinsic
 def _sign_op(typingctx, a):
-    return f64x4(a), lambda context, builder, sig, args: _sign(builder, args[0])
+    return f64x8(a), lambda context, builder, sig, args: _sign(builder, args[0])
 
 
 _unary(np.sign, _sign_op)
@@ -247,7 +249,7 @@ def _min_max(cmp):
         take_x = builder.or_(builder.fcmp_ordered(cmp, x, y), builder.fcmp_unordered("uno", x, x))
         return builder.select(take_x, x, y)
 
-    return _binary(emit, f64x4)
+    return _binary(emit, f64x8)
 
 
 _register(np.minimum, _min_max("<="), _lanes_operands)
@@ -260,7 +262,7 @@ def _isfinite(typingctx, a):
         d = builder.fsub(args[0], args[0])  # numba's test: x - x is not NaN
         return builder.fcmp_ordered("ord", d, d)
 
-    return mask4(a), codegen
+    return mask8(a), codegen
 
 
 _unary(np.isfinite, _isfinite)
@@ -278,7 +280,7 @@ def select(typingctx, cond, a, b):
         return builder.select(_mask_of(builder, args[0]), _lanes_of(builder, args[1], sig.args[1]),
                               _lanes_of(builder, args[2], sig.args[2]))
 
-    return f64x4(cond, a, b), codegen
+    return f64x8(cond, a, b), codegen
 
 
 def _reduce(name):
@@ -303,19 +305,19 @@ all_lanes = _reduce("llvm.vector.reduce.and")
 @intrinsic
 def zeros_like(typingctx, like):
     """``0.0`` in every lane."""
-    return f64x4(like), lambda context, builder, sig, args: ir.Constant(_VT, [0.0] * WIDTH)
+    return f64x8(like), lambda context, builder, sig, args: ir.Constant(_VT, [0.0] * WIDTH)
 
 
 @intrinsic
 def falses_like(typingctx, like):
     """``False`` in every lane."""
-    return mask4(like), lambda context, builder, sig, args: ir.Constant(_MT, [0] * WIDTH)
+    return mask8(like), lambda context, builder, sig, args: ir.Constant(_MT, [0] * WIDTH)
 
 
 @intrinsic
-def pack(typingctx, a, b, c, d):
-    """Four numbers (float32 widened exactly) as lanes 0-3."""
-    if not all(_is_number(t) for t in (a, b, c, d)):
+def pack(typingctx, a, b, c, d, e, f, g, h):
+    """Eight numbers (float32 widened exactly) as lanes 0-7."""
+    if not all(_is_number(t) for t in (a, b, c, d, e, f, g, h)):
         return None
 
     def codegen(context, builder, sig, args):
@@ -324,13 +326,13 @@ def pack(typingctx, a, b, c, d):
             v = builder.insert_element(v, _to_f64(builder, x, t), ir.Constant(_I32, k))
         return v
 
-    return f64x4(a, b, c, d), codegen
+    return f64x8(a, b, c, d, e, f, g, h), codegen
 
 
 @intrinsic
-def pack_mask(typingctx, a, b, c, d):
-    """Four booleans as a mask."""
-    if not all(isinstance(t, types.Boolean) for t in (a, b, c, d)):
+def pack_mask(typingctx, a, b, c, d, e, f, g, h):
+    """Eight booleans as a mask."""
+    if not all(isinstance(t, types.Boolean) for t in (a, b, c, d, e, f, g, h)):
         return None
 
     def codegen(context, builder, sig, args):
@@ -341,12 +343,12 @@ def pack_mask(typingctx, a, b, c, d):
             v = builder.insert_element(v, x, ir.Constant(_I32, k))
         return v
 
-    return mask4(a, b, c, d), codegen
+    return mask8(a, b, c, d, e, f, g, h), codegen
 
 
 @intrinsic
 def lane(typingctx, v, k):
-    """Lane ``k`` (0-3) of ``v``, a float64."""
+    """Lane ``k`` (0-7) of ``v``, a float64."""
     if not (_is_lanes(v) and isinstance(k, types.Integer)):
         return None
 
@@ -359,7 +361,7 @@ def lane(typingctx, v, k):
 
 @intrinsic
 def cbrt_split(typingctx, x):
-    """The integer part of glibc's ``cbrt`` (sysdeps/ieee754/dbl-64/s_cbrt.c) on four lanes:
+    """The integer part of glibc's ``cbrt`` (sysdeps/ieee754/dbl-64/s_cbrt.c) on eight lanes:
     ``(xm, f, scale, special)`` with ``|x| = xm 2^xe`` (``frexp``: ``xm`` in [0.5, 1), subnormals
     normalised), ``xe = 3 q + rem`` (C's truncating division), ``f = 2^(rem/3)`` as glibc's constants,
     ``scale = 2^q`` exactly, and ``special`` the lanes where ``cbrt(x) = x + x`` (zeros, inf, NaN).
@@ -396,4 +398,4 @@ def cbrt_split(typingctx, x):
         scale = builder.bitcast(builder.shl(builder.add(builder.sext(q, v64), i(1023)), i(52)), _VT)
         return context.make_tuple(builder, sig.return_type, [xm, factor, scale, special])
 
-    return types.Tuple([f64x4, f64x4, f64x4, mask4])(x), codegen
+    return types.Tuple([f64x8, f64x8, f64x8, mask8])(x), codegen

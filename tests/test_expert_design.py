@@ -178,21 +178,21 @@ def test_cube_root_is_glibcs_on_both_executors():
             out[i] = imp._cbrt(x[i])
 
     @numba.njit(error_model="numpy")
-    def four_rows(x, out):  # the compiled law's executor: four rows per value
-        for i in range(0, x.shape[0], 4):
-            y = imp._cbrt(lanes.pack(x[i], x[i + 1], x[i + 2], x[i + 3]))
-            for k in range(4):
+    def eight_rows(x, out):  # the compiled law's executor: eight rows per value
+        for i in range(0, x.shape[0], 8):
+            y = imp._cbrt(lanes.pack(x[i], x[i + 1], x[i + 2], x[i + 3], x[i + 4], x[i + 5], x[i + 6], x[i + 7]))
+            for k in range(8):
                 out[i + k] = lanes.lane(y, k)
 
     rng = np.random.default_rng(2)
     with np.errstate(over="ignore"):
         x = rng.standard_normal(200_000) * 10.0 ** rng.uniform(-320, 308, 200_000)
     x[:8] = (0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324, -2.2e-308, 1.7e308)
-    out, out4 = np.empty_like(x), np.empty_like(x)
+    out, out8 = np.empty_like(x), np.empty_like(x)
     rows(x, out)
-    four_rows(x, out4)
+    eight_rows(x, out8)
     assert same_bits(out, imp._cbrt_glibc(x))
-    assert same_bits(out4, out)
+    assert same_bits(out8, out)
     if imp._NP_CBRT_IS_GLIBC:
         assert same_bits(out, np.cbrt(x))
 
@@ -201,7 +201,7 @@ def test_cube_root_is_glibcs_on_both_executors():
 def test_implicit_threads_give_the_same_bits():
     """A large batch runs on numba's threads by default (``threads=None``); ``threads=1`` and
     ``threads=2`` and the numpy columns give the same bits, memory included, for a batch whose size
-    is not a multiple of the groups of four rows."""
+    is not a multiple of the groups of eight rows."""
     import numba
 
     from baselines import implicit as imp
@@ -235,7 +235,7 @@ def test_implicit_threads_give_the_same_bits():
 @pytest.mark.parametrize("n, threads", [(5, None), (1031, 2), (1031, 1)])
 def test_implicit_compiled_law_reports_a_nan_action(n, threads, monkeypatch):
     """The compiled law itself says whether an action is NaN (``predict`` checks the actions only
-    then): a NaN observation in the last, partial group of four, on one thread or several, is
+    then): a NaN observation in the last, partial group of eight, on one thread or several, is
     reported with its row."""
     monkeypatch.delenv("CHAINED_ENV_THREADS", raising=False)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
@@ -305,13 +305,13 @@ def test_implicit_forked_child_runs_on_one_thread():
 @needs_numba
 @pytest.mark.parametrize("kw", [{}, {"observer": "kalman", "obs_noise": NOISE}, {"reference": None}])
 def test_implicit_compiled_batches_of_any_size_equal_numpy(kw):
-    """The compiled law runs four rows per pass; a batch whose size is not a multiple of four fills
+    """The compiled law runs eight rows per pass; a batch whose size is not a multiple of eight fills
     the last pass with copies of its last row: every size gives the numpy executor's bits, and a
     row's result does not depend on its neighbours (each row alone equals its batch row)."""
     kw = {"reference": REF, **kw}
     pols = [ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), backend=b, **kw) for b in ("numba", "numpy")]
     rng = np.random.default_rng(5)
-    for n in (1, 2, 3, 5, 6, 7, 9, 13):
+    for n in (1, 2, 3, 5, 7, 8, 9, 13, 15, 17):
         obs = _observations(rng, n, extreme=n == 13)
         state = rng.standard_normal((n, len(pols[0].memory_fields))) * 0.1
         state[:, 0] = rng.choice([0.0, 1.0, 2.0], n)

@@ -1,4 +1,4 @@
-"""chained_env.lanes: every operation on four lanes gives, lane by lane, the bits of the same
+"""chained_env.lanes: every operation on eight lanes gives, lane by lane, the bits of the same
 operation on one float in compiled code (NaN, infinities, signed zeros and subnormals included)."""
 
 from __future__ import annotations
@@ -51,13 +51,13 @@ def _kernels():
 
     @numba.extending.overload(_sel)
     def _sel_impl(c, a, b):
-        if isinstance(c, L.Mask4) or isinstance(a, L.F64x4) or isinstance(b, L.F64x4):
+        if isinstance(c, L.Mask8) or isinstance(a, L.F64x8) or isinstance(b, L.F64x8):
             return lambda c, a, b: L.select(c, a, b)
         return lambda c, a, b: a if c else b
 
     @numba.extending.overload(_f)
     def _f_impl(mask):
-        if isinstance(mask, L.Mask4):
+        if isinstance(mask, L.Mask8):
             return lambda mask: L.select(mask, 1.0, 0.0)
         return lambda mask: 1.0 if mask else 0.0
 
@@ -71,33 +71,33 @@ def _kernels():
                 out[j, i] = r[j]
 
     @numba.njit(error_model="numpy")
-    def four(x, y, out):
-        for i in range(0, x.shape[0], 4):
-            a = L.pack(x[i], x[i + 1], x[i + 2], x[i + 3])
-            b = L.pack(y[i], y[i + 1], y[i + 2], y[i + 3])
+    def eight(x, y, out):
+        for i in range(0, x.shape[0], 8):
+            a = L.pack(x[i], x[i + 1], x[i + 2], x[i + 3], x[i + 4], x[i + 5], x[i + 6], x[i + 7])
+            b = L.pack(y[i], y[i + 1], y[i + 2], y[i + 3], y[i + 4], y[i + 5], y[i + 6], y[i + 7])
             r = ops(a, b)
             for j in range(len(r)):
-                for k in range(4):
+                for k in range(8):
                     out[j, i + k] = L.lane(r[j], k)
 
     @numba.njit(error_model="numpy")
     def reductions(x):
-        out = np.empty((x.shape[0] // 4, 2), dtype=np.bool_)
-        for i in range(0, x.shape[0], 4):
-            m = L.pack(x[i], x[i + 1], x[i + 2], x[i + 3]) > 0.0
-            out[i // 4, 0], out[i // 4, 1] = L.any_lane(m), L.all_lanes(m)
+        out = np.empty((x.shape[0] // 8, 2), dtype=np.bool_)
+        for i in range(0, x.shape[0], 8):
+            m = L.pack(x[i], x[i + 1], x[i + 2], x[i + 3], x[i + 4], x[i + 5], x[i + 6], x[i + 7]) > 0.0
+            out[i // 8, 0], out[i // 8, 1] = L.any_lane(m), L.all_lanes(m)
         return out
 
-    return scalar, four, reductions
+    return scalar, eight, reductions
 
 
 def test_lane_operations_equal_float_operations_bitwise():
-    scalar, four, reductions = _kernels()
+    scalar, eight, reductions = _kernels()
     x, y = _operands()
     n_ops = 28
     s, v = np.empty((n_ops, x.size)), np.empty((n_ops, x.size))
     scalar(x, y, s)
-    four(x, y, v)
+    eight(x, y, v)
     for j in range(n_ops):
         assert same_bits(v[j], s[j]), j
     # the float meaning is numpy's (on the ops numpy has), so the lanes equal numpy too
@@ -109,7 +109,7 @@ def test_lane_operations_equal_float_operations_bitwise():
         for j, ref in ((12, np.minimum(x, y)), (13, np.maximum(x, y))):
             assert np.array_equal(s[j], ref, equal_nan=True), j
         assert same_bits(s[10], np.sqrt(x))
-    m = (x > 0.0).reshape(-1, 4)
+    m = (x > 0.0).reshape(-1, 8)
     assert np.array_equal(reductions(x), np.stack([m.any(1), m.all(1)], axis=1))
 
 
@@ -121,9 +121,9 @@ def test_scalars_unify_with_lanes_in_a_branch():
 
     @numba.njit(error_model="numpy")
     def f(flag, x):
-        v = L.pack(x, x + 1.0, x + 2.0, x + 3.0)
+        v = L.pack(x, x + 1.0, x + 2.0, x + 3.0, x + 4.0, x + 5.0, x + 6.0, x + 7.0)
         r = v if flag else 5.0
-        return L.lane(r, 0), L.lane(r, 3)
+        return L.lane(r, 0), L.lane(r, 7)
 
-    assert f(True, 1.0) == (1.0, 4.0)
+    assert f(True, 1.0) == (1.0, 8.0)
     assert f(False, 1.0) == (5.0, 5.0)
