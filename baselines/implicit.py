@@ -56,6 +56,7 @@ env, laid out as :data:`MEMORY_FIELDS`; ``None`` or ``episode_start[i]`` resets 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
@@ -905,8 +906,8 @@ def _implicit_rows_py(cv, K, inputs, out, groups):
     declines to vectorise the solves' loops) took about 3.5x as long at N = 4096 (1.43 ms a call),
     four rows at a time about 15% longer than eight. The arrays never overlap (the outputs are
     fresh), so it is compiled ``noalias``; and without reference counting (``_nrt=False``; nothing
-    here allocates): with it, every group paid an atomic increment and decrement of each output
-    array, about 15% of the kernel."""
+    here allocates): with it, every group paid twelve calls, two atomic increments and two
+    decrements of each output array, about 15% of the kernel."""
     obs, P, mem, start = inputs
     c = _constants_from(cv)
     nan = False
@@ -1039,11 +1040,12 @@ def _run_parallel(threads, args) -> bool:
             numba.set_num_threads(have)
 
 
-_LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t), (1, 7) table) of the last _shared_period
+_LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t, sign of t), (1, 7) table) of the last _shared_period
 #: Steps per table of shared periods (:meth:`ImplicitFixedTimeExpert._period_at_step`); the last four
 #: tables are kept, as ``(reference, dt, first step, table)``.
 PERIOD_BLOCK = 64
 _PERIOD_BLOCKS: list = []
+_PERIOD_FAILED: list = [None]  # (reference, dt, first step) of the last table that could not be had
 _NO_GAINS = np.zeros(12)
 _FRESH_ROW = np.zeros((1, 1))  # the memory of rows that all start afresh
 
@@ -1256,7 +1258,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         kept (callers must not write to it) for the next expert asking with the same reference object, ``dt``,
         ``snap_time`` and ``t``: in lockstep, the experts of a step (a policy, residual bases,
         safety nets) all ask for the same period."""
-        key = (self.reference, self.dt, self.snap_time, t)
+        key = (self.reference, self.dt, self.snap_time, t, math.copysign(1.0, t))  # (-0.0 == 0.0, but not its table)
         last = _LAST_PERIOD[0]
         if last is not None and last[0][0] is key[0] and last[0][1:] == key[1:]:
             return last[1]
@@ -1269,7 +1271,8 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         if self.snap_time:
             k = float(np.rint(t / dt))
             if abs(t / dt - k) < 0.1:
-                row = self._period_at_step(int(k))
+                # (k >= +0.0 only: a table's times are +0.0 upwards, the step alone keeps t = -0.0's sign)
+                row = self._period_at_step(int(k)) if 0.0 <= k < 2.0**52 and math.copysign(1.0, k) > 0 else None
                 if row is not None:
                     return row
                 t = k * dt
@@ -1279,30 +1282,47 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         return np.array([[t, x2r, x4r, R2, R4, R1 - x2r * dt, R3 - x4r * x2r * dt]])
 
     def _period_at_step(self, k: int) -> np.ndarray | None:
-        """The ``(1, 7)`` period table at the snapped time ``k dt``, from a table of
-        :data:`PERIOD_BLOCK` steps from ``k`` evaluated at once (kept for the next steps; one
+        """The ``(1, 7)`` period table at the snapped time ``k dt`` (``0 <= k < 2^52``), from a table
+        of :data:`PERIOD_BLOCK` steps from ``k`` evaluated at once (kept for the next steps; one
         evaluation of the reference on a tiny array costs about as much as on a block of them), or
-        ``None`` where the block cannot be had (a reference that raises or is not finite somewhere in
-        it: then the step is evaluated alone, as before). The same operations, element by element, as
-        for one time: the same bits."""
-        dt = self.dt
-        for ref, step, k0, table in _PERIOD_BLOCKS:
-            if ref is self.reference and step == dt and k0 <= k < k0 + table.shape[0]:
-                return table[k - k0:k - k0 + 1]
-        T = np.arange(k, k + PERIOD_BLOCK, dtype=np.float64) * dt  # (each k dt exactly as a float's)
-        try:
-            with np.errstate(all="ignore"):
-                x = np.asarray(self.reference.state(np.stack([T, T + dt], axis=-1)), dtype=np.float64)
-        except Exception:  # (beyond a reference's table, say: the step alone decides)
+        ``None`` where the step is to be evaluated alone, as before:
+
+        - the reference is not a frozen dataclass (its values could change between steps; the
+          built-in references are frozen);
+        - the block's evaluation raises, or meets a floating-point event that numpy's current
+          settings do not ignore (beyond a generated reference's table, say: the step alone then
+          raises or warns exactly as it did), or is not finite somewhere. A failed block is not
+          tried again for the next :data:`PERIOD_BLOCK` steps.
+
+        The same operations, element by element, as for one time: the same bits."""
+        ref, dt = self.reference, self.dt
+        if not (dataclasses.is_dataclass(ref) and type(ref).__dataclass_params__.frozen):
             return None
-        if x.shape != (PERIOD_BLOCK, 2, 4) or not np.isfinite(x).all():
+        for r, step, k0, table in _PERIOD_BLOCKS:
+            if r is ref and step == dt and k0 <= k < k0 + table.shape[0]:
+                return table[k - k0:k - k0 + 1]
+        failed = _PERIOD_FAILED[0]
+        if failed is not None and failed[0] is ref and failed[1] == dt and failed[2] <= k < failed[2] + PERIOD_BLOCK:
+            return None
+        T = np.arange(k, k + PERIOD_BLOCK, dtype=np.float64) * dt  # (each k dt exactly as a float's)
+        # every floating-point event the caller would see (warned, printed, raised) makes the block
+        # fail (numpy's error state is per thread; Python's warning filters are not, so they are left)
+        strict = {kind: ("ignore" if how == "ignore" else "raise") for kind, how in np.geterr().items()}
+        try:
+            with np.errstate(**strict):
+                x = np.asarray(ref.state(np.stack([T, T + dt], axis=-1)), dtype=np.float64)
+            ok = x.shape == (PERIOD_BLOCK, 2, 4) and bool(np.isfinite(x).all())
+        except Exception:
+            ok = False
+        if not ok:
+            _PERIOD_FAILED[0] = (ref, dt, k)
             return None
         x2r, x4r = x[:, 0, 1], x[:, 0, 3]
         R = x[:, 1] - x[:, 0]
         table = np.stack([T, x2r, x4r, R[:, 1], R[:, 3], R[:, 0] - x2r * dt, R[:, 2] - x4r * x2r * dt], axis=1)
         # (left writeable, as every period table is: a read-only one is another type to numba, and
         # the law would be compiled a second time for it)
-        _PERIOD_BLOCKS[:] = [(self.reference, dt, k, table)] + _PERIOD_BLOCKS[:3]
+        _PERIOD_BLOCKS[:] = [(ref, dt, k, table)] + _PERIOD_BLOCKS[:3]
         return table[:1]
 
     def _run(self, obs, state, episode_start):

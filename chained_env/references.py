@@ -39,7 +39,13 @@ __all__ = [
 
 
 class Reference:
-    """A reference trajectory ``x_ref(t)`` with its input ``u_ref(t)``; both batched over ``t``."""
+    """A reference trajectory ``x_ref(t)`` with its input ``u_ref(t)``; both batched over ``t``.
+
+    ``state`` and ``control`` are evaluated element by element (the value at one time does not
+    depend on the other times of the array): the env tabulates them once on its grid, and the
+    implicit expert evaluates a frozen-dataclass reference for a block of steps at once, as the
+    built-in ones are. A subclass should be a frozen dataclass too (its values fixed functions of
+    ``t``); one that is not is evaluated a step at a time."""
 
     def state(self, t) -> np.ndarray:
         """``x_ref(t)``, shape ``shape(t) + (4,)``."""

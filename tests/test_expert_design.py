@@ -4,10 +4,12 @@ and no function in baselines/ with more than 10 positional parameters."""
 from __future__ import annotations
 
 import ast
+import dataclasses
 import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
 from baselines.fixed_time import FixedTimeConstants, Observation, fixed_time_law, observation_record
 from baselines.implicit import ImplicitConstants
 from chained_env.jit import AVAILABLE
-from chained_env.references import BoundedSpeedReference, GeneratedReference, PaperReference
+from chained_env.references import BoundedSpeedReference, GeneratedReference, PaperReference, Reference
 from tests.expert_trajectories import same_bits
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,7 +112,7 @@ import json, sys
 import numpy as np
 from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
 from baselines import fixed_time, implicit
-from chained_env.references import BoundedSpeedReference, GeneratedReference, PaperReference
+from chained_env.references import BoundedSpeedReference, GeneratedReference, PaperReference, Reference
 
 rng = np.random.default_rng(0)
 obs = rng.standard_normal((8, 9)); obs[:, 4] += 3.0; obs[:, 8] = [0, 1, 2, 3, 4, 5, 6, 7]
@@ -198,15 +200,28 @@ def test_cube_root_is_glibcs_on_both_executors():
 
 
 @needs_numba
-def test_implicit_threads_give_the_same_bits():
+def test_implicit_threads_give_the_same_bits(monkeypatch):
     """A large batch runs on numba's threads by default (``threads=None``); ``threads=1`` and
     ``threads=2`` and the numpy columns give the same bits, memory included, for a batch whose size
-    is not a multiple of the groups of eight rows."""
+    is not a multiple of the groups of eight rows nor its groups of the chunks."""
     import numba
 
     from baselines import implicit as imp
 
-    n = imp.PARALLEL_MIN_ROWS + 27
+    monkeypatch.delenv("CHAINED_ENV_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    if imp.thread_count(2) == 1:
+        pytest.skip("numba has one thread here")
+    launches = []
+    real = imp._compiled_parallel_rows
+
+    def counted():
+        launches.append(1)
+        return real()
+
+    monkeypatch.setattr(imp, "_compiled_parallel_rows", counted)
+    n = imp.GROUP * imp.PARALLEL_CHUNK * 4 + imp.GROUP * 3 + 5  # 4 full chunks, a partial one, a partial group
+    assert n >= imp.PARALLEL_MIN_ROWS
     rng = np.random.default_rng(8)
     have, chunk = numba.get_num_threads(), numba.get_parallel_chunksize()
     for kw in ({}, {"observer": "kalman", "obs_noise": NOISE}, {"reference": None, "first_stage": "closed"}):
@@ -221,29 +236,35 @@ def test_implicit_threads_give_the_same_bits():
             (u0, m0), *rest = (pol.control(obs, state, start) for pol in pols)
         for u, m in rest:
             assert same_bits(u, u0) and same_bits(m, m0), kw
-    # numba's settings are restored, and (with two threads available) the parallel law did run
+    # numba's settings are restored, and the parallel law did run (twice per variant: None and 2)
     assert (numba.get_num_threads(), numba.get_parallel_chunksize()) == (have, chunk)
-    if imp.thread_count(2) > 1:
-        assert imp._PARALLEL_ROWS is not None and not imp._PARALLEL_BROKEN[0]
+    assert len(launches) == 6 and imp._PARALLEL_ROWS is not None and not imp._PARALLEL_BROKEN[0]
     with pytest.raises(ValueError, match="`threads` must be None or an int >= 1"):
         ImplicitFixedTimeExpert(threads=0)
     with pytest.raises(ValueError, match="`threads`"):
         ImplicitFixedTimeExpert(threads=1.5)
 
 
+_BIG = 1024 + 8 * 32 + 7  # PARALLEL_MIN_ROWS rows and more: several chunks, a partial group at the end
+
+
 @needs_numba
-@pytest.mark.parametrize("n, threads", [(5, None), (1031, 2), (1031, 1)])
-def test_implicit_compiled_law_reports_a_nan_action(n, threads, monkeypatch):
+@pytest.mark.parametrize("n, threads, row", [(5, None, 4), (_BIG, 2, _BIG - 1), (_BIG, 1, _BIG - 1), (_BIG, 2, 0),
+                                             (_BIG, 2, 8 * 32 * 2 + 3)])
+def test_implicit_compiled_law_reports_a_nan_action(n, threads, row, monkeypatch):
     """The compiled law itself says whether an action is NaN (``predict`` checks the actions only
-    then): a NaN observation in the last, partial group of eight, on one thread or several, is
-    reported with its row."""
+    then): a NaN observation in the last, partial group of eight, in the first row or in a middle
+    chunk, on one thread or several, is reported with its row."""
+    from baselines import implicit as imp
+
+    assert imp.GROUP * imp.PARALLEL_CHUNK == 8 * 32 and _BIG >= imp.PARALLEL_MIN_ROWS
     monkeypatch.delenv("CHAINED_ENV_THREADS", raising=False)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     pol = ImplicitFixedTimeExpert(dt=1e-2, u_max=(50.0, 2500.0), reference=REF, threads=threads)
     obs = _observations(np.random.default_rng(1), n).astype(np.float32)
     pol.predict(obs, None, np.ones(n, dtype=bool))  # finite: no error
-    obs[n - 1, 0] = np.nan
-    with pytest.raises(ValueError, match=rf"observation row\(s\) \[{n - 1}\]"):
+    obs[row, 0] = np.nan
+    with pytest.raises(ValueError, match=rf"observation row\(s\) \[{row}\]"):
         pol.predict(obs, None, np.ones(n, dtype=bool))
 
 
@@ -332,31 +353,133 @@ def _u2_test(t):
     return np.cos(0.5 * t)
 
 
+def _shared_and_rows(pol, steps, dt):
+    """The shared-time period at each step (alone, as a lockstep batch of 3 rows) and the rows' own
+    path for all the steps at once (their times differ)."""
+    obs = np.zeros((len(steps), 9), dtype=np.float32)
+    obs[:, 4] = 2.0
+    obs[:, 8] = np.array(steps, dtype=np.float64) * dt  # float32 times, snapped to k dt
+    rows = pol._periods(obs)
+    assert rows.shape == (len(steps), 7)
+    shared = [pol._periods(np.repeat(obs[i:i + 1], 3, axis=0)) for i in range(len(steps))]
+    return shared, rows
+
+
 @pytest.mark.parametrize("ref", [PaperReference(), BoundedSpeedReference(slope=0.7),
                                  GeneratedReference(_u1_test, _u2_test, (0.0, 2.0, 0.0, 0.0), t_max=3.0)],
                          ids=["paper", "bounded", "generated"])
 def test_implicit_shared_period_table_equals_the_rows_path_bitwise(ref):
     """In lockstep (one time for all rows, the scalar env too) the period comes from a table of
     PERIOD_BLOCK steps evaluated at once: at every step it equals, bit for bit, the period each row
-    computes for itself; near the end of a generated reference's table, where a block would run past
-    it, the step is evaluated alone (the same bits), and past the end the reference still raises."""
+    computes for itself, for two dt and two reference objects asked in turn; near the end of a
+    generated reference's table, where a block would run past it, the step is evaluated alone (the
+    same bits), and past the end the reference still raises."""
     from baselines import implicit as imp
 
-    pol = ImplicitFixedTimeExpert(dt=1e-2, reference=ref)
-    steps = [0, 1, 2, imp.PERIOD_BLOCK - 1, imp.PERIOD_BLOCK, imp.PERIOD_BLOCK + 1, 150, 251, 252, 295, 299]
-    obs = np.zeros((len(steps), 9), dtype=np.float32)
-    obs[:, 4] = 2.0
-    obs[:, 8] = np.array(steps) * 1e-2  # float32 times, snapped to k dt
-    rows = pol._periods(obs)  # the rows' own path (their times differ)
-    assert rows.shape == (len(steps), 7)
     imp._PERIOD_BLOCKS.clear()
     imp._LAST_PERIOD[0] = None
-    for i, k in enumerate(steps):
-        shared = pol._periods(np.repeat(obs[i:i + 1], 3, axis=0))
-        assert shared.shape == (1, 7) and same_bits(shared[0], rows[i]), k
-        assert shared.flags.writeable  # (a read-only table would be another type for the compiled law)
-    assert imp._PERIOD_BLOCKS and imp._PERIOD_BLOCKS[0][0] is ref
+    other = dataclasses.replace(ref)  # equal, but another object: its own tables
+    assert other is not ref
+    pols = [ImplicitFixedTimeExpert(dt=dt, reference=r) for dt in (1e-2, 2e-2) for r in (ref, other)]
+    steps = list(range(300 if not isinstance(ref, GeneratedReference) else 299))
+    results = [_shared_and_rows(pol, steps if pol.dt == 1e-2 else steps[:150], pol.dt) for pol in pols]
+    for pol, (shared, rows) in zip(pols, results):
+        for i, table in enumerate(shared):
+            assert table.shape == (1, 7) and same_bits(table[0], rows[i]), (pol.dt, i)
+            assert table.flags.writeable  # (a read-only table would be another type for the compiled law)
+    # the four (reference, dt) pairs asked in turn: each from its own table
+    for pol in pols:
+        for k in (0, 70, 140):
+            t = np.float32(k * pol.dt)
+            a = pol._periods(np.array([[0, 0, 0, 0, 2, 0, 0, 0, t]] * 2, dtype=np.float32))
+            b = pol._periods(np.array([[0, 0, 0, 0, 2, 0, 0, 0, t], [0, 0, 0, 0, 2, 0, 0, 0, 0.5]], dtype=np.float32))
+            assert same_bits(a[0], b[0]), (pol.dt, k)
+    assert any(r is ref for r, *_ in imp._PERIOD_BLOCKS)
     if isinstance(ref, GeneratedReference):
-        assert pol._period_at_step(290) is None  # the block would pass t_max = 3 s
+        imp._PERIOD_FAILED[0] = None
+        assert pols[0]._period_at_step(290) is None  # the block would pass t_max = 3 s
+        assert imp._PERIOD_FAILED[0][0] is ref and pols[0]._period_at_step(291) is None  # not tried again
         with pytest.raises(ValueError):
-            pol._periods(np.full((2, 9), 3.5, dtype=np.float32))
+            pols[0]._periods(np.full((2, 9), 3.5, dtype=np.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class _NanAfter(PaperReference):
+    """The paper's reference, NaN from ``t_nan`` on (a reference that stops somewhere)."""
+
+    t_nan: float = 1.0
+
+    def state(self, t):
+        x = super().state(t)
+        return np.where(np.asarray(t)[..., None] >= self.t_nan, np.nan, x)
+
+
+class _Mutable(Reference):
+    """A reference that is not a frozen dataclass: its values can change between steps."""
+
+    def __init__(self):
+        self.scale = 1.0
+
+    def state(self, t):
+        return PaperReference().state(t) * self.scale
+
+    def control(self, t):
+        return PaperReference().control(t) * self.scale
+
+
+@dataclasses.dataclass(frozen=True)
+class _Overflowing(PaperReference):
+    """Overflows (a finite result, a numpy warning) from ``t_warn`` on."""
+
+    t_warn: float = 0.5
+
+    def state(self, t):
+        x = super().state(t)
+        t = np.asarray(t, dtype=np.float64)
+        return x + 0.0 * np.minimum(np.exp(np.where(t >= self.t_warn, 800.0, 0.0)), 1.0)[..., None]
+
+
+def test_implicit_shared_period_edge_cases():
+    """Where a table cannot be had, or must not be used, the step is evaluated alone, as before:
+    t = -0.0 keeps its sign, a time that does not snap and ``snap_time=False`` use no table, a
+    reference that is not a frozen dataclass is evaluated every step, a block that is not finite
+    somewhere falls back for that block (and is not retried for PERIOD_BLOCK steps), and a numpy
+    warning the reference raises still reaches the caller."""
+    from baselines import implicit as imp
+
+    imp._PERIOD_BLOCKS.clear()
+    imp._LAST_PERIOD[0] = None
+
+    def shared(pol, t):
+        return pol._periods(np.array([[0, 0, 0, 0, 2, 0, 0, 0, t]] * 2, dtype=np.float32))[0]
+
+    def alone(pol, t):  # the one-step path, table or not
+        return pol._periods(np.array([[0, 0, 0, 0, 2, 0, 0, 0, t], [0, 0, 0, 0, 2, 0, 0, 0, 7.0]],
+                                     dtype=np.float32))[0]
+
+    pol = ImplicitFixedTimeExpert(dt=1e-2, reference=REF)
+    for t in (-0.0, 0.0, 0.004, 0.0123, 1.0):
+        assert same_bits(shared(pol, t), alone(pol, t)), t
+    assert np.signbit(shared(pol, -0.0)[0])
+    free = ImplicitFixedTimeExpert(dt=1e-2, reference=REF, snap_time=False)
+    assert same_bits(shared(free, 0.5), alone(free, 0.5))
+    assert pol._period_at_step(3) is not None
+    mutable = _Mutable()
+    mut = ImplicitFixedTimeExpert(dt=1e-2, reference=mutable)
+    assert mut._period_at_step(3) is None
+    before = shared(mut, np.float32(0.03)).copy()
+    mutable.scale = 2.0
+    assert shared(mut, np.float32(0.04))[1] == 2.0 * shared(pol, np.float32(0.04))[1] != before[1]
+    nan = ImplicitFixedTimeExpert(dt=1e-2, reference=_NanAfter(t_nan=1.0))
+    for k in (0, 60, 70, 99, 100, 130):
+        t = np.float32(k * 1e-2)
+        with np.errstate(invalid="ignore"):
+            assert same_bits(shared(nan, t), alone(nan, t)), k
+    assert nan._period_at_step(70) is None and imp._PERIOD_FAILED[0][2] <= 70
+    warn = ImplicitFixedTimeExpert(dt=1e-2, reference=_Overflowing(t_warn=0.5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the block from 0.1 s overflows (at 0.5 s): silently, the step alone
+        first = shared(warn, np.float32(0.1))
+    assert np.isfinite(first).all() and imp._PERIOD_FAILED[0][0] is warn.reference
+    with pytest.warns(RuntimeWarning, match="overflow"):
+        shared(warn, np.float32(0.5))  # where the step itself overflows, the caller is warned as before
