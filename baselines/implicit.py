@@ -1312,7 +1312,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             with np.errstate(**strict):
                 x = np.asarray(ref.state(np.stack([T, T + dt], axis=-1)), dtype=np.float64)
             ok = x.shape == (PERIOD_BLOCK, 2, 4) and bool(np.isfinite(x).all())
-        except Exception:
+        except Exception:  # noqa: BLE001 - any failure of the user's reference: the step alone decides
             ok = False
         if not ok:
             _PERIOD_FAILED[0] = (ref, dt, k)
