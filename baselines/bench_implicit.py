@@ -1,9 +1,12 @@
 """Measure the targets of the implicit expert (issue 3) and write them as a Markdown table.
 
 ``python -m baselines.bench_implicit [--quick] [--out docs/results/implicit_targets.md]``
-``python -m baselines.bench_implicit --speed [--repeats 9]``: the speed of the implicit expert only
-(closed loop with the vector env at N = 4096 against CartPole's vector env, same run, medians of
-interleaved repeats; the scalar ``predict``), printed, nothing written.
+``python -m baselines.bench_implicit --speed [--repeats 9] [--threads 1]``: the speed of the implicit
+expert only (closed loop with the vector env at N = 4096 against CartPole's vector env, same run,
+medians of interleaved repeats; ``predict`` alone; the compiled law alone on the closed loop's own
+batches; the scalar ``predict``), printed, nothing written. ``--threads``: the expert's ``threads``
+option (default: numba's threads on large batches; 1 for the like-for-like comparison with
+CartPole's one-thread numpy step).
 
 Prints each target, the measured value and pass/fail, and writes the same table. Runs use the
 paper's gains, reference and disturbance amplitudes; controls are unsaturated (``u_max`` = 1e300)
@@ -414,7 +417,27 @@ def _scalar_predict_us(policy, observations, calls: int) -> float:
     return float(np.median(per) * 1e6)
 
 
-def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int = 300, progress: bool = True) -> dict:
+def _kernel_us(policy, batches) -> float:
+    """µs per call of the compiled law alone (:func:`baselines.implicit._run_rows`: no Python around
+    it, the periods made beforehand) on ``batches``, ``(obs, memory, episode_start)`` recorded in a
+    closed loop; NaN without the numba backend."""
+    from . import implicit as imp
+
+    if policy.backend != "numba":
+        return float("nan")
+    n, width = batches[0][0].shape[0], len(policy.memory_fields)
+    K = policy._kalman if policy._kalman is not None else imp._NO_GAINS
+    out = (np.empty((n, 2)), np.empty((n, width)), np.empty((n, 2)))
+    calls = [(policy._constant_vector, K, (o, policy._periods(o), imp._FRESH_ROW if m is None else np.ascontiguousarray(m),
+                                           np.ones(n, dtype=bool) if m is None else st), out) for o, m, st in batches]
+    t = time.perf_counter()
+    for args in calls:
+        imp._run_rows(policy.threads, args)
+    return (time.perf_counter() - t) / len(calls) * 1e6
+
+
+def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int = 300, progress: bool = True,
+                  threads: int | None = None) -> dict:
     """The implicit expert's speed, interleaved with its peers in one process (the machine may be shared:
     only the same-run ratios mean anything). Returns the per-repeat values and their medians:
 
@@ -422,6 +445,7 @@ def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int 
       over ``CartPoleVectorEnv``'s random-action step rate (N = n), per repeat;
     - ``ratio_fixed_time``: the same with :class:`FixedTimeExpert`;
     - ``predict_us``: the implicit expert's ``predict`` alone on the batch (µs per call, past Ts);
+    - ``kernel_us``: its compiled law alone on the closed loop's own batches past Ts (µs per call);
     - ``scalar_us``: the implicit expert's ``predict`` on one ``ChainedTracking-v0`` observation (median µs per call).
     """
     import gymnasium as gym
@@ -432,7 +456,7 @@ def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int 
     peer = gym.make_vec("CartPole-v1", num_envs=n, vectorization_mode="vector_entry_point")
     peer.action_space.seed(0)
     a_peer = [peer.action_space.sample() for _ in range(steps)]
-    implicit = ImplicitFixedTimeExpert.for_env(ours)
+    implicit = ImplicitFixedTimeExpert.for_env(ours, threads=threads)
     explicit = FixedTimeExpert.for_env(ours)
     one = gym.make("ChainedTracking-v0")
     scalar = ImplicitFixedTimeExpert.for_env(one)
@@ -449,7 +473,16 @@ def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int 
     obs_late, _ = ours.reset(seed=0)
     for _ in range(warmup):
         obs_late = ours.step(explicit.predict(obs_late)[0])[0]
-    out = {k: [] for k in ("cartpole", "implicit", "fixed_time", "ratio", "ratio_fixed_time", "predict_us", "scalar_us")}
+    batches, (o, _) = [], ours.reset(seed=0)  # the implicit closed loop's own batches past Ts
+    mem, start = None, np.ones(n, dtype=bool)
+    for k in range(warmup + steps):
+        if k >= warmup:
+            batches.append((o.copy(), None if mem is None else mem.copy(), start.copy()))
+        a, mem = implicit.predict(o, mem, start, True)
+        o, _, term, trunc, _ = ours.step(a)
+        start = term | trunc
+    out = {k: [] for k in ("cartpole", "implicit", "fixed_time", "ratio", "ratio_fixed_time", "predict_us", "kernel_us",
+                           "scalar_us")}
     for r in range(repeats):
         cp = vector_rate(peer, a_peer)
         im = _closed_loop_rate(ours, implicit, steps, warmup)
@@ -460,6 +493,7 @@ def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int 
         for _ in range(steps):
             implicit.predict(obs_late, None, np.ones(n, dtype=bool), True)
         out["predict_us"].append((time.perf_counter() - t) / steps * 1e6)
+        out["kernel_us"].append(_kernel_us(implicit, batches))
         out["scalar_us"].append(_scalar_predict_us(scalar, traj, 2000))
         out["cartpole"].append(ref)
         out["implicit"].append(im)
@@ -473,7 +507,7 @@ def measure_speed(n: int = 4096, repeats: int = 9, steps: int = 60, warmup: int 
     peer.close()
     one.close()
     out["median"] = {k: float(np.median(v)) for k, v in out.items() if isinstance(v, list)}
-    out["n"], out["repeats"] = n, repeats
+    out["n"], out["repeats"], out["threads"] = n, repeats, threads
     return out
 
 
@@ -485,12 +519,14 @@ def speed_report(res: dict) -> str:
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     return "\n".join([
-        f"N = {res['n']}, {res['repeats']} interleaved repeats, load average {load:.1f} on {os.cpu_count()} cores",
+        (f"N = {res['n']}, {res['repeats']} interleaved repeats, threads={res.get('threads')}, "
+         f"load average {load:.1f} on {os.cpu_count()} cores"),
         line("ratio", "implicit + vector env closed loop / CartPoleVectorEnv random", "{:.3f}x"),
         line("ratio_fixed_time", "FixedTimeExpert + vector env closed loop / CartPoleVectorEnv random", "{:.3f}x"),
         line("cartpole", "CartPoleVectorEnv random actions (env-steps/s)", "{:.3g}"),
         line("implicit", "implicit closed loop (env-steps/s)", "{:.3g}"),
         line("predict_us", f"implicit predict alone, N = {res['n']} (µs per call)", "{:.0f}"),
+        line("kernel_us", f"implicit compiled law alone on the closed loop's batches, N = {res['n']} (µs per call)", "{:.0f}"),
         line("scalar_us", "implicit predict, one env (µs per call)", "{:.1f}"),
     ])
 
@@ -524,10 +560,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="JSON keywords of the implicit expert in the unsaturated rows, e.g. '{\"first_stage\": \"closed\"}'")
     parser.add_argument("--speed", action="store_true", help="only the speed measurements (printed)")
     parser.add_argument("--repeats", type=int, default=9, help="--speed: interleaved repeats")
+    parser.add_argument("--threads", type=int, default=None, help="--speed: the implicit expert's `threads` (default: numba's)")
     args = parser.parse_args(argv)
     t0 = time.time()
     if args.speed:
-        print(speed_report(measure_speed(repeats=args.repeats)))
+        print(speed_report(measure_speed(repeats=args.repeats, threads=args.threads)))
         return 0
     import json
 

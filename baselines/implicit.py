@@ -931,7 +931,7 @@ def _implicit_rows_parallel_py(cv, K, inputs, out, chunk):
 #: Rows per pass of the compiled law (:data:`chained_env.lanes.WIDTH`).
 GROUP = 8
 #: Batches of at least this many observations may run on numba's threads (``threads``): a parallel
-#: launch costs a few microseconds, a row about 0.15 us.
+#: launch costs a few microseconds, a row about 0.1 us.
 PARALLEL_MIN_ROWS = 1024
 PARALLEL_CHUNK = 32  # groups of eight rows per chunk of the parallel loop
 
@@ -1272,7 +1272,7 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
             k = float(np.rint(t / dt))
             if abs(t / dt - k) < 0.1:
                 # (k >= +0.0 only: a table's times are +0.0 upwards, the step alone keeps t = -0.0's sign)
-                row = self._period_at_step(int(k)) if 0.0 <= k < 2.0**52 and math.copysign(1.0, k) > 0 else None
+                row = self._period_at_step(int(k)) if math.copysign(1.0, k) > 0 and k < 2.0**52 else None
                 if row is not None:
                     return row
                 t = k * dt
