@@ -48,6 +48,7 @@ row per call: where the action was replaced).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from typing import Any
@@ -65,6 +66,61 @@ from .policy import EnvFacts, env_facts, unpack_obs
 __all__ = ["SafetyFilter", "TrainingRegion"]
 
 _REF_FEATURES = ("x2_ref", "x4_ref", "u1_ref", "u2_ref")
+_REF_COLUMNS = [OBS_INDEX[k] for k in _REF_FEATURES]
+
+#: Steps per table of the training reference's features at shared times (:func:`_shared_features`);
+#: the last four tables are kept.
+REF_BLOCK = 64
+_REF_BLOCKS: list = []
+_REF_FAILED: list = [None]  # (reference, dt, horizon, first step) of the last table that could not be had
+
+
+def _reference_features(reference: Any, tt: np.ndarray) -> np.ndarray:
+    """``(m, 4)``: the reference's ``(x2_ref, x4_ref, u1_ref, u2_ref)`` at the times ``tt (m,)``."""
+    xr = np.asarray(reference.state(tt), dtype=np.float64).reshape(-1, 4)
+    ur = np.asarray(reference.control(tt), dtype=np.float64).reshape(-1, 2)
+    return np.stack([xr[:, 1], xr[:, 3], ur[:, 0], ur[:, 1]], axis=-1)
+
+
+def _shared_features(reference: Any, dt: float, horizon: float, tt: float) -> np.ndarray:
+    """:func:`_reference_features` ``(1, 4)`` at one time ``tt`` shared by a batch (a vector env in
+    lockstep), from a table of :data:`REF_BLOCK` steps evaluated at once: an env observes its time
+    as the float32 of ``k dt``, clipped here to ``[0, horizon]``, so the next steps' times are known
+    exactly; a table is used only where its time equals ``tt`` bitwise. The reference is evaluated
+    element by element (:class:`chained_env.references.Reference`), so a table's row has the bits
+    of ``tt`` evaluated alone. As for the expert's period tables
+    (:meth:`baselines.implicit.ImplicitFixedTimeExpert._period_at_step`), ``tt`` is evaluated alone
+    (as before) when the reference is not a frozen dataclass, when the block raises, meets a
+    floating-point event that numpy's settings do not ignore or is not finite, or when ``tt`` is not
+    such a time; a failed block is not tried again for :data:`REF_BLOCK` steps."""
+    alone = np.array([tt])
+    if not (dataclasses.is_dataclass(reference) and type(reference).__dataclass_params__.frozen):
+        return _reference_features(reference, alone)
+    k = float(np.rint(tt / dt)) if dt > 0 else -1.0
+    if not (0.0 <= k < 2.0**31):
+        return _reference_features(reference, alone)
+    k = int(k)
+    for ref, step, end, k0, times, table in _REF_BLOCKS:
+        if ref is reference and step == dt and end == horizon and k0 <= k < k0 + times.shape[0] and times[k - k0] == tt:
+            return table[k - k0:k - k0 + 1]
+    failed = _REF_FAILED[0]
+    if (failed is not None and failed[0] is reference and failed[1:3] == (dt, horizon)
+            and failed[3] <= k < failed[3] + REF_BLOCK):
+        return _reference_features(reference, alone)
+    times = np.clip(np.asarray(np.arange(k, k + REF_BLOCK, dtype=np.float64) * dt, dtype=np.float32).astype(np.float64),
+                    0.0, horizon)
+    strict = {kind: ("ignore" if how == "ignore" else "raise") for kind, how in np.geterr().items()}
+    try:
+        with np.errstate(**strict):
+            table = _reference_features(reference, times)
+        ok = times[0] == tt and table.shape == (REF_BLOCK, 4) and bool(np.isfinite(table).all())
+    except Exception:  # noqa: BLE001 - any failure of the user's reference: the time alone decides
+        ok = False
+    if not ok:
+        _REF_FAILED[0] = (reference, dt, horizon, k)
+        return _reference_features(reference, alone)
+    _REF_BLOCKS[:] = [(reference, dt, horizon, k, times, table)] + _REF_BLOCKS[:3]
+    return table[:1]
 
 
 def _number(name: str, value: Any, lo: float = 0.0, strict: bool = False) -> float:
@@ -234,21 +290,22 @@ class SafetyFilter:
         if not self.facts_ok:
             return np.ones(n, dtype=bool)
         reg = self.region
-        o = unpack_obs(obs)
-        e = obs[:, :4].astype(np.float64)
-        radius = np.linalg.norm(e / reg.e0_scale, axis=-1)
-        out = episode_start & (radius > reg.e0_norm_max * (1.0 + self.e0_tol))
-        t = o["t"].astype(np.float64)
-        out |= (t < -reg.dt) | (t > reg.horizon + reg.dt) | ~np.all(np.isfinite(obs[:, :9]), axis=-1)
+        x = np.asarray(obs[:, :9], dtype=np.float64)
+        starts = np.broadcast_to(np.asarray(episode_start, dtype=bool), (n,))
+        if starts.any():
+            radius = np.linalg.norm(x[:, :4] / reg.e0_scale, axis=-1)
+            out = starts & (radius > reg.e0_norm_max * (1.0 + self.e0_tol))
+        else:
+            out = np.zeros(n, dtype=bool)
+        t = x[:, OBS_INDEX["t"]]
+        out |= (t < -reg.dt) | (t > reg.horizon + reg.dt) | ~np.isfinite(x).all(axis=-1)
         tt = np.clip(t, 0.0, reg.horizon)
-        if tt.size > 1 and np.all(tt == tt[0]):
-            tt = tt[:1]
-        xr = np.broadcast_to(reg.reference.state(tt), (n, 4))
-        ur = np.broadcast_to(reg.reference.control(tt), (n, 2))
-        want = np.stack([xr[:, 1], xr[:, 3], ur[:, 0], ur[:, 1]], axis=-1)
-        got = np.stack([o[k] for k in _REF_FEATURES], axis=-1).astype(np.float64)
+        if tt.size > 1 and tt[0] == tt[-1] and np.all(tt == tt[0]):  # lockstep: one time, from a table
+            want = _shared_features(reg.reference, reg.dt, reg.horizon, float(tt[0]))
+        else:
+            want = _reference_features(reg.reference, tt)
         tol = self.ref_tol * (reg.ref_envelope + 1.0) + 1e-6 * np.abs(want)
-        out |= np.any(np.abs(got - want) > tol, axis=-1)
+        out |= np.any(np.abs(x[:, _REF_COLUMNS] - want) > tol, axis=-1)
         return out
 
     def predict_errors(self, obs: np.ndarray, u: np.ndarray) -> np.ndarray:

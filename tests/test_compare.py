@@ -110,11 +110,16 @@ def test_identical_seeds_give_identical_results(full_run, tmp_path, tiny_zip):
     ],
 )
 def test_unknown_names_are_refused_with_the_valid_ones(argv, needle, valid, capsys, tmp_path):
+    import multiprocessing
+
     rc = compare.main(argv + ["--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert rc == 2
     assert needle in err and valid in err
     assert not (tmp_path / "x").exists()
+    for proc in multiprocessing.active_children():  # the workers main had started are stopped, not left running
+        proc.join(timeout=10)
+    assert not [p for p in multiprocessing.active_children() if p.is_alive()]
 
 
 def test_list_prints_scenarios_and_policies(capsys):
@@ -343,7 +348,7 @@ def test_bar_figures_split_between_workers_draw_the_same_pixels(full_run, tmp_pa
     from PIL import Image
 
     from chained_env.scenarios import get_scenarios
-    from train.compare_figures import BAR_METRICS, bar_figures
+    from train.compare_figures import BAR_METRICS, bar_figures, submit_bar_figures
     from train.compare_report import seeds_description
 
     class Inline:  # an executor that runs each job at once (the process pool is run by full_run)
@@ -357,14 +362,18 @@ def test_bar_figures_split_between_workers_draw_the_same_pixels(full_run, tmp_pa
     roles = {p["name"]: p["role"] for p in res["policies"]}
     scen = [s["name"] for s in res["suite"]["scenarios"]]
     desc = seeds_description(get_scenarios(scen), 2)
-    (tmp_path / "one").mkdir()
-    (tmp_path / "split").mkdir()
+    for d in ("one", "split", "sent"):
+        (tmp_path / d).mkdir()
     one = bar_figures(res["summary"], names, scen, tmp_path / "one", roles, desc)
     split = bar_figures(res["summary"], names, scen, tmp_path / "split", roles, desc, pool=Inline(), workers=2)
-    assert [f.name for f in one] == [f.name for f in split] == [f"bars_{m}.png" for m in BAR_METRICS]
-    for a, b in zip(one, split):
+    # all of them sent to the workers (train.compare writes its tables meanwhile), collected later
+    sent = submit_bar_figures(res["summary"], names, scen, tmp_path / "sent", roles, desc, pool=Inline(), workers=2)()
+    assert ([f.name for f in one] == [f.name for f in split] == [f.name for f in sent]
+            == [f"bars_{m}.png" for m in BAR_METRICS])
+    for a, b, c in zip(one, split, sent):
         pixels = np.asarray(Image.open(a))
         assert np.array_equal(pixels, np.asarray(Image.open(b))), a.name
+        assert np.array_equal(pixels, np.asarray(Image.open(c))), a.name
         assert np.array_equal(pixels, np.asarray(Image.open(full_run / a.name))), a.name  # (the workers' files)
 
 

@@ -239,3 +239,88 @@ def test_compiled_prediction_check_equals_the_numpy_one(env):
         np.testing.assert_array_equal(got, want)
         assert got.any() and not got.all()
     assert got[:10].all()  # NaN counts as a violation
+
+
+def _out_of_region_by_the_formula(net, obs, starts):
+    """The region check written out as the module docstring states it (every row on its own: the
+    reference evaluated at each row's time), the reference for ``SafetyFilter.out_of_region``."""
+    reg = net.region
+    obs = np.asarray(obs, dtype=np.float64)
+    radius = np.linalg.norm(obs[:, :4] / reg.e0_scale, axis=-1)
+    out = starts & (radius > reg.e0_norm_max * (1.0 + net.e0_tol))
+    t = obs[:, 8]
+    out |= (t < -reg.dt) | (t > reg.horizon + reg.dt) | ~np.all(np.isfinite(obs[:, :9]), axis=-1)
+    for i, ti in enumerate(np.clip(t, 0.0, reg.horizon)):
+        xr, ur = reg.reference.state(np.array([ti]))[0], reg.reference.control(np.array([ti]))[0]
+        want = np.array([xr[1], xr[3], ur[0], ur[1]])
+        tol = net.ref_tol * (reg.ref_envelope + 1.0) + 1e-6 * np.abs(want)
+        out[i] |= bool(np.any(np.abs(obs[i, 4:8] - want) > tol))
+    return out
+
+
+def test_region_check_equals_the_formula_row_by_row_and_in_lockstep(env, net):
+    """``out_of_region`` (the shared time of a lockstep batch read from a table of the reference at
+    the next steps' float32 times) gives the formula's booleans: along a vector env's episode, at
+    random times and features (near the tolerance, NaN, outside the horizon), with and without
+    episode starts, and with a reference that is not a frozen dataclass (evaluated at each call)."""
+    import dataclasses
+
+    from baselines import safety
+
+    rng = np.random.default_rng(5)
+    venv = gym.make_vec("ChainedTracking-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    obs, _ = venv.reset(seed=3)
+    expert = ImplicitFixedTimeExpert.for_env(venv, backend="numpy")
+    state, starts = None, np.ones(4, bool)
+    safety._REF_BLOCKS.clear()
+    for step in range(150):  # crosses two tables
+        got = net.out_of_region(np.asarray(obs, np.float64), starts)
+        np.testing.assert_array_equal(got, _out_of_region_by_the_formula(net, obs, starts), err_msg=f"step {step}")
+        reg, tt = net.region, float(np.clip(np.float64(obs[0, 8]), 0.0, net.region.horizon))
+        np.testing.assert_array_equal(safety._shared_features(reg.reference, reg.dt, reg.horizon, tt),
+                                      safety._reference_features(reg.reference, np.array([tt])))  # the same bits
+        a, state = expert.predict(obs, state, starts)
+        obs, *_ = venv.step(a)
+        starts = np.zeros(4, bool)
+    venv.close()
+    assert safety._REF_BLOCKS, "the lockstep times were not served from a table"
+    n = 300
+    obs = np.repeat(np.asarray(obs, np.float64)[:1], n, axis=0)
+    obs[:, :4] = rng.normal(0, 0.5, (n, 4))
+    tol = net.ref_tol * (net.region.ref_envelope + 1.0)
+    obs[:, 4:8] += rng.choice([0.0, 0.5, 0.999, 1.001, 3.0], (n, 4)) * tol * rng.choice([-1, 1], (n, 4))
+    obs[:3, 5] = np.nan
+    for t in (None, 0.0, 2.5, net.region.horizon + 0.5, -1.0):
+        o = obs.copy()
+        o[:, 8] = np.float32(rng.uniform(0, 10, n)) if t is None else np.float32(t)
+        if t == 2.5:  # the features of the reference at that time, perturbed: inside and outside the tolerance
+            o[:, 4:8] = _reference_row(net, o[0, 8]) + (o[:, 4:8] - obs[:, 4:8])
+        for starts in (np.zeros(n, bool), rng.random(n) < 0.5):
+            got = net.out_of_region(o, starts)
+            np.testing.assert_array_equal(got, _out_of_region_by_the_formula(net, o, starts))
+        if t == 2.5:
+            assert got.any() and not got.all()
+
+    @dataclasses.dataclass
+    class Mutable:  # not frozen: never tabulated
+        inner: object
+
+        def state(self, t):
+            return self.inner.state(t)
+
+        def control(self, t):
+            return self.inner.control(t)
+
+    blocks = list(safety._REF_BLOCKS)
+    mutable = SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
+    mutable.region.reference = Mutable(net.region.reference)
+    o = obs.copy()
+    o[:, 8] = np.float32(0.37)
+    np.testing.assert_array_equal(mutable.out_of_region(o, np.zeros(n, bool)), net.out_of_region(o, np.zeros(n, bool)))
+    assert all(b[0] is not mutable.region.reference for b in safety._REF_BLOCKS) and len(safety._REF_BLOCKS) >= len(blocks)
+
+
+def _reference_row(net, t):
+    ref = net.region.reference
+    xr, ur = ref.state(np.array([float(t)]))[0], ref.control(np.array([float(t)]))[0]
+    return np.array([xr[1], xr[3], ur[0], ur[1]])

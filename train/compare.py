@@ -51,6 +51,7 @@ exported before the split are still importable from it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import json
@@ -64,7 +65,14 @@ from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, su
 
 from . import cli
 from .cli import replace_between, versions
-from .compare_figures import BAR_METRICS, _envelope, _first_episodes, bar_figures, scenario_figures, write_figures
+from .compare_figures import (
+    BAR_METRICS,
+    _envelope,
+    _first_episodes,
+    scenario_figures,
+    submit_bar_figures,
+    write_figures,
+)
 from .compare_report import (
     DOCS_FIGURES,
     HEADLINE,
@@ -86,7 +94,7 @@ from .compare_report import (
     update_docs,
     write_csv,
 )
-from .compare_run import _scenario_cost, _worker_spec, evaluate_all, flat_policies, n_workers, worker_pool
+from .compare_run import _scenario_cost, _worker_spec, evaluate_all, flat_policies, n_workers, stop_pool, worker_pool
 from .evaluate import Episode, aggregate, aggregate_seed_groups, benchmark_T, rollout, rollout_group
 from .policies import (
     PolicySpec,
@@ -216,8 +224,13 @@ def plan(args: Args) -> Plan:
     return Plan(scenarios, policies, args.seeds or (3 if args.quick else None))
 
 
-def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None) -> Path:
-    """Evaluate, print the table and write every output; returns the output folder."""
+def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None, pool=None) -> Path:
+    """Evaluate, print the table and write every output; returns the output folder.
+
+    :param pool: a :func:`train.compare_run.worker_pool` of ``n_workers(args)`` processes, already
+        started (:func:`main` starts it before resolving the plan, so that the workers' start-up
+        overlaps it); ``None``: one is started here. It is shut down, without waiting, once the bar
+        charts are drawn (its processes exit while this one writes the files)."""
     the_plan = plan(args) if the_plan is None else the_plan
     scenarios, policies, n_seeds = the_plan.scenarios, the_plan.policies, the_plan.n_seeds
     out = Path(args.out) if args.out else Path("runs/compare") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -251,44 +264,26 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
         draw(j, per_policy)
 
     n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
-    with worker_pool(n_proc, figures=args.figures) as pool:  # the workers evaluate, then draw the bar charts
+    given = pool is not None and n_proc > 1
+    with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures) as workers:
+        # the workers evaluate, then draw the bar charts while this process writes the tables
         start = time.perf_counter()
-        episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=pool)
+        episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=workers)
         eval_time = time.perf_counter() - start
 
         # = aggregate(episodes) + aggregate_seed_groups(episodes, groups) (one row per seed group:
         # per-training-seed means, then across seeds), from the per-scenario parts
         summary = summary_in_order(parts, [p.name for p in flat_policies(policies)], list(groups))
+        collect_bars = (submit_bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=workers, workers=n_proc)
+                        if args.figures else list)
+        written = _write_tables(args, argv, out, policies, scenarios, episodes, summary, n_seeds, T, pnames, snames,
+                                roles, groups, group_of, seeds_desc)
         t0 = time.perf_counter()
-        bars = bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=pool, workers=n_proc) if args.figures else []
+        bars = collect_bars()
         drawing[0] += time.perf_counter() - t0
-
-    rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1],
-             **({"group": group_of.get(ep.policy, "")} if groups else {})} for ep in episodes]
-    _write_csv(out / "episodes.csv", rows)
-    _write_csv(out / "summary.csv", [{**r, "role": roles[r["policy"]]} for r in summary])
-    counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
-    seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
-    title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
-             f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
-    if groups:
-        title += ("; a seed group's row: the mean over its training seeds of their per-seed means, CI over "
-                  "training seeds, n = training seeds")
-    ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
-    for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
-        print(line)
-    table_md = markdown_table(summary, pnames, snames, roles)
-    verdict_md = verdict_markdown(pairs, ref) if ref is not None else "No expert among the policies: no verdict."
-    solve_rows = solve_time_rows(episodes)
-    solve_md = f"\n\n## Solve time per control step\n\n{solve_time_markdown(solve_rows)}\n" if solve_rows else ""
-    if solve_rows:
-        print()
-        print(solve_time_markdown(solve_rows))
-    (out / "table.md").write_text(f"# {title}\n\n{table_md}\n{solve_md}")
-    (out / "verdict.md").write_text(f"# Verdict ({seeds_desc})\n\n{verdict_md}\n")
-    if args.full:
-        print()
-        print_table(summary, pnames, snames, title, roles)
+        if workers is not None:
+            workers.shutdown(wait=False)  # (its processes exit while the files below are written)
+    title, table_md, verdict_md, seeds_note, ref, pairs, rows, solve_rows = written
 
     figures = [f for j in range(len(scenarios)) for f in scenario_figs.get(j, [])] + bars
     total = time.perf_counter() - start
@@ -322,6 +317,39 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None)
     return out
 
 
+def _write_tables(args, argv, out, policies, scenarios, episodes, summary, n_seeds, T, pnames, snames, roles, groups,
+                  group_of, seeds_desc):
+    """The CSV files, the verdict, the terminal report, ``table.md`` and ``verdict.md`` of :func:`run`
+    (while the workers draw the bar charts); returns what ``results.json`` and the docs need."""
+    rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1],
+             **({"group": group_of.get(ep.policy, "")} if groups else {})} for ep in episodes]
+    _write_csv(out / "episodes.csv", rows)
+    _write_csv(out / "summary.csv", [{**r, "role": roles[r["policy"]]} for r in summary])
+    counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
+    seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
+    title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
+             f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
+    if groups:
+        title += ("; a seed group's row: the mean over its training seeds of their per-seed means, CI over "
+                  "training seeds, n = training seeds")
+    ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
+    for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
+        print(line)
+    table_md = markdown_table(summary, pnames, snames, roles)
+    verdict_md = verdict_markdown(pairs, ref) if ref is not None else "No expert among the policies: no verdict."
+    solve_rows = solve_time_rows(episodes)
+    solve_md = f"\n\n## Solve time per control step\n\n{solve_time_markdown(solve_rows)}\n" if solve_rows else ""
+    if solve_rows:
+        print()
+        print(solve_time_markdown(solve_rows))
+    (out / "table.md").write_text(f"# {title}\n\n{table_md}\n{solve_md}")
+    (out / "verdict.md").write_text(f"# Verdict ({seeds_desc})\n\n{verdict_md}\n")
+    if args.full:
+        print()
+        print_table(summary, pnames, snames, title, roles)
+    return title, table_md, verdict_md, seeds_note, ref, pairs, rows, solve_rows
+
+
 def list_all() -> None:
     print(f"Scenarios (suite {SUITE_VERSION}, fingerprint {suite_fingerprint()}; * = in --quick):")
     for s in SUITE.values():
@@ -338,12 +366,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.list:
         list_all()
         return 0
-    try:
-        the_plan = plan(args)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    run(args, argv, the_plan)
+    # The worker processes start first: their start-up (imports, Matplotlib's fonts) overlaps
+    # resolving the plan here (the policies' model folders are read in both).
+    with worker_pool(n_workers(args), figures=args.figures) as pool:
+        try:
+            the_plan = plan(args)
+        except ValueError as err:
+            stop_pool(pool)
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        run(args, argv, the_plan, pool=pool)
     return 0
 
 

@@ -6,6 +6,7 @@ and per-metric bars with CIs. Experts black, classical grey, learned policies in
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ from .compare_report import _index
 from .evaluate import Episode
 from .report import styles
 
-__all__ = ["BAR_METRICS", "bar_figures", "scenario_figures", "warm_up", "write_figures"]
+__all__ = ["BAR_METRICS", "bar_figures", "scenario_figures", "submit_bar_figures", "warm_up", "write_figures"]
 
 BAR_METRICS = ("success", "settling_time", "rms_after_T", "iae", "peak_u1", "chatter_u2", "episode_return")
 
@@ -158,6 +159,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
         ax.axhline(band[i], color="k", ls="--", lw=0.6, alpha=0.6)
         ax.axvline(T, color="gray", ls=":", lw=0.8)
         ax.set_ylabel(f"|e{i + 1}|")
+        ax.yaxis.set_label_coords(-0.085, 0.5)
     # y=1.0: a fixed title position where nothing can be drawn above the axes (log and symlog y
     # axes have no offset text such as "1e-7"); matplotlib otherwise searches the tick labels for
     # overlaps at every draw (a fifth of a bar chart's time). Linear y axes keep the automatic
@@ -165,6 +167,8 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     axes[0].set_title(f"{s}: {scen.description}\n(dashed: success band; dotted: T = {T:.2f} s)", fontsize=9, y=1.0)
     legend(fig, axes[0])
     axes[-1].set_xlabel("t [s]")
+    for ax in axes:  # (fixed label positions: no search of the tick labels' extents at every draw)
+        ax.xaxis.set_label_coords(0.5, -0.22)
     fig.subplots_adjust(left=0.08, right=0.75, top=0.93, bottom=0.09, hspace=0.12)
     caption(fig, seed_note)
     save(fig, f"errors_{s}")
@@ -176,9 +180,12 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
             ax.step(tu, uu, where="post", **line_kw(ep.policy))
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_ylabel(f"u{j + 1}")
+        ax.yaxis.set_label_coords(-0.085, 0.5)
     axes[0].set_title(f"{s}: controls", fontsize=9, y=1.0)
     legend(fig, axes[0])
     axes[-1].set_xlabel("t [s]")
+    for ax in axes:
+        ax.xaxis.set_label_coords(0.5, -0.17)
     fig.subplots_adjust(left=0.08, right=0.75, top=0.92, bottom=0.14, hspace=0.12)
     caption(fig, seed_note)
     save(fig, f"controls_{s}")
@@ -206,6 +213,33 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     return written
 
 
+def submit_bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "",
+                       metrics: tuple[str, ...] = BAR_METRICS, pool: Any = None, workers: int = 2,
+                       here: bool = False) -> Callable[[], list[Path]]:
+    """Start drawing :func:`bar_figures`' charts in ``pool``'s ``workers`` processes, one share of
+    the metrics each (and one in this process, drawn before returning, with ``here=True``); returns
+    ``collect()``, which waits for them and returns the paths in the order of ``metrics``. So
+    ``train.compare`` writes its tables and the verdict while the workers draw. Without ``pool``
+    (or with one metric) they are drawn here, now. The same files and pixels either way: a figure
+    does not depend on what was drawn before it."""
+    if pool is None or len(metrics) < 2:
+        paths = bar_figures(summary, policies, scenarios, out, roles, seeds_desc, metrics)
+        return lambda: paths
+    n = workers + 1 if here else workers
+    chunks = [metrics[k::n] for k in range(n) if metrics[k::n]]  # (with ``here``, the last, the smallest, drawn here)
+    sent = chunks[:-1] if here else chunks
+    futures = [pool.submit(bar_figures, summary, policies, scenarios, out, roles, seeds_desc, chunk) for chunk in sent]
+    mine = bar_figures(summary, policies, scenarios, out, roles, seeds_desc, chunks[-1]) if here else []
+
+    def collect() -> list[Path]:
+        paths = {p.name: p for p in mine}
+        for fut in futures:
+            paths.update((p.name, p) for p in fut.result())
+        return [paths[f"bars_{m}.png"] for m in metrics]
+
+    return collect
+
+
 def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "",
                 metrics: tuple[str, ...] = BAR_METRICS, pool: Any = None, workers: int = 2) -> list[Path]:
     """``bars_<metric>.png`` for ``metrics`` (default :data:`BAR_METRICS`): per-scenario means with their CIs.
@@ -214,13 +248,7 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         metrics are then split between its workers and this process, which draw them at the same
         time (the same files and pixels: a figure does not depend on what was drawn before it)."""
     if pool is not None and len(metrics) > 1:
-        n = workers + 1
-        chunks = [metrics[k::n] for k in range(n) if metrics[k::n]]  # (the last, the smallest, drawn here)
-        futures = [pool.submit(bar_figures, summary, policies, scenarios, out, roles, seeds_desc, chunk) for chunk in chunks[:-1]]
-        paths = {p.name: p for p in bar_figures(summary, policies, scenarios, out, roles, seeds_desc, chunks[-1])}
-        for fut in futures:
-            paths.update((p.name, p) for p in fut.result())
-        return [paths[f"bars_{m}.png"] for m in metrics]
+        return submit_bar_figures(summary, policies, scenarios, out, roles, seeds_desc, metrics, pool, workers, here=True)()
     written: list[Path] = []
     sty, _, legend, caption, save = _drawing(policies, roles, out, written)
     idx = _index(summary)

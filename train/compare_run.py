@@ -21,7 +21,7 @@ from chained_env.scenarios import SUITE
 from .evaluate import Episode, rollout_group
 from .policies import PolicySpec, resolve_policies
 
-__all__ = ["evaluate_all", "flat_policies", "n_workers", "work_units", "worker_pool"]
+__all__ = ["evaluate_all", "flat_policies", "n_workers", "stop_pool", "work_units", "worker_pool"]
 
 
 def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
@@ -125,7 +125,25 @@ def worker_pool(workers: int, figures: bool = False):
 
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                              initargs=(figures,)) as pool:
+        for _ in range(workers):  # start them all now (Python spawns a pool's processes as work arrives)
+            pool.submit(_started)
         yield pool
+
+
+def _started() -> None:
+    """A job that does nothing: submitted once per worker by :func:`worker_pool` to start its processes."""
+
+
+def stop_pool(pool) -> None:
+    """End a :func:`worker_pool`'s processes now, without waiting for their start-up to finish
+    (``train.compare`` on an invalid command line, found once the workers were started); best
+    effort: nothing for ``None``."""
+    if pool is None:
+        return
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # (CPython's executor keeps them there)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        proc.terminate()
 
 
 def _init_worker(figures: bool) -> None:

@@ -9,6 +9,15 @@ package versions. :class:`NumpyActor` evaluates the same network from the same w
 a difference of one ulp then stays far below every printed digit, the result does not depend on
 torch's threads, and a step costs a few microseconds.
 
+Each linear layer sums its products in one fixed order, not in BLAS's: ``y = (((0 + x_0 W_0) + x_1
+W_1) + ...) + b``, term by term in the order of the inputs (:func:`dense`). BLAS's order depends on
+the CPU's kernel (OpenBLAS picks one per CPU: Haswell, SkylakeX, Zen, ...), so the same weights gave
+actions that differed in their last bits from one machine to the next; in a fixed order they do not
+(IEEE products and sums, no fused multiply-add). With numba the sum is one compiled loop that reads
+the weights in float32 (the precision they were trained in, converted exactly; half the memory to
+stream per step), about twice as fast as BLAS on the five DAgger networks (256 wide) of a seed group; without numba,
+or with ``CHAINED_ENV_BACKEND=numpy``, a numpy loop over the inputs computes the same bits, slower.
+
 Supported: the MLP actors of SAC, TD3, TQC and DDPG (``latent_pi`` + ``mu`` + ``tanh``, or TD3's
 ``mu`` with its own ``Tanh``) and of PPO/A2C with a Gaussian action (``mlp_extractor.policy_net`` +
 ``action_net``, clipped to the action bounds), with ``FlattenExtractor`` features, ReLU/Tanh/LeakyReLU/ELU
@@ -18,11 +27,12 @@ activations and no gSDE; :func:`numpy_actor` returns ``None`` for anything else 
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import numpy as np
 
-__all__ = ["InferenceModel", "NumpyActor", "StackedActor", "numpy_actor", "read_inference_model", "stack_actors"]
+__all__ = ["InferenceModel", "NumpyActor", "StackedActor", "dense", "numpy_actor", "read_inference_model", "stack_actors"]
 
 
 def _activation(module) -> tuple[str, float] | None:
@@ -65,6 +75,77 @@ def _layers(modules) -> list[tuple] | None:
     return out
 
 
+def _dense_rows_py(x, W, b, out):
+    """``out[j, r] = (sum over i, in order, of x[j, r, i] W[j, i]) + b[j]``, each sum from 0.0 (see
+    :func:`dense`); ``W`` float32 or float64, everything else float64, all C-contiguous."""
+    k, n, n_in = x.shape
+    n_out = W.shape[2]
+    for j in range(k):
+        for r in range(n):
+            acc = out[j, r]
+            for o in range(n_out):
+                acc[o] = 0.0
+            for i in range(n_in):
+                xi = x[j, r, i]
+                w = W[j, i]
+                for o in range(n_out):
+                    acc[o] += xi * np.float64(w[o])
+            for o in range(n_out):
+                acc[o] += b[j, o]
+
+
+@functools.cache
+def _compiled_dense():
+    """The compiled :func:`_dense_rows_py` (``None`` without numba); from numba's disk cache when warm."""
+    from chained_env.jit import compiled, noalias_options
+
+    return compiled(_dense_rows_py, **noalias_options())
+
+
+def _dense_numpy(x: np.ndarray, W: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`_dense_rows_py` in numpy: one product and one sum per input, in the same order (the same bits)."""
+    acc = np.zeros(x.shape[:2] + (W.shape[2],))
+    for i in range(x.shape[2]):
+        acc += x[:, :, i, None] * W[:, None, i, :]
+    return acc + b[:, None, :]
+
+
+def dense(x: np.ndarray, W: np.ndarray, b: np.ndarray, backend: str | None = None) -> np.ndarray:
+    """``x @ W + b`` of ``k`` stacked layers, ``x (k, n, in)``, ``W (k, in, out)`` (float32 or
+    float64: exact values), ``b (k, out)`` -> ``(k, n, out)`` float64, with every output's sum in one
+    fixed order: ``(((0 + x_0 W_0) + x_1 W_1) + ...) + b``, an IEEE product and sum per input. So
+    the result does not depend on the CPU, on BLAS or on ``k`` (block ``j`` is what ``j``'s layer
+    gives alone). ``backend``: ``"numba"`` (one compiled loop), ``"numpy"`` (a loop over the
+    inputs; the same bits), ``None``/``"auto"`` (:func:`chained_env.jit.resolve_backend`)."""
+    from chained_env.jit import resolve_backend
+
+    W = np.ascontiguousarray(W if W.dtype in (np.float32, np.float64) else W.astype(np.float64))
+    return _forward([("linear",)], [(W, np.ascontiguousarray(b, dtype=np.float64))], x, resolve_backend(backend))
+
+
+def _forward(layers: list[tuple], weights: list[tuple | None], x: np.ndarray, backend: str) -> np.ndarray:
+    """The chain ``layers`` on ``x (k, n, in)``: :func:`dense` with ``weights[j] = (W, b)`` for a
+    linear layer (``None`` for an activation); the compiled kernel called directly (no per-layer checks)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    kernel = _compiled_dense() if backend == "numba" else None
+    for layer, wb in zip(layers, weights):
+        if wb is None:
+            x = _apply_activation(layer, x)
+        elif kernel is not None:
+            out = np.empty(x.shape[:2] + (wb[0].shape[2],))
+            kernel(x, wb[0], wb[1], out)
+            x = out
+        else:
+            x = _dense_numpy(x, np.asarray(wb[0], dtype=np.float64), wb[1])
+    return x
+
+
+def _kernel_weights(W: np.ndarray) -> np.ndarray:
+    """``W`` as float32 when that is exact (trained weights are float32), else float64: what :func:`dense` reads."""
+    w32 = W.astype(np.float32)
+    return np.ascontiguousarray(w32 if np.array_equal(w32.astype(np.float64), W) else W)
+
+
 def _apply_activation(layer: tuple, x: np.ndarray) -> np.ndarray:
     """One activation layer of :func:`_layers` (``(kind, parameter)``) on ``x``, in float64."""
     kind = layer[0]
@@ -88,22 +169,27 @@ class NumpyActor:
     """
 
     def __init__(self, layers: list[tuple], squash: bool, low: np.ndarray, high: np.ndarray):
+        from chained_env.jit import resolve_backend
+
         self.layers = layers
         self.squash = squash
         self.low = np.asarray(low, dtype=np.float64)
         self.high = np.asarray(high, dtype=np.float64)
         self.n_in = next(layer[1].shape[0] for layer in layers if layer[0] == "linear")
+        #: :func:`dense`'s backend (resolved once, here) and its ``(W, b)`` of each linear layer.
+        self.backend = resolve_backend(None)
+        weights = _kernel_weights if self.backend == "numba" else np.ascontiguousarray
+        self._dense = [(weights(layer[1])[None], layer[2][None]) if layer[0] == "linear" else None for layer in layers]
 
     def signature(self) -> tuple:
         """What two actors must share to run as one :class:`StackedActor`: the layer kinds, shapes and
-        parameters, the squashing and the action bounds (everything but the weights)."""
+        parameters, the squashing, the action bounds and :func:`dense`'s backend (everything but the weights)."""
         kinds = tuple((layer[0], layer[1].shape, layer[2].shape) if layer[0] == "linear" else layer for layer in self.layers)
-        return (kinds, self.squash, tuple(self.low.tolist()), tuple(self.high.tolist()))
+        return (kinds, self.squash, tuple(self.low.tolist()), tuple(self.high.tolist()), self.backend)
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
-        x = np.asarray(features, dtype=np.float64).reshape(-1, self.n_in)
-        for layer in self.layers:
-            x = x @ layer[1] + layer[2] if layer[0] == "linear" else _apply_activation(layer, x)
+        x = _forward(self.layers, self._dense, np.asarray(features, dtype=np.float64).reshape(1, -1, self.n_in),
+                     self.backend)[0]
         if self.squash:
             x = np.tanh(x)
             return self.low + 0.5 * (x + 1.0) * (self.high - self.low)
@@ -162,29 +248,32 @@ class StackedActor:
     """Several :class:`NumpyActor` of one architecture (a family of training seeds) as one call:
     ``actor(features (k n, n_in)) -> actions (k n, m)``, rows ``[j n, (j + 1) n)`` through actor ``j``.
 
-    Each linear layer is one ``np.matmul`` of the stacked ``(k, n, in) @ (k, in, out)``, which runs
-    the same BLAS call per actor as the actor's own ``x @ W`` on its rows (so each block equals its
-    actor's output bitwise; ``tests/test_compare.py`` checks it); activations are elementwise.
-    Build it with :func:`stack_actors`.
+    Each linear layer is one :func:`dense` call on the stacked ``(k, n, in)`` rows and ``(k, in, out)``
+    weights, whose every output is summed in the same fixed order as the actor's own call on its rows
+    (so each block equals its actor's output bitwise; ``tests/test_compare.py`` checks it);
+    activations are elementwise. Build it with :func:`stack_actors`.
     """
 
     def __init__(self, actors: list[NumpyActor]):
         first = actors[0]
         self.k = len(actors)
         self.squash, self.low, self.high, self.n_in = first.squash, first.low, first.high, first.n_in
+        self.backend = first.backend
         self.layers: list[tuple] = []
+        self._dense: list[tuple | None] = []
         for j, layer in enumerate(first.layers):
             if layer[0] == "linear":
-                W = np.ascontiguousarray(np.stack([a.layers[j][1] for a in actors]))
-                b = np.stack([a.layers[j][2] for a in actors])[:, None, :]
+                W = np.ascontiguousarray(np.stack([a._dense[j][0][0] for a in actors]))
+                b = np.ascontiguousarray(np.stack([a._dense[j][1][0] for a in actors]))
                 self.layers.append(("linear", W, b))
+                self._dense.append((W, b))
             else:
                 self.layers.append(layer)
+                self._dense.append(None)
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
-        x = np.asarray(features, dtype=np.float64).reshape(self.k, -1, self.n_in)
-        for layer in self.layers:
-            x = np.matmul(x, layer[1]) + layer[2] if layer[0] == "linear" else _apply_activation(layer, x)
+        x = _forward(self.layers, self._dense, np.asarray(features, dtype=np.float64).reshape(self.k, -1, self.n_in),
+                     self.backend)
         x = x.reshape(-1, x.shape[-1])
         if self.squash:
             x = np.tanh(x)
