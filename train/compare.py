@@ -229,8 +229,8 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
 
     :param pool: a :func:`train.compare_run.worker_pool` of ``n_workers(args)`` processes, already
         started (:func:`main` starts it before resolving the plan, so that the workers' start-up
-        overlaps it); ``None``: one is started here. It is shut down, without waiting, once the bar
-        charts are drawn (its processes exit while this one writes the files)."""
+        overlaps it); ``None``: one is started here. Its processes are ended
+        (:func:`train.compare_run.stop_pool`) once the bar charts are drawn: they have nothing left to do."""
     the_plan = plan(args) if the_plan is None else the_plan
     scenarios, policies, n_seeds = the_plan.scenarios, the_plan.policies, the_plan.n_seeds
     out = Path(args.out) if args.out else Path("runs/compare") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -266,7 +266,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
     n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
     given = pool is not None and n_proc > 1
     with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures) as workers:
-        # the workers evaluate, then draw the bar charts while this process writes the tables
+        # the workers evaluate, then draw the bar charts while this process writes the tables (and then draws its share)
         start = time.perf_counter()
         episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=workers)
         eval_time = time.perf_counter() - start
@@ -274,15 +274,16 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
         # = aggregate(episodes) + aggregate_seed_groups(episodes, groups) (one row per seed group:
         # per-training-seed means, then across seeds), from the per-scenario parts
         summary = summary_in_order(parts, [p.name for p in flat_policies(policies)], list(groups))
-        collect_bars = (submit_bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=workers, workers=n_proc)
-                        if args.figures else list)
+        collect_bars = (submit_bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=workers, workers=n_proc,
+                                           here=True) if args.figures else list)
         written = _write_tables(args, argv, out, policies, scenarios, episodes, summary, n_seeds, T, pnames, snames,
                                 roles, groups, group_of, seeds_desc)
         t0 = time.perf_counter()
         bars = collect_bars()
         drawing[0] += time.perf_counter() - t0
-        if workers is not None:
-            workers.shutdown(wait=False)  # (its processes exit while the files below are written)
+        # Its processes have done all their work: ended now, not waited for through their
+        # interpreter's exit (numba, LLVM and Matplotlib unloading: about a second).
+        stop_pool(workers)
     title, table_md, verdict_md, seeds_note, ref, pairs, rows, solve_rows = written
 
     figures = [f for j in range(len(scenarios)) for f in scenario_figs.get(j, [])] + bars

@@ -217,11 +217,12 @@ def submit_bar_figures(summary, policies, scenarios, out: Path, roles: dict[str,
                        metrics: tuple[str, ...] = BAR_METRICS, pool: Any = None, workers: int = 2,
                        here: bool = False) -> Callable[[], list[Path]]:
     """Start drawing :func:`bar_figures`' charts in ``pool``'s ``workers`` processes, one share of
-    the metrics each (and one in this process, drawn before returning, with ``here=True``); returns
-    ``collect()``, which waits for them and returns the paths in the order of ``metrics``. So
-    ``train.compare`` writes its tables and the verdict while the workers draw. Without ``pool``
-    (or with one metric) they are drawn here, now. The same files and pixels either way: a figure
-    does not depend on what was drawn before it."""
+    the metrics each (and, with ``here=True``, one share for this process, drawn by ``collect()``);
+    returns ``collect()``, which draws this process's share and waits for the workers', and returns
+    the paths in the order of ``metrics``. So ``train.compare`` writes its tables and the verdict
+    while the workers draw, then draws its share. Without ``pool`` (or with one metric) they are
+    drawn here, now. The same files and pixels either way: a figure does not depend on what was
+    drawn before it."""
     if pool is None or len(metrics) < 2:
         paths = bar_figures(summary, policies, scenarios, out, roles, seeds_desc, metrics)
         return lambda: paths
@@ -229,9 +230,9 @@ def submit_bar_figures(summary, policies, scenarios, out: Path, roles: dict[str,
     chunks = [metrics[k::n] for k in range(n) if metrics[k::n]]  # (with ``here``, the last, the smallest, drawn here)
     sent = chunks[:-1] if here else chunks
     futures = [pool.submit(bar_figures, summary, policies, scenarios, out, roles, seeds_desc, chunk) for chunk in sent]
-    mine = bar_figures(summary, policies, scenarios, out, roles, seeds_desc, chunks[-1]) if here else []
 
     def collect() -> list[Path]:
+        mine = bar_figures(summary, policies, scenarios, out, roles, seeds_desc, chunks[-1]) if here else []
         paths = {p.name: p for p in mine}
         for fut in futures:
             paths.update((p.name, p) for p in fut.result())
@@ -249,6 +250,8 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         time (the same files and pixels: a figure does not depend on what was drawn before it)."""
     if pool is not None and len(metrics) > 1:
         return submit_bar_figures(summary, policies, scenarios, out, roles, seeds_desc, metrics, pool, workers, here=True)()
+    from matplotlib.ticker import NullLocator
+
     written: list[Path] = []
     sty, _, legend, caption, save = _drawing(policies, roles, out, written)
     idx = _index(summary)
@@ -285,6 +288,7 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         vals = vals[np.isfinite(vals)]
         if vals.size and np.all(vals > 0) and vals.max() / vals.min() > 100:
             ax.set_yscale("log")
+            ax.yaxis.set_minor_locator(NullLocator())  # (decades only: the minor ticks cost a fifth of the chart)
         elif vals.size and np.all(vals >= 0):
             top = float(vals.max()) if vals.max() > 0 else 1.0
             ax.set_ylim(-0.03 * top, None)
@@ -296,6 +300,8 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
                      f"a bar at 0 is drawn as a short dash)", fontsize=9,
                      y=1.0 if ax.get_yscale() == "log" else None)  # (see scenario_figures)
         legend(fig, ax)
+        ax.xaxis.set_label_coords(0.5, -0.3)  # (no axis labels: no search of the tick labels' extents)
+        ax.yaxis.set_label_coords(-0.07, 0.5)
         fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
         save(fig, f"bars_{metric}")

@@ -135,9 +135,10 @@ def _started() -> None:
 
 
 def stop_pool(pool) -> None:
-    """End a :func:`worker_pool`'s processes now, without waiting for their start-up to finish
-    (``train.compare`` on an invalid command line, found once the workers were started); best
-    effort: nothing for ``None``."""
+    """End a :func:`worker_pool`'s processes now (pending jobs cancelled): without waiting for
+    their start-up (``train.compare`` on an invalid command line, found once the workers were
+    started) or for their interpreter's exit once their work is done (the end of a comparison);
+    best effort, nothing for ``None``."""
     if pool is None:
         return
     procs = list((getattr(pool, "_processes", None) or {}).values())  # (CPython's executor keeps them there)
