@@ -103,11 +103,13 @@ def _compiled_dense():
 
 
 def _dense_numpy(x: np.ndarray, W: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """:func:`_dense_rows_py` in numpy: one product and one sum per input, in the same order (the same bits)."""
+    """:func:`_dense_rows_py` in numpy: one product and one sum per input, in the same order (the same
+    bits; like the compiled loop and BLAS, silent on overflow and NaN: the actions are checked downstream)."""
     acc = np.zeros(x.shape[:2] + (W.shape[2],))
-    for i in range(x.shape[2]):
-        acc += x[:, :, i, None] * W[:, None, i, :]
-    return acc + b[:, None, :]
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        for i in range(x.shape[2]):
+            acc += x[:, :, i, None] * W[:, None, i, :]
+        return acc + b[:, None, :]
 
 
 def dense(x: np.ndarray, W: np.ndarray, b: np.ndarray, backend: str | None = None) -> np.ndarray:
