@@ -76,9 +76,10 @@ _REF_FAILED: list = [None]  # (reference, dt, horizon, first step) of the last t
 
 
 def _reference_features(reference: Any, tt: np.ndarray) -> np.ndarray:
-    """``(m, 4)``: the reference's ``(x2_ref, x4_ref, u1_ref, u2_ref)`` at the times ``tt (m,)``."""
-    xr = np.asarray(reference.state(tt), dtype=np.float64).reshape(-1, 4)
-    ur = np.asarray(reference.control(tt), dtype=np.float64).reshape(-1, 2)
+    """``(m, 4)``: the reference's ``(x2_ref, x4_ref, u1_ref, u2_ref)`` at the times ``tt (m,)``, in
+    the reference's own dtype (a float32 reference keeps its float32 tolerance arithmetic)."""
+    xr = np.asarray(reference.state(tt)).reshape(-1, 4)
+    ur = np.asarray(reference.control(tt)).reshape(-1, 2)
     return np.stack([xr[:, 1], xr[:, 3], ur[:, 0], ur[:, 1]], axis=-1)
 
 
@@ -92,12 +93,12 @@ def _shared_features(reference: Any, dt: float, horizon: float, tt: float) -> np
     (:meth:`baselines.implicit.ImplicitFixedTimeExpert._period_at_step`), ``tt`` is evaluated alone
     (as before) when the reference is not a frozen dataclass, when the block raises, meets a
     floating-point event that numpy's settings do not ignore or is not finite, or when ``tt`` is not
-    such a time; a failed block is not tried again for :data:`REF_BLOCK` steps."""
+    such a time (or ``-0.0``); a failed block is not tried again for :data:`REF_BLOCK` steps."""
     alone = np.array([tt])
     if not (dataclasses.is_dataclass(reference) and type(reference).__dataclass_params__.frozen):
         return _reference_features(reference, alone)
     k = float(np.rint(tt / dt)) if dt > 0 else -1.0
-    if not (0.0 <= k < 2.0**31):
+    if not (0.0 <= k < 2.0**31 and math.copysign(1.0, tt) > 0):  # (-0.0 == 0.0, but not its features)
         return _reference_features(reference, alone)
     k = int(k)
     for ref, step, end, k0, times, table in _REF_BLOCKS:

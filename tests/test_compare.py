@@ -117,9 +117,7 @@ def test_unknown_names_are_refused_with_the_valid_ones(argv, needle, valid, caps
     assert rc == 2
     assert needle in err and valid in err
     assert not (tmp_path / "x").exists()
-    for proc in multiprocessing.active_children():  # the workers main had started are stopped, not left running
-        proc.join(timeout=10)
-    assert not [p for p in multiprocessing.active_children() if p.is_alive()]
+    assert _all_ended(multiprocessing.active_children())  # the workers main had started are not left running
 
 
 def test_list_prints_scenarios_and_policies(capsys):
@@ -409,3 +407,46 @@ def _lockstep_equals_alone(specs, policies, env, scen, seeds):
         if getattr(p, "safety", None) is not None:
             assert p.safety.stats == p1.safety.stats, spec.name
     return grouped
+
+
+def test_early_workers_never_start_more_than_the_run_uses():
+    """``main`` starts its worker processes before resolving the policies: as many as
+    ``n_workers`` allows for the scenarios and policy names given, no more (one pair: none)."""
+    assert compare.early_workers(compare.parse_args(["--quick"])) == compare.n_workers(compare.parse_args(["--quick"]))
+    one = compare.parse_args(["--scenarios", "nominal", "--policies", "implicit", "--workers", "4"])
+    assert compare.early_workers(one) == 1  # (worker_pool(1) is no pool: the run goes in-process)
+    few = compare.parse_args(["--scenarios", "nominal", "dt_5e-2", "--policies", "implicit", "--workers", "16"])
+    assert compare.early_workers(few) == 2
+    with pytest.raises(ValueError, match="atlantis"):
+        compare.early_workers(compare.parse_args(["--scenarios", "atlantis"]))
+
+
+def test_stop_pool_ends_the_workers_without_waiting_for_them():
+    """``stop_pool`` (the end of a comparison) ends the processes now, even one still in a job."""
+    import multiprocessing
+    import time
+
+    from train.compare_run import stop_pool, worker_pool
+
+    with worker_pool(2) as pool:
+        procs = list(pool._processes.values())
+        assert len(procs) == 2  # (started up front, not as work arrives)
+        pool.submit(time.sleep, 60)
+        t0 = time.perf_counter()
+        stop_pool(pool)
+    assert _all_ended(procs, 15.0) and time.perf_counter() - t0 < 15.0  # (not after the job's 60 s)
+    assert _all_ended(multiprocessing.active_children())
+    stop_pool(None)  # (nothing to stop)
+
+
+def _all_ended(procs, timeout: float = 20.0) -> bool:
+    """Whether every process has ended within ``timeout`` s. Polled, not joined: the executor's own
+    thread reaps its processes, and a second waiter could miss the exit status."""
+    import time
+
+    deadline = time.perf_counter() + timeout
+    while any(p.is_alive() for p in procs):
+        if time.perf_counter() > deadline:
+            return False
+        time.sleep(0.05)
+    return True

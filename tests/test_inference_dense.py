@@ -51,18 +51,20 @@ def test_the_order_is_the_stated_one_on_both_backends(backend, shape):
             got = dense(x, W, b, backend)
         assert got.dtype == np.float64 and got.shape == want.shape
         np.testing.assert_array_equal(got, want)  # (NaN where NaN: array_equal semantics of the testing helper)
-        assert np.array_equal(np.signbit(got), np.signbit(want))
+        real = ~np.isnan(want)  # (a NaN's sign may differ where two NaNs meet in one sum: LLVM may swap the operands)
+        assert np.array_equal(np.signbit(got)[real], np.signbit(want)[real])
         # float32 weights are read exactly: the same as their float64 values
         np.testing.assert_array_equal(dense(x, W.astype(np.float64), b, backend), got)
 
 
-def test_the_order_differs_from_blas_somewhere():
-    """The test above can fail: BLAS's blocked sums are another order, which differs in last bits."""
+def test_another_order_differs_in_last_bits():
+    """The test above can fail: the same sums in another order (here the inputs reversed, as a
+    blocked BLAS kernel would reorder them) differ in last bits."""
     rng = np.random.default_rng(0)
     x, W, b = _inputs(rng, 1, 64, 256, 256)
-    blas = np.matmul(x, W.astype(np.float64)) + b[:, None, :]
-    assert not np.array_equal(dense(x, W, b, "numpy"), blas)
-    np.testing.assert_allclose(dense(x, W, b, "numpy"), blas, rtol=1e-12, atol=1e-9)
+    reversed_order = dense(x[:, :, ::-1], W[:, ::-1, :], b, "numpy")
+    assert not np.array_equal(dense(x, W, b, "numpy"), reversed_order)
+    np.testing.assert_allclose(dense(x, W, b, "numpy"), reversed_order, rtol=1e-12, atol=1e-9)
 
 
 def test_a_stacked_family_gives_each_actor_its_own_bits():

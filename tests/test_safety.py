@@ -311,6 +311,28 @@ def test_region_check_equals_the_formula_row_by_row_and_in_lockstep(env, net):
         def control(self, t):
             return self.inner.control(t)
 
+    @dataclasses.dataclass(frozen=True)
+    class Float32Signed:  # a frozen (tabulated) reference in float32 whose features see the sign of t = 0
+        inner: object
+
+        def state(self, t):
+            return np.asarray(self.inner.state(t), np.float32) + np.copysign(1e-3, t)[..., None].astype(np.float32)
+
+        def control(self, t):
+            return np.asarray(self.inner.control(t), np.float32)
+
+    odd = SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
+    odd.region.reference = Float32Signed(net.region.reference)
+    o = obs.copy()
+    for t in (-0.0, 0.0, 0.0, 0.01, 1.23):  # -0.0 is evaluated alone, not served +0.0's row
+        o[:, 8] = np.float32(t)
+        o[:, 4:8] = _reference_row(net, 0.0) + (obs[:, 4:8] - obs[:1, 4:8])
+        for starts in (np.zeros(n, bool), np.ones(n, bool)):
+            np.testing.assert_array_equal(odd.out_of_region(o, starts), _out_of_region_by_the_formula(odd, o, starts))
+        want = safety._reference_features(odd.region.reference, np.array([t]))
+        got = safety._shared_features(odd.region.reference, odd.region.dt, odd.region.horizon, float(np.float32(t)))
+        assert got.dtype == np.float32 and np.array_equal(got, want) and np.array_equal(np.signbit(got), np.signbit(want))
+
     blocks = list(safety._REF_BLOCKS)
     mutable = SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
     mutable.region.reference = Mutable(net.region.reference)

@@ -229,7 +229,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
 
     :param pool: a :func:`train.compare_run.worker_pool` of ``n_workers(args)`` processes, already
         started (:func:`main` starts it before resolving the plan, so that the workers' start-up
-        overlaps it); ``None``: one is started here. Its processes are ended
+        overlaps it; :func:`early_workers`); ``None``: one is started here. Its processes are ended
         (:func:`train.compare_run.stop_pool`) once the bar charts are drawn: they have nothing left to do."""
     the_plan = plan(args) if the_plan is None else the_plan
     scenarios, policies, n_seeds = the_plan.scenarios, the_plan.policies, the_plan.n_seeds
@@ -265,6 +265,8 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
 
     n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
     given = pool is not None and n_proc > 1
+    if pool is not None and not given:  # (a pool this run does not need: its processes may go)
+        pool.shutdown(wait=False)
     with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures) as workers:
         # the workers evaluate, then draw the bar charts while this process writes the tables (and then draws its share)
         start = time.perf_counter()
@@ -367,17 +369,32 @@ def main(argv: list[str] | None = None) -> int:
     if args.list:
         list_all()
         return 0
+    try:
+        early = early_workers(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     # The worker processes start first: their start-up (imports, Matplotlib's fonts) overlaps
     # resolving the plan here (the policies' model folders are read in both).
-    with worker_pool(n_workers(args), figures=args.figures) as pool:
+    with worker_pool(early, figures=args.figures) as pool:
         try:
             the_plan = plan(args)
         except ValueError as err:
-            stop_pool(pool)
+            if pool is not None:  # (waited for, not terminated: a worker may be writing Matplotlib's font cache)
+                pool.shutdown(wait=True, cancel_futures=True)
             print(f"error: {err}", file=sys.stderr)
             return 2
         run(args, argv, the_plan, pool=pool)
     return 0
+
+
+def early_workers(args: Args) -> int:
+    """The worker processes :func:`main` starts before resolving the plan: :func:`n_workers`
+    capped by the work there will be as far as it is known without reading a model, the scenarios
+    (an unknown name raises ``ValueError`` here) times the policy names given (each is at least one
+    policy; the default policies are many). Never more than :func:`run` then uses."""
+    scenarios = get_scenarios(args.scenarios or (QUICK if args.quick else None))
+    return n_workers(args, len(scenarios), len(args.policies) or None)
 
 
 if __name__ == "__main__":

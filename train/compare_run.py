@@ -135,10 +135,10 @@ def _started() -> None:
 
 
 def stop_pool(pool) -> None:
-    """End a :func:`worker_pool`'s processes now (pending jobs cancelled): without waiting for
-    their start-up (``train.compare`` on an invalid command line, found once the workers were
-    started) or for their interpreter's exit once their work is done (the end of a comparison);
-    best effort, nothing for ``None``."""
+    """End a :func:`worker_pool`'s processes now (SIGTERM; pending jobs cancelled), without waiting
+    for their interpreter's exit (numba, LLVM and Matplotlib unloading: about a second): for a pool
+    whose work is all in (the end of ``train.compare``; a job still running is killed). Best effort,
+    nothing for ``None``."""
     if pool is None:
         return
     procs = list((getattr(pool, "_processes", None) or {}).values())  # (CPython's executor keeps them there)

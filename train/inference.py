@@ -16,7 +16,9 @@ actions that differed in their last bits from one machine to the next; in a fixe
 (IEEE products and sums, no fused multiply-add). With numba the sum is one compiled loop that reads
 the weights in float32 (the precision they were trained in, converted exactly; half the memory to
 stream per step), about twice as fast as BLAS on the five DAgger networks (256 wide) of a seed group; without numba,
-or with ``CHAINED_ENV_BACKEND=numpy``, a numpy loop over the inputs computes the same bits, slower.
+or with ``CHAINED_ENV_BACKEND=numpy``, a numpy loop over the inputs computes the same bits, slower
+(every finite result, zeros' signs included; only a NaN's sign bit may differ where two NaNs meet in
+one sum, as LLVM may swap an addition's operands).
 
 Supported: the MLP actors of SAC, TD3, TQC and DDPG (``latent_pi`` + ``mu`` + ``tanh``, or TD3's
 ``mu`` with its own ``Tanh``) and of PPO/A2C with a Gaussian action (``mlp_extractor.policy_net`` +
@@ -118,7 +120,8 @@ def dense(x: np.ndarray, W: np.ndarray, b: np.ndarray, backend: str | None = Non
     fixed order: ``(((0 + x_0 W_0) + x_1 W_1) + ...) + b``, an IEEE product and sum per input. So
     the result does not depend on the CPU, on BLAS or on ``k`` (block ``j`` is what ``j``'s layer
     gives alone). ``backend``: ``"numba"`` (one compiled loop), ``"numpy"`` (a loop over the
-    inputs; the same bits), ``None``/``"auto"`` (:func:`chained_env.jit.resolve_backend`)."""
+    inputs; the same bits, but for a NaN's sign where two NaNs meet in one sum), ``None``/``"auto"``
+    (:func:`chained_env.jit.resolve_backend`)."""
     from chained_env.jit import resolve_backend
 
     W = np.ascontiguousarray(W if W.dtype in (np.float32, np.float64) else W.astype(np.float64))
