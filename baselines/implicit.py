@@ -56,7 +56,6 @@ env, laid out as :data:`MEMORY_FIELDS`; ``None`` or ``episode_start[i]`` resets 
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 import os
@@ -71,6 +70,7 @@ from chained_env.references import Reference
 
 from .fixed_time import PAPER_GAINS, FixedTimeBase, Observation, observation_record
 from .policy import EnvFacts, check_actions_finite, check_episode_start, unpack_obs
+from .step_tables import StepTables
 
 __all__ = [
     "DEFAULT_FIRST_STAGE", "FIRST_STAGES", "KALMAN_FIELDS", "LEGACY_OPTIONS", "MEMORY_FIELDS", "OBSERVERS",
@@ -1042,10 +1042,11 @@ def _run_parallel(threads, args) -> bool:
 
 _LAST_PERIOD: list = [None]  # ((reference, dt, snap_time, t, sign of t), (1, 7) table) of the last _shared_period
 #: Steps per table of shared periods (:meth:`ImplicitFixedTimeExpert._period_at_step`); the last four
-#: tables are kept, as ``(reference, dt, first step, table)``.
+#: tables are kept (:class:`baselines.step_tables.StepTables`, keyed on ``dt``).
 PERIOD_BLOCK = 64
-_PERIOD_BLOCKS: list = []
-_PERIOD_FAILED: list = [None]  # (reference, dt, first step) of the last table that could not be had
+_PERIODS = StepTables(PERIOD_BLOCK)
+_PERIOD_BLOCKS: list = _PERIODS.tables  # ((reference, dt, first step, times, table), ...), newest first
+_PERIOD_FAILED: list = _PERIODS.failed  # [(reference, dt, first step) of the last table that could not be had]
 _NO_GAINS = np.zeros(12)
 _FRESH_ROW = np.zeros((1, 1))  # the memory of rows that all start afresh
 
@@ -1285,45 +1286,26 @@ class ImplicitFixedTimeExpert(FixedTimeBase):
         """The ``(1, 7)`` period table at the snapped time ``k dt`` (``0 <= k < 2^52``), from a table
         of :data:`PERIOD_BLOCK` steps from ``k`` evaluated at once (kept for the next steps; one
         evaluation of the reference on a tiny array costs about as much as on a block of them), or
-        ``None`` where the step is to be evaluated alone, as before:
-
-        - the reference is not a frozen dataclass (its values could change between steps; the
-          built-in references are frozen);
-        - the block's evaluation raises, or meets a floating-point event that numpy's current
-          settings do not ignore (beyond a generated reference's table, say: the step alone then
-          raises or warns exactly as it did), or is not finite somewhere. A failed block is not
-          tried again for the next :data:`PERIOD_BLOCK` steps.
+        ``None`` where the step is to be evaluated alone, as before (:class:`baselines.step_tables.StepTables`:
+        a reference that is not a frozen dataclass; a block that raises, meets a floating-point
+        event numpy's settings do not ignore, beyond a generated reference's table say, or is not
+        finite: the step alone then raises or warns exactly as it did).
 
         The same operations, element by element, as for one time: the same bits."""
         ref, dt = self.reference, self.dt
-        if not (dataclasses.is_dataclass(ref) and type(ref).__dataclass_params__.frozen):
-            return None
-        for r, step, k0, table in _PERIOD_BLOCKS:
-            if r is ref and step == dt and k0 <= k < k0 + table.shape[0]:
-                return table[k - k0:k - k0 + 1]
-        failed = _PERIOD_FAILED[0]
-        if failed is not None and failed[0] is ref and failed[1] == dt and failed[2] <= k < failed[2] + PERIOD_BLOCK:
-            return None
-        T = np.arange(k, k + PERIOD_BLOCK, dtype=np.float64) * dt  # (each k dt exactly as a float's)
-        # every floating-point event the caller would see (warned, printed, raised) makes the block
-        # fail (numpy's error state is per thread; Python's warning filters are not, so they are left)
-        strict = {kind: ("ignore" if how == "ignore" else "raise") for kind, how in np.geterr().items()}
-        try:
-            with np.errstate(**strict):
-                x = np.asarray(ref.state(np.stack([T, T + dt], axis=-1)), dtype=np.float64)
-            ok = x.shape == (PERIOD_BLOCK, 2, 4) and bool(np.isfinite(x).all())
-        except Exception:  # noqa: BLE001 - any failure of the user's reference: the step alone decides
-            ok = False
-        if not ok:
-            _PERIOD_FAILED[0] = (ref, dt, k)
-            return None
-        x2r, x4r = x[:, 0, 1], x[:, 0, 3]
-        R = x[:, 1] - x[:, 0]
-        table = np.stack([T, x2r, x4r, R[:, 1], R[:, 3], R[:, 0] - x2r * dt, R[:, 2] - x4r * x2r * dt], axis=1)
-        # (left writeable, as every period table is: a read-only one is another type to numba, and
-        # the law would be compiled a second time for it)
-        _PERIOD_BLOCKS[:] = [(ref, dt, k, table)] + _PERIOD_BLOCKS[:3]
-        return table[:1]
+
+        def finish(T, x):
+            x2r, x4r = x[:, 0, 1], x[:, 0, 3]
+            R = x[:, 1] - x[:, 0]
+            # (left writeable, as every period table is: a read-only one is another type to numba, and
+            # the law would be compiled a second time for it)
+            return np.stack([T, x2r, x4r, R[:, 1], R[:, 3], R[:, 0] - x2r * dt, R[:, 2] - x4r * x2r * dt], axis=1)
+
+        return _PERIODS.row(
+            ref, dt, k,
+            times=lambda k0: np.arange(k0, k0 + PERIOD_BLOCK, dtype=np.float64) * dt,  # (each k dt exactly as a float's)
+            evaluate=lambda T: np.asarray(ref.state(np.stack([T, T + dt], axis=-1)), dtype=np.float64),
+            shape=(PERIOD_BLOCK, 2, 4), finish=finish)
 
     def _run(self, obs, state, episode_start):
         """``(u, new state, action, nan)`` of a batch ``obs (N, >= 9)``: one compiled call (numba,

@@ -48,7 +48,6 @@ row per call: where the action was replaced).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Any
@@ -62,6 +61,7 @@ from chained_env.references import make_reference
 
 from .implicit import ImplicitFixedTimeExpert, KalmanState, Period, _clip, _kalman_predict, _observer_predict
 from .policy import EnvFacts, env_facts, unpack_obs
+from .step_tables import StepTables
 
 __all__ = ["SafetyFilter", "TrainingRegion"]
 
@@ -69,10 +69,10 @@ _REF_FEATURES = ("x2_ref", "x4_ref", "u1_ref", "u2_ref")
 _REF_COLUMNS = [OBS_INDEX[k] for k in _REF_FEATURES]
 
 #: Steps per table of the training reference's features at shared times (:func:`_shared_features`);
-#: the last four tables are kept.
+#: the last four tables are kept (:class:`baselines.step_tables.StepTables`, keyed on ``(dt, horizon)``).
 REF_BLOCK = 64
-_REF_BLOCKS: list = []
-_REF_FAILED: list = [None]  # (reference, dt, horizon, first step) of the last table that could not be had
+_REF_TABLES = StepTables(REF_BLOCK)
+_REF_BLOCKS: list = _REF_TABLES.tables  # ((reference, (dt, horizon), first step, times, table), ...), newest first
 
 
 def _reference_features(reference: Any, tt: np.ndarray) -> np.ndarray:
@@ -89,39 +89,18 @@ def _shared_features(reference: Any, dt: float, horizon: float, tt: float) -> np
     as the float32 of ``k dt``, clipped here to ``[0, horizon]``, so the next steps' times are known
     exactly; a table is used only where its time equals ``tt`` bitwise. The reference is evaluated
     element by element (:class:`chained_env.references.Reference`), so a table's row has the bits
-    of ``tt`` evaluated alone. As for the expert's period tables
-    (:meth:`baselines.implicit.ImplicitFixedTimeExpert._period_at_step`), ``tt`` is evaluated alone
-    (as before) when the reference is not a frozen dataclass, when the block raises, meets a
-    floating-point event that numpy's settings do not ignore or is not finite, or when ``tt`` is not
-    such a time (or ``-0.0``); a failed block is not tried again for :data:`REF_BLOCK` steps."""
-    alone = np.array([tt])
-    if not (dataclasses.is_dataclass(reference) and type(reference).__dataclass_params__.frozen):
-        return _reference_features(reference, alone)
+    of ``tt`` evaluated alone. ``tt`` is evaluated alone (as before) where
+    :class:`baselines.step_tables.StepTables` gives no row (the guards of the expert's period
+    tables), and for ``-0.0`` or a time that is not such a step."""
     k = float(np.rint(tt / dt)) if dt > 0 else -1.0
-    if not (0.0 <= k < 2.0**31 and math.copysign(1.0, tt) > 0):  # (-0.0 == 0.0, but not its features)
-        return _reference_features(reference, alone)
-    k = int(k)
-    for ref, step, end, k0, times, table in _REF_BLOCKS:
-        if ref is reference and step == dt and end == horizon and k0 <= k < k0 + times.shape[0] and times[k - k0] == tt:
-            return table[k - k0:k - k0 + 1]
-    failed = _REF_FAILED[0]
-    if (failed is not None and failed[0] is reference and failed[1:3] == (dt, horizon)
-            and failed[3] <= k < failed[3] + REF_BLOCK):
-        return _reference_features(reference, alone)
-    times = np.clip(np.asarray(np.arange(k, k + REF_BLOCK, dtype=np.float64) * dt, dtype=np.float32).astype(np.float64),
-                    0.0, horizon)
-    strict = {kind: ("ignore" if how == "ignore" else "raise") for kind, how in np.geterr().items()}
-    try:
-        with np.errstate(**strict):
-            table = _reference_features(reference, times)
-        ok = times[0] == tt and table.shape == (REF_BLOCK, 4) and bool(np.isfinite(table).all())
-    except Exception:  # noqa: BLE001 - any failure of the user's reference: the time alone decides
-        ok = False
-    if not ok:
-        _REF_FAILED[0] = (reference, dt, horizon, k)
-        return _reference_features(reference, alone)
-    _REF_BLOCKS[:] = [(reference, dt, horizon, k, times, table)] + _REF_BLOCKS[:3]
-    return table[:1]
+    row = None
+    if 0.0 <= k < 2.0**31 and math.copysign(1.0, tt) > 0:  # (-0.0 == 0.0, but not its features)
+        row = _REF_TABLES.row(
+            reference, (dt, horizon), int(k),
+            times=lambda k0: np.clip(np.asarray(np.arange(k0, k0 + REF_BLOCK, dtype=np.float64) * dt, dtype=np.float32)
+                                     .astype(np.float64), 0.0, horizon),
+            evaluate=lambda T: _reference_features(reference, T), shape=(REF_BLOCK, 4), at=tt)
+    return _reference_features(reference, np.array([tt])) if row is None else row
 
 
 def _number(name: str, value: Any, lo: float = 0.0, strict: bool = False) -> float:

@@ -278,8 +278,8 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
         summary = summary_in_order(parts, [p.name for p in flat_policies(policies)], list(groups))
         collect_bars = (submit_bar_figures(summary, pnames, snames, out, roles, seeds_desc, pool=workers, workers=n_proc,
                                            here=True) if args.figures else list)
-        written = _write_tables(args, argv, out, policies, scenarios, episodes, summary, n_seeds, T, pnames, snames,
-                                roles, groups, group_of, seeds_desc)
+        written = _write_tables(args, out, scenarios, episodes, summary, n_seeds, T, pnames, snames, roles, groups,
+                                group_of, seeds_desc)
         t0 = time.perf_counter()
         bars = collect_bars()
         drawing[0] += time.perf_counter() - t0
@@ -320,8 +320,8 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
     return out
 
 
-def _write_tables(args, argv, out, policies, scenarios, episodes, summary, n_seeds, T, pnames, snames, roles, groups,
-                  group_of, seeds_desc):
+def _write_tables(args, out, scenarios, episodes, summary, n_seeds, T, pnames, snames, roles, groups, group_of,
+                  seeds_desc):
     """The CSV files, the verdict, the terminal report, ``table.md`` and ``verdict.md`` of :func:`run`
     (while the workers draw the bar charts); returns what ``results.json`` and the docs need."""
     rows = [{**ep.row(), "role": roles[ep.policy], "u_max1": ep.u_max[0], "u_max2": ep.u_max[1],
