@@ -43,7 +43,15 @@ from typing import Any
 import numpy as np
 
 from . import _rng, model
-from .disturbances import Disturbance, SumOfSines, make_disturbance
+from .disturbances import (
+    CasesDisturbance,
+    Disturbance,
+    InBoundDisturbance,
+    ScaledDisturbance,
+    SquareWave,
+    SumOfSines,
+    make_disturbance,
+)
 from .dynamics import zoh_moments, zoh_step
 from .jit import resolve_backend
 from .model import (
@@ -76,6 +84,9 @@ RESET_OPTIONS = ("x0", "e0")
 
 #: Longest time grid that is tabulated (rows = (n_steps + 1) * substeps); beyond it, per-step evaluation.
 TABLE_ROWS_MAX = 1 << 17
+#: Most entries of the disturbance tables of a batch with one table per env (envs x rows x 9 moments,
+#: 32 MB); a larger batch evaluates its disturbance per step (the generic path).
+PER_ENV_TABLE_MAX = 1 << 22
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
 _REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
 _NO_ROWS = np.zeros(0, dtype=np.int64)
@@ -276,20 +287,27 @@ class _DisturbanceTable:
     holds ``sin(w t0), cos(w t0)`` on the grid (``T (4 ns, rows)``), an env's coefficients are
     ``cos p, sin p`` (``G (4 ns, m)``), and ``sin theta = S cos p + C sin p``,
     ``cos theta = C cos p - S sin p``: no transcendental function per step, four gathered rows.
+    ``mode == "per_env"``: a disturbance with parameters per env (drawn at each reset, or given
+    for every env up front; :func:`_per_env_family`): one fixed table per env, ``9`` moments on
+    the grid, made from the env's realisation by the same functions and on the same times as the
+    generic path evaluates it per step, so the same numbers (:meth:`tables`; the core holds them).
     ``mode is None``: not tabulated (generic path).
     """
 
-    def __init__(self, spec: Disturbance, dt: float, substeps: int, n_k: int, integrator: str):
+    def __init__(self, spec: Disturbance, dt: float, substeps: int, n_k: int, integrator: str, n_envs: int = 1):
         self.spec, self.dt, self.substeps = spec, dt, substeps
         self.h = dt / substeps
         rows = n_k * substeps
-        self.mode = self.tabulable(spec, rows, integrator)
+        self.mode = self.tabulable(spec, rows, integrator, n_envs)
         if self.mode is None:
             return
         self.n_rows = rows
         t0 = (np.arange(n_k)[:, None] * dt + np.arange(substeps) * self.h).reshape(-1)
         if self.mode == "fixed":
             self.T = _grid_moments(spec, t0, self.h)
+            return
+        if self.mode == "per_env":
+            self.t0 = t0
             return
         a, w = spec._a, spec._w
         self.ns = ns = a.shape[1]
@@ -312,20 +330,41 @@ class _DisturbanceTable:
                         (self.alpha if f2 == half else self.beta)[1, r, :, 0] = m[4:8]
 
     @staticmethod
-    def tabulable(spec: Disturbance, rows: int, integrator: str) -> str | None:
-        """The table mode for ``spec`` (``"fixed"``, ``"phases"``), or ``None`` for the generic path."""
+    def tabulable(spec: Disturbance, rows: int, integrator: str, n_envs: int = 1) -> str | None:
+        """The table mode for ``spec`` (``"fixed"``, ``"phases"``, ``"per_env"``) in a batch of
+        ``n_envs``, or ``None`` for the generic path."""
         if integrator != "exact" or rows > TABLE_ROWS_MAX:
             return None
         if type(spec) is SumOfSines and not spec.batch_shape:  # random phases, or fixed ones
             return "phases"
-        if spec.batch_shape:  # one parameter row per env, given up front: evaluated per env (generic)
-            return None
-        return "fixed" if _is_deterministic(spec) else None
+        if not spec.batch_shape and _is_deterministic(spec):
+            return "fixed"
+        if (_per_env_family(spec) and tuple(spec.batch_shape) in ((), (n_envs,))
+                and n_envs * rows * 9 <= PER_ENV_TABLE_MAX):
+            return "per_env"
+        return None
+
+    def tables(self, spec: Disturbance) -> np.ndarray:
+        """``(rows, 9)`` (or ``batch + (rows, 9)`` for a spec with a batch of parameters): the
+        moments of a realised per-env disturbance on the grid (mode ``"per_env"``)."""
+        t0 = np.broadcast_to(self.t0, tuple(spec.batch_shape) + self.t0.shape)
+        return np.moveaxis(_grid_moments(spec, t0, self.h), 0, -1)
 
     def coefficients(self, phase: np.ndarray) -> np.ndarray:
         """Per-env coefficients ``(4 ns, m)``: ``cos p`` then ``sin p`` of the phases ``(m, 2, ns)``."""
         cs = np.stack([model.libm(math.cos, phase), model.libm(math.sin, phase)])  # (2, m, 2, ns)
         return np.ascontiguousarray(cs.transpose(0, 2, 3, 1).reshape(4 * self.ns, phase.shape[0]))
+
+def _per_env_family(spec: Disturbance) -> bool:
+    """Families whose realisation is a function of time with parameters per env, which
+    ``_DisturbanceTable``'s ``"per_env"`` mode tabulates: square waves, in-bound families and their
+    listed cases, sums of sines with phases per env (given up front, or scaled), and scalings of them."""
+    if type(spec) is ScaledDisturbance:
+        return type(spec.base) is SumOfSines or _per_env_family(spec.base)
+    if type(spec) is SumOfSines:
+        return bool(spec.batch_shape)
+    return type(spec) in (SquareWave, InBoundDisturbance, CasesDisturbance)
+
 
 def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:
     """``(9, m)``: ``I1, J1, K1, d1, I2, J2, K2, d2, P`` of ``sig`` for sub-periods ``[t0, t0 + h]``."""
@@ -405,7 +444,7 @@ class TrackingCore:
         self.x0_ref = self.reference.state(0.0)
 
         self._ref = _ReferenceTable(self.reference, p.dt, self.n_steps + 1, self._low, self._high)
-        self._dist = d = _DisturbanceTable(self.disturbance_spec, p.dt, p.substeps, self.n_steps + 1, p.integrator)
+        self._dist = d = _DisturbanceTable(self.disturbance_spec, p.dt, p.substeps, self.n_steps + 1, p.integrator, n)
         self._umax_col = self.u_max[:, None]
         phases = d.mode == "phases"
         self._n_phase_draws = 2 * d.ns if phases and self.disturbance_spec.phase is None else 0
@@ -453,12 +492,18 @@ class TrackingCore:
             offsets[name] = sum(x.size for x in parts)
             parts.append(np.ascontiguousarray(a, dtype=np.float64).reshape(-1))
 
-        mode, ns, C, n_T, n_R = -1, 0, 0, 0, 0
+        mode, ns, C, n_T, n_R, env_T = -1, 0, 0, 0, 0, 0
         if self.tabulated:
-            mode = 0 if d.mode == "fixed" else 1
+            mode = 1 if d.mode == "phases" else 0
             ns = 0 if mode == 0 else d.ns
-            C, n_T = d.T.shape
-            put("T", d.T.T)
+            if d.mode == "per_env":  # one table per env: zeros until its reset (or the spec's batch, now)
+                C, n_T = 9, d.n_rows
+                env_T = n_T * C
+                spec = self.disturbance_spec
+                put("T", d.tables(spec) if spec.batch_shape else np.zeros((self._n, n_T, C)))
+            else:
+                C, n_T = d.T.shape
+                put("T", d.T.T)
             put("alpha", d.alpha[..., 0] if mode else np.zeros(0))
             put("beta", d.beta[..., 0] if mode else np.zeros(0))
             put("Q", d.Q if mode else np.zeros(0))
@@ -468,7 +513,7 @@ class TrackingCore:
             dt=float(p.dt), h=h, h2_2=0.5 * h * h, h3_3=h * h * h / 3.0, u_max=tuple(float(v) for v in p.u_max),
             e_max=float(p.e_max), e_lo=float(self._low[0]), e_hi=float(self._high[0]), n_steps=int(self.n_steps),
             scales=scales, w_e=tuple(float(v) for v in w_e), w_u=float(w_u), w_r=float(w_r), mode=mode, S=int(p.substeps),
-            ns=ns, C=int(C), off_T=offsets.get("T", 0), n_T=int(n_T), off_alpha=offsets.get("alpha", 0),
+            ns=ns, C=int(C), off_T=offsets.get("T", 0), n_T=int(n_T), env_T=int(env_T), off_alpha=offsets.get("alpha", 0),
             off_beta=offsets.get("beta", 0), off_Q=offsets.get("Q", 0), off_R=offsets.get("R", 0), n_R=int(n_R),
         )
         return consts, (np.concatenate(parts) if parts else np.zeros(0))
@@ -528,7 +573,7 @@ class TrackingCore:
         if self._dist.mode == "phases" and self.disturbance_spec.phase is None:
             spec = self.disturbance_spec
             return SumOfSines(spec.amplitude, spec.omega, self._phase.copy(), (self._n,))
-        return self.disturbance_spec if self._dist.mode is not None else self._realized
+        return self._realized if self._dist.mode in (None, "per_env") else self.disturbance_spec
 
     # -- reset -----------------------------------------------------------------------------------
     def _resolve_start(self, options: dict[str, Any] | None) -> np.ndarray | None:
@@ -587,7 +632,7 @@ class TrackingCore:
         start = self._resolve_start(options)
         random_start = start is None and p.x0 is None
         n_uni = int(random_start) + self._n_phase_draws
-        generic = self._dist.mode is None
+        generic = self._dist.mode in (None, "per_env")  # (realised per env)
         m = len(rows)
         z = np.empty((m, 4))
         w = np.empty((m, n_uni))
@@ -649,6 +694,8 @@ class TrackingCore:
             self._kernel is not None and len(rows) and not options and self.params.x0 is None
             and self._reset_compiled(rows, rngs)
         ):
+            if self._dist.mode == "per_env":  # (each env's draws: its start's, then its disturbance's, as below)
+                self._set_realized(rows, [self.disturbance_spec.realize(rngs[i]) for i in rows])
             return
         x0, phase, realized = self._draw_starts(rows, rngs, options)
         self.X[:, rows] = x0.T
@@ -657,10 +704,21 @@ class TrackingCore:
         if phase is not None:
             self._phase[rows] = phase
             self._G[:, rows] = self._dist.coefficients(phase)
-        if self._dist.mode is None:
-            if self._single:
-                self._realized_single = realized[0]
-            self._realized = self.disturbance_spec.stack_rows(self._realized, rows, realized, (self._n,))
+        if self._dist.mode in (None, "per_env"):
+            self._set_realized(rows, realized)
+
+    def _set_realized(self, rows: np.ndarray, realized: list) -> None:
+        """Keep the disturbances realised for ``rows`` (and, one table per env, tabulate each)."""
+        if self._single:
+            self._realized_single = realized[0]
+        spec = self.disturbance_spec
+        self._realized = spec.stack_rows(self._realized, rows, realized, (self._n,))
+        if self._dist.mode == "per_env" and not spec.batch_shape:  # (a batch given up front is tabulated once)
+            c = self.consts
+            tables = self._tabs[c.off_T:c.off_T + self._n * c.env_T].reshape(self._n, c.n_T, c.C)
+            for i, r in zip(rows.tolist(), realized):
+                tables[i] = self._dist.tables(r)
+            self._tabs_list = None  # (the one-env numpy path's copy of the tables: made again)
 
     # -- observe ---------------------------------------------------------------------------------
     def _draw_noise(self, rngs, draw) -> np.ndarray | None:

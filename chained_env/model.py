@@ -52,7 +52,8 @@ class Consts(NamedTuple):
     """The constants of one configuration (one record per env family; see :func:`consts_record`).
 
     Offsets index the flat table array ``tabs``: the disturbance table row-major from ``off_T``
-    (``n_T`` rows of ``C`` columns: sub-period ``r = k S + j``), the sum-of-sines coefficients
+    (``n_T`` rows of ``C`` columns: sub-period ``r = k S + j``; env ``i``'s from ``off_T + i env_T``,
+    ``env_T = 0`` where all envs read one table), the sum-of-sines coefficients
     ``alpha, beta (2, ns, 4)`` and ``Q (ns, ns, 4)`` from ``off_alpha, off_beta, off_Q``, the
     reference row-major from ``off_R`` (``n_R`` rows of 9: ``x_ref (4)``, then the observation's
     reference part ``x2_ref, x4_ref, u1_ref, u2_ref, t`` as float32 values).
@@ -80,6 +81,7 @@ class Consts(NamedTuple):
     C: int  # disturbance-table columns
     off_T: int
     n_T: int
+    env_T: int  # entries between two envs' disturbance tables: 0 (one table for all), or n_T C (one per env)
     off_alpha: int
     off_beta: int
     off_Q: int
@@ -443,10 +445,13 @@ def env_step(c, tabs, T, blk, idx, x, act, ref, go, noise):
 NO_NOISE = (False, (0.0, 0.0, 0.0, 0.0))  # finish's noise argument without noise
 
 def gather_rows(c: Consts, tabs: np.ndarray, k0: np.ndarray, kn: np.ndarray):
-    """``(T (S, C, m), R (9, m))``: the disturbance-table rows each env reads at its own step count
-    ``k0`` and the reference rows at ``kn`` (all inside the tables)."""
+    """``(T (S, C, m), R (9, m))``: the disturbance-table rows each env ``i`` (of all ``m``, in order)
+    reads at its own step count ``k0[i]`` (from its own table where there is one per env) and the
+    reference rows at ``kn`` (all inside the tables)."""
     S, C = c.S, c.C
     r = k0[None, :] * S + np.arange(S)[:, None]  # (S, m)
+    if c.env_T:
+        r = r + (np.arange(k0.shape[0]) * (c.env_T // C))[None, :]  # (env i's table: env_T / C rows on)
     T = tabs[c.off_T + r[:, None, :] * C + np.arange(C)[None, :, None]]
     R = tabs[c.off_R + kn[None, :] * 9 + np.arange(9)[:, None]]
     return T, R
@@ -587,12 +592,12 @@ def _step_envs_py(cst, tabs, block, ints, action, active, f, obs, flags, Tg):
     if bad:
         return bad, 0, 0, 0
     k_max = 0
-    dt, off_T, off_R = c.dt, c.off_T, c.off_R
+    dt, off_T, off_R, env_T = c.dt, c.off_T, c.off_R, c.env_T
     for i in range(n):  # the gathers (unsigned indices: all inside the tables, no wraparound)
         k0 = ints[0, i]
         kn = k0 + (active[i] != 0)
         for s in range(S):
-            base = np.uint64(off_T + (k0 * S + s) * C)
+            base = np.uint64(off_T + i * env_T + (k0 * S + s) * C)
             for ch in range(C):
                 Tg[s, ch, i] = tabs[base + np.uint64(ch)]
         rb = np.uint64(off_R + kn * 9)

@@ -287,16 +287,64 @@ def test_the_summary_from_per_scenario_parts_equals_the_one_of_all_episodes():
     assert json.dumps(got) == json.dumps(want)
 
 
-def test_work_units_start_the_costliest_quick_scenario_first():
+def test_work_units_run_the_quick_scenarios_that_share_their_policies_in_one_lockstep():
     from chained_env.scenarios import QUICK, get_scenarios
-    from train.compare_run import _scenario_cost, work_units
+    from train.compare_run import LOCKSTEP_SHARE, _scenario_cost, lockstep_key, work_units
 
     scen = get_scenarios(QUICK)
-    # inbound_worst's disturbance is evaluated per env and step (not tabulated): about twice a
-    # tabulated 1,000-step scenario, so it is first, not the last unit that one worker runs alone.
-    assert scen[work_units(scen, 12, 3, 2, blocks=[1, 1, 5, 5])[0][0]].name == "inbound_worst"
-    assert _scenario_cost(SUITE_["inbound_worst"], 3) == 2 * _scenario_cost(SUITE_["nominal"], 3)
+    names = [s.name for s in scen]
+    # The six dt = 1e-2 scenarios of 3 seeds on the default facts (u_max, reference) are one set;
+    # the paper's case (1 seed), the circle, the saturation and dt = 5e-2 run alone.
+    shared = {"nominal", "e0_large", "dist_x5", "square", "obs_noise", "inbound_worst"}
+    keys = {s.name: lockstep_key(s, 3) for s in scen}
+    assert len({keys[n] for n in shared}) == 1 and len(set(keys.values())) == 5
+    units = work_units(scen, 12, 3, 2, blocks=[1, 1, 5, 5])
+    big = tuple(names.index(n) for n in names if n in shared)
+    # The set outweighs the rest spread over the other worker: split between the seed groups, first.
+    assert units[:2] == [(big, slice(0, 7)), (big, slice(7, 12))]
+    assert sorted(names[js[0]] for js, _ in units[2:]) == ["dt_5e-2", "paper_rl", "ref_circle", "saturation"]
+    assert all(len(js) == 1 and sl == slice(0, 12) for js, sl in units[2:])
+    assert work_units(scen, 12, 3, 1, blocks=[1, 1, 5, 5])[0] == (big, slice(0, 12))  # one worker: nothing split
+    assert _scenario_cost(SUITE_["inbound_worst"], 3) == _scenario_cost(SUITE_["nominal"], 3)  # (its tables are per env now)
     assert _scenario_cost(SUITE_["dt_5e-2"], 3) == _scenario_cost(SUITE_["nominal"], 3) / 5
+    assert 0 < LOCKSTEP_SHARE < 1
+
+
+def test_scenarios_in_one_lockstep_equal_their_separate_rollouts(monkeypatch):
+    """Scenarios run together (``train.evaluate.rollout_scenarios``): each seed family runs as one
+    call per step for the rows of every scenario, the interchangeable safety nets certify them
+    all in one call, and every episode, intervention rate and net counter equals its separate
+    rollout bitwise (per-env disturbance tables, square waves and 5x sines, included)."""
+    import dataclasses
+
+    from chained_env.scenarios import SUITE
+    from train.evaluate import PolicyGroup, rollout_group, rollout_scenarios, run_policies_together
+
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
+    names = ["implicit", "fixed_time", *(f"dagger_direct_s{k}" for k in range(2)),
+             *(f"sac_residual_v3_s{k}" for k in range(2))]
+    specs = compare.resolve_policies([n if n in ("implicit", "fixed_time") else str(REPO_ / "models" / n) for n in names])
+    scens = [dataclasses.replace(SUITE[s], kwargs={**SUITE[s].kwargs, "horizon": 2.0})
+             for s in ("nominal", "e0_large", "square", "dist_x5")]
+    seeds = (0, 1)
+    envs = [s.make_vec(len(seeds) * len(specs)) for s in scens]
+    blocks = [([sp.make(env) for sp in specs], env, seeds, s.name) for s, env in zip(scens, envs)]
+    group = PolicyGroup([p for b in blocks for p in b[0]], len(seeds))
+    assert len(group.families) == 2 and all(len(m) == 2 * len(scens) for m, _ in group.families)  # across scenarios
+    assert len(group.shared_nets) == 1 and len(group.shared_nets[0]) == 2 * len(scens)
+    for env in envs:
+        env.close()
+    together = rollout_scenarios([sp.make for sp in specs], scens, [seeds] * len(scens), [sp.name for sp in specs])
+    for s, per_policy in zip(scens, together):
+        alone = rollout_group([sp.make for sp in specs], s, seeds, [sp.name for sp in specs])
+        for name, a, b in zip(names, alone, per_policy):
+            for ea, eb in zip(a, b):
+                np.testing.assert_equal(ea.metrics.as_dict(), eb.metrics.as_dict(), err_msg=f"{s.name} {name}")  # (NaN: after T)
+                assert np.array_equal(ea.u, eb.u) and np.array_equal(ea.e, eb.e), (s.name, name)
+                assert ea.policy_stats == eb.policy_stats, (s.name, name)
+    assert any(ep.policy_stats["intervention_rate"] > 0 for per in together for eps in per[4:] for ep in eps)
+    with pytest.raises(ValueError, match="one number of seeds"):
+        run_policies_together([blocks[0], (blocks[1][0][:3], blocks[1][1], seeds, "x")], names)
 
 
 def test_load_sb3_does_not_import_dynamo_and_leaves_torch_as_it_was(tiny_zip):
@@ -381,9 +429,9 @@ def test_work_units_split_a_big_scenario_only_between_seed_groups():
 
     scen = get_scenarios(["paper", "nominal"])  # paper (10,000 steps) outweighs nominal: split in two
     units = work_units(scen, 12, 1, 2, blocks=[1, 1, 5, 5])
-    assert [u for u in units if u[0] == 0] == [(0, slice(0, 7)), (0, slice(7, 12))]  # not inside a group of 5
-    assert work_units(scen, 12, 1, 2)[:2] == [(0, slice(0, 6)), (0, slice(6, 12))]
-    assert work_units(scen, 12, 1, 1, blocks=[1, 1, 5, 5]) == [(0, slice(0, 12)), (1, slice(0, 12))]
+    assert [u for u in units if u[0] == (0,)] == [((0,), slice(0, 7)), ((0,), slice(7, 12))]  # not inside a group of 5
+    assert work_units(scen, 12, 1, 2)[:2] == [((0,), slice(0, 6)), ((0,), slice(6, 12))]
+    assert work_units(scen, 12, 1, 1, blocks=[1, 1, 5, 5]) == [((0,), slice(0, 12)), ((1,), slice(0, 12))]
     with pytest.raises(ValueError, match="blocks"):
         work_units(scen, 12, 1, 2, blocks=[1, 1, 5])
 

@@ -14,7 +14,7 @@ import chained_env  # noqa: F401
 from chained_env import ChainedTrackingEnv, EnvParams, zoh_step
 from chained_env import model
 from chained_env.core import TrackingCore, _cost_constants, make_core, step_cost
-from chained_env.disturbances import SumOfSines
+from chained_env.disturbances import InBoundDisturbance, SumOfSines
 from chained_env.dynamics import zoh_moments
 from chained_env.model import cost, error_terms, zoh_update
 
@@ -144,6 +144,67 @@ def test_make_core_falls_back_to_the_generic_path():
     assert not make_core(EnvParams(disturbance="ou")).tabulated
     assert not make_core(EnvParams(dt=1e-4, horizon=100.0)).tabulated  # grid too long to tabulate
     assert make_core(EnvParams(), (3,)).tabulated
+
+
+def _core(dist, backend, n, substeps, generic=False, monkeypatch=None):
+    """A core of ``n`` envs (0: the unbatched core) on ``dist``, 1 s horizon; ``generic``: with the
+    disturbance tables off (every step evaluates the realised disturbance, as before tables)."""
+    from chained_env import core as core_mod
+
+    params = EnvParams(disturbance=dist, substeps=substeps, horizon=1.0)
+    if not generic:
+        return TrackingCore(params, (n,) if n else (), backend=backend)
+    with monkeypatch.context() as mp:
+        mp.setattr(core_mod._DisturbanceTable, "tabulable", staticmethod(lambda *a: None))
+        return TrackingCore(params, (n,) if n else (), backend=backend)
+
+
+def _trajectory(c, n):
+    """Step past the horizon with random (partly out-of-range) actions, resetting one env now and
+    then; every output stacked."""
+    m = max(n, 1)
+    rngs = [np.random.default_rng(100 + i) for i in range(m)]
+    rr = rngs if n else rngs[0]
+    c.reset_rows(np.arange(m) if n else None, rr)
+    rng = np.random.default_rng(0)
+    out = []
+    for k in range(2 * c.n_steps + 10):  # (past the tables' end: the generic path takes over)
+        o, r, _, _, info = c.step(rng.uniform(-1.2, 1.2, (m, 2) if n else (2,)), rr)
+        out.append(np.concatenate([np.ravel(o), np.ravel(r), np.ravel(info["x"]), np.ravel(info["d"])]))
+        if k % 37 == 5:
+            c.reset_rows(np.array([k % m]) if n else None, rngs if n else rr)
+    return np.array(out)
+
+
+_BATCH = InBoundDisturbance(np.random.default_rng(5).random((4, 2, 6)), batch_shape=(4,))
+
+
+@pytest.mark.parametrize("dist", ["square", "random_phase_x5", "inbound_random", "worst_case_v1", _BATCH],
+                         ids=["square", "random_phase_x5", "inbound_random", "worst_case_v1", "batch"])
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_per_env_tables_equal_the_generic_path_bitwise(dist, backend, monkeypatch):
+    """Disturbances with parameters per env (drawn at each reset, or given for every env) are
+    tabulated per env: the same numbers, bit for bit, as evaluating the realisation at every step,
+    for the vector and the unbatched core, with substeps, resets mid-episode and past the horizon."""
+    for n in ((4,) if dist is _BATCH else (0, 4)):
+        for substeps in (1, 3):
+            fast = _core(dist, backend, n, substeps)
+            assert fast._dist.mode == "per_env" and fast.tabulated
+            assert (fast.backend == "numba") == (backend == "numba" and model.step_envs is not None)
+            slow = _core(dist, backend, n, substeps, generic=True, monkeypatch=monkeypatch)
+            assert slow._dist.mode is None
+            np.testing.assert_array_equal(_trajectory(fast, n), _trajectory(slow, n))
+            assert repr(fast.disturbance) == repr(slow.disturbance)  # (the same realisations)
+
+
+def test_per_env_tables_only_up_to_their_memory_budget(monkeypatch):
+    from chained_env import core as core_mod
+
+    assert TrackingCore(EnvParams(disturbance="square"), (8,))._dist.mode == "per_env"
+    monkeypatch.setattr(core_mod, "PER_ENV_TABLE_MAX", 8 * 1001 * 9 - 1)  # (8 envs x 1001 rows x 9 moments)
+    assert TrackingCore(EnvParams(disturbance="square"), (8,))._dist.mode is None
+    assert TrackingCore(EnvParams(disturbance="square"), (7,))._dist.mode == "per_env"
+    assert TrackingCore(EnvParams(disturbance="ou"), (2,))._dist.mode is None  # (re-drawn on a grid of its own)
 
 
 def test_reset_stream_is_the_documented_one():

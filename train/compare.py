@@ -242,17 +242,26 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
     group_of = {m: g for g, members in groups.items() for m in members}
     seeds_desc = seeds_description(scenarios, n_seeds)
     first_member = {members[0]: g for g, members in groups.items()}
-    scenario_figs: dict[int, list[Path]] = {}
+    scenario_figs: dict[int, Any] = {}
     drawing = [0.0]
+    n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
+    given = pool is not None and n_proc > 1
 
     def draw(j: int, per_policy: list[list[Episode]]) -> None:
-        """A scenario's figures, as soon as its episodes are in (a seed group drawn as its first member)."""
+        """A scenario's figures, as soon as its episodes are in (a seed group drawn as its first
+        member): with workers, sent to them (queued behind the rollouts: whichever worker is free
+        first draws them, so no figure is left for the end of the run; the same pixels, a figure
+        does not depend on what was drawn before it), else drawn here."""
         if not args.figures:
             return
         t0 = time.perf_counter()
         eps = [dataclasses.replace(ep, policy=first_member[ep.policy]) if ep.policy in first_member else ep
                for eps in per_policy for ep in eps]
-        scenario_figs[j] = scenario_figures(eps, snames[j], pnames, out, T, roles, seeds_desc)
+        eps = _first_episodes(eps, snames[j], pnames)  # (all that the figures draw: less to send)
+        if workers is not None:
+            scenario_figs[j] = workers.submit(scenario_figures, eps, snames[j], pnames, out, T, roles, seeds_desc)
+        else:
+            scenario_figs[j] = scenario_figures(eps, snames[j], pnames, out, T, roles, seeds_desc)
         drawing[0] += time.perf_counter() - t0
 
     parts: dict[int, tuple[list, list]] = {}
@@ -263,8 +272,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
         parts[j] = (aggregate(eps, args.bootstrap), aggregate_seed_groups(eps, groups, args.bootstrap) if groups else [])
         draw(j, per_policy)
 
-    n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
-    given = pool is not None and n_proc > 1
+    workers = None  # (the pool, once started)
     if pool is not None and not given:  # (a pool this run does not need: its processes may go)
         pool.shutdown(wait=False)
     with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures) as workers:
@@ -282,6 +290,9 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
                                 group_of, seeds_desc)
         t0 = time.perf_counter()
         bars = collect_bars()
+        for j, figs in list(scenario_figs.items()):
+            if not isinstance(figs, list):  # (a future: drawn by a worker)
+                scenario_figs[j] = figs.result()
         drawing[0] += time.perf_counter() - t0
         # Its processes have done all their work: ended now, not waited for through their
         # interpreter's exit (numba, LLVM and Matplotlib unloading: about a second).

@@ -18,10 +18,10 @@ from typing import Any
 
 from chained_env.scenarios import SUITE
 
-from .evaluate import Episode, rollout_group
+from .evaluate import Episode, rollout_scenarios
 from .policies import PolicySpec, resolve_policies
 
-__all__ = ["evaluate_all", "flat_policies", "n_workers", "stop_pool", "work_units", "worker_pool"]
+__all__ = ["evaluate_all", "flat_policies", "lockstep_key", "n_workers", "stop_pool", "work_units", "worker_pool"]
 
 
 def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
@@ -58,47 +58,74 @@ def _worker_spec(key: str, device: str, torch_threads: int) -> PolicySpec:
     return resolve_policies([key], device)[0]
 
 
-def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int, scenario: str,
-                   seeds, T: float):
-    """Worker: some policies on one scenario in lockstep (:func:`train.evaluate.rollout_group`).
-    Returns the episodes, the seconds rolling them and the seconds resolving the policies (imports
-    and checks, once per process)."""
+def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int,
+                   scenarios: tuple[str, ...], seeds: tuple, T: float):
+    """Worker: some policies on one or more scenarios in one lockstep
+    (:func:`train.evaluate.rollout_scenarios`; ``seeds[j]`` for ``scenarios[j]``). Returns the
+    episodes (per scenario, per policy), the seconds rolling them and the seconds resolving the
+    policies (imports and checks, once per process)."""
     t0 = time.perf_counter()
     specs = [_worker_spec(k, device, torch_threads) for k in keys]
     t1 = time.perf_counter()
-    episodes = rollout_group([_threaded(s.make, torch_threads) for s in specs], SUITE[scenario], seeds, list(names), T)
+    makers = [_threaded(s.make, torch_threads) for s in specs]
+    episodes = rollout_scenarios(makers, [SUITE[s] for s in scenarios], list(seeds), list(names), T)
     return episodes, time.perf_counter() - t1, t1 - t0
 
 
 _evaluate_scenario = _evaluate_unit  # (its name before units could be parts of a scenario)
 
 
-def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: int,
-               blocks: list[int] | None = None) -> list[tuple[int, slice]]:
-    """``(scenario index, policy slice)`` units of work, the costliest first (for a greedy schedule).
+def lockstep_key(scen, n_seeds: int | None) -> tuple:
+    """Scenarios with one key run in one lockstep (:func:`train.evaluate.rollout_scenarios`): the
+    same number of steps and of seeds, which the lockstep needs, and the same env id, control
+    period, horizon, action bounds and reference, the facts the policies are built from (an
+    expert's parameters, a safety net's checks), so that their policies share their calls. The
+    others would run correctly together too, but gain nothing."""
+    kw = dict(scen.kwargs)
+    facts = tuple(repr(kw.get(k)) for k in ("dt", "horizon", "u_max", "reference"))
+    return (scen.env_id, len(scen.seeds_for(n_seeds)), *facts)
 
-    A scenario is one unit (its policies in lockstep share the implicit expert's law per step, and
-    a seed group's members run as one stacked call), unless it alone costs more than the rest of
-    the run spread over the other workers: then its policies are split into up to ``workers``
-    contiguous parts at the boundaries of ``blocks`` (the sizes of the units that stay together, a
-    seed group's members; default: every policy alone), so that the workers finish together.
-    Every row of a lockstep batch equals its separate rollout bitwise, so the split changes no result.
+
+#: The cost of a scenario run in the lockstep of another, relative to its own
+#: (:func:`_scenario_cost`): the Python around the arrays is paid once a step for all of them. The
+#: six dt = 1e-2 scenarios of the quick run that share their policies' calls took 12.2 s together
+#: against 16.9 s one after the other (one process, warm cache, 2026-12-17).
+LOCKSTEP_SHARE = 0.6
+
+
+def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: int,
+               blocks: list[int] | None = None) -> list[tuple[tuple[int, ...], slice]]:
+    """``(scenario indices, policy slice)`` units of work, the costliest first (for a greedy schedule).
+
+    The scenarios of one :func:`lockstep_key` are one unit, run in one lockstep (their policies
+    share their calls per step; every row of a lockstep batch equals its separate rollout bitwise,
+    so this changes no result). A unit that alone costs more than the rest of the run spread over
+    the other workers is split: its policies into up to ``workers`` contiguous parts at the
+    boundaries of ``blocks`` (the sizes of the units that stay together, a seed group's members;
+    default: every policy alone), so that the workers finish together (a family's call per step
+    stays whole, for every scenario of the unit).
     """
     blocks = [1] * n_policies if blocks is None else list(blocks)
     if sum(blocks) != n_policies:
         raise ValueError(f"`blocks` must add up to n_policies = {n_policies}, got {blocks}")
     edges = list(itertools.accumulate(blocks, initial=0))
-    costs = [_scenario_cost(s, n_seeds) for s in scenarios]
-    total = sum(costs)
+    sets: dict[tuple, list[int]] = {}
+    for j, scen in enumerate(scenarios):
+        sets.setdefault(lockstep_key(scen, n_seeds), []).append(j)
+    groups = []
+    for members in sets.values():
+        costs = sorted((_scenario_cost(scenarios[j], n_seeds) for j in members), reverse=True)
+        groups.append((tuple(members), costs[0] + LOCKSTEP_SHARE * sum(costs[1:])))
+    total = sum(c for _, c in groups)
     units = []
-    for j, c in enumerate(costs):
+    for members, c in groups:
         parts = 1
         if workers > 1 and len(blocks) > 1 and c > (total - c) / (workers - 1):
             parts = min(workers, len(blocks))
         bounds = sorted({min(edges, key=lambda e: abs(e - k * n_policies / parts)) for k in range(parts + 1)})
-        units += [(j, slice(a, b), c * (b - a) / n_policies) for a, b in itertools.pairwise(bounds)]
+        units += [(members, slice(a, b), c * (b - a) / n_policies) for a, b in itertools.pairwise(bounds)]
     units.sort(key=lambda u: -u[2])
-    return [(j, sl) for j, sl, _ in units]
+    return [(js, sl) for js, sl, _ in units]
 
 
 def n_workers(args: Any, n_scenarios: int | None = None, n_policies: int | None = None) -> int:
@@ -163,15 +190,17 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
                  on_scenario: Callable[[int, list[list[Episode]]], None] | None = None, pool: Any = None):
     """Every (policy, scenario) pair, with progress; in ``args.workers`` processes if > 1.
 
-    All policies of one scenario run in lockstep on one vector env (``train.evaluate.rollout_group``:
-    one env step per control period for all of them, and one call of the implicit expert's law for
-    itself and every residual on it); each episode equals its separate rollout bitwise. The units of
-    work (:func:`work_units`) are scenarios, or blocks of a scenario's policies, the costliest first,
-    and the episodes (returned in (policy, scenario) order) do not depend on the number of workers.
-    ``timings`` has one entry per scenario (the sum of its units; with workers, the first unit of
+    All policies of one scenario run in lockstep on one vector env, and the scenarios of one
+    :func:`lockstep_key` in one lockstep together (``train.evaluate.rollout_scenarios``: one
+    env step per control period and env, one policy call for all their rows, one call of the
+    implicit expert's law for itself and every residual on it); each episode equals its separate
+    rollout bitwise. The units of work (:func:`work_units`) are such sets of scenarios, or blocks
+    of their policies, the costliest first, and the episodes (returned in (policy, scenario)
+    order) do not depend on the number of workers. ``timings`` has one entry per unit (its
+    scenarios joined by ``+``, the seconds of its parts summed; with workers, the first unit of
     each worker includes compiling what it runs) and ``worker_setup`` (resolving the policies in
-    the workers: imports, model checks). A seed group's members run as
-    policies of their own: the episodes are labelled with the members' names.
+    the workers: imports, model checks). A seed group's members run as policies of their own:
+    the episodes are labelled with the members' names.
 
     :param on_scenario: called as ``on_scenario(j, episodes per policy)`` when scenario ``j`` is
         complete (``train.compare`` draws its figures there, while the workers run the rest).
@@ -185,63 +214,59 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     workers = n_workers(args, len(scenarios), len(policies))
     units = work_units(scenarios, len(policies), n_seeds, workers, blocks)
     parts: dict[int, dict[int, list[list[Episode]]]] = {j: {} for j in range(len(scenarios))}
-    n_parts = {j: sum(1 for jj, _ in units if jj == j) for j in range(len(scenarios))}
+    n_parts = {j: sum(1 for js, _ in units if j in js) for j in range(len(scenarios))}
     per_scenario: dict[int, list[list[Episode]]] = {}
     timings: dict[str, float] = {}
     keys = tuple(p.key for p in policies)
     names = tuple(p.name for p in policies)
     bar = Progress(len(scenarios), "compare", unit="scenario")
 
-    def done(j: int, sl: slice, episodes: list[list[Episode]], seconds: float) -> None:
-        parts[j][sl.start] = episodes
-        name = scenarios[j].name
-        timings[name] = timings.get(name, 0.0) + seconds
-        if len(parts[j]) == n_parts[j]:
-            per_scenario[j] = [eps for start in sorted(parts[j]) for eps in parts[j][start]]
-            if on_scenario is not None:
-                on_scenario(j, per_scenario[j])
-            bar.update(name)
+    def done(js: tuple[int, ...], sl: slice, episodes: list[list[list[Episode]]], seconds: float) -> None:
+        label = "+".join(scenarios[j].name for j in js)
+        timings[label] = timings.get(label, 0.0) + seconds
+        for j, eps in zip(js, episodes):
+            parts[j][sl.start] = eps
+            if len(parts[j]) == n_parts[j]:
+                per_scenario[j] = [e for start in sorted(parts[j]) for e in parts[j][start]]
+                if on_scenario is not None:
+                    on_scenario(j, per_scenario[j])
+                bar.update(scenarios[j].name)
+
+    def seeds_of(js: tuple[int, ...]) -> tuple:
+        return tuple(scenarios[j].seeds_for(n_seeds) for j in js)
 
     with bar:
         if workers == 1 and pool is None:
             _set_torch_threads(args.torch_threads)
-            for j, sl in units:
-                scen = scenarios[j]
+            for js, sl in units:
                 t0 = time.perf_counter()
-                eps = rollout_group([_threaded(p.make, args.torch_threads) for p in policies[sl]], scen,
-                                    scen.seeds_for(n_seeds), list(names[sl]), T)
-                done(j, sl, eps, time.perf_counter() - t0)
+                eps = rollout_scenarios([_threaded(p.make, args.torch_threads) for p in policies[sl]],
+                                        [scenarios[j] for j in js], list(seeds_of(js)), list(names[sl]), T)
+                done(js, sl, eps, time.perf_counter() - t0)
         else:
             from concurrent.futures import as_completed
 
             with contextlib.nullcontext(pool) if pool is not None else worker_pool(workers) as pool:
                 futures = {
-                    pool.submit(_evaluate_unit, keys[sl], names[sl], args.device, args.torch_threads, scenarios[j].name,
-                                scenarios[j].seeds_for(n_seeds), T): (j, sl)
-                    for j, sl in units
+                    pool.submit(_evaluate_unit, keys[sl], names[sl], args.device, args.torch_threads,
+                                tuple(scenarios[j].name for j in js), seeds_of(js), T): (js, sl)
+                    for js, sl in units
                 }
                 for fut in as_completed(futures):
-                    j, sl = futures[fut]
+                    js, sl = futures[fut]
                     eps, seconds, setup = fut.result()
                     timings["worker_setup"] = timings.get("worker_setup", 0.0) + setup
-                    done(j, sl, eps, seconds)
+                    done(js, sl, eps, seconds)
     episodes = [ep for i in range(len(policies)) for j in range(len(scenarios)) for ep in per_scenario[j][i]]
     return episodes, timings
 
 
-#: Relative cost of a control period of a scenario whose disturbance the env evaluates per env and
-#: step instead of reading it from its tables (``chained_env.core``: a disturbance with parameters
-#: per env): ``inbound_worst`` took 8.1 s against 3.0-5.3 s for the other 1,000-step scenarios of
-#: the quick run (one process, warm cache, 2026-12-17).
-PER_ENV_DISTURBANCE_COST = {"worst_case_v1": 2.0, "inbound_random": 2.0}
-
-
 def _scenario_cost(scen, n_seeds: int | None) -> float:
-    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``, times
-    :data:`PER_ENV_DISTURBANCE_COST` for its disturbance. A step of a batch costs about the same
-    for 1 or 10 seeds (the Python around the arrays dominates), so the 10,000-step ``paper``
-    scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
+    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``. A step of a
+    batch costs about the same for 1 or 10 seeds (the Python around the arrays dominates), so the
+    10,000-step ``paper`` scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured).
+    (Disturbances with parameters per env, such as ``inbound_worst``'s, cost no more: the env
+    tabulates them per env, ``chained_env.core``.)"""
     kw = dict(scen.kwargs)
     dt = float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
-    factor = PER_ENV_DISTURBANCE_COST.get(str(kw.get("disturbance", "")), 1.0)
-    return factor * (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
+    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt

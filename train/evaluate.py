@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from chained_env.metrics import CVAR_ALPHA, METRICS, RolloutMetrics, cvar, summarize
-from chained_env.rollout import run_episodes
+from chained_env.rollout import run_episodes_together
 from chained_env.scenarios import Scenario
 
 __all__ = [
@@ -47,7 +47,9 @@ __all__ = [
     "mean_metrics",
     "rollout",
     "rollout_group",
+    "rollout_scenarios",
     "run_policies",
+    "run_policies_together",
 ]
 
 #: Metrics in seconds that are ``inf`` when the event never happens; aggregated censored at the horizon.
@@ -125,17 +127,44 @@ def run_policies(policies: list[Any], env, seeds, names: list[str], scenario: st
     ``intervention_rate``: the fraction of the episode's steps whose action the net replaced.
     The caller closes ``env``.
     """
-    seeds = [int(s) for s in seeds]
-    n, k = len(seeds), len(policies)
-    if env.num_envs != n * k:
-        raise ValueError(f"`env` must have len(policies) * len(seeds) = {n * k} envs, got {env.num_envs}")
+    return run_policies_together([(policies, env, seeds, scenario)], names, T, deterministic)[0]
+
+
+def run_policies_together(blocks: list[tuple[list[Any], Any, Any, str]], names: list[str], T: float | None = None,
+                          deterministic: bool = True) -> list[list[list[Episode]]]:
+    """:func:`run_policies` of several scenarios in one lockstep: ``blocks`` of ``(policies, env,
+    seeds, scenario name)``, each as :func:`run_policies` takes them (the same ``names``, the same
+    number of seeds and of steps), all their policies as one :class:`PolicyGroup` over the rows of
+    every env (:func:`chained_env.rollout.run_episodes_together`). Policies of different scenarios
+    that are interchangeable (the same expert's parameters, one family's networks, the same safety
+    net's) then share one call per step, as those of one scenario do; every row still gets the bits
+    it gets alone. Returns, per block, the episodes per policy."""
+    if not blocks:
+        return []
+    seeds_of = [[int(s) for s in seeds] for _, _, seeds, _ in blocks]
+    n, k = len(seeds_of[0]), len(blocks[0][0])
+    for (policies, env, _, scen), seeds in zip(blocks, seeds_of):
+        if len(seeds) != n or len(policies) != k:
+            raise ValueError(f"blocks run together need one number of seeds and of policies ({n}, {k}), "
+                             f"got {len(seeds)} and {len(policies)} for {scen!r}")
+        if env.num_envs != n * k:
+            raise ValueError(f"`env` must have len(policies) * len(seeds) = {n * k} envs, got {env.num_envs}")
     T = benchmark_T() if T is None else float(T)
-    nets = [getattr(p, "safety", None) for p in policies]
+    every = [p for policies, _, _, _ in blocks for p in policies]
+    nets = [getattr(p, "safety", None) for p in every]
     for net in nets:
         if net is not None:
             net.reset_stats()
-    group = policies[0] if k == 1 else PolicyGroup(policies, n)
-    run = run_episodes(group, env, seed=seeds * k, deterministic=deterministic)
+    group = every[0] if len(every) == 1 else PolicyGroup(every, n)
+    runs = run_episodes_together(group, [env for _, env, _, _ in blocks], [seeds * k for seeds in seeds_of],
+                                 deterministic=deterministic)
+    return [_episodes_of(policies, env, seeds, names, scen, T, nets[b * k:(b + 1) * k], run)
+            for b, ((policies, env, _, scen), seeds, run) in enumerate(zip(blocks, seeds_of, runs))]
+
+
+def _episodes_of(policies, env, seeds, names, scenario, T, nets, run) -> list[list[Episode]]:
+    """The :class:`Episode` list per policy of one env's run (:func:`run_policies_together`)."""
+    n = len(seeds)
     p = env.unwrapped.params
     bounds = tuple(env.unwrapped.disturbance_bounds)
     u_max = (float(p.u_max[0]), float(p.u_max[1]))
@@ -670,9 +699,29 @@ def rollout_group(
     """:func:`rollout` of several policies at once: one vector env of ``len(makers) * len(seeds)``
     envs (each policy's block seeded with ``seeds``), stepped in lockstep (:class:`PolicyGroup`).
     Returns the episodes per policy, in order; each equals what :func:`rollout` gives it alone."""
-    seeds = [int(s) for s in seeds]
-    env = scenario.make_vec(len(seeds) * len(makers))
+    return rollout_scenarios(makers, [scenario], [seeds], names, T, deterministic)[0]
+
+
+def rollout_scenarios(
+    makers: list[Callable[[Any], Any]],
+    scenarios: list[Scenario],
+    seeds: list,
+    names: list[str],
+    T: float | None = None,
+    deterministic: bool = True,
+) -> list[list[list[Episode]]]:
+    """:func:`rollout_group` of several scenarios in one lockstep (:func:`run_policies_together`):
+    ``seeds[j]`` for ``scenarios[j]`` (one number of seeds, and one number of steps, for all).
+    Returns, per scenario, the episodes per policy; each equals what :func:`rollout` gives it alone."""
+    envs = []
     try:
-        return run_policies([make(env) for make in makers], env, seeds, list(names), scenario.name, T, deterministic)
+        blocks = []
+        for scen, sd in zip(scenarios, seeds, strict=True):
+            sd = [int(s) for s in sd]
+            env = scen.make_vec(len(sd) * len(makers))
+            envs.append(env)
+            blocks.append(([make(env) for make in makers], env, sd, scen.name))
+        return run_policies_together(blocks, list(names), T, deterministic)
     finally:
-        env.close()
+        for env in envs:
+            env.close()
