@@ -469,6 +469,27 @@ def test_early_workers_never_start_more_than_the_run_uses():
         compare.early_workers(compare.parse_args(["--scenarios", "atlantis"]))
 
 
+def test_compile_shares_give_each_worker_one_share():
+    """On a cold numba cache the workers compile one share each of the run's kernels (worker 0 the
+    policies', for each set of policies a unit runs together; the others one env per kind of
+    compiled step), each in its own process, all before any rollout starts."""
+    from chained_env.jit import AVAILABLE
+    from train.compare_run import compile_shares, stop_pool, worker_pool
+
+    assert compile_shares(None, (), (), "cpu", 1, (), []) == []
+    if not AVAILABLE:
+        pytest.skip("numba is not installed: nothing to compile")
+    keys, names = ("implicit", "fixed_time"), ("implicit", "fixed_time")
+    scenarios = ("nominal", "dist_x5", "dt_5e-2", "saturation")  # kinds: sums of sines, one table per env
+    with worker_pool(2) as pool:
+        futs = compile_shares(pool, keys, names, "cpu", 1, scenarios, [slice(0, 2), slice(0, 1), slice(0, 2)])
+        done = sorted((f.result(timeout=300) for f in futs), key=lambda r: len(r[1]) and isinstance(r[1][0], str))
+        stop_pool(pool)
+    (pid0, sets), (pid1, kinds) = done
+    assert pid0 != pid1  # (the barrier: one share per worker)
+    assert sets == [(0, 2), (0, 1)] and kinds == ["nominal", "dist_x5"]
+
+
 def test_stop_pool_ends_the_workers_without_waiting_for_them():
     """``stop_pool`` (the end of a comparison) ends the processes now, even one still in a job."""
     import multiprocessing

@@ -21,7 +21,7 @@ from chained_env.scenarios import SUITE
 from .evaluate import Episode, rollout_scenarios
 from .policies import PolicySpec, resolve_policies
 
-__all__ = ["evaluate_all", "flat_policies", "lockstep_key", "n_workers", "stop_pool", "work_units", "worker_pool"]
+__all__ = ["compile_shares", "evaluate_all", "flat_policies", "lockstep_key", "n_workers", "stop_pool", "work_units", "worker_pool"]
 
 
 def flat_policies(policies: list[PolicySpec]) -> list[PolicySpec]:
@@ -150,10 +150,12 @@ def worker_pool(workers: int, figures: bool = False):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(figures,)) as pool:
+    ctx = mp.get_context("spawn")
+    barrier = ctx.Barrier(workers)  # (for compile_shares: one share per worker)
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(figures, barrier)) as pool:
         for _ in range(workers):  # start them all now (Python spawns a pool's processes as work arrives)
             pool.submit(_started)
+        pool._chained_workers = workers  # (compile_shares submits one share per worker)
         yield pool
 
 
@@ -174,16 +176,113 @@ def stop_pool(pool) -> None:
         proc.terminate()
 
 
-def _init_worker(figures: bool) -> None:
+_BARRIER: Any = None  # the pool's barrier, in a worker (:func:`_init_worker`)
+
+
+def _init_worker(figures: bool, barrier: Any = None) -> None:
     """A worker's start: the implicit expert's law on one thread (``CHAINED_ENV_THREADS=1``: the
     workers already share the cores, and a large batch would otherwise use all of them in each), and
     Matplotlib warmed up when the worker will draw figures (:func:`train.compare_figures.warm_up`,
-    which never raises)."""
+    which never raises). ``barrier``: the pool's, for :func:`compile_shares`."""
+    global _BARRIER
+    _BARRIER = barrier
     os.environ["CHAINED_ENV_THREADS"] = "1"
     if figures:
         from .compare_figures import warm_up
 
         warm_up()
+
+
+#: How long a worker waits at the barrier of :func:`compile_shares` for the others (s); then it
+#: goes on alone (what it has not compiled, it compiles when it needs it, as without shares).
+SHARE_TIMEOUT = 120.0
+
+
+def compile_shares(pool: Any, keys: tuple[str, ...], names: tuple[str, ...], device: str, torch_threads: int,
+                   scenarios: tuple[str, ...], slices: list[slice]) -> list:
+    """Submit one compile share per worker of ``pool`` (:func:`worker_pool`), ahead of the rollouts.
+
+    A fresh clone has no numba cache: every worker would compile every kernel it runs (about 40 s
+    of CPU for the quick run's: the implicit expert's law 16 s, the env's step 7 s per table mode
+    and its inlined model another 6, the explicit expert's law, the safety net's check, the dense
+    layers), each worker the same ones at the same time. Instead worker 0 compiles the policies'
+    kernels (each set of policies a unit runs together, ``slices`` of ``keys``, on a two-step
+    episode of the first scenario, on the env's numpy path) and the others the env's kernels of
+    every configuration of ``scenarios`` (a reset and a step each), all at once; a barrier before
+    and after makes every worker take one share and start its rollouts once all are compiled, which
+    then load each other's from numba's disk cache. With a warm cache a share only loads them.
+    Returns the futures (nothing to collect)."""
+    from chained_env.jit import AVAILABLE
+
+    workers = getattr(pool, "_chained_workers", 0)
+    if pool is None or workers < 2 or not AVAILABLE:
+        return []
+    sets = list(dict.fromkeys((sl.start, sl.stop) for sl in slices))
+    return [pool.submit(_compile_share, k, workers, keys, names, device, torch_threads, scenarios, sets)
+            for k in range(workers)]
+
+
+def _compile_share(share: int, n_shares: int, keys, names, device, torch_threads, scenarios, sets) -> tuple:
+    """Worker: share ``share`` of :func:`compile_shares` (best effort: an error here only means
+    that the rollouts compile what they need themselves). Returns ``(pid, what it ran)``: the
+    policy sets ``(start, stop)`` or the scenarios whose env kind it stepped."""
+    import dataclasses
+    import threading
+
+    def wait() -> None:
+        try:
+            _BARRIER.wait(SHARE_TIMEOUT)
+        except threading.BrokenBarrierError:
+            pass
+
+    def short(name: str):
+        scen = SUITE[name]
+        return dataclasses.replace(scen, kwargs={**scen.kwargs, "horizon": 2 * _dt(scen)})
+
+    ran: list = []
+    wait()
+    try:
+        if share == 0:
+            from .evaluate import run_policies
+
+            scen = short(scenarios[0])
+            for a, b in sets:
+                ran.append((a, b))  # (a policy's kernels' signatures depend on whom it shares its calls with)
+                specs = [_worker_spec(k, device, torch_threads) for k in keys[a:b]]
+                env = scen.make_vec(len(specs), backend="numpy")  # (the policies' kernels only)
+                try:
+                    run_policies([_threaded(sp.make, torch_threads)(env) for sp in specs], env, [0], list(names[a:b]),
+                                 scen.name)
+                finally:
+                    env.close()
+        else:
+            from chained_env.rollout import run_episodes
+
+            from .registry import ZeroPolicy
+
+            kinds = {}
+            for name in dict.fromkeys(scenarios):  # one env per kind of compiled step (its constants' record type)
+                env = short(name).make_vec(2)
+                core = env.unwrapped._core
+                kind = core._rec.dtype if core._kernel is not None else None
+                if kind is not None and kind not in kinds:
+                    kinds[kind] = (name, env)
+                else:
+                    env.close()
+            for j, (name, env) in enumerate(kinds.values()):
+                if j % (n_shares - 1) == share - 1:
+                    run_episodes(ZeroPolicy(), env, seed=[0, 1])
+                    ran.append(name)
+                env.close()
+    except Exception:  # pragma: no cover - best effort
+        pass
+    wait()
+    return os.getpid(), ran
+
+
+def _dt(scen) -> float:
+    kw = dict(scen.kwargs)
+    return float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
 
 
 def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | None, T: float, args: Any,
@@ -247,6 +346,8 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
             from concurrent.futures import as_completed
 
             with contextlib.nullcontext(pool) if pool is not None else worker_pool(workers) as pool:
+                compile_shares(pool, keys, names, args.device, args.torch_threads,
+                               tuple(scenarios[j].name for js, _ in units for j in js), [sl for _, sl in units])
                 futures = {
                     pool.submit(_evaluate_unit, keys[sl], names[sl], args.device, args.torch_threads,
                                 tuple(scenarios[j].name for j in js), seeds_of(js), T): (js, sl)
@@ -267,6 +368,4 @@ def _scenario_cost(scen, n_seeds: int | None) -> float:
     10,000-step ``paper`` scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured).
     (Disturbances with parameters per env, such as ``inbound_worst``'s, cost no more: the env
     tabulates them per env, ``chained_env.core``.)"""
-    kw = dict(scen.kwargs)
-    dt = float(kw.get("dt", 1e-3 if "Paper" in scen.env_id else 1e-2))
-    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(kw.get("horizon", 10.0)) / dt
+    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(dict(scen.kwargs).get("horizon", 10.0)) / _dt(scen)
