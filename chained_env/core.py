@@ -14,7 +14,11 @@ Speed comes from three facts, none of which changes the maths:
   holds ``sin, cos`` of ``w t`` only; the moments are linear in ``sin, cos`` of ``w t + phase``
   (bilinear for ``P``) with coefficients computed once from ``zoh_moments`` itself, and an env's
   phases enter through ``cos(phase), sin(phase)``, computed at reset. So a step evaluates no
-  transcendental function.
+  transcendental function. A disturbance with parameters per env (square waves with random
+  offsets, the in-bound families and their cases, scaled random-phase sines, a batch of parameters
+  given up front) gets one table per env, made at its reset from its realisation by the same
+  functions on the same times as the generic path evaluates it per step (the same bits; up to
+  ``PER_ENV_TABLE_MAX`` entries for the batch).
 - The batched state is stored by component, ``X`` of shape ``(4, n)``, and the kernels are
   written on components with arithmetic only, so each numpy call works on a contiguous row.
 - :class:`FastScalarCore` runs the *same* functions on Python floats for the scalar env (numpy
@@ -26,8 +30,9 @@ Speed comes from three facts, none of which changes the maths:
   :func:`_outcome`); resets draw straight from each env's PCG64. Bitwise the same numbers again
   (tests/test_fused.py); ``backend="numpy"`` keeps the numpy/Python paths.
 
-Disturbance families that cannot be tabulated (re-drawn signals such as Ornstein-Uhlenbeck noise),
-grids longer than ``TABLE_ROWS_MAX`` and ``integrator="rk4"`` take the generic path: the
+Other disturbance families (user-defined ones, Ornstein-Uhlenbeck noise on its own grid), per-env
+tables beyond ``PER_ENV_TABLE_MAX``, grids longer than ``TABLE_ROWS_MAX`` and ``integrator="rk4"``
+take the generic path: the
 disturbance's own ``integrals``/``value`` through :func:`chained_env.dynamics.zoh_step`, every step.
 """
 

@@ -146,7 +146,7 @@ class _Run:
         """Step the env with its rows' ``action``; record; returns the observations."""
         obs, r, term, trunc, info = self.env.step(action)
         alive = self.alive
-        rows = alive.copy()
+        rows = slice(None) if alive.all() else alive.copy()  # (every row alive: a plain copy)
         for name, v in self.rec.items():
             if name == "rewards":
                 v[rows, k] = r[rows]

@@ -57,6 +57,7 @@ import datetime as _dt
 import json
 import sys
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -242,7 +243,7 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
     group_of = {m: g for g, members in groups.items() for m in members}
     seeds_desc = seeds_description(scenarios, n_seeds)
     first_member = {members[0]: g for g, members in groups.items()}
-    scenario_figs: dict[int, Any] = {}
+    scenario_figs: dict[int, list[Path] | Future] = {}  # (a future: drawn by a worker)
     drawing = [0.0]
     n_proc = n_workers(args, len(scenarios), len(flat_policies(policies)))
     given = pool is not None and n_proc > 1
@@ -272,7 +273,6 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
         parts[j] = (aggregate(eps, args.bootstrap), aggregate_seed_groups(eps, groups, args.bootstrap) if groups else [])
         draw(j, per_policy)
 
-    workers = None  # (the pool, once started)
     if pool is not None and not given:  # (a pool this run does not need: its processes may go)
         pool.shutdown(wait=False)
     with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures) as workers:

@@ -223,9 +223,9 @@ def compile_shares(pool: Any, keys: tuple[str, ...], names: tuple[str, ...], dev
 
 
 def _compile_share(share: int, n_shares: int, keys, names, device, torch_threads, scenarios, sets) -> tuple:
-    """Worker: share ``share`` of :func:`compile_shares` (best effort: an error here only means
-    that the rollouts compile what they need themselves). Returns ``(pid, what it ran)``: the
-    policy sets ``(start, stop)`` or the scenarios whose env kind it stepped."""
+    """Worker: share ``share`` of :func:`compile_shares`. Returns ``(pid, what it ran)``: the policy
+    sets ``(start, stop)`` or the scenarios whose env kind it stepped. An error stays in its future
+    (nobody waits for it: the rollouts then compile what they need themselves)."""
     import dataclasses
     import threading
 
@@ -241,7 +241,7 @@ def _compile_share(share: int, n_shares: int, keys, names, device, torch_threads
 
     ran: list = []
     wait()
-    try:
+    try:  # (an error is the future's; the barrier after is met either way)
         if share == 0:
             from .evaluate import run_policies
 
@@ -274,9 +274,8 @@ def _compile_share(share: int, n_shares: int, keys, names, device, torch_threads
                     run_episodes(ZeroPolicy(), env, seed=[0, 1])
                     ran.append(name)
                 env.close()
-    except Exception:  # pragma: no cover - best effort
-        pass
-    wait()
+    finally:
+        wait()
     return os.getpid(), ran
 
 
