@@ -15,8 +15,8 @@ Speed comes from three facts, none of which changes the maths:
   (bilinear for ``P``) with coefficients computed once from ``zoh_moments`` itself, and an env's
   phases enter through ``cos(phase), sin(phase)``, computed at reset. So a step evaluates no
   transcendental function. A disturbance with parameters per env (square waves with random
-  offsets, the in-bound families and their cases, scaled random-phase sines, a batch of parameters
-  given up front) gets one table per env, made at its reset from its realisation by the same
+  offsets, listed in-bound cases, scaled random-phase sines, a batch of parameters given up front)
+  gets one table per env, made at its reset from its realisation by the same
   functions on the same times as the generic path evaluates it per step (the same bits; up to
   ``PER_ENV_TABLE_MAX`` entries for the batch).
 - The batched state is stored by component, ``X`` of shape ``(4, n)``, and the kernels are
@@ -92,6 +92,8 @@ TABLE_ROWS_MAX = 1 << 17
 #: Most entries of the disturbance tables of a batch with one table per env (envs x rows x 9 moments,
 #: 32 MB); a larger batch evaluates its disturbance per step (the generic path).
 PER_ENV_TABLE_MAX = 1 << 22
+#: (env, row) pairs evaluated at a time when a per-env table is made (its temporaries: about 16 MB).
+TABLE_CHUNK = 2048
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
 _REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
 _NO_ROWS = np.zeros(0, dtype=np.int64)
@@ -344,16 +346,34 @@ class _DisturbanceTable:
             return "phases"
         if not spec.batch_shape and _is_deterministic(spec):
             return "fixed"
-        if (_per_env_family(spec) and tuple(spec.batch_shape) in ((), (n_envs,))
-                and n_envs * rows * 9 <= PER_ENV_TABLE_MAX):
+        batch = tuple(spec.batch_shape)
+        given = batch == (n_envs,) and _is_deterministic(spec)  # (a batch of parameters given up front)
+        if _per_env_family(spec) and (batch == () or given) and n_envs * rows * 9 <= PER_ENV_TABLE_MAX:
             return "per_env"
         return None
 
     def tables(self, spec: Disturbance) -> np.ndarray:
         """``(rows, 9)`` (or ``batch + (rows, 9)`` for a spec with a batch of parameters): the
-        moments of a realised per-env disturbance on the grid (mode ``"per_env"``)."""
-        t0 = np.broadcast_to(self.t0, tuple(spec.batch_shape) + self.t0.shape)
-        return np.moveaxis(_grid_moments(spec, t0, self.h), 0, -1)
+        moments of a realised per-env disturbance on the grid (mode ``"per_env"``). Evaluated in
+        chunks of rows (:data:`TABLE_CHUNK` (env, row) pairs at a time: the quadrature's temporaries
+        of an in-bound family are about 8 kB a pair); every moment is elementwise in time, so the
+        same bits as one call. A realisation met before (a listed case of :class:`CasesDisturbance`
+        is one of a few objects) gets its table again from a cache of this table's."""
+        cache = getattr(self, "_kept", None)
+        if cache is None:
+            cache = self._kept = {}
+        key = id(spec)
+        if key in cache and cache[key][0] is spec:
+            return cache[key][1]
+        batch = tuple(spec.batch_shape)
+        out = np.empty(batch + (self.n_rows, 9))
+        step = max(1, TABLE_CHUNK // max(1, int(np.prod(batch))))
+        for a in range(0, self.n_rows, step):
+            t0 = np.broadcast_to(self.t0[a:a + step], batch + self.t0[a:a + step].shape)
+            out[..., a:a + step, :] = np.moveaxis(_grid_moments(spec, t0, self.h), 0, -1)
+        if isinstance(self.spec, CasesDisturbance) and len(cache) < 64:
+            cache[key] = (spec, out)
+        return out
 
     def coefficients(self, phase: np.ndarray) -> np.ndarray:
         """Per-env coefficients ``(4 ns, m)``: ``cos p`` then ``sin p`` of the phases ``(m, 2, ns)``."""
@@ -362,13 +382,17 @@ class _DisturbanceTable:
 
 def _per_env_family(spec: Disturbance) -> bool:
     """Families whose realisation is a function of time with parameters per env, which
-    ``_DisturbanceTable``'s ``"per_env"`` mode tabulates: square waves, in-bound families and their
-    listed cases, sums of sines with phases per env (given up front, or scaled), and scalings of them."""
+    ``_DisturbanceTable``'s ``"per_env"`` mode tabulates: square waves (closed-form integrals: about
+    4 ms a table of 1,001 rows), the listed cases of :class:`CasesDisturbance` (each case's table
+    made once), sums of sines with phases per env (given up front, or scaled: about 6 ms), a batch
+    of in-bound parameters given up front, and scalings of them. In-bound families drawn at every
+    reset are not: their quadrature costs about 60 ms a table, more than stepping them generically
+    for an episode that ends early (a training env's autoreset would pay it at every reset)."""
     if type(spec) is ScaledDisturbance:
         return type(spec.base) is SumOfSines or _per_env_family(spec.base)
-    if type(spec) is SumOfSines:
+    if type(spec) in (SumOfSines, InBoundDisturbance):
         return bool(spec.batch_shape)
-    return type(spec) in (SquareWave, InBoundDisturbance, CasesDisturbance)
+    return type(spec) in (SquareWave, CasesDisturbance)
 
 
 def _grid_moments(sig, t0: np.ndarray, h: float) -> np.ndarray:

@@ -101,6 +101,8 @@ def run_episodes_together(
     envs = list(envs)
     if not envs:
         raise ValueError("`envs` must hold at least one vector env")
+    if len({id(env.unwrapped) for env in envs}) != len(envs):
+        raise ValueError("`envs` must be distinct vector envs (one env given twice would be stepped twice a period)")
     seeds = [None] * len(envs) if seeds is None else list(seeds)
     options = [None] * len(envs) if options is None else list(options)
     if len(seeds) != len(envs) or len(options) != len(envs):

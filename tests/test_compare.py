@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -306,8 +307,13 @@ def test_work_units_run_the_quick_scenarios_that_share_their_policies_in_one_loc
     assert all(len(js) == 1 and sl == slice(0, 12) for js, sl in units[2:])
     assert work_units(scen, 12, 3, 1, blocks=[1, 1, 5, 5])[0] == (big, slice(0, 12))  # one worker: nothing split
     assert _scenario_cost(SUITE_["inbound_worst"], 3) == _scenario_cost(SUITE_["nominal"], 3)  # (its tables are per env now)
+    assert _scenario_cost(SUITE_["inbound_random"], 3) == 2 * _scenario_cost(SUITE_["nominal"], 3)  # (generic: drawn per reset)
     assert _scenario_cost(SUITE_["dt_5e-2"], 3) == _scenario_cost(SUITE_["nominal"], 3) / 5
     assert 0 < LOCKSTEP_SHARE < 1
+    # The full suite's scenarios of 10 seeds x 18 policies (180 rows) go at most two to a set.
+    full = get_scenarios(None)
+    sizes = [len(js) for js, _ in work_units(full, 18, None, 1)]
+    assert max(sizes) == 2 and sum(sizes) == len(full)
 
 
 def test_scenarios_in_one_lockstep_equal_their_separate_rollouts(monkeypatch):
@@ -477,8 +483,8 @@ def test_compile_shares_give_each_worker_one_share():
     from train.compare_run import compile_shares, stop_pool, worker_pool
 
     assert compile_shares(None, (), (), "cpu", 1, (), []) == []
-    if not AVAILABLE:
-        pytest.skip("numba is not installed: nothing to compile")
+    if not AVAILABLE or os.environ.get("CHAINED_ENV_BACKEND") == "numpy":
+        pytest.skip("numba is not installed or turned off: nothing to compile")
     keys, names = ("implicit", "fixed_time"), ("implicit", "fixed_time")
     scenarios = ("nominal", "dist_x5", "dt_5e-2", "saturation")  # kinds: sums of sines, one table per env
     with worker_pool(2) as pool:

@@ -3,6 +3,7 @@ scalar core vs the batched core, and the random stream of resets."""
 
 from __future__ import annotations
 
+import pickle
 import subprocess
 import sys
 
@@ -14,7 +15,7 @@ import chained_env  # noqa: F401
 from chained_env import ChainedTrackingEnv, EnvParams, zoh_step
 from chained_env import model
 from chained_env.core import TrackingCore, _cost_constants, make_core, step_cost
-from chained_env.disturbances import InBoundDisturbance, SumOfSines
+from chained_env.disturbances import InBoundDisturbance, SquareWave, SumOfSines
 from chained_env.dynamics import zoh_moments
 from chained_env.model import cost, error_terms, zoh_update
 
@@ -147,11 +148,11 @@ def test_make_core_falls_back_to_the_generic_path():
 
 
 def _core(dist, backend, n, substeps, generic=False, monkeypatch=None):
-    """A core of ``n`` envs (0: the unbatched core) on ``dist``, 1 s horizon; ``generic``: with the
+    """A core of ``n`` envs (0: the unbatched core) on ``dist``, 0.5 s horizon; ``generic``: with the
     disturbance tables off (every step evaluates the realised disturbance, as before tables)."""
     from chained_env import core as core_mod
 
-    params = EnvParams(disturbance=dist, substeps=substeps, horizon=1.0)
+    params = EnvParams(disturbance=dist, substeps=substeps, horizon=0.5)
     if not generic:
         return TrackingCore(params, (n,) if n else (), backend=backend)
     with monkeypatch.context() as mp:
@@ -173,19 +174,23 @@ def _trajectory(c, n):
         out.append(np.concatenate([np.ravel(o), np.ravel(r), np.ravel(info["x"]), np.ravel(info["d"])]))
         if k % 37 == 5:
             c.reset_rows(np.array([k % m]) if n else None, rngs if n else rr)
+        if k == 23:  # (a reset with options, and a copy: its tables are its own)
+            c.reset_rows(np.array([0]) if n else None, rngs if n else rr, {"e0": np.full(4, 0.1)})
+            c = pickle.loads(pickle.dumps(c))
     return np.array(out)
 
 
 _BATCH = InBoundDisturbance(np.random.default_rng(5).random((4, 2, 6)), batch_shape=(4,))
 
 
-@pytest.mark.parametrize("dist", ["square", "random_phase_x5", "inbound_random", "worst_case_v1", _BATCH],
-                         ids=["square", "random_phase_x5", "inbound_random", "worst_case_v1", "batch"])
+@pytest.mark.parametrize("dist", ["square", "random_phase_x5", "worst_case_v1", _BATCH],
+                         ids=["square", "random_phase_x5", "worst_case_v1", "batch"])
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 def test_per_env_tables_equal_the_generic_path_bitwise(dist, backend, monkeypatch):
     """Disturbances with parameters per env (drawn at each reset, or given for every env) are
     tabulated per env: the same numbers, bit for bit, as evaluating the realisation at every step,
-    for the vector and the unbatched core, with substeps, resets mid-episode and past the horizon."""
+    for the vector and the unbatched core, with substeps, resets mid-episode (one with options),
+    a pickled copy and past the horizon."""
     for n in ((4,) if dist is _BATCH else (0, 4)):
         for substeps in (1, 3):
             fast = _core(dist, backend, n, substeps)
@@ -205,6 +210,33 @@ def test_per_env_tables_only_up_to_their_memory_budget(monkeypatch):
     assert TrackingCore(EnvParams(disturbance="square"), (8,))._dist.mode is None
     assert TrackingCore(EnvParams(disturbance="square"), (7,))._dist.mode == "per_env"
     assert TrackingCore(EnvParams(disturbance="ou"), (2,))._dist.mode is None  # (re-drawn on a grid of its own)
+    assert TrackingCore(EnvParams(disturbance="inbound_random"), (2,))._dist.mode is None  # (a table costs ~60 ms a reset)
+    unrealised = SquareWave(batch_shape=(3,))  # (random offsets, batched: realised by the env, generically)
+    assert TrackingCore(EnvParams(disturbance=unrealised), (3,))._dist.mode is None
+
+
+def test_per_env_tables_are_made_in_chunks_and_once_per_listed_case(monkeypatch):
+    """A table is evaluated a chunk of rows at a time (the same bits as one call), and a listed
+    worst case's table once per core."""
+    from chained_env import core as core_mod
+
+    c = TrackingCore(EnvParams(disturbance="worst_case_v1"), (6,))
+    rngs = [np.random.default_rng(i) for i in range(6)]
+    c.reset_rows(np.arange(6), rngs)
+    monkeypatch.setattr(core_mod, "TABLE_CHUNK", 7)
+    d = core_mod._DisturbanceTable(c.disturbance_spec, c.params.dt, c.params.substeps, c.n_steps + 1, "exact", 6)
+    calls = []
+    orig = core_mod._grid_moments
+    monkeypatch.setattr(core_mod, "_grid_moments", lambda *a: calls.append(1) or orig(*a))
+    case = c.disturbance_spec._cases[3]
+    np.testing.assert_array_equal(d.tables(case), c._dist.tables(case))
+    assert len(calls) == -(-d.n_rows // 7)
+    d.tables(case)  # (kept: no new evaluation)
+    assert len(calls) == -(-d.n_rows // 7)
+    calls.clear()
+    for _ in range(8):  # 48 draws of the 10 cases: at most one table per case not met yet
+        c.reset_rows(np.arange(6), rngs)
+    assert len(calls) <= len(c.disturbance_spec._cases) * -(-d.n_rows // 7)
 
 
 def test_reset_stream_is_the_documented_one():

@@ -92,9 +92,10 @@ def _drawing(policies, roles, out: Path, written: list[Path]):
 def warm_up() -> None:
     """Import Matplotlib and render one small figure with text (fonts loaded, caches filled): a
     worker that will draw figures does this first (``train.compare_run.worker_pool``), so that its
-    first real figure does not pay it at the end of the run. Without Matplotlib it does nothing
-    (drawing then fails in the main process, with Matplotlib's own error), nor if Matplotlib fails
-    to start: an initializer that raises would break the workers' pool."""
+    first real figure does not pay it. Without Matplotlib it does nothing (drawing then fails
+    where it is done, with Matplotlib's own error: in a worker, raised again in the main process by
+    the figure's future), nor if Matplotlib fails to start: an initializer that raises would break
+    the workers' pool."""
     try:
         fig = _agg_figure((1.0, 1.0))
         fig.text(0.5, 0.5, "0.1")

@@ -72,9 +72,6 @@ def _evaluate_unit(keys: tuple[str, ...], names: tuple[str, ...], device: str, t
     return episodes, time.perf_counter() - t1, t1 - t0
 
 
-_evaluate_scenario = _evaluate_unit  # (its name before units could be parts of a scenario)
-
-
 def lockstep_key(scen, n_seeds: int | None) -> tuple:
     """Scenarios with one key run in one lockstep (:func:`train.evaluate.rollout_scenarios`): the
     same number of steps and of seeds, which the lockstep needs, and the same env id, control
@@ -91,15 +88,19 @@ def lockstep_key(scen, n_seeds: int | None) -> tuple:
 #: six dt = 1e-2 scenarios of the quick run that share their policies' calls took 12.2 s together
 #: against 16.9 s one after the other (one process, warm cache, 2026-12-17).
 LOCKSTEP_SHARE = 0.6
+#: Most rows (envs) of one lockstep set: the quick run's six scenarios of 36 rows are one set; the
+#: full suite's (about 180 rows each: 10 seeds of 18 policies) go two by two, so that one worker's
+#: records (about 130 kB a row for 1,000 steps) and the episodes it sends back stay small.
+LOCKSTEP_ROWS = 512
 
 
 def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: int,
                blocks: list[int] | None = None) -> list[tuple[tuple[int, ...], slice]]:
     """``(scenario indices, policy slice)`` units of work, the costliest first (for a greedy schedule).
 
-    The scenarios of one :func:`lockstep_key` are one unit, run in one lockstep (their policies
-    share their calls per step; every row of a lockstep batch equals its separate rollout bitwise,
-    so this changes no result). A unit that alone costs more than the rest of the run spread over
+    The scenarios of one :func:`lockstep_key` are one unit (up to :data:`LOCKSTEP_ROWS` rows, else
+    several), run in one lockstep (their policies share their calls per step; every row of a
+    lockstep batch equals its separate rollout bitwise, so this changes no result). A unit that alone costs more than the rest of the run spread over
     the other workers is split: its policies into up to ``workers`` contiguous parts at the
     boundaries of ``blocks`` (the sizes of the units that stay together, a seed group's members;
     default: every policy alone), so that the workers finish together (a family's call per step
@@ -109,11 +110,15 @@ def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: i
     if sum(blocks) != n_policies:
         raise ValueError(f"`blocks` must add up to n_policies = {n_policies}, got {blocks}")
     edges = list(itertools.accumulate(blocks, initial=0))
-    sets: dict[tuple, list[int]] = {}
-    for j, scen in enumerate(scenarios):
-        sets.setdefault(lockstep_key(scen, n_seeds), []).append(j)
+    sets: dict[tuple, list[list[int]]] = {}
+    for j, scen in enumerate(scenarios):  # (a set of at most LOCKSTEP_ROWS rows: its records stay small)
+        chunks = sets.setdefault(lockstep_key(scen, n_seeds), [[]])
+        rows = len(scen.seeds_for(n_seeds)) * n_policies
+        if chunks[-1] and (len(chunks[-1]) + 1) * rows > LOCKSTEP_ROWS:
+            chunks.append([])
+        chunks[-1].append(j)
     groups = []
-    for members in sets.values():
+    for members in (m for chunks in sets.values() for m in chunks):
         costs = sorted((_scenario_cost(scenarios[j], n_seeds) for j in members), reverse=True)
         groups.append((tuple(members), costs[0] + LOCKSTEP_SHARE * sum(costs[1:])))
     total = sum(c for _, c in groups)
@@ -295,9 +300,9 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     rollout bitwise. The units of work (:func:`work_units`) are such sets of scenarios, or blocks
     of their policies, the costliest first, and the episodes (returned in (policy, scenario)
     order) do not depend on the number of workers. ``timings`` has one entry per unit (its
-    scenarios joined by ``+``, the seconds of its parts summed; with workers, the first unit of
-    each worker includes compiling what it runs) and ``worker_setup`` (resolving the policies in
-    the workers: imports, model checks). A seed group's members run as policies of their own:
+    scenarios joined by ``+``, the seconds of its parts summed; in one process, the first unit
+    includes compiling on a cold numba cache, which workers do in :func:`compile_shares` first)
+    and ``worker_setup`` (resolving the policies in the workers: imports, model checks). A seed group's members run as policies of their own:
     the episodes are labelled with the members' names.
 
     :param on_scenario: called as ``on_scenario(j, episodes per policy)`` when scenario ``j`` is
@@ -361,10 +366,17 @@ def evaluate_all(policies: list[PolicySpec], scenarios: list, n_seeds: int | Non
     return episodes, timings
 
 
+#: Relative cost of a control period of a scenario whose disturbance the env evaluates per env and
+#: step (``chained_env.core``'s generic path: in-bound families drawn at every reset), against a
+#: tabulated one: ``inbound_worst`` took 8.1 s against 3.0-5.3 s for the other 1,000-step scenarios
+#: of the quick run when it was on that path (one process, warm cache, 2026-12-17).
+PER_ENV_DISTURBANCE_COST = {"inbound_random": 2.0}
+
+
 def _scenario_cost(scen, n_seeds: int | None) -> float:
-    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``. A step of a
-    batch costs about the same for 1 or 10 seeds (the Python around the arrays dominates), so the
-    10,000-step ``paper`` scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured).
-    (Disturbances with parameters per env, such as ``inbound_worst``'s, cost no more: the env
-    tabulates them per env, ``chained_env.core``.)"""
-    return (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(dict(scen.kwargs).get("horizon", 10.0)) / _dt(scen)
+    """A scenario's relative cost: its steps (horizon over dt) times ``1 + seeds / 8``, times
+    :data:`PER_ENV_DISTURBANCE_COST` for its disturbance. A step of a batch costs about the same
+    for 1 or 10 seeds (the Python around the arrays dominates), so the 10,000-step ``paper``
+    scenario of 1 seed costs about 7x a 1,000-step one of 3 seeds (measured)."""
+    factor = PER_ENV_DISTURBANCE_COST.get(str(dict(scen.kwargs).get("disturbance", "")), 1.0)
+    return factor * (1.0 + len(scen.seeds_for(n_seeds)) / 8.0) * float(dict(scen.kwargs).get("horizon", 10.0)) / _dt(scen)
