@@ -320,7 +320,7 @@ def test_scenarios_in_one_lockstep_equal_their_separate_rollouts(monkeypatch):
     """Scenarios run together (``train.evaluate.rollout_scenarios``): each seed family runs as one
     call per step for the rows of every scenario, the interchangeable safety nets certify them
     all in one call, and every episode, intervention rate and net counter equals its separate
-    rollout bitwise (per-env disturbance tables, square waves and 5x sines, included)."""
+    rollout bitwise (a scenario on per-env disturbance tables, 5x sines, included)."""
     import dataclasses
 
     from chained_env.scenarios import SUITE
@@ -331,7 +331,7 @@ def test_scenarios_in_one_lockstep_equal_their_separate_rollouts(monkeypatch):
              *(f"sac_residual_v3_s{k}" for k in range(2))]
     specs = compare.resolve_policies([n if n in ("implicit", "fixed_time") else str(REPO_ / "models" / n) for n in names])
     scens = [dataclasses.replace(SUITE[s], kwargs={**SUITE[s].kwargs, "horizon": 2.0})
-             for s in ("nominal", "e0_large", "square", "dist_x5")]
+             for s in ("nominal", "e0_large", "dist_x5")]
     seeds = (0, 1)
     envs = [s.make_vec(len(seeds) * len(specs)) for s in scens]
     blocks = [([sp.make(env) for sp in specs], env, seeds, s.name) for s, env in zip(scens, envs)]

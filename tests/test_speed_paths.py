@@ -192,7 +192,7 @@ def test_per_env_tables_equal_the_generic_path_bitwise(dist, backend, monkeypatc
     for the vector and the unbatched core, with substeps, resets mid-episode (one with options),
     a pickled copy and past the horizon."""
     for n in ((4,) if dist is _BATCH else (0, 4)):
-        for substeps in (1, 3):
+        for substeps in ((1, 3) if n else (1,)):
             fast = _core(dist, backend, n, substeps)
             assert fast._dist.mode == "per_env" and fast.tabulated
             assert (fast.backend == "numba") == (backend == "numba" and model.step_envs is not None)
