@@ -304,6 +304,7 @@ class _DisturbanceTable:
     def __init__(self, spec: Disturbance, dt: float, substeps: int, n_k: int, integrator: str, n_envs: int = 1):
         self.spec, self.dt, self.substeps = spec, dt, substeps
         self.h = dt / substeps
+        self._kept: dict[int, tuple] = {}  # (mode "per_env": a listed case's table, by the case)
         rows = n_k * substeps
         self.mode = self.tabulable(spec, rows, integrator, n_envs)
         if self.mode is None:
@@ -359,9 +360,7 @@ class _DisturbanceTable:
         of an in-bound family are about 8 kB a pair); every moment is elementwise in time, so the
         same bits as one call. A realisation met before (a listed case of :class:`CasesDisturbance`
         is one of a few objects) gets its table again from a cache of this table's."""
-        cache = getattr(self, "_kept", None)
-        if cache is None:
-            cache = self._kept = {}
+        cache = self._kept
         key = id(spec)
         if key in cache and cache[key][0] is spec:
             return cache[key][1]

@@ -86,7 +86,8 @@ def lockstep_key(scen, n_seeds: int | None) -> tuple:
 #: The cost of a scenario run in the lockstep of another, relative to its own
 #: (:func:`_scenario_cost`): the Python around the arrays is paid once a step for all of them. The
 #: six dt = 1e-2 scenarios of the quick run that share their policies' calls took 12.2 s together
-#: against 16.9 s one after the other (one process, warm cache, 2026-12-17).
+#: (``train.evaluate.rollout_scenarios``) against 16.9 s one after the other (``rollout_group``
+#: each), in one process, warm cache, 2026-12-17, before their disturbances were tabulated per env.
 LOCKSTEP_SHARE = 0.6
 #: Most rows (envs) of one lockstep set: the quick run's six scenarios of 36 rows are one set; the
 #: full suite's (about 180 rows each: 10 seeds of 18 policies) go two by two, so that one worker's
@@ -100,11 +101,11 @@ def work_units(scenarios: list, n_policies: int, n_seeds: int | None, workers: i
 
     The scenarios of one :func:`lockstep_key` are one unit (up to :data:`LOCKSTEP_ROWS` rows, else
     several), run in one lockstep (their policies share their calls per step; every row of a
-    lockstep batch equals its separate rollout bitwise, so this changes no result). A unit that alone costs more than the rest of the run spread over
-    the other workers is split: its policies into up to ``workers`` contiguous parts at the
-    boundaries of ``blocks`` (the sizes of the units that stay together, a seed group's members;
-    default: every policy alone), so that the workers finish together (a family's call per step
-    stays whole, for every scenario of the unit).
+    lockstep batch equals its separate rollout bitwise, so this changes no result). A unit that
+    alone costs more than the rest of the run spread over the other workers is split: its policies
+    into up to ``workers`` contiguous parts at the boundaries of ``blocks`` (the sizes of the units
+    that stay together, a seed group's members; default: every policy alone), so that the workers
+    finish together (a family's call per step stays whole, for every scenario of the unit).
     """
     blocks = [1] * n_policies if blocks is None else list(blocks)
     if sum(blocks) != n_policies:
@@ -207,9 +208,9 @@ def compile_shares(pool: Any, keys: tuple[str, ...], names: tuple[str, ...], dev
                    scenarios: tuple[str, ...], slices: list[slice]) -> list:
     """Submit one compile share per worker of ``pool`` (:func:`worker_pool`), ahead of the rollouts.
 
-    A fresh clone has no numba cache: every worker would compile every kernel it runs (about 40 s
-    of CPU for the quick run's: the implicit expert's law 16 s, the env's step 7 s per table mode
-    and its inlined model another 6, the explicit expert's law, the safety net's check, the dense
+    A fresh clone has no numba cache: every worker would compile every kernel it runs (about 36 s
+    of CPU for the quick run's: the implicit expert's law 14-16 s, the env's step 13 s for the first
+    table mode and 6.5 s for the other, the explicit expert's law, the safety net's check, the dense
     layers), each worker the same ones at the same time. Instead worker 0 compiles the policies'
     kernels (each set of policies a unit runs together, ``slices`` of ``keys``, on a two-step
     episode of the first scenario, on the env's numpy path) and the others the env's kernels of
