@@ -7,6 +7,9 @@ Everything compiled in chained_env and baselines goes through this module, so th
 - compiled functions are cached on disk (``cache=True``): a fresh process with a warm cache loads
   machine code instead of compiling it. For that, compiled functions take every constant as an
   argument (no module globals bound per configuration);
+- the package ships the machine code of the quick comparison's kernels (:mod:`chained_env.jitcache`):
+  a cold cache is seeded with it, entry by entry, where the machine, numba, Python and the sources
+  are the ones it was built with (else numba compiles, as without it);
 - a kernel is written once: :func:`jitable` leaves a function an ordinary Python function (callable
   on numpy arrays, for the numpy executor) that compiled code can also call
   (``numba.extending.register_jitable``), so the numpy and numba paths run the same source.
@@ -157,7 +160,10 @@ def compiled(fn, *, cache: bool = True, **options):
     if cache:
         _KEYED.add(fn)
     opts = {"cache": cache, "nogil": True, "error_model": "numpy", **options}
-    return numba.njit(**opts)(fn)
+    dispatcher = numba.njit(**opts)(fn)
+    if cache:
+        _seed_from_shipped(dispatcher, fn)
+    return dispatcher
 
 
 _KEYED: set = set()  # functions compiled with the package-keyed cache
@@ -168,13 +174,15 @@ _LOCATOR: list = []
 def sources_stamp(py_file: str) -> str:
     """A hash of every ``.py`` file of the package that holds ``py_file`` and of the toolkit (this module
     and :mod:`chained_env.lanes`, whose code generators compiled functions use): the cache key of
-    :func:`compiled`; re-read when a file's size or time changes."""
+    :func:`compiled`; re-read when a file's size or time changes. Files are named relative to the
+    package's parent directory, so the stamp is the same in every checkout of the same sources (what
+    lets a shipped cache, :mod:`chained_env.jitcache`, serve a fresh clone)."""
     pkg = os.path.dirname(os.path.abspath(py_file))
     files = sorted({os.path.join(pkg, f) for f in os.listdir(pkg) if f.endswith(".py")} | set(_TOOLKIT_FILES))
     h = hashlib.sha256()
     for f in files:
         st = os.stat(f)
-        h.update(f.encode())
+        h.update(os.path.relpath(f, os.path.dirname(pkg)).replace(os.sep, "/").encode())
         h.update(_file_hash(f, st.st_mtime_ns, st.st_size))
     return h.hexdigest()
 
@@ -219,6 +227,102 @@ def _install_locator() -> bool:
     except Exception:  # pragma: no cover - depends on numba's internals
         _LOCATOR.append(False)
     return _LOCATOR[0]
+
+
+#: Where the shipped machine code is (one directory per package, numba's own index and data files;
+#: made by ``python -m chained_env.jitcache``).
+SHIPPED_CACHE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "_jitcache")
+_SEEDED_CLASS: list = []
+
+
+def _seed_from_shipped(dispatcher, fn) -> None:
+    """Let ``dispatcher``'s cache index seed itself from the shipped cache when first read (in the
+    process's first load or save of ``fn``, not at import). Only if numba's cache internals are as
+    expected; otherwise nothing changes."""
+    try:
+        from numba.core import caching
+
+        cache_file = dispatcher._cache._cache_file
+        if type(cache_file) is not caching.IndexDataCacheFile:  # pragma: no cover - other numba internals
+            return
+        if not _SEEDED_CLASS:
+            _SEEDED_CLASS.append(_seeded_index_class(caching))
+        cache_file.__class__ = _SEEDED_CLASS[0]
+        cache_file._chained_shipped = os.path.join(SHIPPED_CACHE, fn.__module__.split(".")[0])
+        cache_file._chained_seeded = False
+    except Exception:  # pragma: no cover - depends on numba's internals
+        return
+
+
+def _seeded_index_class(caching):
+    class _SeededIndex(caching.IndexDataCacheFile):
+        """numba's index of one function's cache entries, which before its first read copies in the
+        shipped entries it lacks (:func:`seed_index`)."""
+
+        def _load_index(self):
+            if not self._chained_seeded:
+                self._chained_seeded = True
+                try:
+                    n = seed_index(self)
+                    if n:
+                        caching._cache_log("[cache] %d shipped entries seeded into %r", n, self._index_path)
+                except Exception as exc:  # (a cache that cannot be seeded is compiled, as without one)
+                    caching._cache_log("[cache] not seeded from the shipped cache: %r", exc)
+            return super()._load_index()
+
+    return _SeededIndex
+
+
+def seed_index(cache_file) -> int:
+    """Copy into ``cache_file``'s directory (numba's ``IndexDataCacheFile`` of one compiled function)
+    the shipped entries it does not have, and add them to its index; the number added.
+
+    An entry is taken only when everything numba would check agrees: the shipped index's numba
+    version and source stamp (:func:`sources_stamp`: the same sources) equal the local ones, and the
+    entry's key names this process's target (numba's ``magic_tuple``: triple, CPU name and features)
+    besides the signature and the function's bytecode. The local index keeps its own entries (a
+    missing or stale one counts as empty); new data files take numbers it does not use. Nothing is
+    done when ``CHAINED_ENV_SHIPPED_CACHE=0``. Files are written as numba writes its own (a temporary
+    file, then renamed), the data before the index that names it."""
+    import pickle
+
+    if os.environ.get("CHAINED_ENV_SHIPPED_CACHE", "1") == "0":
+        return 0
+    src = os.path.join(cache_file._chained_shipped, cache_file._index_name)
+    try:
+        with open(src, "rb") as f:
+            version = pickle.load(f)
+            rest = f.read()
+    except FileNotFoundError:
+        return 0
+    if version != cache_file._version:
+        return 0
+    stamp, shipped = pickle.loads(rest)
+    if stamp != cache_file._source_stamp:
+        return 0
+    from numba.core import caching
+    from numba.core.registry import cpu_target
+
+    magic = cpu_target.target_context.codegen().magic_tuple()
+    local = caching.IndexDataCacheFile._load_index(cache_file)  # (numba's own read: {} if missing or stale)
+    todo = [(key, name) for key, name in shipped.items() if key[1] == magic and key not in local]
+    if not todo:
+        return 0
+    os.makedirs(cache_file._cache_path, exist_ok=True)
+    used = set(local.values())
+    number = 0
+    for key, name in todo:
+        with open(os.path.join(cache_file._chained_shipped, name), "rb") as f:
+            data = f.read()
+        number += 1
+        while cache_file._data_name(number) in used:
+            number += 1
+        new = cache_file._data_name(number)
+        with cache_file._open_for_write(cache_file._data_path(new)) as f:
+            f.write(data)
+        local[key] = new
+    cache_file._save_index(local)
+    return len(todo)
 
 
 def where(cond, a, b):

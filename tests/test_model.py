@@ -133,3 +133,108 @@ def test_start_up_defers_numbas_blas_probe_and_blas_still_works():
     out = json.loads(_run(_BLAS_CHILD))
     assert out == {"scipy.linalg": False, "have_blas": True, "restored": True, "dot": True,
                    "scipy.linalg after dot": True}, out
+
+
+def test_sources_stamp_is_the_same_in_every_checkout(tmp_path):
+    """Files are named relative to the package, so two checkouts of the same sources share a stamp (a
+    shipped cache can serve a fresh clone) and an edit still changes it."""
+    for root in ("a", "b"):
+        pkg = tmp_path / root / "pkg"
+        pkg.mkdir(parents=True)
+        (pkg / "__init__.py").write_text("")
+        (pkg / "m.py").write_text("x = 1\n")
+    a, b = (jit.sources_stamp(str(tmp_path / r / "pkg" / "m.py")) for r in ("a", "b"))
+    assert a == b
+    (tmp_path / "b" / "pkg" / "m.py").write_text("x = 2\n")
+    assert jit.sources_stamp(str(tmp_path / "b" / "pkg" / "m.py")) != a
+
+
+def test_the_shipped_cache_matches_the_sources():
+    """chained_env/_jitcache/ was rebuilt after the last edit of every package's sources: otherwise a
+    fresh clone compiles the quick comparison's kernels (rebuild: ``python -m chained_env.jitcache``)."""
+    from chained_env import jitcache
+
+    assert jitcache.check() == []
+    with open(f"{jit.SHIPPED_CACHE}/MANIFEST.json") as f:
+        manifest = json.load(f)
+    assert manifest["stamps"] == {pkg: jitcache._stamp(pkg) for pkg in jitcache.PACKAGES}
+    assert {pkg: e["functions"] > 0 for pkg, e in manifest["entries"].items()} == dict.fromkeys(jitcache.PACKAGES, True)
+
+
+def _index(path, version, stamp, overloads):
+    import pickle
+
+    with open(path, "wb") as f:
+        pickle.dump(version, f)
+        f.write(pickle.dumps((stamp, overloads)))
+
+
+def _cache_file(tmp_path, local="local", stamp="S"):
+    """A numba index of one function in ``tmp_path/local``, of sources ``stamp``, that seeds from
+    ``tmp_path/shipped``."""
+    from numba.core import caching
+
+    cf = caching.IndexDataCacheFile(str(tmp_path / local), "m.f-1.py311", stamp)
+    cf._chained_shipped = str(tmp_path / "shipped")
+    return cf
+
+
+def test_seed_index_takes_only_what_numba_would_accept(tmp_path, monkeypatch):
+    """Shipped entries are added to a local index entry by entry: only for this machine's target, the
+    same numba and the same sources; the local entries are kept and new data files take free numbers;
+    a stale local index counts as empty; ``CHAINED_ENV_SHIPPED_CACHE=0`` turns it off."""
+    import numba
+    from numba.core.registry import cpu_target
+
+    monkeypatch.delenv("CHAINED_ENV_SHIPPED_CACHE", raising=False)
+    here = cpu_target.target_context.codegen().magic_tuple()
+    other = ("x86_64-unknown-linux-gnu", "some-other-cpu", "")
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    for name, body in (("m.f-1.py311.1.nbc", b"A"), ("m.f-1.py311.2.nbc", b"B"), ("m.f-1.py311.3.nbc", b"C")):
+        (shipped / name).write_bytes(body)
+    entries = {("sigA", here, "h"): "m.f-1.py311.1.nbc", ("sigB", other, "h"): "m.f-1.py311.2.nbc",
+               ("sigC", here, "h"): "m.f-1.py311.3.nbc"}
+    _index(shipped / "m.f-1.py311.nbi", numba.__version__, "S", entries)
+
+    cf = _cache_file(tmp_path)
+    (tmp_path / "local").mkdir()
+    _index(tmp_path / "local" / "m.f-1.py311.nbi", numba.__version__, "S", {("sigC", here, "h"): "m.f-1.py311.1.nbc"})
+    (tmp_path / "local" / "m.f-1.py311.1.nbc").write_bytes(b"local C")
+    assert jit.seed_index(cf) == 1  # sigA only: sigB is another CPU's, sigC is there already
+    local = cf._load_index()
+    assert local == {("sigC", here, "h"): "m.f-1.py311.1.nbc", ("sigA", here, "h"): "m.f-1.py311.2.nbc"}
+    assert (tmp_path / "local" / "m.f-1.py311.1.nbc").read_bytes() == b"local C"
+    assert (tmp_path / "local" / "m.f-1.py311.2.nbc").read_bytes() == b"A"
+    assert jit.seed_index(cf) == 0  # (nothing left to take)
+
+    _index(tmp_path / "local" / "m.f-1.py311.nbi", numba.__version__, "old sources", {("sigC", here, "h"): "x"})
+    assert jit.seed_index(cf) == 2  # a stale index counts as empty: sigA and sigC, numbered from 1
+    assert set(cf._load_index().values()) == {"m.f-1.py311.1.nbc", "m.f-1.py311.2.nbc"}
+
+    assert jit.seed_index(_cache_file(tmp_path, "other", stamp="edited sources")) == 0
+    assert not (tmp_path / "other").exists()
+    _index(shipped / "m.f-1.py311.nbi", "0.0.1", "S", entries)  # another numba's
+    (tmp_path / "local" / "m.f-1.py311.nbi").unlink()
+    assert jit.seed_index(cf) == 0
+    _index(shipped / "m.f-1.py311.nbi", numba.__version__, "S", entries)
+    monkeypatch.setenv("CHAINED_ENV_SHIPPED_CACHE", "0")
+    assert jit.seed_index(cf) == 0
+    monkeypatch.delenv("CHAINED_ENV_SHIPPED_CACHE")
+    assert jit.seed_index(cf) == 2
+
+
+def test_a_cold_cache_loads_the_shipped_machine_code(tmp_path):
+    """A process with an empty numba cache (a fresh clone's first run) loads the env's kernels from the
+    shipped cache instead of compiling them, where the shipped code is this machine's."""
+    import numba
+    from numba.core.registry import cpu_target
+
+    with open(f"{jit.SHIPPED_CACHE}/MANIFEST.json") as f:
+        manifest = json.load(f)
+    here = [str(x) for x in cpu_target.target_context.codegen().magic_tuple()]
+    if manifest["target"] != here or manifest["numba"] != numba.__version__:
+        pytest.skip("the shipped machine code is another machine's or another numba's: it is not used here")
+    stats = json.loads(_run(_CHILD, NUMBA_CACHE_DIR=str(tmp_path / "cache")))
+    for name, (hits, misses) in stats.items():
+        assert misses == 0 and hits >= 1, (name, stats)

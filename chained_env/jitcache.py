@@ -1,0 +1,172 @@
+"""The shipped numba cache: machine code for the quick comparison's kernels, so that a fresh clone's
+first ``python -m train.compare --quick`` loads its kernels instead of compiling them (about 36 s of
+CPU, 15-20 s of wall time on two cores).
+
+    python -m chained_env.jitcache            # rebuild chained_env/_jitcache/ from the current sources
+    python -m chained_env.jitcache --check    # exit 1 if it does not match the sources (what a test checks)
+
+How it works: :func:`build` runs the commands of :data:`COMMANDS` (the quick comparison and the
+first steps of the README) in fresh processes on an empty ``NUMBA_CACHE_DIR`` and copies numba's
+own index (``.nbi``) and data (``.nbc``) files of the three packages into
+``chained_env/_jitcache/<package>/``, with a ``MANIFEST.json``. At run time each compiled function's
+cache index, before its first read, takes the shipped entries it lacks
+(:func:`chained_env.jit.seed_index`), entry by entry and only where numba's own checks agree: the
+same numba version, the same sources (:func:`chained_env.jit.sources_stamp`, which names files
+relative to the package so that every checkout has the same stamp), the same Python and the same
+target (numba's ``magic_tuple``: triple, CPU name and CPU features). Anywhere else (another CPU,
+another numba, edited sources) nothing is taken and numba compiles, as without a shipped cache.
+``CHAINED_ENV_SHIPPED_CACHE=0`` turns the seeding off (to measure a cold compile).
+
+The machine code is the host's: it was built on the machine named in the manifest. Any edit to a
+``.py`` file of a package makes that package's shipped entries stale (the test
+``test_the_shipped_cache_matches_the_sources`` then fails): rebuild and commit it with the edit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import glob
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+
+from chained_env.jit import SHIPPED_CACHE, sources_stamp
+
+__all__ = ["COMMANDS", "PACKAGES", "build", "check", "main", "shipped_stamps"]
+
+#: The packages whose compiled functions are shipped (each one's cache is keyed on its own sources).
+PACKAGES = ("chained_env", "baselines", "train")
+
+_FIRST_STEPS = r"""
+import numpy as np, gymnasium as gym, chained_env
+from baselines import FixedTimeExpert, ImplicitFixedTimeExpert
+env = gym.make("ChainedTracking-v0")
+obs, _ = env.reset(seed=0)
+for expert in (ImplicitFixedTimeExpert.for_env(env), FixedTimeExpert.for_env(env)):
+    action, _ = expert.predict(obs, None, np.ones(1, bool))
+    obs, *_ = env.step(action)
+venv = gym.make_vec("ChainedTracking-v0", num_envs=4, vectorization_mode="vector_entry_point")
+venv.reset(seed=0)
+venv.step(np.zeros((4, 2), dtype=np.float32))
+"""
+
+#: What :func:`build` runs (``python`` arguments), each in a fresh process; ``{out}`` is a scratch
+#: folder. The README's main command, and the first steps of its quick start.
+COMMANDS = (
+    ("-m", "train.compare", "--quick", "--out", "{out}"),
+    ("-c", _FIRST_STEPS),
+)
+
+
+def _package_dir(pkg: str) -> str:
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), pkg)
+
+
+def _stamp(pkg: str) -> str:
+    return sources_stamp(os.path.join(_package_dir(pkg), "__init__.py"))
+
+
+def _index_stamp(path: str):
+    """(numba version, source stamp) of a numba index file."""
+    with open(path, "rb") as f:
+        version = pickle.load(f)
+        stamp, _ = pickle.loads(f.read())
+    return version, stamp
+
+
+def build(out: str = SHIPPED_CACHE, commands=COMMANDS, quiet: bool = False) -> dict:
+    """Run ``commands`` on an empty numba cache (the shipped one off) and ship what they compiled into
+    ``out``, replacing its contents; the manifest written there."""
+    import numba
+    from numba.core import caching
+    from numba.core.registry import cpu_target
+
+    with tempfile.TemporaryDirectory(prefix="chained_jitcache_") as tmp:
+        cache = os.path.join(tmp, "numba")
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "CHAINED_ENV_SHIPPED_CACHE": "0", "CHAINED_ENV_BACKEND": "numba"}
+        root = os.path.dirname(_package_dir("chained_env"))
+        for cmd in commands:
+            args = [a.replace("{out}", os.path.join(tmp, "out")) for a in cmd]
+            if not quiet:
+                print("jitcache: python", " ".join(a if "\n" not in a else "-c <first steps>" for a in args[:6]))
+            subprocess.run([sys.executable, *args], env=env, cwd=root, check=True,
+                           stdout=subprocess.DEVNULL if quiet else None)
+        os.makedirs(out, exist_ok=True)
+        entries = {}
+        for pkg in PACKAGES:
+            src = os.path.join(cache, caching._CacheLocator.get_suitable_cache_subpath(
+                os.path.join(_package_dir(pkg), "__init__.py")))
+            dst = os.path.join(out, pkg)
+            shutil.rmtree(dst, ignore_errors=True)
+            os.makedirs(dst)
+            stamp = _stamp(pkg)
+            n_fn = n_data = 0
+            for index in sorted(glob.glob(os.path.join(src, "*.nbi"))):
+                if _index_stamp(index) != (numba.__version__, stamp):  # pragma: no cover - a source edited mid-build
+                    raise RuntimeError(f"{index} was compiled from other sources than the current ones: rebuild")
+                shutil.copy2(index, dst)
+                n_fn += 1
+                for data in sorted(glob.glob(index[: -len(".nbi")] + ".*.nbc")):
+                    shutil.copy2(data, dst)
+                    n_data += 1
+            entries[pkg] = {"functions": n_fn, "data_files": n_data}
+    size = sum(os.path.getsize(f) for f in glob.glob(os.path.join(out, "*", "*")))
+    manifest = {
+        "what": "numba's cache files of the commands below, seeded into a cold cache by chained_env.jit.seed_index",
+        "rebuild": "python -m chained_env.jitcache",
+        "built": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "numba": numba.__version__,
+        "python": f"{sys.version_info[0]}.{sys.version_info[1]}",
+        "target": [str(x) for x in cpu_target.target_context.codegen().magic_tuple()],
+        "stamps": {pkg: _stamp(pkg) for pkg in PACKAGES},
+        "entries": entries,
+        "bytes": size,
+        "commands": [" ".join(a if "\n" not in a else "<first steps>" for a in c) for c in commands],
+    }
+    with open(os.path.join(out, "MANIFEST.json"), "w") as f:
+        json.dump(manifest, f, indent=1)
+        f.write("\n")
+    return manifest
+
+
+def shipped_stamps(out: str = SHIPPED_CACHE) -> dict:
+    """``{package: {(numba version, source stamp) of each shipped index}}``."""
+    return {pkg: {_index_stamp(p) for p in glob.glob(os.path.join(out, pkg, "*.nbi"))} for pkg in PACKAGES}
+
+
+def check(out: str = SHIPPED_CACHE) -> list[str]:
+    """What is wrong with the shipped cache against the current sources (empty: nothing): a package
+    with no shipped index, or one whose indexes were built from other sources."""
+    problems = []
+    for pkg, stamps in shipped_stamps(out).items():
+        stamp = _stamp(pkg)
+        if not stamps:
+            problems.append(f"{pkg}: no shipped index in {os.path.join(out, pkg)}")
+        elif {s for _, s in stamps} != {stamp}:
+            problems.append(f"{pkg}: shipped entries were built from other sources (its .py files changed since)")
+    return problems
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m chained_env.jitcache", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="only check that the shipped cache matches the sources")
+    args = ap.parse_args(argv)
+    if args.check:
+        problems = check()
+        for p in problems:
+            print("stale:", p)
+        if problems:
+            print("rebuild with: python -m chained_env.jitcache")
+        return 1 if problems else 0
+    manifest = build()
+    print(json.dumps({k: manifest[k] for k in ("numba", "python", "target", "entries", "bytes")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
