@@ -29,7 +29,9 @@ minutes, with the numpy and implicit closed loops the slowest).
    allocations (tracemalloc) over many steps, to show that nothing grows per step.
 6. Start-up: fresh processes, from before ``import gymnasium`` to the return of the first step of a
    scalar env (``gym.make``) and, separately, of a vector env: with the on-disk cache warm (median
-   of three) and cold (an empty ``NUMBA_CACHE_DIR``: the compilation, once per machine); and, as
+   of three), cold (an empty ``NUMBA_CACHE_DIR``, the shipped cache off: the compilation, once per
+   machine) and shipped (an empty ``NUMBA_CACHE_DIR`` seeded from the shipped cache,
+   :mod:`chained_env.jitcache`: a fresh clone's first run on a machine like the one it was built on); and, as
    the floor in the same run, a fresh process that makes the same imports and calls one trivial
    cached numba function (:func:`numba_floor_seconds`). The children keep Python's default
    bytecode caching (``.pyc`` in a temporary ``PYTHONPYCACHEPREFIX``), as a normal install has.
@@ -348,10 +350,13 @@ def _pycache_prefix() -> str:
     return d
 
 
-def first_step_seconds(kind: str, backend: str = "numba", cache_dir: str | None = None) -> float | None:
+def first_step_seconds(kind: str, backend: str = "numba", cache_dir: str | None = None,
+                       shipped: bool = True) -> float | None:
     """Seconds from a fresh process's start (before ``import gymnasium``) to its first ``kind``
-    (``"scalar"`` or ``"vector"``) step's return; ``cache_dir``: numba's cache there (empty: cold)."""
-    env = _child_environ(**({"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {}))
+    (``"scalar"`` or ``"vector"``) step's return; ``cache_dir``: numba's cache there (empty: cold, or
+    seeded from the shipped cache unless ``shipped=False``)."""
+    extra = {"NUMBA_CACHE_DIR": cache_dir} if cache_dir else {}
+    env = _child_environ(**extra, **({} if shipped else {"CHAINED_ENV_SHIPPED_CACHE": "0"}))
     try:
         out = subprocess.run([sys.executable, "-c", _FIRST_STEP_CHILD, kind, backend], capture_output=True, text=True,
                              check=True, env=env, cwd=ROOT)
@@ -362,7 +367,8 @@ def first_step_seconds(kind: str, backend: str = "numba", cache_dir: str | None 
 
 def bench_first_step(res: Results, cold: bool = True, repeats: int = 3) -> None:
     """Start-up in fresh processes: warm cache (median of ``repeats``, after one run that fills the
-    cache), cold cache (an empty cache directory: what numba's compilation costs), and numpy."""
+    cache), cold cache (an empty cache directory, the shipped cache off: what numba's compilation
+    costs), an empty cache seeded from the shipped one, and numpy."""
     import tempfile
 
     for kind in ("scalar", "vector"):
@@ -371,7 +377,9 @@ def bench_first_step(res: Results, cold: bool = True, repeats: int = 3) -> None:
         entry = {"warm_median_s": float(np.median(warm)), "warm_min_s": min(warm), "warm_max_s": max(warm)}
         if cold:
             with tempfile.TemporaryDirectory() as d:
-                entry["cold_s"] = first_step_seconds(kind, cache_dir=d)
+                entry["cold_s"] = first_step_seconds(kind, cache_dir=d, shipped=False)
+            with tempfile.TemporaryDirectory() as d:
+                entry["shipped_s"] = first_step_seconds(kind, cache_dir=d)
         entry["numpy_s"] = first_step_seconds(kind, backend="numpy")
         res.memory[f"first {kind} step"] = entry
     floor = numba_floor_seconds(repeats)
@@ -547,6 +555,8 @@ def to_markdown(res: Results, argv: list[str]) -> str:
         for k, v in res.memory.items():
             if k.startswith("first "):
                 cold = f", cold cache {v['cold_s']:.1f} s (compilation, once per machine)" if v.get("cold_s") else ""
+                if v.get("shipped_s"):
+                    cold += f", an empty cache seeded from the shipped one {v['shipped_s']:.2f} s"
                 numpy_s = f"; backend='numpy' {v['numpy_s']:.2f} s" if v.get("numpy_s") else ""
                 lines.append(
                     f"- {k} of a fresh process (from before `import gymnasium` to the step's return): warm cache "
@@ -623,6 +633,8 @@ def summary_markdown(res: Results, sizes) -> str:
     fv, fsc = res.memory.get("first vector step"), res.memory.get("first scalar step")
     if fv and fsc:
         cold = f"; cold cache {fv['cold_s']:.0f} s / {fsc['cold_s']:.0f} s" if fv.get("cold_s") and fsc.get("cold_s") else ""
+        if fv.get("shipped_s") and fsc.get("shipped_s"):
+            cold += f"; empty cache, seeded from the shipped one, {fv['shipped_s']:.2f} s / {fsc['shipped_s']:.2f} s"
         numpy_s = f"{fv['numpy_s']:.2f} s / {fsc['numpy_s']:.2f} s" if fv.get("numpy_s") and fsc.get("numpy_s") else ""
         lines.append(
             f"| start-up: a fresh process to its first vector / scalar step, warm cache{cold} "
