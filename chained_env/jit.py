@@ -174,15 +174,15 @@ _LOCATOR: list = []
 def sources_stamp(py_file: str) -> str:
     """A hash of every ``.py`` file of the package that holds ``py_file`` and of the toolkit (this module
     and :mod:`chained_env.lanes`, whose code generators compiled functions use): the cache key of
-    :func:`compiled`; re-read when a file's size or time changes. Files are named relative to the
-    package's parent directory, so the stamp is the same in every checkout of the same sources (what
-    lets a shipped cache, :mod:`chained_env.jitcache`, serve a fresh clone)."""
+    :func:`compiled`; re-read when a file's size or time changes. Files are named by their folder's
+    name and their own (``chained_env/jit.py``), so the stamp is the same in every checkout of the
+    same sources (what lets a shipped cache, :mod:`chained_env.jitcache`, serve a fresh clone)."""
     pkg = os.path.dirname(os.path.abspath(py_file))
     files = sorted({os.path.join(pkg, f) for f in os.listdir(pkg) if f.endswith(".py")} | set(_TOOLKIT_FILES))
     h = hashlib.sha256()
     for f in files:
         st = os.stat(f)
-        h.update(os.path.relpath(f, os.path.dirname(pkg)).replace(os.sep, "/").encode())
+        h.update(f"{os.path.basename(os.path.dirname(f))}/{os.path.basename(f)}".encode())
         h.update(_file_hash(f, st.st_mtime_ns, st.st_size))
     return h.hexdigest()
 
@@ -220,9 +220,14 @@ def _install_locator() -> bool:
             def _applies():
                 return not config.CACHE_DIR
 
+        class _KeyedUserWide(_Keyed, caching.UserWideCacheLocator):  # (a package folder that is not writable)
+            @staticmethod
+            def _applies():
+                return not config.CACHE_DIR
+
         impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl
         classes = impl._locator_classes
-        classes[:0] = [_KeyedUserDir, _KeyedInTree]
+        classes[:0] = [_KeyedUserDir, _KeyedInTree, _KeyedUserWide]
         _LOCATOR.append(True)
     except Exception:  # pragma: no cover - depends on numba's internals
         _LOCATOR.append(False)
@@ -245,11 +250,12 @@ def _seed_from_shipped(dispatcher, fn) -> None:
         cache_file = dispatcher._cache._cache_file
         if type(cache_file) is not caching.IndexDataCacheFile:  # pragma: no cover - other numba internals
             return
+        shipped = os.path.join(SHIPPED_CACHE, fn.__module__.split(".")[0])
         if not _SEEDED_CLASS:
             _SEEDED_CLASS.append(_seeded_index_class(caching))
-        cache_file.__class__ = _SEEDED_CLASS[0]
-        cache_file._chained_shipped = os.path.join(SHIPPED_CACHE, fn.__module__.split(".")[0])
+        cache_file._chained_shipped = shipped
         cache_file._chained_seeded = False
+        cache_file.__class__ = _SEEDED_CLASS[0]  # (last: only once everything it reads is set)
     except Exception:  # pragma: no cover - depends on numba's internals
         return
 
@@ -260,7 +266,7 @@ def _seeded_index_class(caching):
         shipped entries it lacks (:func:`seed_index`)."""
 
         def _load_index(self):
-            if not self._chained_seeded:
+            if not getattr(self, "_chained_seeded", True):
                 self._chained_seeded = True
                 try:
                     n = seed_index(self)
@@ -273,20 +279,58 @@ def _seeded_index_class(caching):
     return _SeededIndex
 
 
+#: The shipped data files are seeded under numbers from here on (this plus the shipped file's own
+#: number): numba numbers its own entries from 1 up, so a process that saves a compiled entry into
+#: the same folder meanwhile, without seeding, never writes a name a seeded entry uses.
+SEEDED_NUMBERS = 1_000_000
+
+
+def shipped_cache_enabled() -> bool:
+    """Whether the shipped cache seeds cold caches: yes unless ``CHAINED_ENV_SHIPPED_CACHE`` is
+    ``0``, ``false``, ``no`` or ``off``."""
+    return os.environ.get("CHAINED_ENV_SHIPPED_CACHE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def shipped_build_facts() -> dict:
+    """What beyond numba's own checks the shipped machine code depends on and a process must share
+    with the build (:mod:`chained_env.jitcache`'s manifest records them): numpy's and llvmlite's
+    versions (numba's typing branches on numpy's; its cache key has neither) and whether numba
+    used Intel's SVML (its code then calls SVML's symbols)."""
+    import llvmlite
+
+    return {"numpy": ".".join(np.__version__.split(".")[:2]), "llvmlite": llvmlite.__version__,
+            "svml": bool(numba.config.USING_SVML)}
+
+
+@functools.lru_cache(maxsize=None)
+def _shipped_manifest(path: str) -> dict | None:
+    import json
+
+    try:
+        with open(os.path.join(path, "MANIFEST.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
 def seed_index(cache_file) -> int:
     """Copy into ``cache_file``'s directory (numba's ``IndexDataCacheFile`` of one compiled function)
     the shipped entries it does not have, and add them to its index; the number added.
 
-    An entry is taken only when everything numba would check agrees: the shipped index's numba
-    version and source stamp (:func:`sources_stamp`: the same sources) equal the local ones, and the
-    entry's key names this process's target (numba's ``magic_tuple``: triple, CPU name and features)
-    besides the signature and the function's bytecode. The local index keeps its own entries (a
-    missing or stale one counts as empty); new data files take numbers it does not use. Nothing is
-    done when ``CHAINED_ENV_SHIPPED_CACHE=0``. Files are written as numba writes its own (a temporary
-    file, then renamed), the data before the index that names it."""
+    An entry is taken only where the shipped code is what this process would compile: the shipped
+    index's numba version and source stamp (:func:`sources_stamp`: the same sources) equal the local
+    ones, the build's numpy, llvmlite and SVML (:func:`shipped_build_facts`, in the manifest next to
+    the package's folder) are this process's, and the entry's key names this process's target
+    (numba's ``magic_tuple``: triple, CPU name and features); numba's exact match of the whole key
+    then checks the signature and the function's bytecode as for any entry. The local index keeps
+    its own entries (a missing or stale one counts as empty). A seeded data file is numbered
+    :data:`SEEDED_NUMBERS` plus the shipped one's number (the same name in every process that seeds
+    it, never one numba gives its own entries); an entry whose name is taken is skipped. Nothing is
+    done unless :func:`shipped_cache_enabled`. Files are written as numba writes its own (a
+    temporary file, then renamed), the data before the index that names it."""
     import pickle
 
-    if os.environ.get("CHAINED_ENV_SHIPPED_CACHE", "1") == "0":
+    if not shipped_cache_enabled():
         return 0
     src = os.path.join(cache_file._chained_shipped, cache_file._index_name)
     try:
@@ -300,24 +344,26 @@ def seed_index(cache_file) -> int:
     stamp, shipped = pickle.loads(rest)
     if stamp != cache_file._source_stamp:
         return 0
+    manifest = _shipped_manifest(os.path.dirname(cache_file._chained_shipped))
+    if manifest is None or any(manifest.get(k) != v for k, v in shipped_build_facts().items()):
+        return 0
     from numba.core import caching
     from numba.core.registry import cpu_target
 
     magic = cpu_target.target_context.codegen().magic_tuple()
     local = caching.IndexDataCacheFile._load_index(cache_file)  # (numba's own read: {} if missing or stale)
-    todo = [(key, name) for key, name in shipped.items() if key[1] == magic and key not in local]
+    used = set(local.values())
+    todo = []
+    for key, name in shipped.items():
+        new = cache_file._data_name(SEEDED_NUMBERS + int(name.rsplit(".", 2)[-2]))
+        if key[1] == magic and key not in local and new not in used:
+            todo.append((key, name, new))
     if not todo:
         return 0
     os.makedirs(cache_file._cache_path, exist_ok=True)
-    used = set(local.values())
-    number = 0
-    for key, name in todo:
+    for key, name, new in todo:
         with open(os.path.join(cache_file._chained_shipped, name), "rb") as f:
             data = f.read()
-        number += 1
-        while cache_file._data_name(number) in used:
-            number += 1
-        new = cache_file._data_name(number)
         with cache_file._open_for_write(cache_file._data_path(new)) as f:
             f.write(data)
         local[key] = new

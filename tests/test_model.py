@@ -181,8 +181,9 @@ def _cache_file(tmp_path, local="local", stamp="S"):
 
 def test_seed_index_takes_only_what_numba_would_accept(tmp_path, monkeypatch):
     """Shipped entries are added to a local index entry by entry: only for this machine's target, the
-    same numba and the same sources; the local entries are kept and new data files take free numbers;
-    a stale local index counts as empty; ``CHAINED_ENV_SHIPPED_CACHE=0`` turns it off."""
+    same numba, sources, numpy, llvmlite and SVML; the local entries are kept, and a seeded data file
+    is numbered SEEDED_NUMBERS + its shipped number (never a number numba gives its own entries); a
+    stale local index counts as empty; ``CHAINED_ENV_SHIPPED_CACHE=0`` turns it off."""
     import numba
     from numba.core.registry import cpu_target
 
@@ -191,11 +192,14 @@ def test_seed_index_takes_only_what_numba_would_accept(tmp_path, monkeypatch):
     other = ("x86_64-unknown-linux-gnu", "some-other-cpu", "")
     shipped = tmp_path / "shipped"
     shipped.mkdir()
+    facts = jit.shipped_build_facts()
+    (tmp_path / "MANIFEST.json").write_text(json.dumps(facts))
     for name, body in (("m.f-1.py311.1.nbc", b"A"), ("m.f-1.py311.2.nbc", b"B"), ("m.f-1.py311.3.nbc", b"C")):
         (shipped / name).write_bytes(body)
     entries = {("sigA", here, "h"): "m.f-1.py311.1.nbc", ("sigB", other, "h"): "m.f-1.py311.2.nbc",
                ("sigC", here, "h"): "m.f-1.py311.3.nbc"}
     _index(shipped / "m.f-1.py311.nbi", numba.__version__, "S", entries)
+    seeded = {n: f"m.f-1.py311.{jit.SEEDED_NUMBERS + n}.nbc" for n in (1, 3)}
 
     cf = _cache_file(tmp_path)
     (tmp_path / "local").mkdir()
@@ -203,25 +207,56 @@ def test_seed_index_takes_only_what_numba_would_accept(tmp_path, monkeypatch):
     (tmp_path / "local" / "m.f-1.py311.1.nbc").write_bytes(b"local C")
     assert jit.seed_index(cf) == 1  # sigA only: sigB is another CPU's, sigC is there already
     local = cf._load_index()
-    assert local == {("sigC", here, "h"): "m.f-1.py311.1.nbc", ("sigA", here, "h"): "m.f-1.py311.2.nbc"}
+    assert local == {("sigC", here, "h"): "m.f-1.py311.1.nbc", ("sigA", here, "h"): seeded[1]}
     assert (tmp_path / "local" / "m.f-1.py311.1.nbc").read_bytes() == b"local C"
-    assert (tmp_path / "local" / "m.f-1.py311.2.nbc").read_bytes() == b"A"
+    assert (tmp_path / "local" / seeded[1]).read_bytes() == b"A"
     assert jit.seed_index(cf) == 0  # (nothing left to take)
 
     _index(tmp_path / "local" / "m.f-1.py311.nbi", numba.__version__, "old sources", {("sigC", here, "h"): "x"})
-    assert jit.seed_index(cf) == 2  # a stale index counts as empty: sigA and sigC, numbered from 1
-    assert set(cf._load_index().values()) == {"m.f-1.py311.1.nbc", "m.f-1.py311.2.nbc"}
+    assert jit.seed_index(cf) == 2  # a stale index counts as empty: sigA and sigC
+    assert cf._load_index() == {("sigA", here, "h"): seeded[1], ("sigC", here, "h"): seeded[3]}
+    assert (tmp_path / "local" / seeded[3]).read_bytes() == b"C"
+
+    _index(tmp_path / "local" / "m.f-1.py311.nbi", numba.__version__, "S", {("sigX", here, "h"): seeded[1]})
+    assert jit.seed_index(cf) == 1  # sigC; sigA's name is taken by another entry: skipped, not overwritten
+    assert cf._load_index() == {("sigX", here, "h"): seeded[1], ("sigC", here, "h"): seeded[3]}
 
     assert jit.seed_index(_cache_file(tmp_path, "other", stamp="edited sources")) == 0
     assert not (tmp_path / "other").exists()
-    _index(shipped / "m.f-1.py311.nbi", "0.0.1", "S", entries)  # another numba's
     (tmp_path / "local" / "m.f-1.py311.nbi").unlink()
+    for fact in facts:  # another numpy, llvmlite or SVML than the build's
+        jit._shipped_manifest.cache_clear()
+        (tmp_path / "MANIFEST.json").write_text(json.dumps({**facts, fact: "something else"}))
+        assert jit.seed_index(cf) == 0, fact
+    jit._shipped_manifest.cache_clear()
+    (tmp_path / "MANIFEST.json").write_text(json.dumps(facts))
+    _index(shipped / "m.f-1.py311.nbi", "0.0.1", "S", entries)  # another numba's
     assert jit.seed_index(cf) == 0
     _index(shipped / "m.f-1.py311.nbi", numba.__version__, "S", entries)
-    monkeypatch.setenv("CHAINED_ENV_SHIPPED_CACHE", "0")
-    assert jit.seed_index(cf) == 0
-    monkeypatch.delenv("CHAINED_ENV_SHIPPED_CACHE")
+    for off in ("0", "false", "OFF"):
+        monkeypatch.setenv("CHAINED_ENV_SHIPPED_CACHE", off)
+        assert jit.seed_index(cf) == 0
+    monkeypatch.setenv("CHAINED_ENV_SHIPPED_CACHE", "1")
     assert jit.seed_index(cf) == 2
+    jit._shipped_manifest.cache_clear()
+
+
+def test_the_shipped_entries_are_the_code_of_their_keys(tmp_path):
+    """Each shipped data file is the code of the signature its index files it under (the check that
+    would catch numba's own concurrent-write mix-ups in a build), and a swap is caught."""
+    import shutil
+
+    from chained_env import jitcache
+
+    assert jitcache.check_entries() == []
+    copy = tmp_path / "shipped"
+    shutil.copytree(jit.SHIPPED_CACHE, copy)
+    data = sorted((copy / "chained_env").glob("model._step_envs_py-*.nbc"))
+    assert len(data) >= 2
+    a, b = data[0].read_bytes(), data[1].read_bytes()
+    data[0].write_bytes(b)
+    data[1].write_bytes(a)
+    assert len(jitcache.check_entries(str(copy))) == 2
 
 
 def test_a_cold_cache_loads_the_shipped_machine_code(tmp_path):
@@ -230,11 +265,14 @@ def test_a_cold_cache_loads_the_shipped_machine_code(tmp_path):
     import numba
     from numba.core.registry import cpu_target
 
+    import sys
+
     with open(f"{jit.SHIPPED_CACHE}/MANIFEST.json") as f:
         manifest = json.load(f)
-    here = [str(x) for x in cpu_target.target_context.codegen().magic_tuple()]
-    if manifest["target"] != here or manifest["numba"] != numba.__version__:
-        pytest.skip("the shipped machine code is another machine's or another numba's: it is not used here")
-    stats = json.loads(_run(_CHILD, NUMBA_CACHE_DIR=str(tmp_path / "cache")))
+    here = {"target": [str(x) for x in cpu_target.target_context.codegen().magic_tuple()], "numba": numba.__version__,
+            "python": f"{sys.version_info[0]}.{sys.version_info[1]}", **jit.shipped_build_facts()}
+    if any(manifest[k] != v for k, v in here.items()):
+        pytest.skip("the shipped machine code is for another machine, numba, Python or numpy: it is not used here")
+    stats = json.loads(_run(_CHILD, NUMBA_CACHE_DIR=str(tmp_path / "cache"), CHAINED_ENV_SHIPPED_CACHE="1"))
     for name, (hits, misses) in stats.items():
         assert misses == 0 and hits >= 1, (name, stats)
