@@ -262,10 +262,10 @@ def test_the_shipped_entries_are_the_code_of_their_keys(tmp_path):
 def test_a_cold_cache_loads_the_shipped_machine_code(tmp_path):
     """A process with an empty numba cache (a fresh clone's first run) loads the env's kernels from the
     shipped cache instead of compiling them, where the shipped code is this machine's."""
+    import sys
+
     import numba
     from numba.core.registry import cpu_target
-
-    import sys
 
     with open(f"{jit.SHIPPED_CACHE}/MANIFEST.json") as f:
         manifest = json.load(f)
