@@ -1,7 +1,7 @@
 """The shipped numba cache: machine code for the quick comparison's kernels, so that a fresh clone's
-first ``python -m train.compare --quick`` loads its kernels instead of compiling them (here 22-26 s
-for that first run on two cores, against 39 s with the shipped cache off; the README's "What it
-costs" has the measurement).
+first ``python -m train.compare --quick`` loads its kernels instead of compiling them (here 18-26 s
+for that first run on two cores, against 36-39 s with the shipped cache off; the README's "What it
+costs" has the measurements and the command).
 
     python -m chained_env.jitcache            # rebuild chained_env/_jitcache/ from the current sources
     python -m chained_env.jitcache --check    # exit 1 if it does not match the sources (what a test checks)
@@ -12,8 +12,8 @@ own index (``.nbi``) and data (``.nbc``) files of the three packages into
 ``chained_env/_jitcache/<package>/``, with a ``MANIFEST.json``. At run time each compiled function's
 cache index, before its first read, takes the shipped entries it lacks
 (:func:`chained_env.jit.seed_index`), entry by entry and only where numba's own checks agree: the
-same numba version, the same sources (:func:`chained_env.jit.sources_stamp`, which names files
-relative to the package so that every checkout has the same stamp), the same Python and the same
+same numba version, the same sources (:func:`chained_env.jit.sources_stamp`, which names files by
+folder and name, not by absolute path, so that every checkout has the same stamp), the same Python and the same
 target (numba's ``magic_tuple``: triple, CPU name and CPU features). Anywhere else (another CPU,
 another numba, edited sources) nothing is taken and numba compiles, as without a shipped cache.
 The build's numpy (major.minor), llvmlite and SVML must be the process's too (the manifest records
