@@ -302,6 +302,22 @@ def shipped_build_facts() -> dict:
             "svml": bool(numba.config.USING_SVML)}
 
 
+def read_index(path: str):
+    """``(numba version, source stamp, {key: data file name})`` of a numba index file (``.nbi``: the
+    version pickled first, then the stamp and entries, as numba's ``IndexDataCacheFile`` writes it)."""
+    import pickle
+
+    with open(path, "rb") as f:
+        version = pickle.load(f)
+        rest = f.read()
+    return (version, *pickle.loads(rest))
+
+
+def data_number(name: str) -> int:
+    """The number of a numba data file's name (``<function>.py311.<number>.nbc``)."""
+    return int(name.rsplit(".", 2)[-2])
+
+
 @functools.lru_cache(maxsize=None)
 def _shipped_manifest(path: str) -> dict | None:
     import json
@@ -328,21 +344,13 @@ def seed_index(cache_file) -> int:
     it, never one numba gives its own entries); an entry whose name is taken is skipped. Nothing is
     done unless :func:`shipped_cache_enabled`. Files are written as numba writes its own (a
     temporary file, then renamed), the data before the index that names it."""
-    import pickle
-
     if not shipped_cache_enabled():
         return 0
-    src = os.path.join(cache_file._chained_shipped, cache_file._index_name)
     try:
-        with open(src, "rb") as f:
-            version = pickle.load(f)
-            rest = f.read()
+        version, stamp, shipped = read_index(os.path.join(cache_file._chained_shipped, cache_file._index_name))
     except FileNotFoundError:
         return 0
-    if version != cache_file._version:
-        return 0
-    stamp, shipped = pickle.loads(rest)
-    if stamp != cache_file._source_stamp:
+    if version != cache_file._version or stamp != cache_file._source_stamp:
         return 0
     manifest = _shipped_manifest(os.path.dirname(cache_file._chained_shipped))
     if manifest is None or any(manifest.get(k) != v for k, v in shipped_build_facts().items()):
@@ -355,7 +363,7 @@ def seed_index(cache_file) -> int:
     used = set(local.values())
     todo = []
     for key, name in shipped.items():
-        new = cache_file._data_name(SEEDED_NUMBERS + int(name.rsplit(".", 2)[-2]))
+        new = cache_file._data_name(SEEDED_NUMBERS + data_number(name))
         if key[1] == magic and key not in local and new not in used:
             todo.append((key, name, new))
     if not todo:

@@ -42,7 +42,7 @@ import subprocess
 import sys
 import tempfile
 
-from chained_env.jit import SEEDED_NUMBERS, SHIPPED_CACHE, shipped_build_facts, sources_stamp
+from chained_env.jit import SEEDED_NUMBERS, SHIPPED_CACHE, data_number, read_index, shipped_build_facts, sources_stamp
 
 __all__ = ["COMMANDS", "PACKAGES", "build", "check", "check_entries", "main", "shipped_stamps"]
 
@@ -79,19 +79,6 @@ def _package_dir(pkg: str) -> str:
 
 def _stamp(pkg: str) -> str:
     return sources_stamp(os.path.join(_package_dir(pkg), "__init__.py"))
-
-
-def _read_index(path: str):
-    """((numba version, source stamp), {key: data file name}) of a numba index file."""
-    with open(path, "rb") as f:
-        version = pickle.load(f)
-        stamp, overloads = pickle.loads(f.read())
-    return (version, stamp), overloads
-
-
-def _index_stamp(path: str):
-    """(numba version, source stamp) of a numba index file."""
-    return _read_index(path)[0]
 
 
 def _untracked_sources(root: str) -> list[str]:
@@ -139,10 +126,10 @@ def build(out: str = SHIPPED_CACHE, commands=COMMANDS, quiet: bool = False) -> d
             stamp = _stamp(pkg)
             n_fn = n_data = 0
             for index in sorted(glob.glob(os.path.join(src, "*.nbi"))):
-                if _index_stamp(index) != (numba.__version__, stamp):  # pragma: no cover - a source edited mid-build
+                version, index_stamp, overloads = read_index(index)
+                if (version, index_stamp) != (numba.__version__, stamp):  # pragma: no cover - a source edited mid-build
                     raise RuntimeError(f"{index} was compiled from other sources than the current ones: rebuild")
-                _, overloads = _read_index(index)
-                if any(int(name.rsplit(".", 2)[-2]) >= SEEDED_NUMBERS for name in overloads.values()):
+                if any(data_number(name) >= SEEDED_NUMBERS for name in overloads.values()):
                     raise RuntimeError(f"{index} has entries numbered like seeded ones: the cache was not empty")
                 shutil.copy2(index, dst)
                 n_fn += 1
@@ -175,7 +162,7 @@ def build(out: str = SHIPPED_CACHE, commands=COMMANDS, quiet: bool = False) -> d
 
 def shipped_stamps(out: str = SHIPPED_CACHE) -> dict:
     """``{package: {(numba version, source stamp) of each shipped index}}``."""
-    return {pkg: {_index_stamp(p) for p in glob.glob(os.path.join(out, pkg, "*.nbi"))} for pkg in PACKAGES}
+    return {pkg: {read_index(p)[:2] for p in glob.glob(os.path.join(out, pkg, "*.nbi"))} for pkg in PACKAGES}
 
 
 def check_entries(out: str = SHIPPED_CACHE) -> list[str]:
@@ -183,8 +170,7 @@ def check_entries(out: str = SHIPPED_CACHE) -> list[str]:
     and its signature compared with the index's key), or whose data file is missing."""
     problems = []
     for index in sorted(glob.glob(os.path.join(out, "*", "*.nbi"))):
-        _, overloads = _read_index(index)
-        for key, name in overloads.items():
+        for key, name in read_index(index)[2].items():
             try:
                 with open(os.path.join(os.path.dirname(index), name), "rb") as f:
                     signature = pickle.loads(f.read())[3]
