@@ -208,7 +208,8 @@ def compile_shares(pool: Any, keys: tuple[str, ...], names: tuple[str, ...], dev
                    scenarios: tuple[str, ...], slices: list[slice]) -> list:
     """Submit one compile share per worker of ``pool`` (:func:`worker_pool`), ahead of the rollouts.
 
-    A fresh clone has no numba cache: every worker would compile every kernel it runs (about 36 s
+    On a cold numba cache that the shipped one (:mod:`chained_env.jitcache`) does not seed (another
+    machine or versions, or edited sources) every worker would compile every kernel it runs (about 36 s
     of CPU for the quick run's: the implicit expert's law 14-16 s, the env's step 13 s for the first
     table mode and 6.5 s for the other, the explicit expert's law, the safety net's check, the dense
     layers), each worker the same ones at the same time. Instead worker 0 compiles the policies'
