@@ -1,7 +1,7 @@
 """The shipped numba cache: machine code for the quick comparison's kernels, so that a fresh clone's
-first ``python -m train.compare --quick`` loads its kernels instead of compiling them (here 18-26 s
-for that first run on two cores, against 36-39 s with the shipped cache off; the README's "What it
-costs" has the measurements and the command).
+first ``python -m train.compare --quick`` loads its kernels instead of compiling them: that first
+run takes what a second one does (here 18-26 s on two cores, 34 s with the host loaded, against
+36-39 s with the shipped cache off; the README's "What it costs" has the measurements and the command).
 
     python -m chained_env.jitcache            # rebuild chained_env/_jitcache/ from the current sources
     python -m chained_env.jitcache --check    # exit 1 if it does not match the sources (what a test checks)
@@ -204,8 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         problems = check()
         for p in problems:
             print("stale:", p)
-        if problems:
-            print("rebuild with: python -m chained_env.jitcache")
+        print("rebuild with: python -m chained_env.jitcache" if problems else "the shipped cache matches the sources")
         return 1 if problems else 0
     manifest = build()
     print(json.dumps({k: manifest[k] for k in ("numba", "python", "target", "entries", "bytes")}, indent=1))
