@@ -28,7 +28,7 @@ import threading
 import numpy as np
 
 __all__ = [
-    "AVAILABLE", "BACKENDS", "compiled", "jitable", "noalias_options", "prange", "resolve_backend", "sources_stamp",
+    "AVAILABLE", "BACKENDS", "compile_notice", "compiled", "mark_compiled", "jitable", "noalias_options", "prange", "resolve_backend", "sources_stamp",
     "static_tuple", "where",
 ]
 
@@ -65,7 +65,119 @@ def resolve_backend(backend: str | None) -> str:
         raise ValueError("`backend='numba'` needs numba: pip install 'chained-env[fast]' (or use backend='numpy')")
     if backend == "numba":
         _defer_blas_check()
+        compile_notice()
     return backend
+
+
+#: What :func:`compile_notice` prints (to stderr), once per machine, numba and code version.
+COMPILE_NOTICE = ("chained-env: numba is compiling this package's kernels for this machine (once per machine "
+                  "and code version: about 15 s of CPU for an env, 40 s for the quick comparison); later runs "
+                  "load them from numba's cache")
+_NOTICE: list = []
+
+
+def compile_notice(stream=None) -> bool:
+    """Say once, before a cold numba cache makes a first run slow, that numba compiles (and why).
+
+    Printed (to ``stream``, default stderr) by the first process on a machine that resolves the numba
+    backend (an env, an expert, a learned policy: so every entry point and a user's own script),
+    unless a marker says this machine, numba and these sources compiled before (numba's cache then
+    holds the code) or the shipped machine code (:mod:`chained_env.jitcache`) serves this machine.
+    The marker (:func:`compile_marker`) is written when the process exits, if it compiled (or loaded)
+    any kernel. Not in worker processes
+    (their parent said it). Returns whether it printed."""
+    if _NOTICE:
+        return False
+    _NOTICE.append(True)
+    import multiprocessing
+
+    marker = compile_marker()
+    if marker is None or os.path.exists(marker) or multiprocessing.parent_process() is not None:
+        return False
+    import atexit
+    import sys
+
+    if not _shipped_serves_this_machine():
+        print(COMPILE_NOTICE, file=stream or sys.stderr, flush=True)
+        printed = True
+    else:
+        printed = False
+    atexit.register(_write_marker, marker)
+    return printed
+
+
+def compile_marker() -> str | None:
+    """The file that says numba compiled this code on this machine: in numba's cache folder
+    (``NUMBA_CACHE_DIR``, else this package's ``__pycache__``, else a user folder), named by numba's
+    and llvmlite's versions, the CPU numba compiles for and the sources' stamps. ``None`` without numba."""
+    if numba is None:
+        return None
+    import llvmlite
+    import llvmlite.binding as llvm
+
+    cpu = numba.config.CPU_NAME or llvm.get_host_cpu_name()
+    features = numba.config.CPU_FEATURES or llvm.get_host_cpu_features().flatten()
+    here = os.path.dirname(os.path.abspath(__file__))
+    stamps = [sources_stamp(os.path.join(os.path.dirname(here), pkg, "__init__.py"))
+              for pkg in ("chained_env", "baselines", "train") if os.path.isdir(os.path.join(os.path.dirname(here), pkg))]
+    key = hashlib.sha256(repr((numba.__version__, llvmlite.__version__, cpu, features, np.__version__,
+                               stamps)).encode()).hexdigest()[:16]
+    if numba.config.CACHE_DIR:
+        folder = numba.config.CACHE_DIR
+    elif os.access(here, os.W_OK):
+        folder = os.path.join(here, "__pycache__")
+    else:
+        folder = os.path.join(os.path.expanduser("~"), ".cache", "chained_env")
+    return os.path.join(folder, f"chained_env.compiled.{cpu}.{key}")
+
+
+def mark_compiled() -> None:
+    """Record that this machine compiled the kernels (an entry point calls it when its run is done:
+    whatever it needed, its workers included, is then in numba's cache), so :func:`compile_notice`
+    stays quiet from now on."""
+    marker = compile_marker()
+    if marker is not None and not os.path.exists(marker):
+        _write_marker(marker, force=True)
+
+
+def _write_marker(path: str, force: bool = False) -> None:
+    if not force and not any(d.signatures for d in _DISPATCHERS):  # (nothing compiled: the next one will)
+        return
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(path, "w") as f:
+            f.write("numba compiled chained-env's kernels for this machine and these sources\n")
+    except OSError:  # (a read-only cache: the notice shows again, nothing worse)
+        pass
+
+
+def _shipped_serves_this_machine() -> bool:
+    """Whether the shipped machine code was built for this process's target, versions and sources."""
+    import json
+
+    if not shipped_cache_enabled():
+        return False
+    try:
+        with open(os.path.join(SHIPPED_CACHE, "MANIFEST.json")) as f:
+            manifest = json.load(f)
+        from numba.core.registry import cpu_target
+
+        target = list(cpu_target.target_context.codegen().magic_tuple())
+    except (OSError, ValueError, ImportError, AttributeError):
+        return False
+    import sys
+
+    python = f"{sys.version_info.major}.{sys.version_info.minor}"
+    if manifest.get("target") != target or manifest.get("numba") != numba.__version__ or manifest.get("python") != python:
+        return False
+    if any(manifest.get(k) != v for k, v in shipped_build_facts().items()):
+        return False
+    here = os.path.dirname(os.path.abspath(__file__))
+    for pkg, stamp in (manifest.get("stamps") or {}).items():
+        init = os.path.join(os.path.dirname(here), pkg, "__init__.py")
+        if not os.path.exists(init) or sources_stamp(init) != stamp:
+            return False
+    return True
 
 
 _BLAS_CHECK = threading.Lock()  # held while numba's probe is swapped (two threads must not nest the swap)
@@ -161,12 +273,14 @@ def compiled(fn, *, cache: bool = True, **options):
         _KEYED.add(fn)
     opts = {"cache": cache, "nogil": True, "error_model": "numpy", **options}
     dispatcher = numba.njit(**opts)(fn)
+    _DISPATCHERS.append(dispatcher)
     if cache:
         _seed_from_shipped(dispatcher, fn)
     return dispatcher
 
 
 _KEYED: set = set()  # functions compiled with the package-keyed cache
+_DISPATCHERS: list = []  # every dispatcher made here (compile_notice's marker: whether any compiled)
 _TOOLKIT_FILES = tuple(os.path.join(os.path.dirname(os.path.abspath(__file__)), f) for f in ("jit.py", "lanes.py"))
 _LOCATOR: list = []
 

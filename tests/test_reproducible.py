@@ -1,29 +1,37 @@
-"""The published comparison is what a fresh computation gives.
+"""The published comparison is what a fresh computation gives, within the reproducibility contract.
 
 ``docs/results/compare_quick.json`` holds every episode's metrics of the run that wrote the README's
 verdict and table (``python -m train.compare --quick --update-docs``). Here a fast subset is
-recomputed from scratch: the experts must match exactly (bitwise), the learned policies to 1e-9
-(their deterministic actions are computed in float64 numpy, :mod:`train.inference`, so torch's
-threads and float32 kernels no longer enter). And the README's and docs' marked blocks must be the
-ones rendered from that file, so the tables a reader sees are the numbers that were computed.
+recomputed from scratch and checked with :func:`train.reproducibility.check`: the experts and the
+residuals episode by episode (to 1e-6 and 1e-3 relative), the learned direct policies on their
+published means (their closed loop amplifies last-bit differences of numpy's SIMD kernels, so
+single episodes are not covered). On this machine and software stack the numbers are also bitwise
+the committed ones (:func:`test_on_the_machine_that_wrote_them_the_numbers_are_bitwise`). And the
+README's and docs' marked blocks must be the ones rendered from that file, so the tables a reader
+sees are the numbers that were computed. ``tests/test_reproducible_cpus.py`` reruns this module on
+simulated other CPUs.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
 
 from chained_env.scenarios import SUITE
 from train import compare
-from train.evaluate import benchmark_T, rollout_group
+from train import reproducibility as contract
+from train.evaluate import aggregate, aggregate_seed_groups, benchmark_T, rollout_scenarios
 
 REPO = Path(__file__).resolve().parent.parent
 COMMITTED = REPO / "docs/results/compare_quick.json"
 SUBSET_SCENARIOS = ("nominal", "dt_5e-2")
-SUBSET_POLICIES = ("implicit", "fixed_time", "models/sac_residual_v3_s0", "models/dagger_direct_s0")  # (one member of each seed group)
+DIRECT_GROUP = "dagger_direct"
+SUBSET_POLICIES = ("implicit", "fixed_time", "models/sac_residual_v3_s0",
+                   *(f"models/{DIRECT_GROUP}_s{k}" for k in range(5)))  # (a direct group whole: its row is published)
 
 
 @pytest.fixture(scope="module")
@@ -41,31 +49,73 @@ def _num(v):
     return math.nan if v is None else v
 
 
-def test_a_fresh_computation_equals_the_committed_numbers(committed, monkeypatch):
-    # numpy backend: no numba compiles (the backends are bitwise equal, tests/test_fused.py), and the
-    # lockstep group (bitwise equal to separate rollouts, tests/test_compare.py): a fast recomputation.
-    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
+@pytest.fixture(scope="module")
+def fresh():
+    """The subset, computed now, as compare's results (episodes and summary rows)."""
+    # numpy backend unless the environment asks for another (the simulated-CPU run asks for numba):
+    # no numba compiles (the backends are bitwise equal, tests/test_fused.py), and the lockstep group
+    # (bitwise equal to separate rollouts, tests/test_compare.py).
+    mp = pytest.MonkeyPatch()
+    mp.setenv("CHAINED_ENV_BACKEND", os.environ.get("CHAINED_ENV_BACKEND", "numpy"))
+    try:
+        specs = compare.resolve_policies([str(REPO / p) if p.startswith("models/") else p for p in SUBSET_POLICIES])
+        scen = [SUITE[s] for s in SUBSET_SCENARIOS]
+        per = [rollout_scenarios([p.make for p in specs], [s], [s.seeds_for(3)], [p.name for p in specs], benchmark_T())[0]
+               for s in scen]  # (one lockstep each: dt differs)
+    finally:
+        mp.undo()
+    episodes = [ep for block in per for eps in block for ep in eps]
+    members = [p.name for p in specs if p.name.startswith(DIRECT_GROUP)]
+    summary = aggregate(episodes) + aggregate_seed_groups(episodes, {DIRECT_GROUP: members})
+    return {"episodes": [{"policy": ep.policy, "scenario": ep.scenario, "seed": ep.seed, **ep.metrics.as_dict()}
+                         for ep in episodes], "summary": summary, "names": [p.name for p in specs]}
+
+
+def test_a_fresh_computation_is_within_the_contract(committed, fresh):
+    keys = {k for r in committed["episodes"] for k in r}
+    for r in fresh["episodes"]:
+        missing = set(r) - keys
+        assert not missing, f"metrics {missing} are not in {COMMITTED.name}: rerun python -m train.compare --quick --update-docs"
+    assert len(fresh["episodes"]) == sum(len(SUITE[s].seeds_for(3)) for s in SUBSET_SCENARIOS) * len(SUBSET_POLICIES)
+    violations = contract.check(fresh, committed)
+    assert not violations, "\n".join(violations[:30])
+    # it checked what it should: every model/residual episode, every direct row
+    direct = [r for r in fresh["summary"] if r["policy"].startswith(DIRECT_GROUP)]
+    assert len(direct) == 6 * len(SUBSET_SCENARIOS) * len(contract.METRICS)
+
+
+def test_the_contract_catches_a_change(committed, fresh):
+    """A check that cannot fail is no check: a nudge beyond each class's tolerance is caught."""
+    import copy
+
+    bad = copy.deepcopy(fresh)
+    ep = next(r for r in bad["episodes"] if r["policy"] == "implicit")
+    ep["iae"] *= 1 + 1e-5
+    row = next(r for r in bad["summary"] if r["policy"] == DIRECT_GROUP and r["metric"] == "iae")
+    row["mean"] *= 1.2
+    res = next(r for r in bad["episodes"] if r["policy"].startswith("sac_residual"))
+    res["success"] = not res["success"]
+    found = "\n".join(contract.check(bad, committed))
+    assert "'implicit'" in found and "iae" in found
+    assert f"('{DIRECT_GROUP}'," in found
+    assert "success" in found
+
+
+def test_on_the_machine_that_wrote_them_the_numbers_are_bitwise(committed, fresh):
+    """Bitwise where the machine and stack are the ones that wrote the file (else: skipped, the
+    contract's tolerances apply)."""
+    want = committed.get("machine")
+    here = contract.machine()
+    if want != here:
+        pytest.skip(f"another machine or stack than the committed numbers' ({here} vs {want})")
     rows = {(r["policy"], r["scenario"], r["seed"]): r for r in committed["episodes"]}
-    T = benchmark_T()
-    specs = compare.resolve_policies([str(REPO / p) if p.startswith("models/") else p for p in SUBSET_POLICIES])
-    checked = 0
-    for s in SUBSET_SCENARIOS:
-        scen = SUITE[s]
-        grouped = rollout_group([p.make for p in specs], scen, scen.seeds_for(3), [p.name for p in specs], T)
-        for spec, eps in zip(specs, grouped):
-            exact = spec.source == "builtin"
-            for ep in eps:
-                want = rows[(spec.name, s, ep.seed)]
-                for k, v in ep.metrics.as_dict().items():
-                    assert k in want, f"metric {k!r} is not in {COMMITTED.name}: rerun python -m train.compare --quick --update-docs"
-                    w = float(_num(want[k]))
-                    v = float(v)
-                    if exact or not math.isfinite(v):
-                        assert (v == w) or (math.isnan(v) and math.isnan(w)), (spec.name, s, ep.seed, k, v, w)
-                    else:
-                        assert v == pytest.approx(w, rel=1e-9, abs=1e-12), (spec.name, s, ep.seed, k, v, w)
-                    checked += 1
-    assert checked > 100
+    for r in fresh["episodes"]:
+        w = rows[(r["policy"], r["scenario"], r["seed"])]
+        for k, v in r.items():
+            if k in ("policy", "scenario", "seed"):
+                continue
+            a, b = float(_num(v)), float(_num(w[k]))
+            assert a == b or (math.isnan(a) and math.isnan(b)), (r["policy"], r["scenario"], r["seed"], k, a, b)
 
 
 def _summary(committed):

@@ -61,6 +61,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 
+from chained_env.jit import compile_notice, mark_compiled
 from chained_env.metrics import DT_BASE, EPS_BASE, METRICS
 from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, suite_fingerprint
 
@@ -385,6 +386,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    compile_notice()  # (the workers compile: say it here, once, before they start)
     # The worker processes start first: their start-up (imports, Matplotlib's fonts) overlaps
     # resolving the plan here (the policies' model folders are read in both).
     with worker_pool(early, figures=args.figures) as pool:
@@ -396,6 +398,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
         run(args, argv, the_plan, pool=pool)
+    mark_compiled()
     return 0
 
 

@@ -21,6 +21,7 @@ from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, suite_fingerprint
 from .cli import command_line as _command_line
 from .cli import replace_between
 from .evaluate import Episode
+from .reproducibility import machine
 
 __all__ = [
     "HEADLINE",
@@ -256,6 +257,7 @@ def update_docs(title: str, table_md: str, command: str, seeds_note: str, second
     if results is not None:
         keep = {k: results[k] for k in ("command", "suite", "policies", "metrics", "episodes", "summary", "verdict")
                 if k in results}
+        keep["machine"] = machine()  # (tests/test_reproducible.py: bitwise on this one, the contract elsewhere)
         (repo / "docs/results/compare_quick.json").write_text(json.dumps(jsonable(keep), indent=0, sort_keys=True) + "\n")
     for f in figures:
         if f.stem in doc_figures:
