@@ -150,3 +150,17 @@ def test_readme_and_docs_show_the_committed_numbers(committed):
         assert table in _block(doc, "compare-table"), doc
         assert verdict in _block(doc, "compare-verdict"), doc
     assert committed["verdict"]["reference"] == "implicit"
+
+
+def test_the_readme_prose_agrees_with_the_committed_numbers(committed):
+    """The numbers the README's prose quotes ("Reading the table") are the committed table's."""
+    mean = {(r["policy"], r["scenario"], r["metric"]): _num(r["mean"]) for r in committed["summary"]}
+    readme = (REPO / "README.md").read_text()
+    within = ("paper_rl", "nominal", "e0_large", "obs_noise", "ref_circle", "saturation", "dt_5e-2")
+    assert all(mean[("implicit", s, "success")] == 1 for s in within)
+    settle = [mean[("implicit", s, "settling_time")] for s in within]
+    assert f"settles in {min(settle):.1f}-{max(settle):.1f} s in every quick scenario" in readme
+    assert round(mean[("implicit", "inbound_worst", "success")] * 3) == 2 and "in 2 of the 3 in-bound worst cases" in readme
+    assert mean[("implicit", "dist_x5", "success")] == 0 and mean[("implicit", "square", "success")] == 0
+    assert f"(late, at {mean[('implicit', 'square', 'settling_time')]:.1f} s) with square waves" in readme
+    assert mean[("fixed_time", "nominal", "success")] == 0 and mean[("fixed_time", "dt_5e-2", "success")] == 0

@@ -66,6 +66,7 @@ from chained_env.metrics import DT_BASE, EPS_BASE, METRICS
 from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, get_scenarios, suite_fingerprint
 
 from . import cli
+from .reproducibility import tolerance_note
 from .cli import replace_between, versions
 from .compare_figures import (
     BAR_METRICS,
@@ -347,6 +348,8 @@ def _write_tables(args, out, scenarios, episodes, summary, n_seeds, T, pnames, s
     if groups:
         title += ("; a seed group's row: the mean over its training seeds of their per-seed means, CI over "
                   "training seeds, n = training seeds")
+    if "learned direct" in roles.values():
+        title += ". " + tolerance_note()
     ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
     for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
         print(line)

@@ -303,8 +303,8 @@ def _rel(g, w, flag: bool) -> float:
 def measure(out_dir: Path, quick_args: list[str]) -> dict:
     """Run ``train.compare --quick`` as it is and on each simulated CPU; each one's deviations."""
     want = json.loads(COMMITTED.read_text())
-    result: dict = {"command": "python -m train.reproducibility measure", "committed": str(COMMITTED.relative_to(REPO)),
-                    "variants": {}}
+    result: dict = {"command": "python -m train.reproducibility measure --update-docs",
+                    "committed": str(COMMITTED.relative_to(REPO)), "machine": machine(), "variants": {}}
     variants = {"as-is": {}} | simulated_cpus()
     for name, variant in variants.items():
         with tempfile.TemporaryDirectory() as cache:
@@ -324,7 +324,8 @@ def measured_markdown(result: dict) -> str:
     lines = ["Regenerate with:", "", "```bash", result["command"], "```", "",
              "Largest deviation from `docs/results/compare_quick.json` on simulated CPUs, against the "
              "contract's tolerance (relative; rates: episodes that differ; `model`/`residual`: per "
-             "episode, `direct`: per published mean). `-` = not covered.", "",
+             "episode, `direct`: per published mean; `+ jumps`: plus what one episode in ten (at least one) "
+             "jumping across the 10 s episode moves a mean). `-` = not covered.", "",
              "| class | metric | tolerance | " + " | ".join(names) + " |",
              "|---|---|---|" + "---|" * len(names)]
     for cls in CLASSES:
@@ -333,7 +334,7 @@ def measured_markdown(result: dict) -> str:
             if m in RATES:
                 t = "equal" if cls != "direct" else "1 episode or 10%"
             else:
-                t = "-" if tol is None else f"{tol.rel:g}"
+                t = "-" if tol is None else f"{tol.rel:g}" + (" + jumps" if cls == "direct" and m in TIMES else "")
             cells = [f"{result['variants'][v]['deviations'][cls].get(m, 0.0):.2g}" for v in names]
             lines.append(f"| {cls} | {m} | {t} | " + " | ".join(cells) + " |")
     for v in names:
@@ -349,7 +350,7 @@ def tolerance_note() -> str:
     d = TOLERANCES["direct"]
     return (f"Learned direct rows reproduce on other CPUs within the contract of docs/reproducibility.md "
             f"(for example IAE {d['iae'].rel:.0%}, RMS e {d['rms_after_T'].rel:.0%}, chatter u2 "
-            f"{d['chatter_u2'].rel:.0%}, success within one episode or 10%); the other rows to 1e-3 or better.")
+            f"{d['chatter_u2'].rel:.0%}, success within one episode or 10%); the other rows to 1e-3 or better")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -394,6 +394,39 @@ def in_words(pairs: list[PairVerdict], reference: str) -> str:
     return ". ".join(p[0].upper() + p[1:] for p in parts) + "." if parts else "nothing to judge."
 
 
+def _is_reference(p: PairVerdict) -> bool:
+    """Whether a policy did what the reference did on a scenario: the same success, every ratio 1.00."""
+    return p.metrics["success"].point == 0 and all(
+        abs(p.metrics[k].point - 1.0) < 0.005 for k, _, kind in DECIDING if kind == "ratio")
+
+
+def residual_reading(pairs: list[PairVerdict], reference: str) -> str:
+    """How to read the residual rows, in numbers taken from them: where a residual is the reference
+    (its safety net hands over outside its training region) and, elsewhere, its IAE and peak |u|
+    ratios and labels. Empty without residual rows."""
+    mine = [p for p in pairs if p.role == "learned residual"]
+    if not mine:
+        return ""
+    ref_name = display_name(reference, "expert")
+    scen = list(dict.fromkeys(p.scenario for p in mine))
+    same = [sc for sc in scen if all(_is_reference(p) for p in mine if p.scenario == sc)]
+    rest = [p for p in mine if p.scenario not in same]
+    s = "Reading the residual rows: "
+    if same:
+        s += f"on {_join(same)} every residual policy is the {ref_name} (same success, every ratio 1.00)"
+    if rest:
+        iae = [p.metrics["iae"].point for p in rest]
+        peak = [p.metrics["peak_u"].point for p in rest]
+        succ = {round(p.metrics["success"].point * 100) for p in rest}
+        labels = sorted({LABELS[p.label] for p in rest})
+        s += ("; on " if same else "on ") + (
+            f"{_join(list(dict.fromkeys(p.scenario for p in rest)))} their IAE is {min(iae):.2f}-{max(iae):.2f}x the "
+            f"expert's and their peak |u| {min(peak):.2f}-{max(peak):.2f}x, success "
+            + ("unchanged" if succ == {0} else f"{min(succ):+d} to {max(succ):+d}pp")
+            + f": labelled {_join(labels)}")
+    return s + "."
+
+
 def verdict_markdown(pairs: list[PairVerdict], reference: str) -> str:
     """The verdict as a markdown table (every cell with its interval), then the sentence."""
     ref_name = display_name(reference, "expert")
@@ -420,4 +453,5 @@ def verdict_markdown(pairs: list[PairVerdict], reference: str) -> str:
         f"\n\nBold: better than the {ref_name}, italic: worse (paired bootstrap over the same seeds, 95% interval in "
         f"brackets, {MARGIN:.0%} margin on ratios; one episode of a deterministic scenario is exact). {defs}.\n\n"
         f"In words: {in_words(pairs, reference)}"
+        + (f"\n\n{residual_reading(pairs, reference)}" if residual_reading(pairs, reference) else "")
     )
