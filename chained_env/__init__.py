@@ -24,6 +24,7 @@ from .disturbances import (
 from .dynamics import rhs, zoh_step
 from .core import OBS_INDEX, OBS_NAMES, TrackingCore
 from .env import ChainedTrackingEnv
+from .model import REASONS
 from .vector_env import ChainedTrackingVectorEnv
 from .params import PRESETS, EnvParams
 from .references import (
@@ -45,6 +46,7 @@ __all__ = [
     "PRESETS",
     "OBS_NAMES",
     "OBS_INDEX",
+    "REASONS",
     "rhs",
     "zoh_step",
     "Signal",

@@ -95,7 +95,7 @@ PER_ENV_TABLE_MAX = 1 << 22
 #: (env, row) pairs evaluated at a time when a per-env table is made (its temporaries: about 16 MB).
 TABLE_CHUNK = 2048
 _MAX_UNROLL = 8  # substeps x sinusoids per channel up to which a configuration gets its own compiled kernel
-_REASONS = np.array(REASONS, dtype=object)  # termination_reason by code
+REASON_CODE_DTYPE = np.int8  # the vector env's termination_reason: codes into REASONS (a number: one dtype in every env)
 _NO_ROWS = np.zeros(0, dtype=np.int64)
 _NO_PHASE = np.zeros((1, 1, 1))  # the compiled reset's phase argument without phases
 _TWO_PI = 2.0 * np.pi
@@ -445,7 +445,7 @@ class TrackingCore:
     State: ``x`` (plant state, ``batch + (4,)``; a view of the component-major ``X (4, n)``),
     ``k`` (steps since reset), ``a_prev`` (last clipped actions), ``disturbance`` (the realised
     disturbance). With batch shape ``()`` the arrays have one row internally, and :meth:`step`
-    returns Python scalars (float reward, bool flags, ``termination_reason`` ``None`` or a str).
+    returns Python scalars (float reward, bool flags, ``termination_reason`` a str, ``""`` unless terminated).
     """
 
     def __init__(self, params: EnvParams, batch_shape: tuple[int, ...] = (), backend: str | None = "auto"):
@@ -763,7 +763,7 @@ class TrackingCore:
     def observe(self, rngs=None, noise_rows=None) -> tuple[np.ndarray, dict[str, Any]]:
         """Observation and info of the current state: a step that holds every env (so the same
         function computes it): ``t, x, x_ref, e``, ``u = 0``, ``d`` (the disturbance now) and
-        ``termination_reason`` ``None``.
+        ``termination_reason`` ``""``.
 
         With observation noise, only the envs in ``noise_rows`` (default: all) draw it, each from its
         own generator; the others are observed without noise (their rows are to be overwritten).
@@ -852,14 +852,14 @@ class TrackingCore:
         return out
 
     def _reason_array(self, out: Out, rows: np.ndarray) -> np.ndarray:
-        """``termination_reason`` (object array, ``None`` but where terminated), from a pool.
-        ``rows``: the envs that terminated (each has a reason code)."""
+        """``termination_reason`` of a batch: codes into :data:`REASONS` (``0`` but where terminated), from a
+        pool. ``rows``: the envs that terminated (each has a reason code)."""
         slot = self._reasons.take()  # [array, the rows it holds a reason at]
         reason, old = slot
         if len(old):
-            reason[old] = None
+            reason[old] = 0
         if len(rows):
-            reason[rows] = _REASONS[out.flags[2].take(rows)]
+            reason[rows] = out.flags[2].take(rows)
         slot[1] = rows.copy()  # (rows may be scratch)
         return reason
 
@@ -882,8 +882,8 @@ class TrackingCore:
     def step(self, action, rngs=None, active=None, noise_rows=None):
         """Advance the envs by one period; returns ``obs, reward, terminated, truncated, info``.
 
-        ``info`` has ``t, x, x_ref, e, u, d`` and ``termination_reason`` (object: ``None``,
-        ``"error_bound"`` or ``"non_finite"``). Envs where the boolean array ``active`` is false keep
+        ``info`` has ``t, x, x_ref, e, u, d`` and ``termination_reason`` (one env: a str, ``""``,
+        ``"error_bound"`` or ``"non_finite"``; a batch: their codes 0, 1, 2 into :data:`REASONS`, int8). Envs where the boolean array ``active`` is false keep
         their state and time (the vector env resets them just before, for a NextStep autoreset):
         their outputs are the reset observation, reward 0, no flags, ``u = 0`` and no reason.
         With observation noise, only the envs in ``noise_rows`` (indices; default all) draw it (the
@@ -921,7 +921,7 @@ def _out_and_owners(n: int):
 
 
 def _reason_and_owner(n: int):
-    reason = np.full(n, None, dtype=object)
+    reason = np.zeros(n, dtype=REASON_CODE_DTYPE)
     return [reason, np.zeros(0, dtype=np.int64)], (reason,)
 
 

@@ -98,7 +98,7 @@ class ChainedTrackingEnv(gym.Env):
 
     On reset and every step: ``t`` (s), ``x``, ``x_ref``, ``e`` (after the step, float64),
     ``u`` (the physical control applied during the step; zeros on reset), ``d`` (the disturbance
-    at the step's start), ``termination_reason`` (``None`` unless terminated).
+    at the step's start), ``termination_reason`` (a str: ``""`` unless terminated).
 
     ## Arguments
 
@@ -151,7 +151,7 @@ class ChainedTrackingEnv(gym.Env):
         self._core.reset_rows(None, self.np_random, options)
         self._started = self._live = True
         self._final = None
-        obs, info = self._core.observe(self.np_random)  # (with u = 0, d now, termination_reason None)
+        obs, info = self._core.observe(self.np_random)  # (with u = 0, d now, termination_reason "")
         self._trail_reset()
         return obs, info
 

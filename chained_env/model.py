@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 #: ``termination_reason`` by reason code (:attr:`EnvOut.why`).
-REASONS = (None, "error_bound", "non_finite")
+REASONS = ("", "error_bound", "non_finite")  # (a str always: one type per info key)
 
 
 # -- records -------------------------------------------------------------------------------------------

@@ -203,12 +203,16 @@ class EnvParams:
 
     @classmethod
     def from_kwargs(cls, **kwargs) -> "EnvParams":
-        """Like the constructor, but an unknown keyword's ``TypeError`` lists the valid ones."""
+        """Like the constructor, but an unknown keyword's ``TypeError`` lists the valid ones. Its
+        message starts as Python's own does (``EnvParams() got an unexpected keyword argument
+        'frameskip'``), so libraries that read it to drop a keyword they offer to every env
+        (TorchRL's ``GymEnv`` and ``frameskip``) keep working."""
         names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(kwargs) - names)
+        unknown = [k for k in kwargs if k not in names]
         if unknown:
+            more = f" (and {', '.join(map(repr, unknown[1:]))})" if unknown[1:] else ""
             raise TypeError(
-                f"unknown keyword argument(s) {', '.join(map(repr, unknown))} for the chained-form env; "
+                f"{cls.__name__}() got an unexpected keyword argument {unknown[0]!r}{more} for the chained-form env; "
                 f"valid: {', '.join(sorted(names))}"
             )
         return cls(**kwargs)

@@ -425,7 +425,7 @@ class Renderer:
         u = cur["u"]
         for j in range(2):
             lines.append((f"u{j + 1} = " + ("-" if u is None else f"{u[j]:+.3e}"), TEXT))
-        if cur["termination_reason"] is not None:
+        if cur["termination_reason"]:
             lines.append((f"terminated: {cur['termination_reason']}", BAD))
         elif not finite:
             lines.append(("state not finite", BAD))

@@ -18,11 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from .model import REASONS
 from .vector_env import ChainedTrackingVectorEnv
 
 __all__ = ["Episodes", "run_episodes", "run_episodes_together"]
 
 _FIELDS = ("t", "x", "x_ref", "e", "u", "rewards")
+_REASON_NAMES = np.array(REASONS, dtype=object)
 
 
 @dataclass
@@ -142,7 +144,7 @@ class _Run:
         self.length = np.full(n, steps)
         self.alive = np.ones(n, dtype=bool)
         self.terminated = np.zeros(n, dtype=bool)
-        self.reason = np.full(n, None, dtype=object)
+        self.reason = np.full(n, "", dtype=object)
 
     def step(self, action: np.ndarray, k: int):
         """Step the env with its rows' ``action``; record; returns the observations."""
@@ -159,7 +161,7 @@ class _Run:
         ended = alive & (term | trunc)
         new_term = alive & term
         self.terminated |= new_term
-        self.reason[new_term] = info["termination_reason"][new_term]
+        self.reason[new_term] = _REASON_NAMES[info["termination_reason"][new_term]]  # (the vector env gives codes)
         self.length[ended] = k + 1
         alive &= ~ended
         return obs

@@ -14,6 +14,14 @@ resets that env and returns reward 0, ``terminated = truncated = False``), ``"Sa
 reset observation is returned in the ending step itself, with ``info["final_obs"]`` and
 ``info["final_info"]``), or ``"Disabled"`` (reset through ``reset(options={"reset_mask": mask})``).
 
+``autoreset_mode`` is also an attribute (as on Gymnasium's ``SyncVectorEnv``; TorchRL reads it).
+
+``info`` holds numbers only, one dtype per key in every env and step (so other libraries can stack
+it: TorchRL's info reader, skrl): ``t`` float64 ``(n,)``; ``x``, ``x_ref``, ``e`` float64 ``(n, 4)``;
+``u``, ``d`` float64 ``(n, 2)``; ``termination_reason`` int8 ``(n,)``, a code into
+:data:`chained_env.REASONS` (``0``: not terminated, ``1``: ``"error_bound"``, ``2``: ``"non_finite"``;
+the scalar env gives the string itself); each with its ``_key`` mask, as Gymnasium's vector envs do.
+
 Misuse: ``step()`` before every env has been reset raises ``gymnasium.error.ResetNeeded``. With
 ``Disabled``, an env stepped after its episode ended (and not reset) does not advance: it returns
 its terminal observation, flags and info again with reward -1 (cost 1), as the scalar env does
@@ -89,6 +97,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self.autoreset_mode = mode  # (as Gymnasium's SyncVectorEnv has it: libraries read the attribute)
         self._mode = mode
         self._core = core = TrackingCore(self.params, (self.num_envs,), backend)
         self.reference = core.reference
@@ -181,7 +190,7 @@ class ChainedTrackingVectorEnv(VectorEnv):
         self._started = not self._never_reset.any()
         self._ended[rows] = False
         self._any_ended = bool(self._ended.any())
-        obs, info = self._core.observe(rngs)  # (with u = 0, d now, termination_reason None)
+        obs, info = self._core.observe(rngs)  # (with u = 0, d now, termination_reason "")
         return obs, self._with_masks(info)
 
     def step(self, actions):

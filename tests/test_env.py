@@ -55,7 +55,7 @@ def test_reset_and_step_outputs():
     env = gym.make(IDS[0])
     obs, info = env.reset(seed=0)
     assert obs.dtype == np.float32 and obs.shape == (9,) and env.observation_space.contains(obs)
-    assert set(info) == INFO_KEYS and info["t"] == 0.0 and info["termination_reason"] is None
+    assert set(info) == INFO_KEYS and info["t"] == 0.0 and info["termination_reason"] == ""
     np.testing.assert_array_equal(info["e"], info["x"] - info["x_ref"])
     np.testing.assert_allclose(obs[:4], info["e"], rtol=1e-6)
     obs2, r, term, trunc, info2 = env.step(np.array([0.1, -0.2], dtype=np.float32))

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import chained_env  # noqa: F401 (registers the ids)
-from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, EnvParams
+from chained_env import REASONS, ChainedTrackingEnv, ChainedTrackingVectorEnv, EnvParams
 from chained_env.core import POST_END_REWARD, check_action
 from chained_env.rendering import headless_sdl_defaults
 
@@ -112,7 +112,7 @@ def test_disabled_vector_env_holds_ended_envs_and_matches_scalar_envs(backend, k
                 assert out[1][i] == so[1] and out[2][i] == so[2] and out[3][i] == so[3], (i, k)
                 for key in ("t", "x", "e", "u"):
                     np.testing.assert_array_equal(out[4][key][i], so[4][key], err_msg=f"{key} env {i} step {k}")
-                assert out[4]["termination_reason"][i] == so[4]["termination_reason"]
+                assert REASONS[out[4]["termination_reason"][i]] == so[4]["termination_reason"]
                 if i in ended_at:
                     stepped_after_end.add(i)
                     assert out[1][i] == -1.0

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import chained_env  # noqa: F401  (registers the ids)
-from chained_env import ChainedTrackingVectorEnv
+from chained_env import REASONS, ChainedTrackingVectorEnv
 
 # Configurations covering every step path: tabulated random phases (1 and 2 sinusoids, substeps),
 # observation noise and the action-rate cost, the paper's fixed disturbance, a generic (re-drawn)
@@ -39,7 +39,7 @@ def _assert_step_equal(vec_out, scalar_outs, keys=("x", "e", "u", "d", "x_ref"))
     np.testing.assert_array_equal(trunc, np.array([o[3] for o in scalar_outs]))
     for k in keys:
         np.testing.assert_array_equal(info[k], np.stack([o[4][k] for o in scalar_outs]), err_msg=k)
-    assert list(info["termination_reason"]) == [o[4]["termination_reason"] for o in scalar_outs]
+    assert [REASONS[c] for c in info["termination_reason"]] == [o[4]["termination_reason"] for o in scalar_outs]
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
@@ -87,7 +87,7 @@ def test_same_step_autoreset_equals_scalar_envs():
                 ended += 1
                 np.testing.assert_array_equal(info["final_obs"][i], o)
                 np.testing.assert_array_equal(info["final_info"]["x"][i], inf["x"])
-                assert info["final_info"]["termination_reason"][i] == inf["termination_reason"]
+                assert REASONS[info["final_info"]["termination_reason"][i]] == inf["termination_reason"]
                 o, inf = e.reset()
             np.testing.assert_array_equal(obs[i], o)
             np.testing.assert_array_equal(info["x"][i], inf["x"])
