@@ -143,14 +143,17 @@ def test_residual_starts_near_the_expert(tmp_path):
     assert plot_curves([out], tmp_path / "curves.png").stat().st_size > 0
 
 
-def test_bc_warm_start_and_dataset_export(tmp_path):
+def test_bc_warm_start_and_dataset_export(tmp_path, monkeypatch):
+    pytest.importorskip("minari")
+    from train.datasets import load_transitions
     from train.export_expert import main as export
 
-    data = export(["--episodes", "1", "--out", str(tmp_path / "expert.npz")])
-    d = np.load(data)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    data = export(["--episodes", "1", "--dataset-id", "test/expert-v0"])  # a Minari dataset (train.datasets)
+    d = load_transitions(data)
     n = d["rewards"].shape[0]
     assert d["observations"].shape == (n, 9) and d["actions"].shape == (n, 2) and d["episode_starts"][0]
-    assert d["episode_starts"].sum() == 1 and d["truncated"][-1] and json.loads(str(d["metadata"]))["policy"]
+    assert d["episode_starts"].sum() == 1 and d["truncated"][-1] and d["metadata"]["policy"] == "implicit"
     out = _train(tmp_path, "sac", "direct", "--bc-dataset", str(data), "--bc-epochs", "1", steps=100)
     bc = json.loads((out / "config.json").read_text())["bc"]
     assert bc["bc_samples"] == n and np.isfinite(bc["bc_loss_last"])

@@ -1,9 +1,15 @@
 """Expert rollouts as a dataset, and behaviour cloning of an SB3 actor from it.
 
-    python -m train.export_expert --policy implicit --episodes 20 --seed 0 --out data/expert_implicit.npz
-    python -m train.train --algo sac --mode direct --bc-dataset data/expert_implicit.npz
+    python -m train.export_expert --policy implicit --episodes 20 --seed 0 --dataset-id chained/implicit-v0
+    python -m train.train --algo sac --mode direct --bc-dataset chained/implicit-v0
 
-The dataset is one ``.npz`` (no extra dependency), laid out like SB3's / imitation's transitions:
+Datasets are Minari datasets (:mod:`train.datasets`, the ``datasets`` extra; ``python -m
+train.datasets`` takes any policy the comparison takes; this entry point is the same for the
+experts). :func:`behaviour_clone` reads one through :func:`train.datasets.load_transitions`: an
+id of a local dataset (``MINARI_DATASETS_PATH``), a dataset folder or a ``MinariDataset``. The
+former ``.npz`` format is no longer read (a ``.npz`` path raises a ``ValueError`` saying how to
+write the Minari dataset). :func:`export_expert` returns the rollouts as in-memory arrays,
+laid out like SB3's / imitation's transitions:
 
     observations       (N, 9) float32   the env's raw observation before the step
     actions            (N, 2) float64   the expert's normalised action (u / u_max, in [-1, 1])
@@ -25,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from .datasets import load_transitions, write_dataset
+
 __all__ = ["Args", "behaviour_clone", "export_expert"]
 
 
@@ -40,8 +48,10 @@ class Args:
     """Gymnasium id."""
     dt: float = 0.01
     """Control period in s."""
-    out: str = "data/expert_implicit.npz"
-    """Output file (.npz)."""
+    dataset_id: str = "chained/implicit-v0"
+    """Minari dataset id of the output (a local dataset: MINARI_DATASETS_PATH, default ~/.minari/datasets)."""
+    force: bool = False
+    """Replace a local dataset of the same id."""
 
 
 def export_expert(
@@ -110,14 +120,15 @@ def behaviour_clone(
     each input weighted by the inverse variance of the expert's action.
 
     :param model: an SB3 SAC / TD3 / TQC (``model.actor``) or PPO (``model.policy``) model.
-    :param dataset: an ``.npz`` from :func:`export_expert`.
+    :param dataset: a Minari dataset: the id of a local one (``python -m train.datasets``), its folder, or a
+        ``minari.MinariDataset`` (:func:`train.datasets.load_transitions`; a ``.npz`` path raises ``ValueError``).
     :param features: ``raw observations (N, 9) -> agent observations`` (the training wrappers' transform).
     :param action_power: the agent's action map ``sig(a)^p`` (PowerAction): targets are ``sig(a_env)^(1/p)``.
     :returns: first and last batch loss, and the number of samples.
     """
     import torch
 
-    data = np.load(dataset)
+    data = load_transitions(dataset)
     x = np.asarray(features(data["observations"]), dtype=np.float32)
     y = np.clip(data["actions"], -1.0, 1.0)
     y = np.sign(y) * np.abs(y) ** (1.0 / action_power)
@@ -149,18 +160,18 @@ def behaviour_clone(
     return {"bc_loss_first": losses[0], "bc_loss_last": losses[-1], "bc_samples": len(xt), "bc_epochs": epochs}
 
 
-def main(argv: list[str] | None = None) -> Path:
+def main(argv: list[str] | None = None):
+    """Write the expert's rollouts as a local Minari dataset (:func:`train.datasets.write_dataset`)."""
     from train.train import parse_args
 
     args = parse_args(argv, Args)
     if args.episodes < 1:
         raise ValueError(f"`episodes` must be >= 1, got {args.episodes}")
-    data = export_expert(args.policy, args.episodes, args.seed, args.env_id, {} if args.dt == 0.01 else {"dt": args.dt})
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(out, **data)
-    print(f"[export] {len(data['rewards'])} transitions, {args.episodes} episodes of {args.policy} -> {out}")
-    return out
+    kwargs = {} if args.dt == 0.01 else {"dt": args.dt}
+    ds = write_dataset(args.policy, args.episodes, args.dataset_id, args.seed, args.env_id, kwargs, force=args.force)
+    print(f"[export] {ds.total_steps} transitions, {args.episodes} episodes of {args.policy} -> Minari dataset "
+          f"{args.dataset_id!r}")
+    return args.dataset_id
 
 
 if __name__ == "__main__":
