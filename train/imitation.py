@@ -63,6 +63,7 @@ __all__ = [
     "advance_memory",
     "card",
     "collect",
+    "dataset_samples",
     "disturbance_estimate",
     "features",
     "feature_names",
@@ -390,6 +391,36 @@ def collect(policy: ImitationPolicy, expert, seeds, beta: float, rng: np.random.
     return X, U, {"samples": len(X), "expert_fraction": used_expert / max(len(X), 1) if beta < 1 else 1.0}
 
 
+def dataset_samples(dataset, spec: FeatureSpec, dt: float | None = None):
+    """DAgger's ``(X, U_expert, stats)`` from a Minari dataset (:mod:`train.datasets`: an id, a folder or
+    a ``MinariDataset``) instead of rolling the expert: every step's features with the policy's own
+    disturbance-estimate memory rebuilt from the episode's observations and applied actions (as
+    :meth:`ImitationPolicy.predict` would have built it), labelled with the dataset's control
+    ``u = a * u_max`` (``u_max`` of the dataset's metadata, else ``spec``'s). A ``.npz`` path raises
+    ``ValueError`` (the former format)."""
+    from train.datasets import load_transitions
+
+    data = load_transitions(dataset)
+    meta = data["metadata"]
+    u_max = np.asarray(meta.get("u_max", spec.u_max), dtype=np.float64)
+    dt = float(meta.get("dt", spec.dt) if dt is None else dt)
+    obs = data["observations"].astype(np.float64)
+    applied = np.clip(data["actions"], -1.0, 1.0) * u_max
+    starts = np.flatnonzero(data["episode_starts"])
+    ends = np.append(starts[1:], len(obs))
+    policy = ImitationPolicy(None, spec, u_max_env=u_max, dt_env=dt, inference="sb3")
+    Xs = []
+    for a, b in zip(starts, ends):
+        mem = policy.initial_state(1)
+        for k in range(a, b):
+            x, m2, mem = policy.step_features(obs[k : k + 1], mem, None)
+            Xs.append(x)
+            mem = advance_memory(mem, obs[k : k + 1], applied[k : k + 1], m2)
+    X = np.concatenate(Xs).astype(np.float32)
+    return X, applied, {"samples": len(X), "episodes": len(starts), "expert_fraction": 1.0,
+                        "dataset_policy": meta.get("policy", "?")}
+
+
 # -- training ---------------------------------------------------------------------------------------------
 @dataclass
 class TrainConfig:
@@ -413,6 +444,9 @@ class TrainConfig:
     teacher_kwargs: dict = field(default_factory=dict)
     env_kwargs: dict = field(default_factory=dict)
     max_samples: int = 1_500_000
+    dataset: str = ""
+    """A Minari dataset (train.datasets) whose episodes replace iteration 0's expert rollouts (DAgger's
+    first labels; :func:`dataset_samples`); empty: roll the teacher."""
     eval_seeds: tuple[int, ...] = tuple(range(100, 120))
     save_dir: str = ""
     max_wall_minutes: float = 30.0
@@ -475,7 +509,10 @@ def train(cfg: TrainConfig, log=print) -> dict:
         beta = 1.0 if it == 0 else cfg.beta0 ** it
         policy._actor = None  # act through torch while training
         seeds = _train_seeds(cfg.seed, it, cfg.envs_per_iteration)
-        X, U, st = collect(policy, expert, seeds, beta, rng, env_kwargs=ekw)
+        if it == 0 and cfg.dataset:  # the first labels from a dataset (its actions are the labels)
+            X, U, st = dataset_samples(cfg.dataset, spec)
+        else:
+            X, U, st = collect(policy, expert, seeds, beta, rng, env_kwargs=ekw)
         if cfg.e0_norm_wide > 0:  # a share of wider starts (curriculum lever)
             Xw, Uw, _ = collect(policy, expert, [s + 500 for s in seeds[: cfg.envs_per_iteration // 4]], beta, rng,
                                 env_kwargs=ekw, e0_norm=(0.01, cfg.e0_norm_wide))
