@@ -15,6 +15,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from train import durable
+
 __all__ = ["Args", "plot_curves"]
 
 PANELS = (
@@ -86,7 +88,8 @@ def main(argv: list[str] | None = None) -> Path:
     from train.train import parse_args
 
     args = parse_args(argv, Args)
-    folders = args.models or tuple(sorted(str(p.parent) for p in Path("models").glob("*/evaluations.csv")))
+    folders = args.models or tuple(sorted(str(p.parent) for p in Path("models").glob("*/evaluations.csv")
+                                          if not durable.is_temporary(p.parent)))
     if not folders:
         raise ValueError("no evaluations.csv found: give --models or train first")
     out = plot_curves(folders, args.out)

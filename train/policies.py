@@ -64,6 +64,7 @@ from chained_env.wrappers import (
     residual_gate,
 )
 
+from . import durable
 from .cli import replace_between
 from .evaluate import evaluate_control
 from .evaluate import mean_metrics as aggregate
@@ -328,6 +329,9 @@ def check_model_folder(path: str | Path) -> dict[str, Any]:
     cfg_file = folder / "config.json"
     if not folder.is_dir():
         raise ValueError(f"{folder}: not a model folder (a directory with config.json and the model file)")
+    if durable.is_partial(folder):
+        raise ValueError(f"{folder}: a temporary folder that a run is writing (or a killed run left), not a model "
+                         "folder; the model appears under its own name when complete (train.durable)")
     if not cfg_file.is_file():
         raise ValueError(f"{folder}: no config.json (a model folder is what train.train writes)")
     try:
@@ -499,9 +503,13 @@ def available_policies() -> dict[str, str]:
 
 
 def _model_dirs(root: Path) -> list[Path]:
-    """Model folders under ``root``: those with a ``config.json`` and the model file it names."""
+    """Model folders under ``root``: those with a ``config.json`` and the model file it names. Hidden
+    names are skipped: ``.<name>.partial-<pid>`` is a folder a run is still writing (or a killed run
+    left; :mod:`train.durable`)."""
     found = []
     for cfg in sorted(root.glob("*/config.json")):
+        if durable.is_temporary(cfg.parent):
+            continue
         try:
             model_file = json.loads(cfg.read_text()).get("model_file", "model.zip")
         except (OSError, json.JSONDecodeError):

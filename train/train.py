@@ -19,6 +19,16 @@ hyperparameters from the rl-zoo3 YAML in ``train/hyperparams/`` (the same file
 ``vecnormalize.pkl`` (with ``--normalize``), ``config.json`` (schema in :mod:`train.policies`),
 ``eval.json`` and ``evaluations.csv`` (the learning curve with the control metrics, and the
 expert's on the same seeds).
+
+Nothing is lost (:mod:`train.durable`): an existing ``--save-dir`` is refused (exit status 2, the
+folder untouched) unless ``--overwrite`` is given; the folder is assembled under a hidden sibling
+``.<name>.partial-<pid>`` and renamed into place when complete (with ``--overwrite`` the old one is
+swapped out by that rename), so a killed run leaves no model folder, or the old one, never half of
+one. While it trains, the best model and the learning curve live in ``runs/<run_name>/best/``, and
+every ``--checkpoint-freq`` steps a complete resume state is committed under
+``runs/<run_name>/checkpoints/`` (the model with its optimisers, the replay buffer, the envs with
+their VecNormalize statistics and generators, the global generators, the evaluation history).
+The same command with ``--resume`` continues the stopped run from its last checkpoint.
 """
 
 from __future__ import annotations
@@ -28,6 +38,8 @@ import datetime as _dt
 import json
 import os
 import shlex
+import shutil
+import socket
 import sys
 import time
 from dataclasses import dataclass
@@ -36,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from train import cli
+from train import cli, durable
 from train.cli import versions
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
@@ -108,6 +120,10 @@ class Args:
     """torch device."""
     verbose: int = 1
     """SB3 verbosity."""
+    overwrite: bool = False
+    """Replace an existing --save-dir (only when the new folder is complete); without it an existing folder is refused and left as it was."""
+    resume: bool = False
+    """Continue the stopped run of this --save-dir (or of these algo/mode/seed, without --save-dir) from its last checkpoint under --run-dir; none: start from scratch."""
 
 
 # -- command line from the dataclass (field docstrings are the help: train.cli) ---------------------
@@ -384,7 +400,11 @@ def agent_features(args: Args, obs_high, venv=None):
 
 
 # -- evaluation callback -----------------------------------------------------------------------------
-def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary: dict, start_time: float):
+def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary: dict, start_time: float,
+                       state: dict | None = None):
+    """The evaluation callback; it writes the best model and ``evaluations.csv`` into ``save_dir``
+    (:func:`main`: the run's ``best/`` folder). ``state``: a checkpoint's ``state.json`` (its rows,
+    best score and last evaluation step are taken over: a resumed run)."""
     import gymnasium as gym
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -415,6 +435,10 @@ def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary:
             self.best: tuple[float, float] | None = None
             self.last_eval = -1
             self.rows: list[dict] = []
+            if state is not None:
+                self.best = tuple(state["best"]) if state["best"] is not None else None
+                self.last_eval = int(state["last_eval"])
+                self.rows = [dict(r) for r in state["rows"]]
             env = gym.make(args.env_id, **env_kwargs(args))
             self.base = make_base_policy(config["residual"]["base_policy"], env) if config["residual"] else None
             self.wall_stop = args.max_wall_minutes * 60.0 if args.max_wall_minutes > 0 else None
@@ -453,6 +477,7 @@ def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary:
             self.last_eval = self.num_timesteps
 
         def _on_step(self) -> bool:
+            durable.fault_point("step")
             if args.eval_freq > 0 and self.num_timesteps - max(self.last_eval, 0) >= args.eval_freq:
                 self.evaluate()
             if self.wall_stop is not None and time.time() - start_time > self.wall_stop:
@@ -467,13 +492,162 @@ def make_eval_callback(args: Args, config: dict, save_dir: Path, expert_summary:
     return ControlEvalCallback()
 
 
+# -- checkpoints that a run resumes from --------------------------------------------------------------
+#: Arguments a resumed run may change (the rest must be the stopped run's: :func:`check_resumable`).
+RESUME_MAY_DIFFER = ("resume", "overwrite", "progress_bar", "verbose", "max_wall_minutes", "hyperparams",
+                     "torch_threads", "device", "save_dir", "run_dir")
+
+
+def dump_vec_env(venv, path: Path) -> None:
+    """Pickle an SB3 vec env with its wrappers (VecNormalize's statistics, the envs' states and
+    generators, the experts' memory) so that :func:`load_vec_env` continues it step for step.
+
+    SB3's wrappers keep ``class_attributes`` (unpicklable) and ``VecNormalize`` drops its inner env
+    when pickled, so each wrapper layer is stored as its class and ``__dict__`` without the inner env.
+    """
+    import cloudpickle
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    layers = []
+    while isinstance(venv, VecEnvWrapper):
+        layers.append((type(venv), {k: v for k, v in venv.__dict__.items() if k not in ("venv", "class_attributes")}))
+        venv = venv.venv
+    with open(path, "wb") as f:
+        cloudpickle.dump((layers, venv), f)
+
+
+def load_vec_env(path: Path):
+    """The vec env :func:`dump_vec_env` wrote (a pickle: only a run's own checkpoint)."""
+    import inspect
+
+    env_layers, env = durable.load_pickle(path)
+    for cls, state in reversed(env_layers):
+        w = cls.__new__(cls)
+        w.__dict__.update(state)
+        w.venv = env
+        w.class_attributes = dict(inspect.getmembers(cls))
+        env = w
+    return env
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The run's last complete resume state: ``checkpoints/resume_final`` (training finished, the
+    model folder not yet published) or the ``checkpoints/resume_<n>_steps`` with the largest ``n``."""
+    ck = Path(run_dir) / "checkpoints"
+    if (ck / "resume_final" / "state.json").is_file():
+        return ck / "resume_final"
+    states = [(int(p.name.split("_")[1]), p) for p in ck.glob("resume_*_steps") if (p / "state.json").is_file()]
+    return max(states)[1] if states else None
+
+
+def check_resumable(record: dict, args: Args, algo_kwargs: dict[str, Any]) -> None:
+    """Refuse to resume a run with other settings than it was started with (the fields of
+    :data:`RESUME_MAY_DIFFER` excepted), naming the differences."""
+    now = json.loads(json.dumps(dataclasses.asdict(args)))
+    diff = [f"{k}={record['args'].get(k)!r} (this command: {v!r})" for k, v in now.items()
+            if k not in RESUME_MAY_DIFFER and record["args"].get(k, v) != v]
+    if record.get("hyperparams") != algo_kwargs_jsonable(algo_kwargs):
+        diff.append(f"hyperparameters {record.get('hyperparams')} (this command: {algo_kwargs_jsonable(algo_kwargs)})")
+    if diff:
+        raise ValueError(f"--resume: the stopped run {record['run_dir']} was started with " + "; ".join(diff)
+                         + ": resume it with its own command (config: resume.json there), or start a new run")
+
+
+def make_checkpoint_callback(args: Args, run_dir: Path, best_dir: Path, eval_cb, extra: dict[str, Any],
+                             start_time: float, restore: dict | None = None):
+    """Every ``checkpoint_freq`` env steps, at the start of a rollout (after the previous update,
+    before the next env step; for PPO the rollout buffer is empty there), commit a resume state
+    under ``run_dir/checkpoints``: ``model_<n>_steps.zip`` (SB3's save: parameters and optimisers),
+    ``model_vecnormalize_<n>_steps.pkl``, ``model_replay_buffer_<n>_steps.pkl`` (off-policy) and the
+    folder ``resume_<n>_steps/`` (``venv.pkl``, ``state.pkl``: generators and action noise,
+    ``state.json``: steps, evaluation rows, best so far, ``best/``: the best model so far), renamed
+    into place last. ``restore``: a loaded ``state.pkl``, applied when training starts."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+
+    ck = Path(run_dir) / "checkpoints"
+    freq = args.checkpoint_freq
+
+    class ResumeCheckpoint(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.restore = restore
+            self.next_at = freq
+            self.last_saved = None
+
+        def _on_training_start(self) -> None:
+            n = self.model.num_timesteps
+            self.next_at = (n // freq + 1) * freq if freq > 0 else None
+            if self.restore is not None:  # the generators as they were at the checkpoint
+                durable.set_rng_state(self.restore["rng"])
+                self.model.action_space.np_random.bit_generator.state = self.restore["action_space"]
+                self.model.action_noise = self.restore["action_noise"]
+                self.restore = None
+
+        def _on_rollout_start(self) -> None:
+            if self.next_at is not None and self.model.num_timesteps >= self.next_at:
+                self.save()
+                self.next_at = (self.model.num_timesteps // freq + 1) * freq
+
+        def _on_step(self) -> bool:
+            return True
+
+        def save(self) -> None:
+            n = self.model.num_timesteps
+            ck.mkdir(parents=True, exist_ok=True)
+            self.model.save(ck / f"model_{n}_steps.zip")
+            vn = self.model.get_vec_normalize_env()
+            if vn is not None:
+                vn.save(str(ck / f"model_vecnormalize_{n}_steps.pkl"))
+            off_policy = isinstance(self.model, OffPolicyAlgorithm)
+            if off_policy:
+                self.model.save_replay_buffer(ck / f"model_replay_buffer_{n}_steps.pkl")
+            durable.fault_point("checkpoint_write")
+            tmp = ck / f".resume_{n}_steps.partial"
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir()
+            dump_vec_env(self.model.get_env(), tmp / "venv.pkl")
+            durable.dump_pickle(tmp / "state.pkl", {
+                "rng": durable.rng_state(),
+                "action_space": self.model.action_space.np_random.bit_generator.state,
+                "action_noise": self.model.action_noise,
+            })
+            durable.copy_tree(best_dir, tmp / "best")
+            durable.write_json(tmp / "state.json", {
+                "timesteps": n, "finished": False, "wall_s": time.time() - start_time,
+                "model": f"model_{n}_steps.zip",
+                "replay_buffer": f"model_replay_buffer_{n}_steps.pkl" if off_policy else None,
+                **eval_state(eval_cb), **extra,
+            })
+            durable.commit_dir(tmp, ck / f"resume_{n}_steps")
+            for old in ck.glob("resume_*_steps"):  # only the last state is kept whole (buffers are large)
+                if old.name != f"resume_{n}_steps":
+                    shutil.rmtree(old, ignore_errors=True)
+            for old in ck.glob("model_replay_buffer_*_steps.pkl"):
+                if old.name != f"model_replay_buffer_{n}_steps.pkl":
+                    old.unlink(missing_ok=True)
+            self.last_saved = n
+            durable.fault_point("checkpoint")
+
+    return ResumeCheckpoint()
+
+
+def eval_state(eval_cb) -> dict[str, Any]:
+    """The evaluation callback's history (rows, best score, last evaluation step) as JSON."""
+    return {"rows": eval_cb.rows, "best": list(eval_cb.best) if eval_cb.best is not None else None,
+            "last_eval": eval_cb.last_eval}
+
+
 # -- main ---------------------------------------------------------------------------------------------
-def main(argv: list[str] | None = None) -> Path:
+def main(argv: list[str] | None = None, *, extra_files: dict[str, str] | None = None) -> Path:
+    """Train and save the model folder (returned). ``extra_files``: ``name -> text`` written into the
+    folder before it is published (``train.sweep``: the trial's YAML)."""
     args = parse_args(argv)
     check_args(args)
     import gymnasium as gym
     import torch
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.callbacks import CallbackList
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -485,23 +659,77 @@ def main(argv: list[str] | None = None) -> Path:
     algo_kwargs, zoo_entry = load_hyperparams(args)
     total = args.total_timesteps or int(float(zoo_entry["n_timesteps"]))
     n_envs = args.n_envs or int(zoo_entry.get("n_envs", 1))
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    run_name = f"{args.env_id}__{args.algo}__{args.mode}__s{args.seed}__{stamp}"
-    save_dir = Path(args.save_dir or Path("models") / run_name)
-    save_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("evaluations.csv", "vecnormalize.pkl"):
-        (save_dir / stale).unlink(missing_ok=True)
-    run_dir = Path(args.run_dir) / run_name
+    command = " ".join(["python -m train.train", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
+    run_root = Path(args.run_dir)
+    prefix = f"{args.env_id}__{args.algo}__{args.mode}__s{args.seed}__"
+    wanted = Path(args.save_dir) if args.save_dir else None
+
+    # -- which run: a stopped one (--resume) or a new one ------------------------------------------------
+    record = None
+    if args.resume:
+        found, others = durable.find_stopped_run(run_root, wanted, "train.train", prefix)
+        if found is not None:
+            record = durable.read_record(found)
+            check_resumable(record, args, algo_kwargs)
+            if record.get("pid") != os.getpid() and durable.pid_alive(int(record.get("pid", -1))) and \
+                    record.get("host") == socket.gethostname():
+                raise RuntimeError(f"--resume: the run {found} is still running (pid {record['pid']})")
+            for o in others:
+                print(f"[train] --resume: an older stopped run of the same folder is left alone: {o}", flush=True)
+        elif wanted is not None and wanted.exists():
+            done, _ = durable.find_stopped_run(run_root, wanted, "train.train", prefix, status="done")
+            if done is not None:
+                print(f"[train] --resume: {wanted} is complete (run {done}): nothing to resume", flush=True)
+                return wanted
+    if record is not None:
+        run_name, save_dir, run_dir = record["run_name"], Path(record["save_dir"]), Path(found)
+    else:
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        run_name = f"{prefix}{stamp}"
+        save_dir = wanted or Path("models") / run_name
+        run_dir = run_root / run_name
+        if args.resume:
+            print(f"[train] --resume: no stopped run of {save_dir} under {run_root}: starting from scratch", flush=True)
+    durable.refuse_existing(save_dir, args.overwrite)  # before any work; the folder is left as it was
+    durable.remove_stale_partials(save_dir)
+    ckpt = latest_checkpoint(run_dir) if record is not None else None
+    state = json.loads((ckpt / "state.json").read_text()) if ckpt is not None else None
+    finished = bool(state and state["finished"])
+    best_dir = run_dir / "best"
+    if record is not None and ckpt is None:
+        print(f"[train] --resume: {run_dir} has no checkpoint yet: training again from step 0", flush=True)
+        for stale in (best_dir, run_dir / "checkpoints"):
+            shutil.rmtree(stale, ignore_errors=True)
+    if record is None:
+        record = {"kind": "train.train", "run_name": run_name, "run_dir": str(run_dir), "save_dir": str(save_dir),
+                  "save_dir_given": wanted is not None, "command": command, "args": dataclasses.asdict(args),
+                  "hyperparams": algo_kwargs_jsonable(algo_kwargs), "created": _dt.datetime.now().isoformat(),
+                  "resumes": []}
+    else:
+        record["resumes"].append({"command": command, "at": _dt.datetime.now().isoformat(timespec="seconds"),
+                                  "from_timesteps": state["timesteps"] if state else 0})
+        print(f"[train] --resume: {run_dir} from {ckpt.name if ckpt else 'step 0'}", flush=True)
+    record.update(status="training", pid=os.getpid(), host=socket.gethostname())
+    durable.write_record(run_dir, record)
+    for tmp in (run_dir / "checkpoints").glob(".resume_*"):  # a checkpoint a kill interrupted
+        shutil.rmtree(tmp, ignore_errors=True)
+    if ckpt is not None:  # the best model and learning curve as they were at the checkpoint
+        shutil.rmtree(best_dir, ignore_errors=True)
+        durable.copy_tree(ckpt / "best", best_dir)
+    best_dir.mkdir(parents=True, exist_ok=True)
 
     native = use_native(args, n_envs)
-    venv = make_native_vec_env(args, n_envs) if native else DummyVecEnv([make_env(args, args.seed + i) for i in range(n_envs)])
     normalize = use_normalize(args, zoo_entry)
-    if normalize:
-        venv = VecNormalize(venv, norm_obs=True, norm_reward=False, gamma=algo_kwargs.get("gamma", 0.99))
+    venv = None
+    if ckpt is not None and not finished:
+        venv = load_vec_env(ckpt / "venv.pkl")
+    elif not finished:
+        venv = make_native_vec_env(args, n_envs) if native else DummyVecEnv([make_env(args, args.seed + i) for i in range(n_envs)])
+        if normalize:
+            venv = VecNormalize(venv, norm_obs=True, norm_reward=False, gamma=algo_kwargs.get("gamma", 0.99))
     probe = gym.make(args.env_id, **env_kwargs(args))
     u_max, obs_high = probe.unwrapped.u_max, probe.unwrapped.observation_space.high
     config = model_config(args, save_dir.name, u_max, obs_high, normalize)
-    command = " ".join(["python -m train.train", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
     print(
         f"[train] {run_name}: {total} steps, {n_envs} env(s) ({'native vector env' if native else 'DummyVecEnv'}), "
         f"hyperparams {zoo_entry['_path']}",
@@ -510,54 +738,78 @@ def main(argv: list[str] | None = None) -> Path:
 
     # The expert's metrics on the eval seeds, for the learning curves' reference line.
     expert_name = base_name(args)
-    expert = make_base_policy(expert_name, probe)
-    expert_summary = aggregate(evaluate_control(expert, args.eval_seeds, args.env_id, env_kwargs(args)))
+    if state is not None:
+        expert_summary, bc_info = state["expert_summary"], state["bc_info"]
+    else:
+        expert = make_base_policy(expert_name, probe)
+        expert_summary = aggregate(evaluate_control(expert, args.eval_seeds, args.env_id, env_kwargs(args)))
+        bc_info = {}
 
-    model = _algo_class(args.algo)(
-        zoo_entry.get("policy", "MlpPolicy"),
-        venv,
-        seed=args.seed,
-        device=args.device,
-        tensorboard_log=str(run_dir / "tb"),
-        verbose=args.verbose,
-        **algo_kwargs,
-    )
-    bc_info = {}
-    if args.mode == "residual" and args.residual_init_scale != 1.0:
-        shrink_last_layer(model, args.residual_init_scale)
-    if args.bc_dataset:
-        from train.export_expert import behaviour_clone
-
-        bc_info = behaviour_clone(
-            model,
-            args.bc_dataset,
-            agent_features(args, obs_high, venv if normalize else None),
-            epochs=args.bc_epochs,
+    model = restore = None
+    if ckpt is not None and not finished:
+        model = _algo_class(args.algo).load(ckpt.parent / state["model"], env=None, device=args.device)
+        model.set_env(venv, force_reset=False)
+        if isinstance(model, OffPolicyAlgorithm):
+            model.load_replay_buffer(ckpt.parent / state["replay_buffer"])
+        restore = durable.load_pickle(ckpt / "state.pkl")
+    elif not finished:
+        model = _algo_class(args.algo)(
+            zoo_entry.get("policy", "MlpPolicy"),
+            venv,
             seed=args.seed,
-            action_power=args.action_power,
+            device=args.device,
+            tensorboard_log=str(run_dir / "tb"),
+            verbose=args.verbose,
+            **algo_kwargs,
         )
-        print(f"[train] behaviour cloning: {bc_info}", flush=True)
+        if args.mode == "residual" and args.residual_init_scale != 1.0:
+            shrink_last_layer(model, args.residual_init_scale)
+        if args.bc_dataset:
+            from train.export_expert import behaviour_clone
 
-    start = time.time()
-    eval_cb = make_eval_callback(args, config, save_dir, expert_summary, start)
-    ckpt = CheckpointCallback(
-        max(args.checkpoint_freq // n_envs, 1),
-        str(run_dir / "checkpoints"),
-        name_prefix="model",
-        save_vecnormalize=normalize,
-    )
-    model.learn(total, callback=CallbackList([eval_cb, ckpt]), tb_log_name="tb", progress_bar=args.progress_bar)
-    wall = time.time() - start
+            bc_info = behaviour_clone(
+                model,
+                args.bc_dataset,
+                agent_features(args, obs_high, venv if normalize else None),
+                epochs=args.bc_epochs,
+                seed=args.seed,
+                action_power=args.action_power,
+            )
+            print(f"[train] behaviour cloning: {bc_info}", flush=True)
+
+    start = time.time() - (state["wall_s"] if state else 0.0)
+    eval_cb = make_eval_callback(args, config, best_dir, expert_summary, start, state=state)
+    extra = {"expert_summary": expert_summary, "bc_info": bc_info}
+    if not finished:
+        ckpt_cb = make_checkpoint_callback(args, run_dir, best_dir, eval_cb, extra, start, restore)
+        resumed = ckpt is not None
+        model.learn(total - model.num_timesteps if resumed else total, callback=CallbackList([eval_cb, ckpt_cb]),
+                    tb_log_name="tb", reset_num_timesteps=not resumed, progress_bar=args.progress_bar)
+        steps = int(model.num_timesteps)
+        venv.close()
+        # training is over: a kill from here on resumes straight to the saving below
+        tmp = run_dir / "checkpoints" / ".resume_final.partial"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        durable.copy_tree(best_dir, tmp / "best")
+        durable.write_json(tmp / "state.json", {"timesteps": steps, "finished": True, "wall_s": time.time() - start,
+                                                **eval_state(eval_cb), **extra})
+        durable.commit_dir(tmp, run_dir / "checkpoints" / "resume_final")
+        wall = time.time() - start
+    else:
+        steps, wall = int(state["timesteps"]), float(state["wall_s"])
+        print(f"[train] --resume: training had finished ({steps} steps); saving the model folder", flush=True)
+    rows = eval_cb.rows
 
     config.update(
-        command=command,
+        command=record["command"],
         seed=args.seed,
-        total_timesteps=int(model.num_timesteps),
+        total_timesteps=steps,
         requested_timesteps=total,
         n_envs=n_envs,
         vec_env="native" if native else "dummy",
         wall_time_s=round(wall, 1),
-        steps_per_s=round(model.num_timesteps / max(wall, 1e-9), 1),
+        steps_per_s=round(steps / max(wall, 1e-9), 1),
         versions=versions(),
         hyperparams=algo_kwargs_jsonable(algo_kwargs),
         hyperparams_file=os.path.relpath(zoo_entry["_path"]),
@@ -566,22 +818,38 @@ def main(argv: list[str] | None = None) -> Path:
         selected="best evaluation checkpoint (success rate, then ISE) on eval_seeds",
         created=_dt.datetime.now().isoformat(timespec="seconds"),
     )
-    (save_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-    (save_dir / "eval.json").write_text(
+    if record["resumes"]:
+        config["resumed"] = record["resumes"]
+    # the model folder, assembled under a hidden name and renamed into place complete
+    partial = durable.partial_path(save_dir)
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir(parents=True)
+    for name in ("model.zip", "vecnormalize.pkl", "evaluations.csv"):
+        if (best_dir / name).is_file():
+            shutil.copy2(best_dir / name, partial / name)
+    durable.fault_point("final_save")
+    (partial / "eval.json").write_text(
         json.dumps(
             {
                 "eval_seeds": list(args.eval_seeds),
                 "expert": {"name": expert_name, **expert_summary},
-                "best": max(eval_cb.rows, key=lambda r: (r["success"], -r["ise"])) if eval_cb.rows else None,
-                "curve": eval_cb.rows,
+                "best": max(rows, key=lambda r: (r["success"], -r["ise"])) if rows else None,
+                "curve": rows,
             },
             indent=2,
             default=float,
         )
         + "\n"
     )
+    for name, text in (extra_files or {}).items():
+        (partial / name).write_text(text)
+    (partial / "config.json").write_text(json.dumps(config, indent=2) + "\n")  # last: what makes it a model folder
+    durable.publish(partial, save_dir, overwrite=args.overwrite)
+    record["status"] = "done"
+    durable.write_record(run_dir, record)
+    for buf in (run_dir / "checkpoints").glob("model_replay_buffer_*_steps.pkl"):  # only needed to resume
+        buf.unlink(missing_ok=True)
     print(f"[train] done in {wall:.0f} s; saved to {save_dir}", flush=True)
-    venv.close()
     return save_dir
 
 
@@ -590,4 +858,4 @@ def algo_kwargs_jsonable(kwargs: dict[str, Any]) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main()
+    durable.exit_on_refusal(main)
