@@ -28,8 +28,18 @@ import threading
 import numpy as np
 
 __all__ = [
-    "AVAILABLE", "BACKENDS", "compile_notice", "compiled", "mark_compiled", "jitable", "noalias_options", "prange", "resolve_backend", "sources_stamp",
-    "static_tuple", "where",
+    "AVAILABLE",
+    "BACKENDS",
+    "compile_notice",
+    "compiled",
+    "jitable",
+    "mark_compiled",
+    "noalias_options",
+    "prange",
+    "resolve_backend",
+    "sources_stamp",
+    "static_tuple",
+    "where",
 ]
 
 BACKENDS = ("auto", "numba", "numpy")

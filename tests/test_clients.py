@@ -73,7 +73,7 @@ def test_vector_info_has_one_dtype_per_key(mode):
     for _ in range(60):
         _, _, term, trunc, info = venv.step(rng.uniform(-1, 1, (3, 2)).astype(np.float32))
         for k, v in info.items():
-            if k.startswith("final") or k.startswith("_final"):
+            if k.startswith(("final", "_final")):
                 continue
             assert v.dtype != object and (v.dtype, v.shape) == seen[k], (k, v.dtype, v.shape, seen[k])
         codes |= set(info["termination_reason"].tolist())

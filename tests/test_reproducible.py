@@ -2,10 +2,10 @@
 
 ``docs/results/compare_quick.json`` holds every episode's metrics of the run that wrote the README's
 verdict and table (``python -m train.compare --quick --update-docs``). Here a fast subset is
-recomputed from scratch and checked with :func:`train.reproducibility.check`: the experts and the
-residuals episode by episode (to 1e-6 and 1e-3 relative), the learned direct policies on their
-published means (their closed loop amplifies last-bit differences of numpy's SIMD kernels, so
-single episodes are not covered). On this machine and software stack the numbers are also bitwise
+recomputed from scratch and checked with :func:`train.reproducibility.check`: the experts episode
+by episode (to 1e-6 relative), the learned policies on their published means (their closed loop
+amplifies last-bit differences of numpy's SIMD kernels, so single episodes are not covered); and
+so is a part of the README's table of the shipped models on the test seeds. On this machine and software stack the numbers are also bitwise
 the committed ones (:func:`test_on_the_machine_that_wrote_them_the_numbers_are_bitwise`). And the
 README's and docs' marked blocks must be the ones rendered from that file, so the tables a reader
 sees are the numbers that were computed. ``tests/test_reproducible_cpus.py`` reruns this module on
@@ -19,12 +19,21 @@ import math
 import os
 from pathlib import Path
 
+import gymnasium as gym
 import pytest
 
 from chained_env.scenarios import SUITE
 from train import compare
 from train import reproducibility as contract
-from train.evaluate import aggregate, aggregate_seed_groups, benchmark_T, rollout_scenarios
+from train.evaluate import (
+    aggregate,
+    aggregate_seed_groups,
+    benchmark_T,
+    evaluate_control,
+    mean_metrics,
+    rollout_scenarios,
+)
+from train.policies import _policy_from_name
 
 REPO = Path(__file__).resolve().parent.parent
 COMMITTED = REPO / "docs/results/compare_quick.json"
@@ -93,12 +102,12 @@ def test_the_contract_catches_a_change(committed, fresh):
     ep["iae"] *= 1 + 1e-5
     row = next(r for r in bad["summary"] if r["policy"] == DIRECT_GROUP and r["metric"] == "iae")
     row["mean"] *= 1.2
-    res = next(r for r in bad["episodes"] if r["policy"].startswith("sac_residual"))
-    res["success"] = not res["success"]
+    res = next(r for r in bad["summary"] if r["policy"].startswith("sac_residual") and r["metric"] == "success")
+    res["mean"] -= 2 / 3  # (two episodes of three: past the one-episode slack)
     found = "\n".join(contract.check(bad, committed))
     assert "'implicit'" in found and "iae" in found
     assert f"('{DIRECT_GROUP}'," in found
-    assert "success" in found
+    assert "('sac_residual_v3_s0', 'nominal') success" in found or "('sac_residual_v3_s0', 'dt_5e-2') success" in found
 
 
 def test_on_the_machine_that_wrote_them_the_numbers_are_bitwise(committed, fresh):
@@ -164,3 +173,24 @@ def test_the_readme_prose_agrees_with_the_committed_numbers(committed):
     assert mean[("implicit", "dist_x5", "success")] == 0 and mean[("implicit", "square", "success")] == 0
     assert f"(late, at {mean[('implicit', 'square', 'settling_time')]:.1f} s) with square waves" in readme
     assert mean[("fixed_time", "nominal", "success")] == 0 and mean[("fixed_time", "dt_5e-2", "success")] == 0
+
+
+#: Models of the README's test-seed table recomputed here: the most sensitive direct one measured
+#: (``python -m train.reproducibility measure``) and a residual that never hands over.
+TABLE_SUBSET = ("models/dagger_direct_s3", "models/sac_residual_always_s0")
+
+
+def test_the_models_table_is_within_the_contract():
+    mp = pytest.MonkeyPatch()
+    mp.setenv("CHAINED_ENV_BACKEND", os.environ.get("CHAINED_ENV_BACKEND", "numpy"))
+    try:
+        env = gym.make("ChainedTracking-v0")
+        table = {str(REPO / n): mean_metrics(evaluate_control(_policy_from_name(str(REPO / n), env),
+                                                              list(contract.TABLE_SEEDS), "ChainedTracking-v0"))
+                 for n in TABLE_SUBSET}
+    finally:
+        mp.undo()
+    violations = contract.check_policy_table(table)
+    assert not violations, "\n".join(violations)
+    nudged = {k: {**v, "iae": v["iae"] * 1.2} for k, v in table.items()}
+    assert len(contract.check_policy_table(nudged)) == len(TABLE_SUBSET)

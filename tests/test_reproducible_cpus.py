@@ -41,7 +41,8 @@ def children(tmp_path_factory):
         env = env_for(variant, str(tmp_path_factory.mktemp(f"numba_{name}")))
         env["CHAINED_ENV_SIMULATED_CPU"] = name
         env.setdefault("OMP_NUM_THREADS", "1")
-        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", "tests/test_reproducible.py"]
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", "-k", "contract or bitwise",
+               "tests/test_reproducible.py"]
         procs[name] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     return {name: (p, p.communicate(timeout=900)[0]) for name, p in procs.items()}
 

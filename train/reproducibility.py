@@ -12,15 +12,14 @@
      relative 1e-6, success and termination flags equal. The laws use no SIMD-dispatched
      transcendental except through the disturbance tables' ``sin``/``cos`` (AVX-512's SVML gives
      other last bits there: 8e-11 relative on an IAE, as reported from an AVX-512 machine).
-   - ``residual``: learned residuals behind the safety net. Each episode to a relative 1e-3, flags
-     equal (measured: 2.4e-5 at most).
-   - ``direct``: learned direct policies. Their closed loop amplifies a last-bit difference in
-     ``tanh``/``exp`` (numpy's AVX2 and AVX-512 kernels differ from its baseline ones) into
-     percent-level changes of single episodes, so an episode is not covered. Each published mean
-     (a policy's mean over its evaluation seeds, a seed group's mean over training seeds, its IQM)
-     reproduces within the per-metric tolerance of :data:`TOLERANCES` ``["direct"]``, and a rate
-     (success, termination) within :func:`rate_slack` episodes. Bootstrap interval bounds move
-     with the data: twice the tolerance.
+   - ``learned``: learned policies, direct and residual. Their closed loop amplifies a last-bit
+     difference in ``tanh``/``exp`` (numpy's AVX2 and AVX-512 kernels differ from its baseline
+     ones) into percent-level changes of single episodes (a residual that hands over to the expert
+     at Ts much less, one that stays active as much as a direct policy), so an episode is not
+     covered. Each published mean (a policy's mean over its evaluation seeds, a seed group's mean
+     over training seeds, its IQM) reproduces within the per-metric tolerance of
+     :data:`TOLERANCES` ``["learned"]``, and a rate (success, termination) within
+     :func:`rate_slack` episodes. Bootstrap interval bounds move with the data: twice the tolerance.
 
 The tolerances come from measurement: ``python -m train.reproducibility measure`` runs the quick
 comparison under simulated CPUs (numpy's dispatch limited to its baseline with
@@ -55,7 +54,7 @@ COMMITTED = REPO / "docs/results/compare_quick.json"
 MEASURED_JSON = REPO / "docs/results/reproducibility.json"
 MEASURED_MD = REPO / "docs/results/reproducibility.md"
 
-CLASSES = ("model", "residual", "direct")
+CLASSES = ("model", "learned")
 RATES = ("success", "terminated")  # 0/1 per episode: compared as counts of episodes
 TIMES = ("settling_time", "settling_time_sigma1", "first_entry_time")
 EPISODE_S = 10.0  # every scenario of the suite runs 10 s (chained_env.scenarios)
@@ -78,16 +77,14 @@ class Tolerance:
 
 
 _MODEL = Tolerance(rel=1e-6, abs=1e-12)
-_RESIDUAL = Tolerance(rel=1e-3, abs=1e-9)
 
-#: Per class and metric. ``direct`` applies to published means (see the module docstring); its
+#: Per class and metric. ``learned`` applies to published means (see the module docstring); its
 #: times (:data:`TIMES`) are crossing times of a chattering signal through a band's edge, which jump
 #: by seconds on a last-bit difference (measured: 0.06 -> 9.95 s in one episode), so they may also
 #: move as far as :func:`rate_slack` episodes jumping across the whole episode could move them.
 TOLERANCES: dict[str, dict[str, Tolerance | None]] = {
     "model": {m: _MODEL for m in METRICS},
-    "residual": {m: _RESIDUAL for m in METRICS},
-    "direct": {
+    "learned": {
         "duration": Tolerance(0.02), "settling_time": Tolerance(0.1), "settling_time_sigma1": Tolerance(0.1),
         "first_entry_time": Tolerance(0.1),
         "iae": Tolerance(0.05), "ise": Tolerance(0.1), "itae": Tolerance(0.1),
@@ -105,18 +102,16 @@ TOLERANCES: dict[str, dict[str, Tolerance | None]] = {
 
 
 def rate_slack(n_episodes: int) -> int:
-    """How many of ``n_episodes`` a direct policy's rate (success, termination) may count otherwise:
+    """How many of ``n_episodes`` a learned policy's rate (success, termination) may count otherwise:
     one, or a tenth of them if more."""
     return max(1, math.ceil(0.1 * n_episodes))
 
 
-def policy_class(role: str) -> str:
-    """The contract's class of a compare role (:func:`train.report.policy_role`)."""
-    if role == "learned direct":
-        return "direct"
-    if role == "learned residual":
-        return "residual"
-    return "model"
+def policy_class(role: str, name: str = "") -> str:
+    """The contract's class of a compare role (:func:`train.report.policy_role`) and policy name: the
+    learned policies, and NMPC (``nmpc*``: its solver's floating-point kernels are CasADi's, not
+    this project's fixed-order arithmetic), are ``learned``; the other controllers ``model``."""
+    return "learned" if role.startswith("learned") or role == "optimal control" or name.startswith("nmpc") else "model"
 
 
 def _num(v) -> float:
@@ -138,7 +133,7 @@ def roles_of(results: dict) -> dict[str, str]:
 
 
 def check_episode(cls: str, got: dict, want: dict, where: str) -> list[str]:
-    """Violations of one episode's metrics (``model`` and ``residual`` classes)."""
+    """Violations of one episode's metrics (``model`` class)."""
     out = []
     for m, tol in TOLERANCES[cls].items():
         if m not in want or m not in got:
@@ -153,7 +148,7 @@ def check_episode(cls: str, got: dict, want: dict, where: str) -> list[str]:
 
 
 def check_summary_row(got: dict, want: dict, n_episodes: int, where: str) -> list[str]:
-    """Violations of one published row (mean, IQM and 95% CI of one metric) of a direct policy."""
+    """Violations of one published row (mean, IQM and 95% CI of one metric) of a learned policy."""
     m = want["metric"]
     out = []
     if m in RATES:
@@ -163,7 +158,7 @@ def check_summary_row(got: dict, want: dict, n_episodes: int, where: str) -> lis
                 out.append(f"{where} {m} {f}: {_num(got[f]):.4g} vs {_num(want[f]):.4g} (more than "
                            f"{rate_slack(n_episodes)} of {n_episodes} episodes)")
         return out
-    tol = TOLERANCES["direct"].get(m)
+    tol = TOLERANCES["learned"].get(m)
     if tol is None:
         return out
     for f, scale in (("mean", 1.0), ("iqm", 1.0), ("ci_lo", 2.0), ("ci_hi", 2.0)):
@@ -172,6 +167,26 @@ def check_summary_row(got: dict, want: dict, n_episodes: int, where: str) -> lis
             t = Tolerance(t.rel, t.abs + rate_slack(n_episodes) * EPISODE_S / (max(n_episodes, 1) if scale == 1.0 else 1))
         if f in want and not t.holds(_num(got[f]), _num(want[f])):
             out.append(f"{where} {m} {f}: {_num(got[f])!r} vs {_num(want[f])!r} (tolerance rel {t.rel:g}, abs {t.abs:g})")
+    return out
+
+
+def check_means(cls: str, got: dict, want: dict, n_episodes: int, where: str) -> list[str]:
+    """Violations of one policy's means over ``n_episodes`` episodes (``{metric: mean}``, as in a model
+    folder's ``eval.json`` ``"test"`` and the README's table of :mod:`train.policies`)."""
+    out = []
+    for m in METRICS:
+        if m not in want or m not in got:
+            continue
+        if cls == "model":
+            tol = _MODEL
+        elif m in RATES:
+            tol = Tolerance(0.0, rate_slack(n_episodes) / max(n_episodes, 1) + 1e-12)
+        else:
+            tol = TOLERANCES["learned"].get(m)
+            if tol is not None and m in TIMES:
+                tol = Tolerance(tol.rel, tol.abs + rate_slack(n_episodes) * EPISODE_S / max(n_episodes, 1))
+        if tol is not None and not tol.holds(_num(got[m]), _num(want[m])):
+            out.append(f"{where} {m}: {_num(got[m])!r} vs {_num(want[m])!r} (tolerance rel {tol.rel:g}, abs {tol.abs:g})")
     return out
 
 
@@ -196,15 +211,15 @@ def check(got: dict, want: dict, *, policies: set[str] | None = None) -> list[st
     committed = {(r["policy"], r["scenario"], r["seed"]): r for r in want["episodes"]}
     for r in got["episodes"]:
         key = (r["policy"], r["scenario"], r["seed"])
-        cls = policy_class(roles.get(r["policy"], r.get("role", "")))
-        if key not in committed or cls == "direct" or (policies is not None and r["policy"] not in policies):
+        cls = policy_class(roles.get(r["policy"], r.get("role", "")), r["policy"])
+        if key not in committed or cls == "learned" or (policies is not None and r["policy"] not in policies):
             continue
         out += check_episode(cls, r, committed[key], f"{key}")
     n_eps = _episodes_per_row(want)
     rows = {(r["policy"], r["scenario"], r["metric"]): r for r in want["summary"]}
     for r in got["summary"]:
         key = (r["policy"], r["scenario"], r["metric"])
-        if key not in rows or policy_class(roles.get(r["policy"], "")) != "direct":
+        if key not in rows or policy_class(roles.get(r["policy"], ""), r["policy"]) != "learned":
             continue
         if policies is not None and r["policy"] not in policies:
             continue
@@ -263,15 +278,15 @@ def env_for(variant: dict[str, str], cache_dir: str) -> dict[str, str]:
 
 
 def deviations(got: dict, want: dict) -> dict[str, dict[str, float]]:
-    """The largest relative deviation per class and metric: episodes for ``model``/``residual``,
-    published means for ``direct`` (rates: the largest number of episodes that differ)."""
+    """The largest relative deviation per class and metric: episodes for ``model``,
+    published means for ``learned`` (rates: the largest number of episodes that differ)."""
     roles = roles_of(want)
     out: dict[str, dict[str, float]] = {c: {} for c in CLASSES}
     committed = {(r["policy"], r["scenario"], r["seed"]): r for r in want["episodes"]}
     for r in got["episodes"]:
-        cls = policy_class(roles.get(r["policy"], ""))
+        cls = policy_class(roles.get(r["policy"], ""), r["policy"])
         w = committed.get((r["policy"], r["scenario"], r["seed"]))
-        if w is None or cls == "direct":
+        if w is None or cls == "learned":
             continue
         for m in METRICS:
             out[cls][m] = max(out[cls].get(m, 0.0), _rel(r[m], w[m], m in RATES))
@@ -279,13 +294,13 @@ def deviations(got: dict, want: dict) -> dict[str, dict[str, float]]:
     rows = {(r["policy"], r["scenario"], r["metric"]): r for r in want["summary"]}
     for r in got["summary"]:
         key = (r["policy"], r["scenario"], r["metric"])
-        if key in rows and policy_class(roles.get(r["policy"], "")) == "direct":
+        if key in rows and policy_class(roles.get(r["policy"], ""), r["policy"]) == "learned":
             m = r["metric"]
             if m in RATES:
                 d = abs(_num(r["mean"]) - _num(rows[key]["mean"])) * n_eps.get(key[:2], 1)
             else:
                 d = _rel(r["mean"], rows[key]["mean"], False)
-            out["direct"][m] = max(out["direct"].get(m, 0.0), d)
+            out["learned"][m] = max(out["learned"].get(m, 0.0), d)
     return out
 
 
@@ -300,8 +315,46 @@ def _rel(g, w, flag: bool) -> float:
     return abs(g - w) / max(abs(w), 1e-300)
 
 
+#: The README's table of the shipped models on the test seeds (``python -m train.policies``), whose
+#: committed rows are each model folder's ``eval.json`` ``"test"``.
+TABLE_SEEDS = tuple(range(1000, 1020))
+_TABLE_CODE = ("import json, sys; from train.policies import main; "
+               "json.dump(main(sys.argv[2:]), open(sys.argv[1], 'w'), default=str)")
+
+
+def model_folders() -> list[Path]:
+    """The shipped model folders (``models/*/config.json``)."""
+    return sorted(p.parent for p in (REPO / "models").glob("*/config.json"))
+
+
+def check_policy_table(table: dict[str, dict], *, deviations_out: dict | None = None) -> list[str]:
+    """Violations of the contract by a fresh table of :mod:`train.policies` (``{folder: means}``)
+    against each model folder's committed ``eval.json`` ``"test"`` (same seeds only);
+    ``deviations_out`` collects the largest deviation per class and metric."""
+    out = []
+    for name, got in table.items():
+        folder = Path(name) if Path(name).is_absolute() else REPO / name
+        try:
+            want = json.loads((folder / "eval.json").read_text())["test"]
+            mode = json.loads((folder / "config.json").read_text()).get("mode", "direct")
+        except (OSError, KeyError, ValueError):
+            continue
+        if list(want.get("seeds", ())) != list(TABLE_SEEDS):
+            continue
+        n = int(want.get("n_episodes", len(TABLE_SEEDS)))
+        out += check_means("learned", got, want, n, folder.name)
+        if deviations_out is not None:
+            d = deviations_out.setdefault(f"learned {mode}", {})
+            for m in METRICS:
+                if m in got and m in want:
+                    v = abs(_num(got[m]) - _num(want[m])) * n if m in RATES else _rel(got[m], want[m], False)
+                    d[m] = max(d.get(m, 0.0), v)
+    return out
+
+
 def measure(out_dir: Path, quick_args: list[str]) -> dict:
-    """Run ``train.compare --quick`` as it is and on each simulated CPU; each one's deviations."""
+    """Run ``train.compare --quick`` and the models' test-seed table as they are and on each
+    simulated CPU; each one's deviations from the committed numbers and its violations."""
     want = json.loads(COMMITTED.read_text())
     result: dict = {"command": "python -m train.reproducibility measure --update-docs",
                     "committed": str(COMMITTED.relative_to(REPO)), "machine": machine(), "variants": {}}
@@ -312,9 +365,16 @@ def measure(out_dir: Path, quick_args: list[str]) -> dict:
             cmd = [sys.executable, "-m", "train.compare", "--quick", "--out", str(run), *quick_args]
             print(f"[{name}] {' '.join(f'{k}={v}' for k, v in variant.items())} {' '.join(cmd[1:])}", flush=True)
             subprocess.run(cmd, env=env_for(variant, cache), check=True, cwd=REPO, stdout=subprocess.DEVNULL)
+            table_path = out_dir / f"{name}_policies.json"
+            cmd = [sys.executable, "-c", _TABLE_CODE, str(table_path), *map(str, model_folders()),
+                   "--seeds", *map(str, TABLE_SEEDS)]
+            print(f"[{name}] python -m train.policies models/* --seeds {TABLE_SEEDS[0]}..{TABLE_SEEDS[-1]}", flush=True)
+            subprocess.run(cmd, env=env_for(variant, cache), check=True, cwd=REPO, stdout=subprocess.DEVNULL)
         got = json.loads((run / "results.json").read_text())
-        result["variants"][name] = {"env": variant, "deviations": deviations(got, want),
-                                    "violations": check(got, want)}
+        table_dev: dict = {}
+        table_bad = check_policy_table(json.loads(table_path.read_text()), deviations_out=table_dev)
+        result["variants"][name] = {"env": variant, "deviations": deviations(got, want), "violations": check(got, want),
+                                    "table_deviations": table_dev, "table_violations": table_bad}
     return result
 
 
@@ -322,35 +382,47 @@ def measured_markdown(result: dict) -> str:
     """The measurement as a table: per class and metric, the tolerance and each variant's deviation."""
     names = list(result["variants"])
     lines = ["Regenerate with:", "", "```bash", result["command"], "```", "",
-             "Largest deviation from `docs/results/compare_quick.json` on simulated CPUs, against the "
-             "contract's tolerance (relative; rates: episodes that differ; `model`/`residual`: per "
-             "episode, `direct`: per published mean; `+ jumps`: plus what one episode in ten (at least one) "
-             "jumping across the 10 s episode moves a mean). `-` = not covered.", "",
+             ("Largest deviation from `docs/results/compare_quick.json` on simulated CPUs, against the "
+              "contract's tolerance (relative; rates: episodes that differ; `model`: per "
+              "episode, `learned`: per published mean; `+ jumps`: plus what one episode in ten (at least one) "
+              "jumping across the 10 s episode moves a mean). `-` = not covered."), "",
              "| class | metric | tolerance | " + " | ".join(names) + " |",
              "|---|---|---|" + "---|" * len(names)]
     for cls in CLASSES:
         for m in METRICS:
             tol = TOLERANCES[cls].get(m)
             if m in RATES:
-                t = "equal" if cls != "direct" else "1 episode or 10%"
+                t = "equal" if cls != "learned" else "1 episode or 10%"
             else:
-                t = "-" if tol is None else f"{tol.rel:g}" + (" + jumps" if cls == "direct" and m in TIMES else "")
+                t = "-" if tol is None else f"{tol.rel:g}" + (" + jumps" if cls == "learned" and m in TIMES else "")
             cells = [f"{result['variants'][v]['deviations'][cls].get(m, 0.0):.2g}" for v in names]
             lines.append(f"| {cls} | {m} | {t} | " + " | ".join(cells) + " |")
+    kinds = sorted({k for v in names for k in result["variants"][v].get("table_deviations", {})})
+    if kinds:
+        lines += ["", ("The shipped models' table on the test seeds (`python -m train.policies models/* --seeds "
+                       f"$(seq {TABLE_SEEDS[0]} {TABLE_SEEDS[-1]})`, the README's), against each `eval.json` \"test\": "
+                       "the largest deviation of a model's mean."), "",
+                  "| models | metric | tolerance | " + " | ".join(names) + " |", "|---|---|---|" + "---|" * len(names)]
+        for kind in kinds:
+            for m in METRICS:
+                tol = TOLERANCES["learned"].get(m)
+                t = "1 episode or 10%" if m in RATES else "-" if tol is None else f"{tol.rel:g}" + (" + jumps" if m in TIMES else "")
+                cells = [f"{result['variants'][v].get('table_deviations', {}).get(kind, {}).get(m, 0.0):.2g}" for v in names]
+                lines.append(f"| {kind} | {m} | {t} | " + " | ".join(cells) + " |")
     for v in names:
-        k = len(result["variants"][v]["violations"])
+        bad = result["variants"][v]["violations"] + result["variants"][v].get("table_violations", [])
         lines.append("")
-        lines.append(f"{v}: {k} violation(s) of the contract" + (":" if k else "."))
-        lines += [f"- {x}" for x in result["variants"][v]["violations"][:20]]
+        lines.append(f"{v}: {len(bad)} violation(s) of the contract" + (":" if bad else "."))
+        lines += [f"- {x}" for x in bad[:20]]
     return "\n".join(lines) + "\n"
 
 
 def tolerance_note() -> str:
-    """One sentence for published tables: how far a learned direct row reproduces across CPUs."""
-    d = TOLERANCES["direct"]
-    return (f"Learned direct rows reproduce on other CPUs within the contract of docs/reproducibility.md "
+    """One sentence for published tables: how far a learned row reproduces across CPUs."""
+    d = TOLERANCES["learned"]
+    return (f"Learned rows reproduce on other CPUs within the contract of docs/reproducibility.md "
             f"(for example IAE {d['iae'].rel:.0%}, RMS e {d['rms_after_T'].rel:.0%}, chatter u2 "
-            f"{d['chatter_u2'].rel:.0%}, success within one episode or 10%); the other rows to 1e-3 or better")
+            f"{d['chatter_u2'].rel:.0%}, success within one episode or 10%); the controllers' to 1e-6")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -379,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.update_docs:
         MEASURED_JSON.write_text(json.dumps(result, indent=1, default=str) + "\n")
         MEASURED_MD.write_text(text)
-    return 1 if any(v["violations"] for v in result["variants"].values()) else 0
+    return 1 if any(v["violations"] or v["table_violations"] for v in result["variants"].values()) else 0
 
 
 if __name__ == "__main__":
