@@ -45,6 +45,8 @@ from chained_env.dynamics import zoh_step
 from chained_env.env import observe
 from chained_env.references import PaperReference, Reference
 
+from .progress import progress as _progress
+
 __all__ = [
     "BANDS",
     "CONTROLLERS",
@@ -373,18 +375,9 @@ def run_map(
     dist = random_phase_disturbance().realize(rng, (n,))
     decade = np.repeat(np.arange(len(DECADES)), n_per_decade)
     rows = map_rows(dts, saturations) if rows is None else rows
-    try:
-        from tqdm import tqdm
-    except ImportError:  # tqdm comes with the train extra; the map runs without it
-
-        def tqdm(it, **_):
-            return it
-
     records = []
-    bar = tqdm(rows, desc="dt map", unit="row", disable=not progress)
-    for row in bar:
-        if hasattr(bar, "set_postfix_str"):
-            bar.set_postfix_str(row.label)
+    # (a tqdm bar on a terminal; plain lines into a file or a pipe: baselines.progress)
+    for row in _progress(rows, "dt map", "row", label=lambda row: row.label, enabled=progress):
         u_max = UNSATURATED if math.isinf(row.u_max) else row.u_max
         pol = make_controller(row.controller, row.dt, u_max, ref)
         r = rollout(pol, e0, row.dt, horizon, dist, ref, u_max=u_max, t_res=T)

@@ -24,6 +24,7 @@ from chained_env.rollout import run_episodes
 from chained_env.vector_env import ChainedTrackingVectorEnv
 
 from .fixed_time import FixedTimeExpert
+from .progress import progress
 
 LAWS = {"corrected": {}, "literal": {"paper_literal": True}}
 DTS = (1e-4, 1e-3, 5e-3, 1e-2)
@@ -173,14 +174,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--figures", type=Path, default=Path("docs/figures"), help="output folder for PNGs")
     ap.add_argument("--results", type=Path, default=Path("docs/results"), help="output folder for the table")
     args = ap.parse_args(argv)
-    from tqdm import tqdm
-
     dt_fig = EnvParams.paper().dt
     runs = {law: simulate(law, dt_fig) for law in LAWS}
     for p in plot_figures(runs, args.figures):
         print("wrote", p)
     cases = [(dt, law) for dt in (DTS[1:] if args.quick else DTS) for law in LAWS]
-    rows = [table_row(runs[law] if dt == dt_fig else simulate(law, dt)) for dt, law in tqdm(cases, desc="dt table")]
+    rows = [table_row(runs[law] if dt == dt_fig else simulate(law, dt)) for dt, law in progress(cases, "dt table", "run", label=lambda c: f"{c[1]} dt={c[0]:g}")]
     print(write_table(rows, args.results))
 
 

@@ -525,3 +525,32 @@ def _all_ended(procs, timeout: float = 20.0) -> bool:
             return False
         time.sleep(0.05)
     return True
+
+
+def test_ctrl_c_ends_in_one_line_saying_what_was_written(tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) during the evaluation: exit
+    code 130, no traceback from the main process nor its workers, one line naming the output folder."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    repo = Path(__file__).resolve().parent.parent
+    cmd = [sys.executable, "-m", "train.compare", "--scenarios", "nominal", "obs_noise", "--policies", "implicit",
+           "fixed_time", "pd", "--seeds", "400", "--workers", "2", "--no-figures", "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True,  # (SIGINT at its default: a shell's background job ignores it)
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.time() + 120
+    while not out.is_dir() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # (into the evaluation)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr[-2000:]
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("train.compare: interrupted (Ctrl-C)") and str(out) in last, last
+    assert compare.interrupted_line(None).startswith("train.compare: interrupted")

@@ -122,7 +122,7 @@ _jsonable = jsonable
 _write_csv = write_csv
 _load_zip = load_zip
 __all__ = [
-    "BAR_METRICS", "CONTROLLERS", "DOCS_FIGURES", "EXPERTS", "HEADLINE", "REPO", "Args", "Episode", "Plan",
+    "BAR_METRICS", "CONTROLLERS", "DOCS_FIGURES", "EXPERTS", "HEADLINE", "REPO", "Args", "Episode", "Interrupted", "Plan",
     "PolicySpec", "RandomPolicy", "ZeroPolicy", "aggregate", "available_policies", "benchmark_T", "cell",
     "command_line", "default_policies", "docs_command", "fmt", "list_all", "main", "markdown_table", "parse_args",
     "plan", "print_table", "replace_between", "resolve_policies", "roles_of", "rollout", "rollout_group", "run",
@@ -235,9 +235,38 @@ def run(args: Args, argv: list[str] | None = None, the_plan: Plan | None = None,
         overlaps it; :func:`early_workers`); ``None``: one is started here. Its processes are ended
         (:func:`train.compare_run.stop_pool`) once the bar charts are drawn: they have nothing left to do."""
     the_plan = plan(args) if the_plan is None else the_plan
-    scenarios, policies, n_seeds = the_plan.scenarios, the_plan.policies, the_plan.n_seeds
     out = Path(args.out) if args.out else Path("runs/compare") / _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        return _run(args, argv, the_plan, pool, out)
+    except KeyboardInterrupt:
+        raise Interrupted(out) from None
+
+
+class Interrupted(KeyboardInterrupt):
+    """A Ctrl-C during :func:`run`, with the output folder it was writing (``out``)."""
+
+    def __init__(self, out: Path):
+        super().__init__(str(out))
+        self.out = out
+
+
+def interrupted_line(out: Path | None) -> str:
+    """The one line :func:`main` prints on Ctrl-C: what the interrupted run had written."""
+    if out is None or not out.is_dir():
+        return "train.compare: interrupted (Ctrl-C) before any output was written"
+    files = sorted(p.name for p in out.iterdir() if p.is_file())
+    if not files:
+        return f"train.compare: interrupted (Ctrl-C); nothing written ({out}/ is empty)"
+    done = "results.json" in files
+    shown = ", ".join(files[:6]) + (f" and {len(files) - 6} more" if len(files) > 6 else "")
+    return (f"train.compare: interrupted (Ctrl-C); written to {out}/: {shown}"
+            + ("" if done else " (incomplete: no results.json)"))
+
+
+def _run(args: Args, argv: list[str] | None, the_plan: Plan, pool, out: Path) -> Path:
+    """:func:`run`'s work, into the folder ``out`` (created)."""
+    scenarios, policies, n_seeds = the_plan.scenarios, the_plan.policies, the_plan.n_seeds
     T = benchmark_T()
     pnames, snames = [p.name for p in policies], [s.name for s in scenarios]
     roles = roles_of(policies)
@@ -380,10 +409,20 @@ def list_all() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit code (2: a bad argument; 130: interrupted by Ctrl-C, one line
+    on stderr saying what was written, no traceback)."""
     args = parse_args(argv)
     if args.list:
         list_all()
         return 0
+    try:
+        return _main(args, argv)
+    except KeyboardInterrupt as err:
+        print(interrupted_line(getattr(err, "out", None)), file=sys.stderr, flush=True)
+        return 130
+
+
+def _main(args: Args, argv: list[str] | None) -> int:
     try:
         early = early_workers(args)
     except ValueError as err:

@@ -159,10 +159,33 @@ def worker_pool(workers: int, figures: bool = False):
     ctx = mp.get_context("spawn")
     barrier = ctx.Barrier(workers)  # (for compile_shares: one share per worker)
     with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker, initargs=(figures, barrier)) as pool:
-        for _ in range(workers):  # start them all now (Python spawns a pool's processes as work arrives)
-            pool.submit(_started)
+        with _sigint_ignored():  # the workers are spawned ignoring Ctrl-C (this process handles it: one line, no tracebacks)
+            for _ in range(workers):  # start them all now (Python spawns a pool's processes as work arrives)
+                pool.submit(_started)
         pool._chained_workers = workers  # (compile_shares submits one share per worker)
-        yield pool
+        try:
+            yield pool
+        except BaseException:  # (Ctrl-C, or an error: the workers' jobs are of no use any more; not waited for)
+            stop_pool(pool)
+            raise
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while the block runs (in the main thread; elsewhere: nothing). A process spawned
+    meanwhile inherits the ignored signal and Python keeps it ignored, so a Ctrl-C on the terminal,
+    which reaches every process of the group, interrupts only this one."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def _started() -> None:
@@ -191,6 +214,9 @@ def _init_worker(figures: bool, barrier: Any = None) -> None:
     Matplotlib warmed up when the worker will draw figures (:func:`train.compare_figures.warm_up`,
     which never raises). ``barrier``: the pool's, for :func:`compile_shares`."""
     global _BARRIER
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (Ctrl-C is the main process's: it ends the workers)
     _BARRIER = barrier
     os.environ["CHAINED_ENV_THREADS"] = "1"
     if figures:

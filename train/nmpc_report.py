@@ -29,6 +29,7 @@ from chained_env.scenarios import SUITE
 from .cli import replace_between
 from .compare_report import REPO, _pct, fmt, solve_time_rows
 from .evaluate import aggregate, benchmark_T, rollout
+from .report import Progress
 
 #: The scenarios of the comparison table: the training distribution, the paper's x0 on RL settings,
 #: large errors, disturbances beyond the bound and of another shape, another reference, saturation,
@@ -218,8 +219,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.repeats < 1:
         parser.error(f"--seeds and --repeats must be >= 1, got {args.seeds} and {args.repeats}")
-    from tqdm.auto import tqdm
-
     T = benchmark_T()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -228,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         len(COMPARE_POLICIES) * len(COMPARE_SCENARIOS) if "compare" in parts else 0) + (2 if "solvers" in parts else 0)
     cmd = "python -m train.nmpc_report " + " ".join(sys.argv[1:] if argv is None else argv)
     results: dict[str, Any] = {"command": cmd}
-    with tqdm(total=total, desc="nmpc", unit="run", file=sys.stderr, dynamic_ncols=True) as bar:
+    with Progress(total, "nmpc", unit="run") as bar:  # (a bar on a terminal; plain lines into a file or a pipe)
         for part in parts:
             t0 = time.perf_counter()
             if part == "tune":

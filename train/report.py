@@ -133,8 +133,13 @@ class Progress:
 
             self.bar = tqdm(total=total, desc=desc, unit=unit, file=self.stream, dynamic_ncols=True)
 
+    def set_postfix_str(self, label: str) -> None:
+        """The label of the item under way (tqdm's name): the next :meth:`update` without one shows it."""
+        self.label = label
+
     def update(self, label: str = "") -> None:
         self.n += 1
+        label = label or getattr(self, "label", "")
         if self.bar is not None:
             self.bar.set_postfix_str(label)
             self.bar.update()
