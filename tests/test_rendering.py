@@ -8,6 +8,7 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 import sys
 import time
+from pathlib import Path
 import warnings
 
 import gymnasium as gym
@@ -215,13 +216,16 @@ def test_check_env_render_checks_raise_no_warning():
 
 
 @needs_pygame
-@pytest.mark.parametrize("policy", ["fixed_time", "zero"])
+@pytest.mark.parametrize("policy", ["fixed_time", "zero", "pd", "models/dagger_direct_s0", "models/sac_residual_s0"])
 def test_record_video_script_writes_a_real_time_gif(tmp_path, policy):
+    """Any policy the comparison takes: a controller, a direct model folder, a residual one."""
     from PIL import Image
 
     from baselines.record_video import main
 
     out = tmp_path / "figures" / "run.gif"
+    if policy.startswith("models/"):
+        policy = str(Path(__file__).resolve().parent.parent / policy)
     summary = main(["--out", str(out), "--policy", policy, "--seconds", "0.3", "--fps", "20"])
     assert summary["fps"] == pytest.approx(20.0)
     with Image.open(out) as gif:
