@@ -36,6 +36,13 @@ are never used in training or selection), and the best iteration (success, then 
 writes ``config.json`` (schema ``chained-env/model/v1`` plus an ``imitation`` block, with
 ``"loader": "imitation"``), ``model.zip`` (TD3), ``evaluations.csv`` (the learning curve),
 ``eval.json`` and the model card ``README.md``.
+
+Nothing is lost (:mod:`train.durable`, as for ``train.train``): an existing ``--save-dir`` is refused
+unless ``--overwrite`` is given, the folder is written under ``.<name>.partial-<pid>`` and renamed
+into place complete, and after every DAgger iteration the whole loop state (the network, the
+aggregated data set, the generators, the curve and the best iteration so far) is committed under
+``runs/imitation__<name>__s<seed>__<stamp>/checkpoints``; the same command with ``--resume``
+continues from the last completed iteration.
 """
 
 from __future__ import annotations
@@ -45,7 +52,9 @@ import copy
 import csv
 import json
 import math
+import os
 import shlex
+import shutil
 import sys
 import time
 import warnings
@@ -54,6 +63,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from train import durable
 
 __all__ = [
     "FEATURE_SCALES",
@@ -453,6 +464,9 @@ class TrainConfig:
     progress_bar: bool = True
     torch_threads: int = 1
     extra: dict = field(default_factory=dict)
+    overwrite: bool = False
+    resume: bool = False
+    run_dir: str = "runs"
 
 
 #: The metrics of each learning-curve row (train.train's evaluations.csv columns).
@@ -473,7 +487,10 @@ def _evaluate(policy, seeds, env_kwargs: dict | None = None) -> dict:
 
 
 def train(cfg: TrainConfig, log=print) -> dict:
-    """Run DAgger (see the module docstring); returns the record (also written under ``save_dir``)."""
+    """Run DAgger (see the module docstring); returns the record (also written under ``save_dir``:
+    an existing folder is refused unless ``cfg.overwrite``; ``cfg.resume``: continue the stopped run
+    of ``save_dir`` after its last completed iteration)."""
+    run_dir, run, ckpt = _start_run(cfg, log)  # refuses an existing save_dir first (without overwrite)
     import gymnasium as gym
     import torch
 
@@ -483,7 +500,7 @@ def train(cfg: TrainConfig, log=print) -> dict:
     torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    start = time.time()
+    start = time.time() - (ckpt["wall_s"] if ckpt else 0.0)
     env = gym.make("ChainedTracking-v0", **cfg.env_kwargs)
     spec = FeatureSpec.for_env(env, scales=tuple(cfg.scales), power=cfg.power, zeta_features=cfg.zeta_features,
                                phase_feature=cfg.phase_feature)
@@ -495,14 +512,27 @@ def train(cfg: TrainConfig, log=print) -> dict:
     Y_all = np.zeros((0, 2), np.float32)
     curve, best, best_state = [], None, None
     ekw = cfg.env_kwargs
-    teacher_eval = {"name": f"teacher: implicit {cfg.teacher_kwargs or '(default)'}", **_evaluate(expert, cfg.eval_seeds, ekw)}
-    expert_eval = ({"name": "implicit (default)", **_evaluate(ImplicitFixedTimeExpert.for_env(env), cfg.eval_seeds, ekw)}
-                   if cfg.teacher_kwargs else {**teacher_eval, "name": "implicit (default)"})
+    if ckpt is not None:
+        teacher_eval, expert_eval = ckpt["teacher_eval"], ckpt["expert_eval"]
+    else:
+        teacher_eval = {"name": f"teacher: implicit {cfg.teacher_kwargs or '(default)'}", **_evaluate(expert, cfg.eval_seeds, ekw)}
+        expert_eval = ({"name": "implicit (default)", **_evaluate(ImplicitFixedTimeExpert.for_env(env), cfg.eval_seeds, ekw)}
+                       if cfg.teacher_kwargs else {**teacher_eval, "name": "implicit (default)"})
     log(f"teacher {cfg.teacher_kwargs or 'default'} on eval seeds: success {teacher_eval['success']:.0%}, "
         f"ISE {teacher_eval['ise']:.3g}; default expert: {expert_eval['success']:.0%}, ISE {expert_eval['ise']:.3g}")
     grad_total = 0
     env_steps = 0
-    for it in range(cfg.iterations + 1):
+    first = 0
+    if ckpt is not None:  # the loop as it was after the checkpoint's iteration
+        model.actor.load_state_dict(ckpt["actor"])
+        model.actor_target.load_state_dict(ckpt["actor_target"])
+        X_all, Y_all, curve, best_state = ckpt["X_all"], ckpt["Y_all"], ckpt["curve"], ckpt["best_state"]
+        best = (tuple(ckpt["best_key"]), ckpt["best_row"])
+        grad_total, env_steps, first = ckpt["grad_steps"], ckpt["env_steps"], ckpt["iteration"] + 1
+        rng.bit_generator.state = ckpt["rng"]
+        durable.set_rng_state(ckpt["global_rng"])
+        log(f"resumed after iteration {ckpt['iteration']} ({env_steps} labelled steps)")
+    for it in range(first, cfg.iterations + 1):
         if time.time() - start > 60 * cfg.max_wall_minutes:
             log(f"wall-time limit reached before iteration {it}")
             break
@@ -543,13 +573,96 @@ def train(cfg: TrainConfig, log=print) -> dict:
         if best is None or key > best[0]:
             best = (key, row)
             best_state = {k: v.detach().clone() for k, v in model.actor.state_dict().items()}
+        if run_dir is not None:
+            _checkpoint(run_dir, {
+                "iteration": it, "actor": model.actor.state_dict(), "actor_target": model.actor_target.state_dict(),
+                "X_all": X_all, "Y_all": Y_all, "curve": curve, "best_key": best[0], "best_row": best[1],
+                "best_state": best_state, "grad_steps": grad_total, "env_steps": env_steps,
+                "rng": rng.bit_generator.state, "global_rng": durable.rng_state(), "wall_s": time.time() - start,
+                "teacher_eval": teacher_eval, "expert_eval": expert_eval})
     model.actor.load_state_dict(best_state)
     model.actor_target.load_state_dict(best_state)
     record = {"curve": curve, "best": best[1], "expert_eval": expert_eval, "teacher_eval": teacher_eval, "spec": spec, "model": model,
               "wall_time_s": time.time() - start, "env_steps": env_steps, "grad_steps": grad_total}
     if cfg.save_dir:
-        save(record, cfg)
+        if run["resumes"]:
+            record["resumed"] = run["resumes"]
+        save(record, cfg, command=run["command"])
+        run["status"] = "done"
+        durable.write_record(run_dir, run)
+        shutil.rmtree(run_dir / "checkpoints", ignore_errors=True)  # (only needed to resume; the data set is large)
     return record
+
+
+#: TrainConfig fields a resumed run may change (the others must be the stopped run's).
+RESUME_MAY_DIFFER = ("overwrite", "resume", "run_dir", "max_wall_minutes", "progress_bar", "torch_threads", "save_dir")
+
+
+def _jsonable(cfg: TrainConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg), default=list))
+
+
+def _start_run(cfg: TrainConfig, log) -> tuple[Path | None, dict | None, dict | None]:
+    """``(run folder, run record, last checkpoint's state or None)`` of a run that saves to
+    ``cfg.save_dir`` (``(None, None, None)`` without one): the stopped run with ``cfg.resume``, else a
+    new one. Refuses an existing ``save_dir`` without ``cfg.overwrite`` before anything is done."""
+    if not cfg.save_dir:
+        if cfg.resume:
+            raise ValueError("--resume needs the --save-dir of the stopped run")
+        return None, None, None
+    save_dir = Path(cfg.save_dir)
+    command = shlex.join(["python", "-m", "train.imitation", *sys.argv[1:]])
+    found = None
+    if cfg.resume:
+        found, _ = durable.find_stopped_run(cfg.run_dir, save_dir, "train.imitation")
+        if found is None and save_dir.exists() and durable.find_stopped_run(cfg.run_dir, save_dir, "train.imitation",
+                                                                            status="done")[0] is not None:
+            raise durable.FolderExistsError(f"{save_dir} is complete: nothing to resume (pass --overwrite without "
+                                            "--resume to train it again)")
+        if found is None:
+            log(f"--resume: no stopped run of {save_dir} under {cfg.run_dir}: starting from scratch")
+    durable.refuse_existing(save_dir, cfg.overwrite)
+    durable.remove_stale_partials(save_dir, log)
+    if found is not None:
+        run = durable.read_record(found)
+        now = _jsonable(cfg)
+        diff = [f"{k}={run['args'].get(k)!r} (this command: {v!r})" for k, v in now.items()
+                if k not in RESUME_MAY_DIFFER and run["args"].get(k, v) != v]
+        if diff:
+            raise ValueError(f"--resume: the stopped run {found} was started with " + "; ".join(diff))
+        states = sorted((int(p.name.split("_")[1]), p) for p in (found / "checkpoints").glob("iter_*")
+                        if (p / "state.pkl").is_file())
+        ckpt = durable.load_pickle(states[-1][1] / "state.pkl") if states else None
+        run["resumes"].append({"command": command, "at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                               "after_iteration": ckpt["iteration"] if ckpt else None})
+        log(f"--resume: {found}, " + (f"after iteration {ckpt['iteration']}" if ckpt else "no iteration completed: from the start"))
+        run_dir = found
+    else:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir = Path(cfg.run_dir) / f"imitation__{save_dir.name}__s{cfg.seed}__{stamp}"
+        run = {"kind": "train.imitation", "run_name": run_dir.name, "run_dir": str(run_dir), "save_dir": str(save_dir),
+               "save_dir_given": True, "command": command, "args": _jsonable(cfg),
+               "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "resumes": []}
+        ckpt = None
+    run.update(status="training", pid=os.getpid())
+    durable.write_record(run_dir, run)
+    return run_dir, run, ckpt
+
+
+def _checkpoint(run_dir: Path, state: dict) -> None:
+    """Commit the loop state after a DAgger iteration (``checkpoints/iter_<k>/state.pkl``; older ones removed)."""
+    ck = Path(run_dir) / "checkpoints"
+    ck.mkdir(parents=True, exist_ok=True)
+    name = f"iter_{state['iteration']}"
+    tmp = ck / f".{name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    durable.dump_pickle(tmp / "state.pkl", state)
+    durable.commit_dir(tmp, ck / name)
+    for old in ck.glob("iter_*"):
+        if old.name != name:
+            shutil.rmtree(old, ignore_errors=True)
+    durable.fault_point("iteration")
 
 
 def _versions() -> dict:
@@ -562,17 +675,25 @@ def _versions() -> dict:
 
 
 def save(record: dict, cfg: TrainConfig, command: str | None = None) -> Path:
-    """Write the model folder: ``model.zip``, ``config.json``, ``evaluations.csv``, ``eval.json``, ``README.md``."""
+    """Write the model folder: ``model.zip``, ``config.json``, ``evaluations.csv``, ``eval.json``, ``README.md``.
+
+    The files go to ``.<name>.partial-<pid>`` beside it, renamed to ``cfg.save_dir`` when complete
+    (:func:`train.durable.publish`; an existing folder is refused unless ``cfg.overwrite``, and then
+    replaced by that rename)."""
     from train.policies import SCHEMA
 
-    folder = Path(cfg.save_dir)
-    folder.mkdir(parents=True, exist_ok=True)
+    final = Path(cfg.save_dir)
+    durable.refuse_existing(final, cfg.overwrite)
+    folder = durable.partial_path(final)
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
     spec: FeatureSpec = record["spec"]
     record["model"].save(folder / "model.zip")
+    durable.fault_point("final_save")
     args = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
-    args["save_dir"] = str(folder)
+    args["save_dir"] = str(final)
     config = {
-        "schema": SCHEMA, "name": folder.name, "env_id": "ChainedTracking-v0", "env_kwargs": dict(cfg.env_kwargs), "algo": "td3",
+        "schema": SCHEMA, "name": final.name, "env_id": "ChainedTracking-v0", "env_kwargs": dict(cfg.env_kwargs), "algo": "td3",
         "mode": "direct", "model_file": "model.zip", "u_max": list(spec.u_max), "obs_high": list(spec.obs_high),
         "observation": {"wrapper": "raw", "scales": []},
         "action": {"power": spec.power},
@@ -590,20 +711,18 @@ def save(record: dict, cfg: TrainConfig, command: str | None = None) -> Path:
         "selected": "best DAgger iteration on eval_seeds (success rate, then ISE)",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
+    if record.get("resumed"):
+        config["resumed"] = record["resumed"]
     (folder / "config.json").write_text(json.dumps(config, indent=2) + "\n")
     with open(folder / "evaluations.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(record["curve"][0]))
         w.writeheader()
         w.writerows(record["curve"])
-    ev_path = folder / "eval.json"
-    old = json.loads(ev_path.read_text()) if ev_path.is_file() else {}
     ev = {"eval_seeds": list(cfg.eval_seeds), "expert": record["expert_eval"], "teacher": record["teacher_eval"],
-          "best": record["best"], "curve": record["curve"]}
-    if "test" in old:
-        ev["test"] = old["test"]
-    ev_path.write_text(json.dumps(ev, indent=2, default=float) + "\n")
-    (folder / "README.md").write_text(card(folder))
-    return folder
+          "best": record["best"], "curve": record["curve"]}  # (no "test": a replaced folder's belonged to its model)
+    (folder / "eval.json").write_text(json.dumps(ev, indent=2, default=float) + "\n")
+    (folder / "README.md").write_text(card(folder, name=final.name))
+    return durable.publish(folder, final, overwrite=cfg.overwrite)
 
 
 # -- loading ----------------------------------------------------------------------------------------------
@@ -630,12 +749,14 @@ def load_imitation_policy(path, env: Any = None, device: str = "cpu", inference:
 
 
 # -- the model card ---------------------------------------------------------------------------------------
-def card(folder) -> str:
-    """The model card of an imitation model folder (from ``config.json`` and ``eval.json``)."""
+def card(folder, name: str | None = None) -> str:
+    """The model card of an imitation model folder (from ``config.json`` and ``eval.json``);
+    ``name``: the folder's name under ``models/`` (default its own; :func:`save` writes the card
+    while the folder still has its temporary name)."""
     folder = Path(folder)
     cfg = json.loads((folder / "config.json").read_text())
     ev = json.loads((folder / "eval.json").read_text()) if (folder / "eval.json").is_file() else {}
-    rel = f"models/{folder.name}"
+    rel = f"models/{name or folder.name}"
     im = cfg["imitation"]
     a = cfg.get("args", {})
     out = [
@@ -734,13 +855,19 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(d.eval_seeds))
     p.add_argument("--save-dir", default="")
     p.add_argument("--max-wall-minutes", type=float, default=d.max_wall_minutes)
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --save-dir (only when the new folder is complete); without it an existing folder is refused")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the stopped run of --save-dir from its last completed DAgger iteration (none: start from scratch)")
+    p.add_argument("--run-dir", default=d.run_dir, help="parent folder of the run's checkpoints (runs/imitation__<name>__s<seed>__<stamp>)")
     a = p.parse_args(argv)
     cfg = TrainConfig(seed=a.seed, iterations=a.iterations, envs_per_iteration=a.envs_per_iteration, beta0=a.beta0,
                       grad_steps=a.grad_steps, final_grad_steps=a.final_grad_steps, batch=a.batch, lr=a.lr,
                       net_arch=tuple(a.net_arch), activation=a.activation, power=a.power, scales=tuple(a.scales),
                       zeta_features=not a.no_zeta_features, phase_feature=not a.no_phase_feature,
                       e0_norm_wide=a.e0_norm_wide, teacher_kwargs=json.loads(a.teacher_kwargs), max_samples=a.max_samples, eval_seeds=tuple(a.eval_seeds),
-                      save_dir=a.save_dir, max_wall_minutes=a.max_wall_minutes)
+                      save_dir=a.save_dir, max_wall_minutes=a.max_wall_minutes, overwrite=a.overwrite, resume=a.resume,
+                      run_dir=a.run_dir)
     rec = train(cfg)
     return {"best": rec["best"], "curve": rec["curve"]}
 
@@ -824,4 +951,4 @@ def teachers_table(seeds) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    durable.exit_on_refusal(main)

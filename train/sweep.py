@@ -23,6 +23,14 @@ the evaluation seeds 100-104 only (the test seeds 1000-1019 are never seen). ``r
 same configuration with fixed parameters, one training seed per trial (a grid over ``--seeds``), the
 model kept under ``<save-prefix>_s<seed>``. ``synthetic``: a cheap closed-form function of the same
 search space (no training), for tests of the worker machinery.
+
+Stopping and resuming. The storage keeps the study: a stopped sweep is the same command with
+``--resume``. The worker then says which trials are finished and skips them (it runs only what is
+left of ``--n-trials`` for the whole study), marks the trials that a killed worker of this machine
+left ``RUNNING`` as failed and queues their parameters again (under the killed trial's number, so
+that its model folder is the same), and trains every trial with ``train.train --resume``: a trial's
+training continues from its last checkpoint, and a trial whose model folder was published before
+the kill only reads it. Model folders are never replaced without ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -35,6 +43,9 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from train import durable
+from train.train import main as train_main
 
 #: Objective names (``--study``) and what they train.
 OBJECTIVES = ("residual", "residual-seeds", "synthetic")
@@ -103,10 +114,10 @@ def score(best: dict, expert: dict) -> float:
 
 
 def train_trial(params: dict[str, Any], *, seed: int, total_timesteps: int, save_dir: Path, eval_freq: int,
-                max_wall_minutes: float) -> dict[str, Any]:
-    """Train the residual configuration with ``params``; ``{value, success, ise, expert_*, ...}``."""
-    from train.train import main as train_main
-
+                max_wall_minutes: float, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
+    """Train the residual configuration with ``params``; ``{value, success, ise, expert_*, ...}``.
+    ``resume``/``overwrite``: ``train.train``'s ``--resume``/``--overwrite``; the trial's YAML goes into
+    the model folder as ``hyperparams.yml`` before the folder is published."""
     with tempfile.TemporaryDirectory() as tmp:
         yml = write_yaml(params, Path(tmp) / "sac_residual_trial.yml")
         scale = params.get("residual_scale", 20.0)
@@ -119,11 +130,11 @@ def train_trial(params: dict[str, Any], *, seed: int, total_timesteps: int, save
         ]
         if params:
             argv += ["--hyperparams", str(yml)]
-        out = train_main(argv)
+        argv += ["--resume"] * resume + ["--overwrite"] * overwrite
+        # keep the trial's YAML in the model folder (the temporary one is gone)
+        out = train_main(argv, extra_files={"hyperparams.yml": yml.read_text()} if params else None)
     ev = json.loads((out / "eval.json").read_text())
     cfg = json.loads((out / "config.json").read_text())
-    if params:  # keep the trial's YAML beside the model (the temporary one is gone)
-        write_yaml(params, out / "hyperparams.yml")
     return {
         "value": score(ev["best"], ev["expert"]),
         "success": ev["best"]["success"],
@@ -151,24 +162,31 @@ def run_worker(a: argparse.Namespace) -> int:
     study = optuna.create_study(study_name=a.study_name or a.study, storage=storage, sampler=sampler,
                                 direction="minimize", load_if_exists=True)
     worker = f"{socket.gethostname()}:{os.getpid()}"
+    todo = a.n_trials
+    if a.resume:
+        todo = resume_study(study, a.n_trials)
 
     def objective(trial):
         trial.set_user_attr("worker", worker)
         t0 = time.time()
         if a.study == "synthetic":
             params = sample_params(trial)
+            durable.fault_point("trial")  # (tests: a worker killed inside a trial)
             time.sleep(a.synthetic_sleep)
             out = {"value": synthetic_value(params)}
         elif a.study == "residual-seeds":
             seed = trial.suggest_categorical("seed", list(a.seeds))
             save = Path(f"{a.save_prefix}_s{seed}")
             out = train_trial({}, seed=seed, total_timesteps=a.total_timesteps, save_dir=save,
-                              eval_freq=a.eval_freq, max_wall_minutes=a.max_wall_minutes)
+                              eval_freq=a.eval_freq, max_wall_minutes=a.max_wall_minutes, resume=a.resume,
+                              overwrite=a.overwrite)
         else:
             params = sample_params(trial)
-            save = Path(a.save_prefix or f"runs/sweeps/{study.study_name}") / f"trial_{trial.number:03d}"
+            number = trial.user_attrs.get("resumes_trial", trial.number)  # a queued retry: the killed trial's folder
+            save = Path(a.save_prefix or f"runs/sweeps/{study.study_name}") / f"trial_{number:03d}"
             out = train_trial(params, seed=a.train_seed, total_timesteps=a.total_timesteps, save_dir=save,
-                              eval_freq=a.eval_freq, max_wall_minutes=a.max_wall_minutes)
+                              eval_freq=a.eval_freq, max_wall_minutes=a.max_wall_minutes, resume=a.resume,
+                              overwrite=a.overwrite)
         for k, v in out.items():
             if k != "value":
                 trial.set_user_attr(k, v)
@@ -177,7 +195,7 @@ def run_worker(a: argparse.Namespace) -> int:
         return out["value"]
 
     n = 0
-    for _ in range(a.n_trials):
+    for _ in range(todo):
         if a.study == "residual-seeds":
             done = {t.params.get("seed") for t in study.get_trials(deepcopy=False)
                     if t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.RUNNING)}
@@ -186,6 +204,31 @@ def run_worker(a: argparse.Namespace) -> int:
         study.optimize(objective, n_trials=1)
         n += 1
     return n
+
+
+def resume_study(study, n_trials: int, log=print) -> int:
+    """``--resume``: report the finished trials (skipped), mark the trials that a killed worker of this
+    machine left ``RUNNING`` as failed and queue their parameters again (user attribute
+    ``resumes_trial``: the killed trial's number); returns how many trials are left of ``n_trials``."""
+    import optuna
+
+    state = optuna.trial.TrialState
+    trials = study.get_trials(deepcopy=False)
+    done = [t for t in trials if t.state == state.COMPLETE]
+    host = socket.gethostname()
+    for t in trials:
+        w_host, _, pid = str(t.user_attrs.get("worker", "")).rpartition(":")
+        if t.state != state.RUNNING or w_host != host or not pid.isdigit() or durable.pid_alive(int(pid)):
+            continue
+        study._storage.set_trial_state_values(t._trial_id, state.FAIL)
+        attrs = {"resumes_trial": t.user_attrs.get("resumes_trial", t.number)}
+        study.enqueue_trial(t.params, user_attrs=attrs, skip_if_exists=False)
+        log(f"[sweep] --resume: trial {t.number} of the stopped worker {t.user_attrs['worker']} marked failed and "
+            f"queued again with its parameters {t.params} (its training resumes from its last checkpoint)", flush=True)
+    left = max(0, n_trials - len(done))
+    log(f"[sweep] --resume: {len(done)} finished trial(s) skipped ({', '.join(str(t.number) for t in done) or 'none'}); "
+        f"{left} left of --n-trials {n_trials}", flush=True)
+    return left
 
 
 def trials_table(study) -> list[dict[str, Any]]:
@@ -248,6 +291,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--synthetic-sleep", type=float, default=0.0, help="synthetic: seconds per trial")
     p.add_argument("--report", action="store_true", help="print the study's trials instead of running any")
     p.add_argument("--export", default="", help="with --report: write trials.json, best.json (and the best YAML) here")
+    p.add_argument("--resume", action="store_true", help="continue a stopped sweep: skip the finished trials (run what "
+                   "is left of --n-trials), queue again the trials a killed worker of this machine left running, "
+                   "and resume each trial's training from its checkpoint (train.train --resume)")
+    p.add_argument("--overwrite", action="store_true", help="let trials replace existing model folders (train.train --overwrite)")
     a = p.parse_args(argv)
     if a.study not in OBJECTIVES:
         raise ValueError(f"`--study` must be one of {OBJECTIVES}, got {a.study!r}")
@@ -267,4 +314,4 @@ def main(argv: list[str] | None = None):
 
 
 if __name__ == "__main__":
-    main()
+    durable.exit_on_refusal(main)

@@ -644,6 +644,8 @@ def main(argv: list[str] | None = None, *, extra_files: dict[str, str] | None = 
     folder before it is published (``train.sweep``: the trial's YAML)."""
     args = parse_args(argv)
     check_args(args)
+    if args.save_dir and not args.resume:  # refused before anything is done (or torch imported)
+        durable.refuse_existing(args.save_dir, args.overwrite)
     import gymnasium as gym
     import torch
     from stable_baselines3.common.callbacks import CallbackList
