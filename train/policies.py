@@ -68,6 +68,7 @@ from . import durable
 from .cli import replace_between
 from .evaluate import evaluate_control
 from .evaluate import mean_metrics as aggregate
+from .model_info import show as show_model
 from .registry import (
     ALGOS,
     BASE_POLICIES,
@@ -750,15 +751,31 @@ def _policy_from_name(name: str, env):
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     """``python -m train.policies [--seeds 1000 ... ] [--write-eval] POLICY ...``: the metric table on test seeds.
+    ``python -m train.policies show FOLDER ...``: what a model folder expects (:func:`train.model_info.show`).
 
     POLICY is a base controller name (``implicit``, ``fixed_time``) or a model folder. Prints a
     markdown table (mean over episodes, median settling time); ``--write-eval`` stores each model's
     row under ``"test"`` in its ``eval.json``.
     """
     import argparse
+    import sys
 
     import gymnasium as gym
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["show"]:  # python -m train.policies show FOLDER ...: what a model folder expects (train.model_info)
+        shown = argparse.ArgumentParser(prog="python -m train.policies show",
+                                        description="what a model folder expects: observation wrappers and features, "
+                                                    "action mapping, VecNormalize, the lines to load and predict")
+        shown.add_argument("folders", nargs="+", help="model folders (with config.json)")
+        texts = {}
+        for folder in shown.parse_args(argv[1:]).folders:
+            try:
+                texts[folder] = show_model(folder)
+            except ValueError as err:
+                shown.error(str(err))
+            print(texts[folder] + "\n")
+        return texts
     parser = argparse.ArgumentParser(description="control metrics of policies on ChainedTracking-v0 test seeds")
     parser.add_argument("policies", nargs="+", help="base controller names or model folders")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(1000, 1020)), help="reset seeds")
