@@ -41,9 +41,20 @@ observer it records its own control: the shipped models were trained without noi
 with noise is out of their region from the first step, so the expert then acts alone).
 
 The filter's memory (the fallback expert's, plus the latch flag per row) travels through ``state``
-and ``episode_start`` as in SB3's recurrent policies. Statistics: :attr:`SafetyFilter.stats`,
-:attr:`SafetyFilter.intervention_rate` and, per step, :attr:`SafetyFilter.history` (one boolean
-row per call: where the action was replaced).
+and ``episode_start`` as in SB3's recurrent policies.
+
+Statistics: two shares are counted apart. An **intervention** is a step where the net overrides the
+policy: it replaces the action on a row where the policy acts as itself. The **hand-over** is the
+policy's own designed hand-over to the expert: the rows the caller marks with ``certify_action``'s
+``handover`` (a gated residual past its ``t_off``, the expert's ``Ts``, where the policy's action is
+its base expert's by design; ``train.policies.LoadedPolicy.handover``). A replaced step there is not
+an intervention (the expert acts either way); before this split a gated residual latched at ``Ts``
+counted its whole hand-over, about 75% of an episode, as interventions. :attr:`SafetyFilter.stats`
+(``interventions``: overrides only; ``handover``: steps in the designed hand-over; ``replaced``:
+every replaced step, both kinds), :attr:`SafetyFilter.intervention_rate`,
+:attr:`SafetyFilter.handover_rate` and, per step, :attr:`SafetyFilter.history` (one boolean row per
+call: where the net overrode the policy) and :attr:`SafetyFilter.handover_history` (where the
+policy was in its designed hand-over).
 """
 
 from __future__ import annotations
@@ -249,19 +260,35 @@ class SafetyFilter:
     # -- statistics ------------------------------------------------------------------------------
     def reset_stats(self) -> None:
         """Zero the counters and the per-step history."""
-        self.stats = {"steps": 0, "interventions": 0, "region": 0, "predicted": 0}
+        self.stats = {"steps": 0, "interventions": 0, "handover": 0, "replaced": 0, "region": 0, "predicted": 0}
         self.history: list[np.ndarray] = []
+        self.handover_history: list[np.ndarray] = []
 
     @property
     def intervention_rate(self) -> float:
-        """Replaced actions / certified actions since :meth:`reset_stats` (0 when none were certified)."""
+        """Overrides (replaced actions outside the policy's designed hand-over) / certified actions
+        since :meth:`reset_stats` (0 when none were certified)."""
         return self.stats["interventions"] / self.stats["steps"] if self.stats["steps"] else 0.0
 
-    def episode_rates(self, lengths) -> np.ndarray:
-        """Per row, the fraction of its first ``lengths[i]`` steps (since :meth:`reset_stats`) that were replaced."""
-        h = np.array(self.history, dtype=bool).reshape(len(self.history), -1)
+    @property
+    def handover_rate(self) -> float:
+        """Steps in the policy's designed hand-over to the expert / certified actions since :meth:`reset_stats`."""
+        return self.stats["handover"] / self.stats["steps"] if self.stats["steps"] else 0.0
+
+    @staticmethod
+    def _rates(history: list[np.ndarray], lengths) -> np.ndarray:
+        h = np.array(history, dtype=bool).reshape(len(history), -1)
         lengths = np.asarray(lengths, dtype=int)
         return np.array([h[: max(int(m), 1), i].mean() if len(h) else 0.0 for i, m in enumerate(lengths)])
+
+    def episode_rates(self, lengths) -> np.ndarray:
+        """Per row, the fraction of its first ``lengths[i]`` steps (since :meth:`reset_stats`) where the
+        net overrode the policy (the intervention rate of each episode)."""
+        return self._rates(self.history, lengths)
+
+    def episode_handover_rates(self, lengths) -> np.ndarray:
+        """Per row, the fraction of its first ``lengths[i]`` steps in the policy's designed hand-over."""
+        return self._rates(self.handover_history, lengths)
 
     # -- the checks ------------------------------------------------------------------------------
     def out_of_region(self, obs: np.ndarray, episode_start: np.ndarray) -> np.ndarray:
@@ -337,15 +364,19 @@ class SafetyFilter:
         mem = self.fallback.initial_state(n) if self.fallback.estimate else np.zeros((n, 0))
         return np.concatenate([mem, np.zeros((n, 1))], axis=1)
 
-    def certify_action(self, obs, action, state=None, episode_start=None):
+    def certify_action(self, obs, action, state=None, episode_start=None, handover=None):
         """The certified actions and the filter's next memory.
 
         :param obs: raw env observations ``(9,)`` or ``(N, 9)``.
         :param action: the learned policy's normalised env actions, ``(2,)`` or ``(N, 2)``.
         :param state: the memory this method returned last (``None``: fresh).
         :param episode_start: ``(N,)`` booleans (``None``: every row starts an episode).
+        :param handover: ``(N,)`` booleans: rows in the policy's designed hand-over to its expert
+            (``None``: none). They change no action, only the counting: a replaced step there is
+            counted as hand-over, not as an intervention (module docstring).
         :returns: ``(certified_action, state)``; ``self.last_info`` holds the masks of the call
-            (``"intervened"``, ``"region"``, ``"predicted"``, ``"latched"``).
+            (``"intervened"``: replaced, ``"overridden"``: replaced outside the hand-over,
+            ``"handover"``, ``"region"``, ``"predicted"``, ``"latched"``).
         """
         obs = np.asarray(obs, dtype=np.float64)
         single = obs.ndim == 1
@@ -354,6 +385,7 @@ class SafetyFilter:
         n = obs.shape[0]
         a = np.asarray(action, dtype=np.float64).reshape(n, 2)
         starts = np.ones(n, bool) if episode_start is None else np.broadcast_to(np.asarray(episode_start, bool), (n,))
+        handover = np.zeros(n, bool) if handover is None else np.broadcast_to(np.asarray(handover, bool), (n,)).copy()
         if state is None:
             state = self.initial_state(n)
         state = np.asarray(state, dtype=np.float64)
@@ -377,14 +409,20 @@ class SafetyFilter:
             mem = mem.copy()
             keep = ~replace
             mem[keep, 3:5] = np.clip(out[keep], -1.0, 1.0) * self.u_max
+        override = replace & ~handover
         if all(starts):
             self.history = []
-        self.history.append(replace.copy())
+            self.handover_history = []
+        self.history.append(override)
+        self.handover_history.append(handover)
         self.stats["steps"] += n
-        self.stats["interventions"] += int(replace.sum())
+        self.stats["interventions"] += int(override.sum())
+        self.stats["handover"] += int(handover.sum())
+        self.stats["replaced"] += int(replace.sum())
         self.stats["region"] += int((region & ~latched).sum())
         self.stats["predicted"] += int((predicted & ~latched).sum())
-        self.last_info = {"intervened": replace, "region": region, "predicted": predicted, "latched": new_latch}
+        self.last_info = {"intervened": replace, "overridden": override, "handover": handover, "region": region,
+                          "predicted": predicted, "latched": new_latch}
         mem = np.zeros((n, 0)) if mem is None else mem
         new_state = np.concatenate([mem, new_latch[:, None].astype(np.float64)], axis=1)
         return (out[0] if single else out), new_state

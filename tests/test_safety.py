@@ -146,9 +146,25 @@ def test_statistics(env):
     net = SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
     obs = np.array([env.reset(seed=s, options={"e0": [0.1 * (s + 1), 0, 0, 0]})[0] for s in range(8)])
     net.certify_action(obs, np.zeros((8, 2)))  # |e0| = 0.1 .. 0.8: rows 5.. (> 0.525) out
-    assert net.stats == {"steps": 8, "interventions": 3, "region": 3, "predicted": 0}
+    assert net.stats == {"steps": 8, "interventions": 3, "handover": 0, "replaced": 3, "region": 3, "predicted": 0}
     assert net.intervention_rate == pytest.approx(3 / 8)
     np.testing.assert_allclose(net.episode_rates([1] * 8), [0] * 5 + [1] * 3)
+
+
+def test_replaced_steps_in_the_designed_handover_are_not_interventions(env):
+    """Rows the policy marks as its designed hand-over (``handover``) change no action; a replaced
+    step there counts as hand-over, not as an intervention."""
+    net = SafetyFilter.for_env(env, TrainingRegion.from_env(env), **FAST)
+    obs = np.array([env.reset(seed=s, options={"e0": [0.1 * (s + 1), 0, 0, 0]})[0] for s in range(8)])
+    out_plain, _ = net.certify_action(obs, np.zeros((8, 2)))
+    handover = np.array([False, True, False, False, False, False, True, True])  # rows 5..7 are replaced
+    out, _ = net.certify_action(obs, np.zeros((8, 2)), None, None, handover)
+    np.testing.assert_array_equal(out, out_plain)
+    assert net.stats["interventions"] == 3 + 1 and net.stats["replaced"] == 3 + 3  # row 5 only, the second time
+    assert net.stats["handover"] == 3
+    np.testing.assert_allclose(net.episode_rates([1] * 8), [0] * 5 + [1, 0, 0])  # history of the last episode
+    np.testing.assert_allclose(net.episode_handover_rates([1] * 8), handover.astype(float))
+    assert net.handover_rate == pytest.approx(3 / 16)
 
 
 def test_bad_options(env):
@@ -206,9 +222,31 @@ def test_out_of_region_env_is_exactly_the_expert(kwargs):
     kw = {**kwargs, "horizon": 0.4, "e0_norm": (0.01, 2.0)}
     net = evaluate_control(load_policy(RESIDUAL, env), [2000, 2001, 2002], env_kwargs=kw)
     expert = evaluate_control(ImplicitFixedTimeExpert.for_env(env), [2000, 2001, 2002], env_kwargs=kw)
-    assert all(r["intervention_rate"] == 1.0 for r in net)
+    assert all(r["intervention_rate"] == 1.0 and r["handover_rate"] == 0.0 for r in net)  # horizon < Ts
     for a, b in zip(net, expert):
-        np.testing.assert_equal({k: v for k, v in a.items() if k != "intervention_rate"}, b)  # NaN == NaN
+        np.testing.assert_equal({k: v for k, v in a.items() if k not in ("intervention_rate", "handover_rate")}, b)
+
+
+@pytest.mark.skipif(not RESIDUAL.exists(), reason="no shipped residual model")
+def test_a_residual_in_its_region_has_no_interventions_and_its_handover_apart(env):
+    """A gated residual that never leaves its region (nominal test seeds it settles on) has 0
+    interventions; its designed hand-over to the expert from ``t_off`` (the expert's Ts) is reported
+    apart, as the share of the steps from ``t_off`` on. The net latches at Ts on seed 1001 and
+    replaces the residual's own base expert by the default one from then on: before the split
+    that episode counted 75% of its steps as interventions."""
+    from train.policies import evaluate_control, load_policy
+
+    policy = load_policy(RESIDUAL, env)
+    rows = evaluate_control(policy, [1000, 1001])
+    t_off = policy.residual["t_off"]
+    steps = round(env.unwrapped.params.horizon / env.unwrapped.params.dt)
+    share = np.mean(np.arange(steps) * env.unwrapped.params.dt >= t_off - 1e-6)
+    for r in rows:
+        assert r["success"] and r["intervention_rate"] == 0.0
+        assert r["handover_rate"] == pytest.approx(share, abs=2 / steps)
+    assert policy.safety.stats["interventions"] == 0
+    assert policy.safety.stats["replaced"] > 0  # the latch at Ts: replaced steps, all in the hand-over
+    assert policy.safety.stats["replaced"] <= policy.safety.stats["handover"]
 
 
 def test_compiled_prediction_check_equals_the_numpy_one(env):

@@ -124,7 +124,9 @@ def run_policies(policies: list[Any], env, seeds, names: list[str], scenario: st
 
     ``Episode.policy_stats`` holds what a policy reports per episode (``episode_stats(i)``, e.g.
     the MPC's solve times) and, for a policy behind a safety net (``policy.safety``), the
-    ``intervention_rate``: the fraction of the episode's steps whose action the net replaced.
+    ``intervention_rate``: the fraction of the episode's steps where the net overrode the policy,
+    and the ``handover_rate``: the fraction in the policy's designed hand-over to its expert (a
+    gated residual past ``t_off``; not counted as interventions, :mod:`baselines.safety`).
     The caller closes ``env``.
     """
     return run_policies_together([(policies, env, seeds, scenario)], names, T, deterministic)[0]
@@ -171,7 +173,9 @@ def _episodes_of(policies, env, seeds, names, scenario, T, nets, run) -> list[li
     out = []
     for j, name in enumerate(names):
         stats_of = getattr(policies[j], "episode_stats", None)  # rows of policy j's own block
-        rates = None if nets[j] is None else nets[j].episode_rates(run.length[j * n : (j + 1) * n])
+        lengths = run.length[j * n : (j + 1) * n]
+        rates = None if nets[j] is None else nets[j].episode_rates(lengths)
+        handover = None if nets[j] is None else nets[j].episode_handover_rates(lengths)
         eps = []
         for i, s in enumerate(seeds):
             ep = run.episode(j * n + i)
@@ -181,7 +185,7 @@ def _episodes_of(policies, env, seeds, names, scenario, T, nets, run) -> list[li
             )
             stats = stats_of(i) if callable(stats_of) else None
             if rates is not None:
-                stats = {**(stats or {}), "intervention_rate": float(rates[i])}
+                stats = {**(stats or {}), "intervention_rate": float(rates[i]), "handover_rate": float(handover[i])}
             eps.append(Episode(name, scenario, s, ep["t"], ep["x"], ep["x_ref"], ep["e"], ep["u"], ep["rewards"],
                                ep["terminated"], ep["termination_reason"], metrics, float(p.horizon), u_max, stats))
         out.append(eps)
@@ -204,8 +208,9 @@ def evaluate_control(
     :param seeds: the reset seeds (one episode each).
     :param T: the fixed-time bound for success (default: the paper's 2 Ts = 5.06 s).
     :returns: one dict per seed: ``seed`` and every :class:`chained_env.metrics.RolloutMetrics` field,
-        plus ``intervention_rate`` (the fraction of the episode's steps whose action the safety net
-        replaced) for a policy with a ``safety`` filter.
+        plus ``intervention_rate`` (the fraction of the episode's steps where the safety net
+        overrode the policy) and ``handover_rate`` (the fraction in the policy's designed hand-over
+        to its expert) for a policy with a ``safety`` filter.
     """
     import gymnasium as gym
 
@@ -225,6 +230,7 @@ def evaluate_control(
         out.append({"seed": ep.seed, **ep.metrics.as_dict()})
         if ep.policy_stats is not None and "intervention_rate" in ep.policy_stats:
             out[-1]["intervention_rate"] = ep.policy_stats["intervention_rate"]
+            out[-1]["handover_rate"] = ep.policy_stats["handover_rate"]
     return out
 
 
@@ -543,7 +549,7 @@ class PolicyGroup:
                     net = getattr(p, "safety", None)
                     if net is not None:  # LoadedPolicy.predict: propose, then certify
                         net_state = None if states[i] is None else states[i][1]
-                        a, net_state = net.certify_action(obs[sl], a, net_state, starts[sl])
+                        a, net_state = net.certify_action(obs[sl], a, net_state, starts[sl], _handover(p, obs[sl]))
                         s = (s, net_state)
                 elif id(p) in cached:  # an expert policy whose law ran in the shared call: its action from that
                     a, s = _ChainedPolicy.predict(p, obs[sl], states[i], starts[sl], deterministic)
@@ -591,13 +597,14 @@ class PolicyGroup:
             net_states.append(self.policies[i].safety.initial_state(n) if net_state is None
                               else np.asarray(net_state, dtype=np.float64))
         net0 = self.policies[members[0]].safety
-        kept = (list(net0.history), dict(net0.stats))
+        kept = (list(net0.history), list(net0.handover_history), dict(net0.stats))
         all_rows = np.concatenate(rows)
         state_in = np.concatenate(net_states)
+        handover = np.concatenate([_handover(self.policies[i], obs[r]) for i, r in zip(members, rows)])
         out, new = net0.certify_action(np.asarray(obs[all_rows], dtype=np.float64),
-                                       np.concatenate([a for a, _ in proposals]), state_in, starts[all_rows])
+                                       np.concatenate([a for a, _ in proposals]), state_in, starts[all_rows], handover)
         info = net0.last_info
-        net0.history, net0.stats = kept
+        net0.history, net0.handover_history, net0.stats = kept
         _record_certify_blocks([self.policies[i].safety for i in members], info, state_in, starts[all_rows], n)
         for j, i in enumerate(members):
             sl = slice(j * n, (j + 1) * n)
@@ -616,6 +623,13 @@ def _family_key(policy: Any) -> str | None:
     return None if k is None else f"{type(policy).__module__}.{type(policy).__qualname__}:{k}"
 
 
+def _handover(policy: Any, obs: np.ndarray) -> np.ndarray | None:
+    """The rows of ``obs`` in ``policy``'s designed hand-over to its expert (``policy.handover(obs)``,
+    e.g. :meth:`train.policies.LoadedPolicy.handover`), or ``None`` (a policy without one)."""
+    mark = getattr(policy, "handover", None)
+    return None if not callable(mark) else np.asarray(mark(np.asarray(obs)), dtype=bool)
+
+
 def _record_certify_blocks(nets: list[Any], info: dict[str, np.ndarray], state_in: np.ndarray, starts: np.ndarray,
                            n: int) -> None:
     """What ``SafetyFilter.certify_action`` records about its rows (history, counters, ``last_info``),
@@ -624,18 +638,23 @@ def _record_certify_blocks(nets: list[Any], info: dict[str, np.ndarray], state_i
     ``tests/test_compare.py`` checks the episodes' intervention rates and each net's counters
     against separate rollouts."""
     m = len(nets)
-    replace = info["intervened"].copy()
+    override, handover = info["overridden"].copy(), info["handover"].copy()
     latched = (state_in[:, -1] > 0.5) & ~starts  # the latch flag is the memory's last column
-    counts = np.stack([replace, info["region"] & ~latched, info["predicted"] & ~latched]).reshape(3, m, n).sum(axis=2)
+    counts = np.stack([override, info["region"] & ~latched, info["predicted"] & ~latched, handover,
+                       info["intervened"]]).reshape(5, m, n).sum(axis=2)
     fresh = starts.reshape(m, n).all(axis=1)
     for j, net in enumerate(nets):
         sl = slice(j * n, (j + 1) * n)
         if fresh[j]:
             net.history = []
-        net.history.append(replace[sl])
+            net.handover_history = []
+        net.history.append(override[sl])
+        net.handover_history.append(handover[sl])
         stats = net.stats
         stats["steps"] += n
         stats["interventions"] += int(counts[0, j])
+        stats["handover"] += int(counts[3, j])
+        stats["replaced"] += int(counts[4, j])
         stats["region"] += int(counts[1, j])
         stats["predicted"] += int(counts[2, j])
         net.last_info = {key: v[sl] for key, v in info.items()}
@@ -653,7 +672,7 @@ def _net_key(policy: Any) -> str | None:
         return None
     items = [("class", f"{type(net).__module__}.{type(net).__qualname__}"), ("fallback", fallback)]
     for k, v in sorted(vars(net).items()):
-        if k in ("fallback", "stats", "history", "last_info"):
+        if k in ("fallback", "stats", "history", "handover_history", "last_info"):
             continue
         if k == "region":
             r = repr((getattr(v, "params", None), getattr(v, "facts", None)))

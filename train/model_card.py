@@ -101,6 +101,8 @@ _TEST_COLS = (("success", "success", "{:.0%}"), ("settling_time", "settling [s] 
               ("chatter_u2", "chatter u2", "{:.3g}"), ("tv_rate_u1", "TV rate u1", "{:.3g}"),
               ("effort_l2_u1", "int u1^2", "{:.3g}"), ("peak_u2", "peak u2", "{:.3g}"),
               ("episode_return", "return", "{:.1f}"))
+#: The safety net's two shares (:mod:`baselines.safety`), for a model evaluated behind it.
+_SAFETY_COLS = (("intervention_rate", "safety interventions", "{:.1%}"), ("handover_rate", "designed hand-over", "{:.1%}"))
 
 
 def card(folder: str | Path) -> str:
@@ -164,14 +166,20 @@ def card(folder: str | Path) -> str:
     if test:
         seeds = test.get("seeds", [])
         span = f"{seeds[0]}-{seeds[-1]}" if seeds else "?"
+        cols = _TEST_COLS + (_SAFETY_COLS if "intervention_rate" in test else ())
         out += ["## Test results", "",
                 (f"`{test.get('env_id', cfg['env_id'])}`, {len(seeds)} test seeds ({span}, disjoint from the "
                  f"evaluation seeds {ev.get('eval_seeds', '?')} that picked the checkpoint), deterministic actions; "
                  "mean over episodes, median settling time. Regenerate with "
                  "`python -m train.policies implicit fixed_time models/* --seeds $(seq 1000 1019) --write-eval` "
                  "then `python -m train.model_card models/*`."), "",
-                "| " + " | ".join(h for _, h, _ in _TEST_COLS) + " |", "|" + "---|" * len(_TEST_COLS),
-                "| " + " | ".join(f.format(test[k]) if k in test else "-" for k, _, f in _TEST_COLS) + " |", ""]
+                "| " + " | ".join(h for _, h, _ in cols) + " |", "|" + "---|" * len(cols),
+                "| " + " | ".join(f.format(test[k]) if k in test else "-" for k, _, f in cols) + " |", ""]
+        if "intervention_rate" in test:
+            out += [("Behind the safety net (`baselines.safety`, `load_policy`'s default): *safety interventions* is "
+                     "the share of steps where the net overrode the policy; *designed hand-over* the share where the "
+                     "policy itself hands over to its expert by design (the residual is off from `t_off`), not "
+                     "counted as interventions."), ""]
         best = ev.get("best")
         if isinstance(best, dict) and "timesteps" in best:
             out += [f"Shipped checkpoint: step {best['timesteps']} (the best on the evaluation seeds: highest success rate, then lowest ISE).", ""]

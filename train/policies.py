@@ -215,9 +215,20 @@ class LoadedPolicy:
             state, safety_state = (None, None) if state is None else state
         act, state = self.propose(obs, state, starts, deterministic)
         if self.safety is not None:
-            act, safety_state = self.safety.certify_action(obs, act, safety_state, starts)
+            act, safety_state = self.safety.certify_action(obs, act, safety_state, starts, self.handover(obs))
             state = (state, safety_state)
         return (act[0] if single else act), state
+
+    def handover(self, obs: np.ndarray) -> np.ndarray:
+        """Rows of raw observations ``(N, 9)`` in the policy's designed hand-over to its base expert: a
+        residual gated off (``t >= t_off + t_fade``, the expert's ``Ts``), whose action there is its
+        base's by design. The safety net counts a replaced step there as hand-over, not as an
+        intervention (:mod:`baselines.safety`)."""
+        obs = np.asarray(obs).reshape(-1, np.asarray(obs).shape[-1])
+        if self.mode != "residual" or self.residual.get("t_off") is None:
+            return np.zeros(obs.shape[0], dtype=bool)
+        r = self.residual
+        return residual_gate(obs[:, OBS_INDEX["t"]].astype(np.float64), r["t_off"], r["t_fade"]) == 0.0
 
     def family_key(self) -> str | None:
         """What makes loaded policies one family that :meth:`propose_many` runs in one call: every
@@ -740,6 +751,7 @@ TABLE = (
     ("peak_u2", "peak u2", "{:.3g}"),
     ("episode_return", "return", "{:.1f}"),
     ("intervention_rate", "safety interventions", "{:.1%}"),
+    ("handover_rate", "designed hand-over", "{:.1%}"),
 )
 
 

@@ -6,7 +6,9 @@ For each scenario of the suite (:data:`chained_env.scenarios.SUITE`) and the out
 scenarios below (:data:`EXTRA`), rolls the default implicit expert, each residual model's own base
 expert (its pinned ``base_kwargs``), and each residual model with the net (``load_policy``'s
 default) and without (``safety=None``) on the same held-out seeds; prints a markdown table of
-success rate, terminations and the net's intervention rate, and checks the target: with the net,
+success rate, terminations and the net's two shares (interventions: the steps where it overrode the
+policy; hand-over: the steps in the residual's designed hand-over to its expert, from ``t_off``,
+not counted as interventions; :mod:`baselines.safety`), and checks the target: with the net,
 no residual has a lower success rate or more terminations than either expert. ``--out`` writes the
 rows as JSON.
 """
@@ -48,7 +50,7 @@ def _seeds(text: str) -> list[int]:
 
 
 def evaluate(make, scenario: Scenario, seeds) -> dict:
-    """Success rate, terminations and (for a policy with a net) the intervention rate of one run."""
+    """Success rate, terminations and (for a policy with a net) the intervention and hand-over rates of one run."""
     holder = {}
 
     def build(env):
@@ -64,6 +66,7 @@ def evaluate(make, scenario: Scenario, seeds) -> dict:
         "ise_median": float(np.median([e.metrics.ise for e in eps])),
         "n": len(eps),
         "intervention_rate": None if net is None else net.intervention_rate,
+        "handover_rate": None if net is None else net.handover_rate,
         "seconds": time.perf_counter() - t0,
     }
 
@@ -148,7 +151,8 @@ def report(rows, names, models, bases, n_seeds) -> str:
     for m in models:
         cols += [f"{Path(m).name} +net", f"{Path(m).name} off"]
         labels += [f"{Path(m).name} +net", f"{Path(m).name} off"]
-    lines = [f"{n_seeds} held-out seeds per scenario; cells: success rate / terminations (intervention rate)", ""]
+    lines = [f"{n_seeds} held-out seeds per scenario; cells: success rate / terminations (interventions, "
+             "designed hand-over: shares of the steps)", ""]
     for i, b in enumerate(bases):
         lines.append(f"base{i} = the residuals' own base expert, implicit with {b}")
     lines += ["", "| scenario | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
@@ -161,7 +165,8 @@ def report(rows, names, models, bases, n_seeds) -> str:
                 continue
             c = f"{r['success']:.0%} / {r['terminated']}"
             if r["intervention_rate"] is not None:
-                c += f" ({r['intervention_rate']:.0%})"
+                hand = r.get("handover_rate")  # rows written before the split have none
+                c += f" ({r['intervention_rate']:.0%}" + ("" if hand is None else f", {hand:.0%}") + ")"
             cells.append(c)
         lines.append(f"| {sc} | " + " | ".join(cells) + " |")
     fails = [c for c in check(rows, names, models, bases) if not c["ok"]]

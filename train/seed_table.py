@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-DEFAULT_METRICS = ("success", "terminated", "ise", "iae", "rms_after_T", "settling_time", "intervention_rate")
+DEFAULT_METRICS = ("success", "terminated", "ise", "iae", "rms_after_T", "settling_time", "intervention_rate",
+                   "handover_rate")
 
 
 def seed_rows(folders: list[str], key: str = "test") -> list[dict[str, Any]]:
