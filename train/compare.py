@@ -91,6 +91,7 @@ from .compare_report import (
     print_table,
     scenarios_markdown,
     seeds_description,
+    seeds_note as seeds_note_of,
     solve_time_markdown,
     solve_time_rows,
     table_rows,
@@ -370,8 +371,7 @@ def _write_tables(args, out, scenarios, episodes, summary, n_seeds, T, pnames, s
              **({"group": group_of.get(ep.policy, "")} if groups else {})} for ep in episodes]
     _write_csv(out / "episodes.csv", rows)
     _write_csv(out / "summary.csv", [{**r, "role": roles[r["policy"]]} for r in summary])
-    counts = sorted({len(s.seeds_for(n_seeds)) for s in scenarios})
-    seeds_note = f"{'/'.join(map(str, counts))} seed(s) per scenario"
+    seeds_note = seeds_note_of(scenarios, n_seeds)  # ("1 seed for the deterministic scenario (paper_rl), 3 for the others")
     title = (f"chained-env comparison, suite {SUITE_VERSION}: mean [95% bootstrap CI], {seeds_note}; "
              f"an unsettled episode counts as settling at the horizon; T = {T:.2f} s")
     if groups:

@@ -168,6 +168,22 @@ def solve_time_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def seeds_note(scenarios, n_seeds: int | None) -> str:
+    """How many seeds each scenario ran, in words: ``"1 seed for the deterministic scenario (paper_rl),
+    3 for the others"``, ``"3 seeds per scenario"``."""
+    def seeds(counts: list[int]) -> str:
+        counts = sorted(set(counts))
+        return "/".join(map(str, counts)) + (" seed" if counts == [1] else " seeds")
+
+    det = [s for s in scenarios if s.deterministic]
+    other = [len(s.seeds_for(n_seeds)) for s in scenarios if not s.deterministic]
+    if not det or not other:
+        return f"{seeds(other or [1])} per scenario" + (" (deterministic)" if not other else "")
+    what = "scenario" if len(det) == 1 else "scenarios"
+    rest = seeds(other).removesuffix(" seeds").removesuffix(" seed")
+    return f"1 seed for the deterministic {what} ({', '.join(s.name for s in det)}), {rest} for the others"
+
+
 def seeds_description(scenarios, n_seeds: int | None) -> str:
     """``"seeds 0-2 (paper: 0)"``: the seeds every scenario ran, the deterministic ones apart."""
     def rng(seeds):

@@ -287,8 +287,18 @@ def _cell(v: MetricVerdict) -> str:
         return f"inf{_MARK[v.label]}"
     if not math.isfinite(v.point):
         return "-"
-    r = f"{v.point:.2f}x" if 0.01 <= v.point < 100 else f"{v.point:.0e}x".replace("e+0", "e").replace("e-0", "e-")
-    return f"{r}{_MARK[v.label]}"
+    return f"{_ratio(v.point)}x{_MARK[v.label]}"
+
+
+def _ratio(x: float) -> str:
+    """A ratio as a plain number: ``0.53``, ``13.54``, ``145``, ``0.005``; ``1.2e+05`` only beyond 1e4 or below 1e-4."""
+    if 0.01 <= x < 100:
+        return f"{x:.2f}"
+    if 100 <= x < 1e4:
+        return f"{x:.0f}"
+    if 1e-4 <= x < 0.01:
+        return f"{x:.1g}"
+    return f"{x:.1e}"
 
 
 def _expert_cells(v: dict[str, MetricVerdict]) -> list[str]:
@@ -361,9 +371,12 @@ def in_words(pairs: list[PairVerdict], reference: str) -> str:
         mine = [p for p in pairs if p.role == role]
         if not mine:
             continue
-        n_pol = len({p.policy for p in mine})
+        names = list(dict.fromkeys(p.policy for p in mine))
+        n_pol, one = len(names), len(names) == 1
         count = {lab: sum(p.label == lab for p in mine) for lab in LABELS}
-        s = (f"the {role.split()[1]} policies ({n_pol}) are better than the {ref_name} in {count['better']} of "
+        which = f"{n_pol} {'policy' if one else 'policies'}" + (f": {_join(names)}" if n_pol <= 3 else "")
+        s = (f"the {role.split()[1]} {'policy' if one else 'policies'} ({which}) {'is' if one else 'are'} better than "
+             f"the {ref_name} in {count['better']} of "
              f"{len(mine)} (policy, scenario) runs, worse in {count['worse']}, mixed in {count['mixed']}")
         wins, losses = [], []
         for key, _, _ in DECIDING:
@@ -376,9 +389,9 @@ def in_words(pairs: list[PairVerdict], reference: str) -> str:
             if len(w) * 2 > len(mine):
                 losses.append(f"{heads[key]} ({len(w)}/{len(mine)})")
         if wins:
-            s += f"; they win on {_join(wins)}"
+            s += f"; {'it wins' if one else 'they win'} on {_join(wins)}"
         if losses:
-            s += f"; they lose on {_join(losses)}"
+            s += f"; {'it loses' if one else 'they lose'} on {_join(losses)}"
         scen = list(dict.fromkeys(p.scenario for p in mine))
         worse_s = [sc for sc in scen if any(p.scenario == sc and p.label == "worse" for p in mine)]
         if worse_s and len(worse_s) < len(scen):
