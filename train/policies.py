@@ -66,6 +66,7 @@ from chained_env.wrappers import (
 
 from . import durable
 from .cli import replace_between
+from .reproducibility import tolerance_note
 from .evaluate import evaluate_control
 from .evaluate import mean_metrics as aggregate
 from .model_info import show as show_model
@@ -822,7 +823,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
         command = f"python -m train.policies {names} --seeds {seed_arg} --write-eval --update-readme"
         readme = Path(__file__).resolve().parent.parent / "README.md"
         ok = replace_between(readme, "policies-test", f"Regenerate this table (and each model's eval.json "
-                             f"\"test\" and model card) with:\n\n```bash\n{command}\n```\n\n{md}")
+                             f"\"test\" and model card) with:\n\n```bash\n{command}\n```\n\n{md}\n\n"
+                             f"{tolerance_note()}.")
         print(f"{'updated' if ok else 'no policies-test block in'} {readme}")
     return table
 
