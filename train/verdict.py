@@ -287,10 +287,10 @@ def _cell(v: MetricVerdict) -> str:
         return f"inf{_MARK[v.label]}"
     if not math.isfinite(v.point):
         return "-"
-    return f"{_ratio(v.point)}x{_MARK[v.label]}"
+    return f"{_ratio_text(v.point)}x{_MARK[v.label]}"
 
 
-def _ratio(x: float) -> str:
+def _ratio_text(x: float) -> str:
     """A ratio as a plain number: ``0.53``, ``13.54``, ``145``, ``0.005``; ``1.2e+05`` only beyond 1e4 or below 1e-4."""
     if 0.01 <= x < 100:
         return f"{x:.2f}"
