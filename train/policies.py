@@ -759,6 +759,8 @@ TABLE = (
 def _policy_from_name(name: str, env):
     if name in BASE_POLICIES or name == "auto":
         return make_base_policy(name, env)
+    if name in CONTROLLERS:  # the other built-in controllers (pd, pd_textbook, ...): train.registry
+        return make_controller(name)(env)
     return load_policy(name, env)
 
 
@@ -766,7 +768,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
     """``python -m train.policies [--seeds 1000 ... ] [--write-eval] POLICY ...``: the metric table on test seeds.
     ``python -m train.policies show FOLDER ...``: what a model folder expects (:func:`train.model_info.show`).
 
-    POLICY is a base controller name (``implicit``, ``fixed_time``) or a model folder. Prints a
+    POLICY is a controller name of ``train.registry`` (``implicit``, ``fixed_time``, ``pd``,
+    ``pd_textbook``, ...) or a model folder. Prints a
     markdown table (mean over episodes, median settling time); ``--write-eval`` stores each model's
     row under ``"test"`` in its ``eval.json``.
     """
@@ -790,7 +793,7 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, float]]:
             print(texts[folder] + "\n")
         return texts
     parser = argparse.ArgumentParser(description="control metrics of policies on ChainedTracking-v0 test seeds")
-    parser.add_argument("policies", nargs="+", help="base controller names or model folders")
+    parser.add_argument("policies", nargs="+", help="controller names (train.registry) or model folders")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(1000, 1020)), help="reset seeds")
     parser.add_argument("--env-id", default="ChainedTracking-v0")
     parser.add_argument("--write-eval", action="store_true",
@@ -844,6 +847,8 @@ def _collapse_models(names: list[str]) -> list[str]:
 def _role(name: str) -> str:
     if name in BASE_POLICIES:
         return "expert"
+    if name in CONTROLLERS:
+        return "classical"
     try:
         mode = json.loads(Path(name, "config.json").read_text()).get("mode", "direct")
     except (OSError, json.JSONDecodeError):
@@ -855,7 +860,7 @@ def test_table(table: dict[str, dict[str, float]]) -> str:
     """The markdown table of :func:`main` (policy, role, then :data:`TABLE`'s columns)."""
     lines = ["| policy | role | " + " | ".join(h for _, h, _ in TABLE) + " |", "|---" * (len(TABLE) + 2) + "|"]
     for name, m in table.items():
-        label = f"{name} expert" if name in BASE_POLICIES else Path(name).name
+        label = f"{name} expert" if name in BASE_POLICIES else name if name in CONTROLLERS else Path(name).name
         lines.append(f"| {label} | {_role(name)} | " + " | ".join(
             "-" if k not in m else "never" if k == "settling_time" and m[k] == float("inf") else fmt.format(m[k])
             for k, _, fmt in TABLE) + " |")

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from baselines.tune import tuned_params
+
 __all__ = [
     "BASE_POLICIES",
     "CONTROLLERS",
@@ -56,10 +58,21 @@ CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
     "implicit_literal": ("baselines.implicit", "ImplicitFixedTimeExpert", {"first_stage": "literal", "observer": "one_step"},
                          "implicit with the paper's literal first stage and the one-step estimate (the default before issue 13)"),
     "implicit_no_estimate": ("baselines.implicit", "ImplicitFixedTimeExpert", {"estimate": False}, "implicit, without the d estimate"),
-    "pd": ("baselines.classical", "PDController", {}, "two-stage PD"),
-    "backstepping": ("baselines.classical", "BacksteppingController", {}, "smooth backstepping"),
-    "smc": ("baselines.classical", "SlidingModeController", {}, "first-order sliding mode"),
-    "terminal_smc": ("baselines.classical", "TerminalSlidingModeController", {}, "nonsingular terminal sliding mode"),
+    # The classical controllers with the gains of the one search that tunes them all (baselines.tune:
+    # Optuna, the same trial budget each, the nominal scenario's training seeds 0..9; shipped in
+    # baselines/data/tuned.json), and with their textbook gains (the classes' defaults).
+    "pd": ("baselines.classical", "PDController", tuned_params("pd"), "two-stage PD, gains tuned by baselines.tune"),
+    "backstepping": ("baselines.classical", "BacksteppingController", tuned_params("backstepping"),
+                     "smooth backstepping, gains tuned by baselines.tune"),
+    "smc": ("baselines.classical", "SlidingModeController", tuned_params("smc"),
+            "first-order sliding mode, gains tuned by baselines.tune"),
+    "terminal_smc": ("baselines.classical", "TerminalSlidingModeController", tuned_params("terminal_smc"),
+                     "nonsingular terminal sliding mode, gains tuned by baselines.tune"),
+    "pd_textbook": ("baselines.classical", "PDController", {}, "two-stage PD, textbook gains"),
+    "backstepping_textbook": ("baselines.classical", "BacksteppingController", {}, "smooth backstepping, textbook gains"),
+    "smc_textbook": ("baselines.classical", "SlidingModeController", {}, "first-order sliding mode, textbook gains"),
+    "terminal_smc_textbook": ("baselines.classical", "TerminalSlidingModeController", {},
+                              "nonsingular terminal sliding mode, textbook gains"),
     # Nonlinear MPC (CasADi, the `mpc` extra): slow (a solve per env and step), so not in the defaults.
     "nmpc": ("baselines.nmpc", "NonlinearMPC", {}, "nonlinear MPC (CasADi), with the implicit expert's d estimate"),
     "nmpc_nominal": ("baselines.nmpc", "NonlinearMPC", {"disturbance": "nominal"}, "nonlinear MPC, nominal prediction (d = 0)"),
