@@ -89,7 +89,7 @@ def test_roles(tmp_path):
                        {"implicit": "expert", "fixed_time": "expert", "pd": "classical",
                         **{f"m{k}": "learned direct" for k in range(10)}})
     assert st["implicit"]["color"] == "black" and st["implicit"]["ls"] == "-"
-    assert st["fixed_time"]["color"] == "black" and st["fixed_time"]["ls"] == "--"
+    assert st["fixed_time"]["color"] == report.OTHER_EXPERT_COLOR != "black" and st["fixed_time"]["ls"] == "--"
     assert len({st[f"m{k}"]["color"] for k in range(10)}) == 10  # ten distinct learned colours
 
 

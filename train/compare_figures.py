@@ -1,6 +1,10 @@
 """The figures of :mod:`train.compare`: errors, controls and plane paths per scenario (first seed),
-and per-metric bars with CIs. Experts black, classical grey, learned policies in a 10-colour palette
-(:func:`train.report.styles`); legends outside the axes; a caption line with scenario and seeds.
+and per-metric bars with CIs. The reference expert solid black, other experts dashed dark red,
+classical grey, learned policies in a 10-colour palette (:func:`train.report.styles`); legends
+outside the axes; a caption line with scenario and seeds. A policy whose first episode is the
+reference expert's (the same errors and controls) is drawn under it: its legend entry says
+"(= implicit expert)". In the controls, a chattering policy (total variation over 10x the
+reference's) is drawn thin and behind the others, its legend entry saying so.
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ def write_figures(episodes, summary, policies, scenarios, out: Path, T: float, r
                   seeds_desc: str = "") -> list[Path]:
     """The PNG figures (see the module docstring); returns their paths.
 
-    Experts are black (the reference ``implicit`` solid, on top), classical controllers grey and
+    The reference expert ``implicit`` is solid black, on top; other experts dashed dark red; classical controllers grey and
     dotted, learned policies in a 10-colour palette (solid: residual, dash-dot: direct); each
     legend names the role and sits outside the axes; every figure has a caption line with the
     scenario(s) and seeds.
@@ -74,9 +78,9 @@ def _drawing(policies, roles, out: Path, written: list[Path]):
         st = sty[p]
         return {"color": st["color"], "ls": st["ls"], "lw": st["lw"], "zorder": st["zorder"], "label": st["label"]}
 
-    def legend(fig, ax):
+    def legend(fig, ax, x: float = 0.745):
         handles, labels = ax.get_legend_handles_labels()
-        fig.legend(handles, labels, loc="center left", bbox_to_anchor=(0.745, 0.5), fontsize=7, frameon=False)
+        fig.legend(handles, labels, loc="center left", bbox_to_anchor=(x, 0.5), fontsize=7, frameon=False)
 
     def caption(fig, text):
         fig.text(0.01, 0.005, text, fontsize=7, color="0.25", ha="left", va="bottom")
@@ -145,7 +149,7 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     from chained_env.metrics import default_band
 
     written: list[Path] = []
-    sty, line_kw, legend, caption, save = _drawing(policies, roles, out, written)
+    sty, _line_kw, legend, caption, save = _drawing(policies, roles, out, written)
     eps = _first_episodes(episodes, s, policies)
     if not eps:
         return written
@@ -153,6 +157,14 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     seed_note = f"scenario {s} (suite {SUITE_VERSION}), seed {eps[0].seed} (first of {seeds_desc or 'its seeds'})"
     dt = eps[0].t[1] - eps[0].t[0] if eps[0].t.size > 1 else DT_BASE
     band = default_band(float(dt))
+    same = _same_as_reference(eps, roles)
+
+    def line_kw(p):  # (the legend says when a line is the reference expert's, drawn under it)
+        kw = _line_kw(p)
+        if p in same:
+            kw["label"] += f"\n  (= {same[p]}: drawn under it)"
+        return kw
+
     fig, axes = _canvas("errors", (10.5, 8), 4)
     for i, ax in enumerate(axes):
         for ep in eps:
@@ -175,10 +187,14 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     save(fig, f"errors_{s}")
 
     fig, axes = _canvas("controls", (10.5, 5), 2)
+    chatters = _chattering(eps, roles)
     for j, ax in enumerate(axes):
         for ep in eps:
             tu, uu = _envelope(ep.t[:-1], ep.u[:, j])
-            ax.step(tu, uu, where="post", **line_kw(ep.policy))
+            kw = line_kw(ep.policy)
+            if ep.policy in chatters:  # (thin, light and behind: it would hide every other control)
+                kw.update(lw=0.5, alpha=0.55, zorder=1, label=kw["label"] + "\n  (chattering: thin, behind)")
+            ax.step(tu, uu, where="post", **kw)
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_ylabel(f"u{j + 1}")
         ax.yaxis.set_label_coords(-0.085, 0.5)
@@ -212,6 +228,42 @@ def scenario_figures(episodes, s: str, policies, out: Path, T: float, roles: dic
     save(fig, f"paths_{s}")
 
     return written
+
+
+def _reference(eps: list[Episode], roles: dict[str, str]) -> Episode | None:
+    """The reference expert's episode (``implicit``, else the first expert: the solid black line of
+    :func:`train.report.styles`), or ``None``."""
+    experts = [ep for ep in eps if roles.get(ep.policy) == "expert"]
+    return next((ep for ep in experts if ep.policy == "implicit"), experts[0] if experts else None)
+
+
+def _same_as_reference(eps: list[Episode], roles: dict[str, str]) -> dict[str, str]:
+    """``{policy: "implicit expert"}`` for the policies whose episode is the reference expert's
+    (:func:`_reference`; the same errors and controls to 1e-12), drawn under its line."""
+    ref = _reference(eps, roles)
+    if ref is None:
+        return {}
+    name = ref.policy if ref.policy.endswith("expert") else f"{ref.policy} expert"
+    out = {}
+    for ep in eps:
+        if ep is ref or ep.e.shape != ref.e.shape or ep.u.shape != ref.u.shape:
+            continue
+        if np.allclose(ep.e, ref.e, rtol=1e-12, atol=1e-15) and np.allclose(ep.u, ref.u, rtol=1e-12, atol=1e-15):
+            out[ep.policy] = name
+    return out
+
+
+def _chattering(eps: list[Episode], roles: dict[str, str], factor: float = 10.0) -> set[str]:
+    """The policies whose controls' total variation is over ``factor`` times the reference expert's
+    (or, without an expert, the median policy's): drawn thin and behind in ``controls_<s>.png``."""
+    if len(eps) < 2:
+        return set()
+    tv = {ep.policy: float(np.nansum(np.abs(np.diff(ep.u, axis=0)) / np.maximum(np.nanmax(np.abs(ep.u), axis=0), 1e-12)))
+          for ep in eps if ep.u.shape[0] > 1}
+    ref_ep = _reference(eps, roles)
+    ref = ref_ep.policy if ref_ep is not None and ref_ep.policy in tv else None
+    base = tv[ref] if ref is not None else float(np.median(list(tv.values()))) if tv else 0.0
+    return {p for p, v in tv.items() if p != ref and base > 0 and v > factor * base}
 
 
 def submit_bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], seeds_desc: str = "",
@@ -261,7 +313,7 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
     fig = ax = None
     for metric in metrics:
         if fig is None:  # one figure for all the metrics, cleared in between (the same pixels, less drawing)
-            fig = _agg_figure((max(10, 0.9 * len(scenarios) + 6), 4.2))
+            fig = _agg_figure((max(8.0, 0.75 * len(scenarios) + 4.5), 3.6))
             ax = fig.subplots()
         else:
             ax.cla()
@@ -300,10 +352,10 @@ def bar_figures(summary, policies, scenarios, out: Path, roles: dict[str, str], 
         ax.set_title(f"{metric}: {desc}\n({better} is better; mean and 95% bootstrap CI over seeds; "
                      f"a bar at 0 is drawn as a short dash)", fontsize=9,
                      y=1.0 if ax.get_yscale() == "log" else None)  # (see scenario_figures)
-        legend(fig, ax)
+        legend(fig, ax, x=0.795)
         ax.xaxis.set_label_coords(0.5, -0.3)  # (no axis labels: no search of the tick labels' extents)
         ax.yaxis.set_label_coords(-0.07, 0.5)
-        fig.subplots_adjust(left=0.07, right=0.73, top=0.86, bottom=0.27)
+        fig.subplots_adjust(left=0.06, right=0.79, top=0.84, bottom=0.22)
         caption(fig, f"suite {SUITE_VERSION}, {seeds_desc}; the reference expert solid black, other experts hatched")
         save(fig, f"bars_{metric}")
     return written

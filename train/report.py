@@ -29,6 +29,8 @@ __all__ = ["LEARNED_PALETTE", "Progress", "policy_role", "styles", "success_matr
 
 #: Ten colours that stay distinct from each other and from the experts' black and the classical grey
 #: (tab10 without its grey, plus navy).
+#: The experts other than the reference (dashed): a colour of their own, not black (the reference's).
+OTHER_EXPERT_COLOR = "#8b0000"
 LEARNED_PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22",
                    "#17becf", "#000080")
 
@@ -161,7 +163,7 @@ class Progress:
 def styles(names: list[str], roles: dict[str, str]) -> dict[str, dict[str, Any]]:
     """Matplotlib keyword arguments per policy: ``color``, ``ls``, ``lw``, ``zorder``, ``label`` (name and role).
 
-    Experts: black, the reference (``implicit``) solid and on top, other experts dashed. Classical:
+    Experts: the reference (``implicit``) solid black and on top, other experts dashed dark red. Classical:
     greys, dotted. Learned: :data:`LEARNED_PALETTE` in order (wrapping after 10), solid for residual,
     dash-dot for direct.
     """
@@ -173,7 +175,8 @@ def styles(names: list[str], roles: dict[str, str]) -> dict[str, dict[str, Any]]
         label = f"{display_name(n, role)} ({role})" if role != "expert" else f"{display_name(n, role)}"
         if role == "expert":
             ls = "-" if (n == "implicit" or k_expert == 0 and "implicit" not in names) else "--"
-            out[n] = {"color": "black", "ls": ls, "lw": 1.8 if ls == "-" else 1.3, "zorder": 5, "label": label}
+            out[n] = {"color": "black" if ls == "-" else OTHER_EXPERT_COLOR, "ls": ls, "lw": 1.8 if ls == "-" else 1.2,
+                      "zorder": 5 if ls == "-" else 4, "label": label}
             k_expert += 1
         elif role == "classical":
             out[n] = {"color": greys[k_classical % len(greys)], "ls": ":", "lw": 1.1, "zorder": 2, "label": label}
