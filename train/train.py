@@ -2,7 +2,7 @@
 
     python -m train.train --algo sac --mode residual --seed 0
     python -m train.train --algo sac --mode direct --seed 0 --total-timesteps 100000
-    python -m train.train --algo ppo --mode direct --bc-dataset data/expert.npz   # BC warm start
+    python -m train.train --algo ppo --mode direct --bc-dataset chained/implicit-v0   # BC warm start (a Minari dataset)
     python -m train.train --help
 
 With more than one env (the residual SAC default: 8) the envs run as one batched
@@ -97,7 +97,7 @@ class Args:
     hyperparams: str = ""
     """rl-zoo3 YAML with the algorithm's hyperparameters; empty: train/hyperparams/<algo>[_residual].yml."""
     bc_dataset: str = ""
-    """Expert dataset (.npz from train.export_expert) for a behaviour-cloning warm start of the actor; empty: none."""
+    """Minari dataset id (python -m train.datasets) for a behaviour-cloning warm start of the actor; empty: none."""
     bc_epochs: int = 20
     """Behaviour-cloning epochs over the dataset."""
     eval_freq: int = 10_000
