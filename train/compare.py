@@ -98,7 +98,16 @@ from .compare_report import (
     update_docs,
     write_csv,
 )
-from .compare_run import _scenario_cost, _worker_spec, evaluate_all, flat_policies, n_workers, stop_pool, worker_pool
+from .compare_run import (
+    ENGINES,
+    _scenario_cost,
+    _worker_spec,
+    evaluate_all,
+    flat_policies,
+    n_workers,
+    stop_pool,
+    worker_pool,
+)
 from .evaluate import Episode, aggregate, aggregate_seed_groups, benchmark_T, rollout, rollout_group
 from .policies import (
     PolicySpec,
@@ -159,7 +168,14 @@ class Args:
     torch_threads: int = 1
     """Torch CPU threads per process (a batch of a few observations per step runs fastest on one)."""
     workers: int = 0
-    """Processes evaluating scenarios (all policies of one in lockstep) in parallel; 0: min(2, CPU count). Results do not depend on it."""
+    """Processes evaluating scenarios (all policies of one in lockstep) in parallel; 0: min(2, CPU count). Results do not depend on it.
+    With --engine dask and no --scheduler: the local cluster's worker processes."""
+    engine: str = "local"
+    """Where the work units run: local (a pool of this machine's processes) or dask (Dask distributed: a local
+    cluster of --workers processes, or the cluster of --scheduler). Results do not depend on it."""
+    scheduler: str = ""
+    """With --engine dask: a running Dask scheduler's address (tcp://host:8786) to run on many machines, each
+    worker with this package installed (the same versions: the reproducibility contract); empty: a local cluster."""
     list: bool = False
     """Print the scenarios and policy names, then exit."""
     full: bool = False
@@ -217,6 +233,7 @@ def plan(args: Args) -> Plan:
         raise ValueError(f"`seeds` must be >= 0, got {args.seeds}")
     if args.bootstrap < 1:
         raise ValueError(f"`bootstrap` must be >= 1, got {args.bootstrap}")
+    check_engine(args)
     if args.torch_threads < 1 or args.workers < 0:
         raise ValueError(f"`torch_threads` must be >= 1 and `workers` >= 0, got {args.torch_threads} and {args.workers}")
     scenarios = get_scenarios(args.scenarios or (QUICK if args.quick else None))
@@ -307,7 +324,8 @@ def _run(args: Args, argv: list[str] | None, the_plan: Plan, pool, out: Path) ->
 
     if pool is not None and not given:  # (a pool this run does not need: its processes may go)
         pool.shutdown(wait=False)
-    with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures) as workers:
+    with contextlib.nullcontext(pool) if given else worker_pool(n_proc, figures=args.figures, engine=args.engine,
+                                                                 scheduler=args.scheduler) as workers:
         # the workers evaluate, then draw the bar charts while this process writes the tables (and then draws its share)
         start = time.perf_counter()
         episodes, timings = evaluate_all(policies, scenarios, n_seeds, T, args, on_scenario=scenario_done, pool=workers)
@@ -431,7 +449,7 @@ def _main(args: Args, argv: list[str] | None) -> int:
     compile_notice()  # (the workers compile: say it here, once, before they start)
     # The worker processes start first: their start-up (imports, Matplotlib's fonts) overlaps
     # resolving the plan here (the policies' model folders are read in both).
-    with worker_pool(early, figures=args.figures) as pool:
+    with worker_pool(early, figures=args.figures, engine=args.engine, scheduler=args.scheduler) as pool:
         try:
             the_plan = plan(args)
         except ValueError as err:
@@ -444,11 +462,21 @@ def _main(args: Args, argv: list[str] | None) -> int:
     return 0
 
 
+def check_engine(args: Args) -> None:
+    """``--engine`` and ``--scheduler`` (a ``ValueError`` naming the allowed values)."""
+    if args.engine not in ENGINES:
+        raise ValueError(f"`engine` must be one of {ENGINES}, got {args.engine!r}")
+    if args.scheduler and args.engine != "dask":
+        raise ValueError(f"`scheduler` needs --engine dask, got --engine {args.engine}")
+
+
 def early_workers(args: Args) -> int:
     """The worker processes :func:`main` starts before resolving the plan: :func:`n_workers`
     capped by the work there will be as far as it is known without reading a model, the scenarios
     (an unknown name raises ``ValueError`` here) times the policy names given (each is at least one
-    policy; the default policies are many). Never more than :func:`run` then uses."""
+    policy; the default policies are many). Never more than :func:`run` then uses. Checks
+    ``--engine`` first (:func:`check_engine`)."""
+    check_engine(args)
     scenarios = get_scenarios(args.scenarios or (QUICK if args.quick else None))
     return n_workers(args, len(scenarios), len(args.policies) or None)
 

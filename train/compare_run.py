@@ -142,14 +142,24 @@ def n_workers(args: Any, n_scenarios: int | None = None, n_policies: int | None 
     return n if n_scenarios is None or n_policies is None else max(1, min(n, n_scenarios * n_policies))
 
 
+#: Where ``train.compare``'s work units run (``--engine``).
+ENGINES = ("local", "dask")
+
+
 @contextlib.contextmanager
-def worker_pool(workers: int, figures: bool = False):
+def worker_pool(workers: int, figures: bool = False, engine: str = "local", scheduler: str = ""):
     """A pool of ``workers`` processes (spawned: torch and BLAS threads do not survive a fork
     reliably), or ``None`` for one worker (everything runs in this process). ``train.compare``
     keeps it for the whole run: the workers evaluate the policies, then draw the bar figures.
 
     :param figures: the workers will draw figures: each imports Matplotlib and loads its fonts as it
-        starts (:func:`train.compare_figures.warm_up`, about a second), not at the end of the run."""
+        starts (:func:`train.compare_figures.warm_up`, about a second), not at the end of the run.
+    :param engine: ``"local"`` (this machine's processes) or ``"dask"`` (:func:`dask_pool`: Dask
+        distributed, a local cluster of ``workers`` processes or the cluster at ``scheduler``)."""
+    if engine == "dask":
+        with dask_pool(workers, figures, scheduler) as pool:
+            yield pool
+        return
     if workers <= 1:
         yield None
         return
@@ -188,6 +198,53 @@ def _sigint_ignored():
         signal.signal(signal.SIGINT, old)
 
 
+class DaskPool:
+    """The pool interface :func:`train.compare` uses (``submit`` returning a
+    :class:`concurrent.futures.Future`, ``shutdown(wait, cancel_futures)``) on a Dask client's
+    executor (``distributed.Client.get_executor``)."""
+
+    def __init__(self, client: Any):
+        self.client = client
+        self._executor = client.get_executor(pure=False)
+
+    def submit(self, fn, /, *args, **kwargs):
+        return self._executor.submit(fn, *args, **kwargs)
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        if cancel_futures:
+            self.client.cancel(list(self._executor._futures))  # (the executor's own futures: none of anybody else's)
+        self._executor.shutdown(wait=wait)
+
+
+@contextlib.contextmanager
+def dask_pool(workers: int, figures: bool = False, scheduler: str = ""):
+    """A :class:`DaskPool` on Dask distributed: the cluster at ``scheduler`` (an address such as
+    ``tcp://host:8786``; its workers must have this package and its versions installed), or a
+    local cluster of ``max(workers, 1)`` single-threaded worker processes, closed at the end. Every
+    worker is set up as :func:`_init_worker` sets up a local one (no compile shares: numba's cache
+    is each machine's own)."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as err:  # pragma: no cover - the `distributed` extra
+        raise ValueError("--engine dask needs Dask distributed: pip install 'chained-env[distributed]'") from err
+    import logging
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        client = Client(cluster)
+    try:
+        client.run(_init_worker, figures)
+        yield DaskPool(client)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
 def _started() -> None:
     """A job that does nothing: submitted once per worker by :func:`worker_pool` to start its processes."""
 
@@ -215,8 +272,10 @@ def _init_worker(figures: bool, barrier: Any = None) -> None:
     which never raises). ``barrier``: the pool's, for :func:`compile_shares`."""
     global _BARRIER
     import signal
+    import threading
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (Ctrl-C is the main process's: it ends the workers)
+    if threading.current_thread() is threading.main_thread():  # (a Dask worker runs this in another thread)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # (Ctrl-C is the main process's: it ends the workers)
     _BARRIER = barrier
     os.environ["CHAINED_ENV_THREADS"] = "1"
     if figures:
