@@ -17,6 +17,7 @@ import hashlib
 import io
 import json
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -27,10 +28,14 @@ import numpy as np
 import pytest
 import yaml
 
-from train import durable
-from train.policies import _model_dirs, check_model_folder
-
 pytest.importorskip("stable_baselines3")
+optuna = pytest.importorskip("optuna")
+
+from train import durable, imitation
+from train.policies import _model_dirs, check_model_folder, load_policy
+from train.sweep import main as sweep_main
+from train.sweep import make_storage
+from train.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
 SAC_YAML = {"ChainedTracking-v0": {
@@ -53,7 +58,7 @@ def _argv(tmp_path: Path, save: Path, algo: str = "sac", *extra: str) -> list[st
     conf = tmp_path / f"{algo}.yml"
     conf.write_text(yaml.safe_dump(SAC_YAML if algo == "sac" else PPO_YAML))
     mode = ["--mode", "direct"] + (["--action-power", "3", "--vec-env", "dummy"] if algo == "ppo" else [])
-    return ["--algo", algo, *mode, "--dt", "0.05", "--total-timesteps", "200" if algo == "sac" else "256",
+    return ["--algo", algo, *mode, "--dt", "0.04", "--total-timesteps", "200" if algo == "sac" else "256",
             "--eval-freq", "100" if algo == "sac" else "128", "--eval-seeds", "100",
             "--checkpoint-freq", "60" if algo == "sac" else "64",
             "--save-dir", str(save), "--run-dir", str(tmp_path / "runs"), "--hyperparams", str(conf),
@@ -117,9 +122,6 @@ def test_existing_folder_is_refused_and_left_unchanged(tmp_path):
     assert str(folder) in res.stderr and "--overwrite" in res.stderr
     assert _hashes(folder) == before and not (tmp_path / "runs").exists()
     assert _visible(folder.parent) == ["ppo_direct_s0"] and len(list(folder.parent.iterdir())) == 1
-
-    from train import imitation
-
     res = subprocess.run([sys.executable, "-m", "train.imitation", "--save-dir", str(folder)], cwd=tmp_path,
                          env=env, capture_output=True, text=True, timeout=120, check=False)
     assert res.returncode == 2 and str(folder) in res.stderr and "--overwrite" in res.stderr
@@ -143,7 +145,8 @@ def test_publish_and_partial_folders(tmp_path):
     durable.publish(part, final, overwrite=True)
     assert (final / "a").read_text() == "newer" and sorted(p.name for p in tmp_path.iterdir()) == ["m"]
     # a dead process's partial is removed, a live one's kept
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
     stale, live = durable.partial_path(final, int(dead.stdout)), durable.partial_path(final, os.getppid())
     stale.mkdir()
     live.mkdir()
@@ -166,9 +169,6 @@ KILLS = {  # name: (fault point, the save folder exists before (an --overwrite r
 
 
 def test_killed_runs_leave_no_half_folder_and_resume_to_the_uninterrupted_model(tmp_path):
-    from train.policies import load_policy
-    from train.train import main
-
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     old = tmp_path / "old"
     shutil.copytree(ROOT / "models" / "ppo_direct_s0", old)
@@ -215,10 +215,6 @@ def test_killed_runs_leave_no_half_folder_and_resume_to_the_uninterrupted_model(
 
 def test_ppo_vecnormalize_resume_in_process(tmp_path, monkeypatch):
     """On-policy with VecNormalize (DummyVecEnv, PowerAction): the rollout-boundary checkpoint."""
-    import pickle
-
-    from train.train import main
-
     ref = main(_argv(tmp_path, tmp_path / "ref", "ppo"))
     monkeypatch.setenv(durable.FAULT_ENV, "checkpoint@2:raise")
     with pytest.raises(durable.SimulatedKill):
@@ -234,14 +230,12 @@ def test_ppo_vecnormalize_resume_in_process(tmp_path, monkeypatch):
 
 # -- DAgger and sweeps ----------------------------------------------------------------------------------
 def test_imitation_resumes_after_the_last_completed_iteration(tmp_path, monkeypatch):
-    from train import imitation
-
     def cfg(name, **kw):
         return imitation.TrainConfig(iterations=1, envs_per_iteration=2, grad_steps=40, final_grad_steps=40, batch=64,
                                      net_arch=(16,), eval_seeds=(100,), env_kwargs={"horizon": 3.0},
                                      save_dir=str(tmp_path / name), run_dir=str(tmp_path / "runs"), **kw)
 
-    quiet = lambda *_: None  # noqa: E731
+    quiet = lambda *_: None
     imitation.train(cfg("ref"), log=quiet)
     monkeypatch.setenv(durable.FAULT_ENV, "iteration@1:raise")  # after iteration 0 is committed
     with pytest.raises(durable.SimulatedKill):
@@ -263,10 +257,6 @@ def test_imitation_resumes_after_the_last_completed_iteration(tmp_path, monkeypa
 
 
 def test_resumed_sweep_skips_finished_trials(tmp_path):
-    import optuna
-
-    from train.sweep import main, make_storage
-
     journal = str(tmp_path / "s.journal")
     cmd = [sys.executable, "-m", "train.sweep", "--study", "synthetic", "--storage", journal, "--n-trials", "4"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), durable.FAULT_ENV: "trial@3"}
@@ -275,9 +265,9 @@ def test_resumed_sweep_skips_finished_trials(tmp_path):
     study = optuna.load_study(study_name="synthetic", storage=make_storage(journal))
     killed = study.trials[2]
     assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE", "RUNNING"]
-    assert main(["--study", "synthetic", "--storage", journal, "--n-trials", "4", "--resume"]) == 2
+    assert sweep_main(["--study", "synthetic", "--storage", journal, "--n-trials", "4", "--resume"]) == 2
     study = optuna.load_study(study_name="synthetic", storage=make_storage(journal))
     states = [t.state.name for t in study.trials]
     assert states == ["COMPLETE", "COMPLETE", "FAIL", "COMPLETE", "COMPLETE"]
     assert study.trials[3].params == killed.params and study.trials[3].user_attrs["resumes_trial"] == 2
-    assert main(["--study", "synthetic", "--storage", journal, "--n-trials", "4", "--resume"]) == 0
+    assert sweep_main(["--study", "synthetic", "--storage", journal, "--n-trials", "4", "--resume"]) == 0

@@ -71,7 +71,7 @@ class FolderExistsError(FileExistsError):
     """A command was asked to write a model folder that exists, without ``--overwrite``."""
 
 
-class SimulatedKill(BaseException):  # noqa: N818 (it stands for a kill, not an error)
+class SimulatedKill(BaseException):  # (it stands for a kill, not an error)
     """Raised by :func:`fault_point` in ``:raise`` mode: the in-process stand-in for ``SIGKILL``
     (a ``BaseException``, so that no ``except Exception`` of the code under test catches it)."""
 
@@ -289,7 +289,7 @@ def dump_pickle(path: str | Path, obj: Any) -> None:
 def load_pickle(path: str | Path) -> Any:
     """Unpickle a file of a run folder (pickles run code: only your own runs' files)."""
     with open(path, "rb") as f:
-        return pickle.load(f)  # noqa: S301 (the run's own checkpoint)
+        return pickle.load(f)  # (the run's own checkpoint)
 
 
 # -- fault injection (tests) ----------------------------------------------------------------------------

@@ -640,6 +640,10 @@ def _start_run(cfg: TrainConfig, log) -> tuple[Path | None, dict | None, dict | 
     else:
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = Path(cfg.run_dir) / f"imitation__{save_dir.name}__s{cfg.seed}__{stamp}"
+        k = 1
+        while run_dir.exists():  # two runs started in the same second keep their own folders
+            k += 1
+            run_dir = Path(cfg.run_dir) / f"imitation__{save_dir.name}__s{cfg.seed}__{stamp}-{k}"
         run = {"kind": "train.imitation", "run_name": run_dir.name, "run_dir": str(run_dir), "save_dir": str(save_dir),
                "save_dir_given": True, "command": command, "args": _jsonable(cfg),
                "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "resumes": []}

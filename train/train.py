@@ -688,6 +688,10 @@ def main(argv: list[str] | None = None, *, extra_files: dict[str, str] | None = 
     else:
         stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         run_name = f"{prefix}{stamp}"
+        k = 1
+        while (run_root / run_name).exists():  # two runs started in the same second keep their own folders
+            k += 1
+            run_name = f"{prefix}{stamp}-{k}"
         save_dir = wanted or Path("models") / run_name
         run_dir = run_root / run_name
         if args.resume:
