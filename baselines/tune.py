@@ -21,6 +21,8 @@ Each controller of :data:`SPACES` (``pd``, ``backstepping``, ``smc``, ``terminal
   (each class's defaults) are enqueued as the first trial, so the search reports where it starts.
 - **storage**: one SQLite file per controller under ``runs/tune/`` (``--storage``): an interrupted
   search resumes with the trials it has (``--trials`` is the total asked, finished trials count).
+- **split**: ``--scenario`` picks another scenario of the suite's train split (its own seeds); a
+  held-out one (:data:`chained_env.scenarios.HELD_OUT`) is refused unless ``--allow-held-out``.
 
 The results go to ``baselines/data/tuned.json`` (package data; ``--out``): per controller, the
 tuned parameters, the command, the budget, the wall time, the objective's parts of the textbook
@@ -43,7 +45,7 @@ import numpy as np
 
 from chained_env.metrics import summarize
 from chained_env.rollout import run_episodes
-from chained_env.scenarios import SUITE
+from chained_env.scenarios import SUITE, check_split
 
 from .classical import (
     PAPER_TS,
@@ -149,10 +151,11 @@ def _suggest(trial, space: dict[str, tuple]) -> dict[str, Any]:
     return out
 
 
-def search(name: str, trials: int, storage: str | None = None, seeds=SEEDS, sampler_seed: int = 0,
-           progress: bool = True) -> dict[str, Any]:
-    """Run (or resume) the search of controller ``name`` up to ``trials`` finished trials; return
-    its entry of ``tuned.json`` (without the command)."""
+def search(name: str, trials: int, storage: str | None = None, seeds=None, sampler_seed: int = 0,
+           progress: bool = True, scenario: str = SCENARIO) -> dict[str, Any]:
+    """Run (or resume) the search of controller ``name`` up to ``trials`` finished trials on
+    ``scenario``'s ``seeds`` (``None``: all its seeds); return its entry of ``tuned.json`` (without
+    the command). The split is not checked here: :func:`main` does."""
     import optuna  # the `search` extra
 
     if name not in SPACES:
@@ -163,13 +166,14 @@ def search(name: str, trials: int, storage: str | None = None, seeds=SEEDS, samp
     study = optuna.create_study(study_name=f"tune-{name}", storage=storage, direction="minimize",
                                 sampler=optuna.samplers.TPESampler(seed=sampler_seed), load_if_exists=True)
     space = SPACES[name]
-    sc = SUITE[SCENARIO]
+    sc = SUITE[scenario]
+    seeds = tuple(sc.seeds) if seeds is None else tuple(seeds)
     env = sc.make_vec(len(seeds))
     t0 = time.perf_counter()
     try:
         def run(trial):
             params = _suggest(trial, space)
-            res = evaluate(name, controller_kwargs(name, params), env, seeds)
+            res = evaluate(name, controller_kwargs(name, params), env, seeds, scenario)
             for k, v in res.items():
                 trial.set_user_attr(k, v)
             return objective(res)
@@ -180,7 +184,7 @@ def search(name: str, trials: int, storage: str | None = None, seeds=SEEDS, samp
         left = trials - len(done)
         if left > 0:
             study.optimize(run, n_trials=left, callbacks=[_progress(name, trials)] if progress else [])
-        textbook = evaluate(name, {}, env, seeds)
+        textbook = evaluate(name, {}, env, seeds, scenario)
     finally:
         env.close()
     complete = sorted((t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE), key=lambda t: t.value)
@@ -194,7 +198,7 @@ def search(name: str, trials: int, storage: str | None = None, seeds=SEEDS, samp
         "budget": trials,
         "sampler": f"optuna TPESampler(seed={sampler_seed}), textbook gains enqueued as trial 0",
         "search_space": {k: list(v) for k, v in space.items()},
-        "scenario": SCENARIO,
+        "scenario": scenario,
         "seeds": [int(s) for s in seeds],
         "objective": f"{PENALTY:g} * (1 - success) + {PENALTY:g} * terminated + mean cost (-return), minimised",
         "best": {"value": best.value, **{k: best.user_attrs.get(k) for k in ("success", "terminated", "cost")}},
@@ -233,22 +237,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage", default="runs/tune",
                         help="a folder (one sqlite file per controller), an Optuna storage URL, or '' (in memory)")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="the tuned.json to update")
-    parser.add_argument("--seeds", type=int, default=None, help="only the first N training seeds (smoke runs)")
+    parser.add_argument("--seeds", type=int, default=None, help="only the first N of the scenario's seeds (smoke runs)")
+    parser.add_argument("--scenario", default=SCENARIO, help="the suite scenario whose seeds score a trial (train split)")
+    parser.add_argument("--allow-held-out", action="store_true", help="let --scenario be a held-out scenario")
     args = parser.parse_args(argv)
     names = list(SPACES) if args.controller == "all" else [args.controller]
     bad = [n for n in names if n not in SPACES]
     if bad:
         parser.error(f"unknown controller {bad[0]!r}; tuned here: {', '.join(SPACES)}, all")
-    seeds = SEEDS if args.seeds is None else SEEDS[: args.seeds]
+    try:
+        check_split([args.scenario], allow_held_out=args.allow_held_out, command="python -m baselines.tune")
+    except ValueError as exc:
+        parser.error(str(exc))
+    all_seeds = tuple(SUITE[args.scenario].seeds)
+    seeds = all_seeds if args.seeds is None else all_seeds[: args.seeds]
     out = Path(args.out)
     for name in names:
         storage = args.storage or None
         if storage and "://" not in storage:
             Path(storage).mkdir(parents=True, exist_ok=True)
             storage = f"sqlite:///{Path(storage) / f'{name}.db'}"
-        entry = search(name, args.trials, storage, seeds)
+        entry = search(name, args.trials, storage, seeds, scenario=args.scenario)
         entry["command"] = f"python -m baselines.tune --controller {name} --trials {args.trials}" + (
-            f" --seeds {args.seeds}" if args.seeds is not None else "")
+            f" --seeds {args.seeds}" if args.seeds is not None else "") + (
+            f" --scenario {args.scenario}" if args.scenario != SCENARIO else "") + (
+            " --allow-held-out" if args.allow_held_out else "")
         data = _read(out)
         data.setdefault("controllers", {})[name] = entry
         data["schema"] = SCHEMA

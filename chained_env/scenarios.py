@@ -26,6 +26,21 @@ always names the suite that produced it. Families (SPEC section 7):
 
 Every scenario runs 10 s. ``gym.make(scenario.env_id, **scenario.kwargs)`` builds its env;
 :meth:`Scenario.make_vec` the batched one (env ``i`` seeded with ``seeds[i]``, as scalar envs).
+
+**Splits (suite v2).** Each scenario is marked ``split="train"`` or ``split="held-out"``
+(:data:`TRAIN_SPLIT`, :data:`HELD_OUT`). The train split is the training distribution and its
+near neighbourhood, what a policy or a controller's gains may be fitted or selected on:
+``nominal`` (the training distribution itself), ``e0_small`` and ``e0_medium`` (initial errors
+inside and just around the training box [0.01, 0.5]), ``paper_rl`` (the paper's own case on the RL
+settings), ``dist_x2`` (the paper's disturbance shape at twice its bound) and ``sines_other`` (sums
+of sines at other frequencies: the shape family of the training disturbance). Everything that asks
+whether a policy generalises is held out: other references (``ref_*``), other control periods
+(``dt_*`` and ``paper`` at dt = 1e-3), other disturbance shapes (``square``, ``chirp``, ``ou``) and
+sizes (``dist_x5``), measurement noise, saturation, initial errors far outside training
+(``e0_large``) and the in-bound worst cases (found against the expert: fitting them would be
+fitting the test). :func:`check_split` is what the training and tuning commands call: a held-out
+scenario (or an env configuration equal to one's, :func:`held_out_match`) is refused unless the
+command is given ``--allow-held-out``. The split is part of :func:`suite_fingerprint`.
 """
 
 from __future__ import annotations
@@ -37,10 +52,13 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
-__all__ = ["Scenario", "SUITE", "SUITE_VERSION", "QUICK", "get_scenarios", "suite_fingerprint"]
+__all__ = ["HELD_OUT", "QUICK", "SPLITS", "SUITE", "SUITE_VERSION", "TRAIN_SPLIT", "HeldOutError", "Scenario",
+           "check_split", "get_scenarios", "held_out_match", "suite_fingerprint"]
 
-SUITE_VERSION = "v1"  # v1: the "in-bound worst case" family (issue 13)
+SUITE_VERSION = "v2"  # v1: the "in-bound worst case" family (issue 13); v2: every scenario's split
 DEFAULT_SEEDS = tuple(range(10))
+#: The splits a scenario may be in.
+SPLITS = ("train", "held-out")
 
 
 @dataclass(frozen=True)
@@ -54,6 +72,8 @@ class Scenario:
     :param seeds: reset seeds, one episode each; the CLI's ``--seeds N`` takes the first N
         (continuing with consecutive integers past the end). A deterministic scenario has one.
     :param family: the comparison family it belongs to (SPEC section 7).
+    :param split: ``"train"`` (training and tuning may use it) or ``"held-out"`` (the default: only
+        for evaluation; the training commands refuse it without ``--allow-held-out``).
     """
 
     name: str
@@ -62,9 +82,12 @@ class Scenario:
     env_id: str = "ChainedTracking-v0"
     seeds: tuple[int, ...] = DEFAULT_SEEDS
     family: str = ""
+    split: str = "held-out"
 
     def __post_init__(self):
         object.__setattr__(self, "kwargs", MappingProxyType(dict(self.kwargs)))
+        if self.split not in SPLITS:
+            raise ValueError(f"`split` must be one of {SPLITS}, got {self.split!r}")
 
     @property
     def deterministic(self) -> bool:
@@ -103,6 +126,7 @@ class Scenario:
             "kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in self.kwargs.items()},
             "seeds": list(self.seeds),
             "family": self.family,
+            "split": self.split,
         }
 
 
@@ -121,19 +145,22 @@ SUITE: dict[str, Scenario] = _suite(
     Scenario("paper", "Section V as printed: x0 = [10, 1, 3, 1], paper d, dt = 1e-3, u_max = 1e4",
              {}, "ChainedTrackingPaper-v0", (0,), "nominal"),
     Scenario("paper_rl", "Section V's x0 and d on the RL settings (dt = 1e-2, u_max = (50, 2500))",
-             {"x0": PAPER_X0, "disturbance": "paper"}, seeds=(0,), family="nominal"),
+             {"x0": PAPER_X0, "disturbance": "paper"}, seeds=(0,), family="nominal", split="train"),
     Scenario("nominal", "the training distribution: |e0| log-uniform in [0.01, 0.5], random-phase d",
-             {}, family="nominal"),
-    Scenario("e0_small", "random initial error, |e0| in [0.01, 0.1]", {"e0_norm": (0.01, 0.1)}, family="initial error"),
-    Scenario("e0_medium", "random initial error, |e0| in [0.1, 1]", {"e0_norm": (0.1, 1.0)}, family="initial error"),
+             {}, family="nominal", split="train"),
+    Scenario("e0_small", "random initial error, |e0| in [0.01, 0.1]", {"e0_norm": (0.01, 0.1)}, family="initial error",
+             split="train"),
+    Scenario("e0_medium", "random initial error, |e0| in [0.1, 1]", {"e0_norm": (0.1, 1.0)}, family="initial error",
+             split="train"),
     Scenario("e0_large", "random initial error, |e0| in [1, 10]", {"e0_norm": (1.0, 10.0)}, family="initial error"),
-    Scenario("dist_x2", "disturbance at 2x its declared bound", {"disturbance": "random_phase_x2"}, family="disturbance size"),
+    Scenario("dist_x2", "disturbance at 2x its declared bound", {"disturbance": "random_phase_x2"}, family="disturbance size",
+             split="train"),
     Scenario("dist_x5", "disturbance at 5x its declared bound", {"disturbance": "random_phase_x5"}, family="disturbance size"),
     Scenario("square", "square-wave disturbance (paper periods and bounds)", {"disturbance": "square"}, family="disturbance shape"),
     Scenario("chirp", "chirp disturbance, 1 Hz to 10 Hz (d1) and 5 Hz (d2) over 10 s", {"disturbance": "chirp"}, family="disturbance shape"),
     Scenario("ou", "Ornstein-Uhlenbeck noise, tau = 0.1 s, clipped at the bounds", {"disturbance": "ou"}, family="disturbance shape"),
     Scenario("sines_other", "sums of sines at 7, 31 and 3, 17 rad/s (paper: 20, 10)", {"disturbance": "sines_other"},
-             family="disturbance shape"),
+             family="disturbance shape", split="train"),
     Scenario("obs_noise", "Gaussian noise on the observed errors, std (1e-3, 5e-3, 5e-3, 1e-2)",
              {"obs_noise": (1e-3, 5e-3, 5e-3, 1e-2)}, family="measurement noise"),
     Scenario("ref_bounded", "bounded-speed reference (x2_ref in [2, 4])", {"reference": "bounded"}, family="reference"),
@@ -159,6 +186,50 @@ QUICK: tuple[str, ...] = (
 )
 
 
+#: The scenarios of each split, in suite order.
+TRAIN_SPLIT: tuple[str, ...] = tuple(n for n, s in SUITE.items() if s.split == "train")
+HELD_OUT: tuple[str, ...] = tuple(n for n, s in SUITE.items() if s.split == "held-out")
+
+
+class HeldOutError(ValueError):
+    """A training or tuning command was pointed at a held-out scenario without ``--allow-held-out``."""
+
+
+def _params(env_id: str, kwargs: Mapping[str, Any]):
+    import gymnasium as gym  # the ids are registered: importing this module imported chained_env
+
+    from .params import PRESETS, EnvParams
+
+    preset = gym.spec(env_id).kwargs.get("preset", "default") if env_id in gym.registry else "default"
+    return EnvParams.from_kwargs(**{**PRESETS.get(preset, {}), **dict(kwargs)})
+
+
+def held_out_match(env_id: str = "ChainedTracking-v0", kwargs: Mapping[str, Any] | None = None) -> list[str]:
+    """The held-out scenarios whose env is the one ``gym.make(env_id, **kwargs)`` builds (the same
+    :class:`~chained_env.params.EnvParams`), e.g. ``["dt_2e-2"]`` for ``kwargs={"dt": 0.02}``."""
+    want = _params(env_id, kwargs or {})
+    return [n for n in HELD_OUT if _params(SUITE[n].env_id, SUITE[n].kwargs) == want]
+
+
+def check_split(scenarios=(), *, env_id: str | None = None, env_kwargs: Mapping[str, Any] | None = None,
+                allow_held_out: bool = False, command: str = "this command") -> list[str]:
+    """What a training or tuning command calls before it starts: the held-out scenarios among
+    ``scenarios`` (names) and, with ``env_id``, those whose env equals the command's training env
+    (:func:`held_out_match`). Raises :class:`HeldOutError` naming them unless ``allow_held_out``;
+    returns them (empty: only the train split is used)."""
+    names = [s.name if isinstance(s, Scenario) else str(s) for s in scenarios]
+    get_scenarios(names)  # unknown names are refused with the valid ones
+    held = [n for n in names if SUITE[n].split == "held-out"]
+    if env_id is not None:
+        held += [n for n in held_out_match(env_id, env_kwargs) if n not in held]
+    if held and not allow_held_out:
+        raise HeldOutError(
+            f"{command}: {', '.join(map(repr, held))} {'is' if len(held) == 1 else 'are'} in the held-out split of "
+            f"suite {SUITE_VERSION} (evaluation only); training and tuning use the train split "
+            f"({', '.join(TRAIN_SPLIT)}). Pass --allow-held-out to use it anyway (and say so where the result is reported).")
+    return held
+
+
 def get_scenarios(names=None) -> list[Scenario]:
     """Scenarios by name (all of them for ``None``); an unknown name raises ``ValueError`` listing the valid ones."""
     if names is None:
@@ -170,7 +241,8 @@ def get_scenarios(names=None) -> list[Scenario]:
 
 
 def suite_fingerprint(scenarios=None) -> str:
-    """Short SHA-256 of the suite's definition (all scenarios, or the given ones): names, envs, kwargs, seeds."""
+    """Short SHA-256 of the suite's definition (all scenarios, or the given ones): names, envs, kwargs,
+    seeds, families and splits."""
     items = [s.to_dict() for s in (SUITE.values() if scenarios is None else scenarios)]
     blob = json.dumps({"version": SUITE_VERSION, "scenarios": items}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

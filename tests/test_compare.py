@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from chained_env.scenarios import SUITE as SUITE_
+from chained_env.scenarios import SUITE_VERSION
 from train import compare
 
 REPO_ = Path(__file__).resolve().parent.parent
@@ -56,7 +57,8 @@ def test_end_to_end_writes_every_output(full_run, capsys):
     assert len(rows) == 4 * 3
     assert {r["policy"] for r in rows} == {"fixed_time", "zero", "random", "tiny_ppo"}
     res = json.loads((out / "results.json").read_text())
-    assert res["suite"]["version"] == "v1" and len(res["suite"]["scenarios"]) == 2
+    assert res["suite"]["version"] == SUITE_VERSION and len(res["suite"]["scenarios"]) == 2
+    assert {s["split"] for s in res["suite"]["scenarios"]} == {"held-out", "train"}  # dt_5e-2, paper_rl
     assert res["metrics"]["T"] == pytest.approx(5.06, abs=5e-3)
     assert {p["name"] for p in res["policies"]} == {"fixed_time", "zero", "random", "tiny_ppo"}
     md = (out / "table.md").read_text()
@@ -144,7 +146,7 @@ def test_update_docs_writes_the_fragment_and_figures(tmp_path, monkeypatch):
     text = doc.read_text()
     assert text.startswith("intro\n") and text.count("outro") == 1 and "old" not in text
     assert "| dt_5e-2 | zero | classical |" in text
-    assert "| ref_circle | reference |" in text
+    assert "| ref_circle | held-out | reference |" in text
     assert (tmp_path / "docs/figures/compare_errors_dt_5e-2.png").is_file()
     assert (tmp_path / "docs/figures/compare_bars_success.png").is_file()
 

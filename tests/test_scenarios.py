@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -10,15 +11,52 @@ import numpy as np
 import pytest
 
 import chained_env  # noqa: F401
-from chained_env.scenarios import QUICK, SUITE, SUITE_VERSION, Scenario, get_scenarios, suite_fingerprint
+from chained_env.scenarios import (
+    HELD_OUT,
+    QUICK,
+    SUITE,
+    SUITE_VERSION,
+    TRAIN_SPLIT,
+    HeldOutError,
+    Scenario,
+    check_split,
+    get_scenarios,
+    held_out_match,
+    suite_fingerprint,
+)
 from train.evaluate import aggregate, benchmark_T, bootstrap_ci, iqm, rollout
 
 #: Pinned per suite version: if this fails, a scenario changed; bump SUITE_VERSION and re-pin.
-FINGERPRINTS = {"v0": "db3a281bc13b61fd", "v1": "a9562f076ff37777"}
+FINGERPRINTS = {"v0": "db3a281bc13b61fd", "v1": "a9562f076ff37777", "v2": "bca04243a91c28f0"}
 
 
 def test_fingerprint_is_pinned_for_this_version():
     assert suite_fingerprint() == FINGERPRINTS[SUITE_VERSION]
+
+
+def test_every_scenario_is_in_one_split_and_the_fingerprint_includes_it():
+    assert set(TRAIN_SPLIT) == {"nominal", "e0_small", "e0_medium", "paper_rl", "dist_x2", "sines_other"}
+    assert set(TRAIN_SPLIT) | set(HELD_OUT) == set(SUITE) and not set(TRAIN_SPLIT) & set(HELD_OUT)
+    assert all(SUITE[n].to_dict()["split"] == "held-out" for n in HELD_OUT)
+    moved = [dataclasses.replace(s, split="held-out") if s.name == "nominal" else s for s in SUITE.values()]
+    assert suite_fingerprint(moved) != suite_fingerprint()
+    with pytest.raises(ValueError, match="split"):
+        Scenario("x", "test", split="test")
+    assert Scenario("x", "test").split == "held-out"  # a new scenario is held out until declared
+
+
+def test_held_out_scenarios_and_envs_are_refused_without_the_flag():
+    assert held_out_match(kwargs={"dt": 0.02}) == ["dt_2e-2"] and held_out_match() == []
+    assert held_out_match("ChainedTrackingPaper-v0") == ["paper"]
+    assert check_split(["nominal", "e0_small"], env_id="ChainedTracking-v0", env_kwargs={"w_rate": 0.1}) == []
+    with pytest.raises(HeldOutError, match="'square'.*--allow-held-out"):
+        check_split(["nominal", "square"], command="train")
+    with pytest.raises(HeldOutError, match="'obs_noise'"):
+        check_split(env_id="ChainedTracking-v0", env_kwargs={"obs_noise": (1e-3, 5e-3, 5e-3, 1e-2)})
+    assert check_split(["square"], env_id="ChainedTracking-v0", env_kwargs={"dt": 0.05},
+                       allow_held_out=True) == ["square", "dt_5e-2"]
+    with pytest.raises(ValueError, match="unknown scenario"):
+        check_split(["no_such"])
 
 
 def test_every_scenario_builds_and_is_json_able():

@@ -57,3 +57,14 @@ def test_the_search_runs_end_to_end(tmp_path):
     assert json.loads(out.read_text())["controllers"]["pd"]["trials"] == 2
     with pytest.raises(SystemExit):
         tune.main(["--controller", "nope"])
+
+
+def test_a_held_out_scenario_is_refused_without_allow_held_out(tmp_path, capsys):
+    with pytest.raises(SystemExit) as err:
+        tune.main(["--controller", "pd", "--trials", "1", "--scenario", "square", "--storage", ""])
+    assert err.value.code == 2 and "held-out" in capsys.readouterr().err
+    out = tmp_path / "tuned.json"
+    assert tune.main(["--controller", "pd", "--trials", "1", "--seeds", "1", "--scenario", "square", "--allow-held-out",
+                      "--storage", "", "--out", str(out)]) == 0
+    entry = json.loads(out.read_text())["controllers"]["pd"]
+    assert entry["scenario"] == "square" and entry["command"].endswith("--scenario square --allow-held-out")

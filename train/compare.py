@@ -416,9 +416,10 @@ def _write_tables(args, out, scenarios, episodes, summary, n_seeds, T, pnames, s
 
 
 def list_all() -> None:
-    print(f"Scenarios (suite {SUITE_VERSION}, fingerprint {suite_fingerprint()}; * = in --quick):")
+    print(f"Scenarios (suite {SUITE_VERSION}, fingerprint {suite_fingerprint()}; * = in --quick; split: train or "
+          "held-out, which training and tuning refuse without --allow-held-out):")
     for s in SUITE.values():
-        print(f"  {'*' if s.name in QUICK else ' '} {s.name:18s} [{s.family}] {s.description}")
+        print(f"  {'*' if s.name in QUICK else ' '} {s.name:18s} {s.split:8s} [{s.family}] {s.description}")
     print("Policies:")
     for name, desc in available_policies().items():
         print(f"    {name:20s} {desc}")

@@ -240,14 +240,17 @@ def docs_command(argv: list[str] | None) -> str:
 
 
 def scenarios_markdown() -> str:
-    """The suite as a markdown table (name, family, env, keyword arguments, seeds, in --quick)."""
-    lines = [f"Suite {SUITE_VERSION}, fingerprint `{suite_fingerprint()}`; every scenario runs 10 s.", "",
-             "| scenario | family | description | env | kwargs | seeds | quick |", "|---|---|---|---|---|---|---|"]
+    """The suite as a markdown table (name, split, family, env, keyword arguments, seeds, in --quick)."""
+    lines = [(f"Suite {SUITE_VERSION}, fingerprint `{suite_fingerprint()}`; every scenario runs 10 s. Split: `train` "
+              "(training and tuning may use it) or `held-out` (evaluation only; the training and tuning commands "
+              "refuse it without `--allow-held-out`)."), "",
+             "| scenario | split | family | description | env | kwargs | seeds | quick |", "|---|---|---|---|---|---|---|---|"]
     for s in SUITE.values():
         kw = ", ".join(f"{k}={v!r}" for k, v in s.kwargs.items()) or "-"
         seeds = f"{s.seeds[0]}" if s.deterministic else f"{s.seeds[0]}..{s.seeds[-1]}"
         desc = s.description.replace("|", "\\|")
-        lines.append(f"| {s.name} | {s.family} | {desc} | {s.env_id} | `{kw}` | {seeds} | {'yes' if s.name in QUICK else ''} |")
+        lines.append(f"| {s.name} | {s.split} | {s.family} | {desc} | {s.env_id} | `{kw}` | {seeds} | "
+                     f"{'yes' if s.name in QUICK else ''} |")
     return "\n".join(lines)
 
 
