@@ -59,3 +59,9 @@ def test_the_cli_keeps_policy_names_positional_and_refuses_a_non_model(capsys, t
     res = subprocess.run([sys.executable, "-m", "train.policies", "pd", "--seeds", "1000"], cwd=ROOT,
                          capture_output=True, text=True, check=False)
     assert res.returncode == 0 and "| pd |" in res.stdout
+
+
+def test_every_model_card_points_to_show():
+    for card in sorted((ROOT / "models").glob("*/README.md")):
+        text = card.read_text()
+        assert f"python -m train.policies show models/{card.parent.name}" in text and "Unexpected observation shape (9,)" in text, card

@@ -794,7 +794,9 @@ def card(folder, name: str | None = None) -> str:
         "    start, done = False, terminated or truncated",
         "```", "",
         (f"The network itself is a plain SB3 model (`TD3.load({rel + '/model.zip'!r})`); its input is "
-         "`train.imitation.features(...)`, not the env's observation."), "",
+         "`train.imitation.features(...)`, not the env's observation: SB3's `Unexpected observation shape (9,) "
+         f"for Box environment, please use ({len(im['features'])},)` means the raw observation went in. "
+         f"`python -m train.policies show {rel}` prints what this folder expects."), "",
         f"In a comparison: `python -m train.compare --policies implicit {rel}`.", "",
     ]
     best = ev.get("best")

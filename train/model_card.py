@@ -160,6 +160,9 @@ def card(folder: str | Path) -> str:
          "differ from the table below by up to a few percent, because the loop amplifies last-bit differences; "
          "see `train/inference.py`):"), "",
         "```python", _sb3_snippet(cfg, rel), "```", "",
+        (f"If SB3 says `Unexpected observation shape (9,) for Box environment, please use ({len(feats)},)`, the "
+         f"env's raw observation went into the network: wrap the env as above, or use `load_policy`. "
+         f"`python -m train.policies show {rel}` prints what this folder expects."), "",
         f"In a comparison: `python -m train.compare --policies implicit {rel}`.", "",
     ]
     test = ev.get("test")
