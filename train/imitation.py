@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from chained_env.scenarios import check_split
 from train import durable
 
 __all__ = [
@@ -866,7 +867,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--resume", action="store_true",
                    help="continue the stopped run of --save-dir from its last completed DAgger iteration (none: start from scratch)")
     p.add_argument("--run-dir", default=d.run_dir, help="parent folder of the run's checkpoints (runs/imitation__<name>__s<seed>__<stamp>)")
+    p.add_argument("--allow-held-out", action="store_true",
+                   help="collect on an env that is a held-out scenario of the suite (chained_env.scenarios.HELD_OUT); "
+                        "without it such an env is refused")
     a = p.parse_args(argv)
+    starts = [{}] + ([{"e0_norm": (0.01, a.e0_norm_wide)}] if a.e0_norm_wide > 0 else [])
+    for extra in starts:  # the envs it collects on: the training env, and its wider starts
+        check_split(env_id="ChainedTracking-v0", env_kwargs={**d.env_kwargs, **extra}, allow_held_out=a.allow_held_out,
+                    command="python -m train.imitation")
     cfg = TrainConfig(seed=a.seed, iterations=a.iterations, envs_per_iteration=a.envs_per_iteration, beta0=a.beta0,
                       grad_steps=a.grad_steps, final_grad_steps=a.final_grad_steps, batch=a.batch, lr=a.lr,
                       net_arch=tuple(a.net_arch), activation=a.activation, power=a.power, scales=tuple(a.scales),

@@ -114,10 +114,12 @@ def score(best: dict, expert: dict) -> float:
 
 
 def train_trial(params: dict[str, Any], *, seed: int, total_timesteps: int, save_dir: Path, eval_freq: int,
-                max_wall_minutes: float, resume: bool = False, overwrite: bool = False) -> dict[str, Any]:
+                max_wall_minutes: float, resume: bool = False, overwrite: bool = False,
+                allow_held_out: bool = False) -> dict[str, Any]:
     """Train the residual configuration with ``params``; ``{value, success, ise, expert_*, ...}``.
-    ``resume``/``overwrite``: ``train.train``'s ``--resume``/``--overwrite``; the trial's YAML goes into
-    the model folder as ``hyperparams.yml`` before the folder is published."""
+    ``resume``/``overwrite``/``allow_held_out``: ``train.train``'s ``--resume``/``--overwrite``/
+    ``--allow-held-out`` (a trial's env that is a held-out scenario is refused without it); the
+    trial's YAML goes into the model folder as ``hyperparams.yml`` before the folder is published."""
     with tempfile.TemporaryDirectory() as tmp:
         yml = write_yaml(params, Path(tmp) / "sac_residual_trial.yml")
         scale = params.get("residual_scale", 20.0)
@@ -130,7 +132,7 @@ def train_trial(params: dict[str, Any], *, seed: int, total_timesteps: int, save
         ]
         if params:
             argv += ["--hyperparams", str(yml)]
-        argv += ["--resume"] * resume + ["--overwrite"] * overwrite
+        argv += ["--resume"] * resume + ["--overwrite"] * overwrite + ["--allow-held-out"] * allow_held_out
         # keep the trial's YAML in the model folder (the temporary one is gone)
         out = train_main(argv, extra_files={"hyperparams.yml": yml.read_text()} if params else None)
     ev = json.loads((out / "eval.json").read_text())
@@ -179,14 +181,14 @@ def run_worker(a: argparse.Namespace) -> int:
             save = Path(f"{a.save_prefix}_s{seed}")
             out = train_trial({}, seed=seed, total_timesteps=a.total_timesteps, save_dir=save,
                               eval_freq=a.eval_freq, max_wall_minutes=a.max_wall_minutes, resume=a.resume,
-                              overwrite=a.overwrite)
+                              overwrite=a.overwrite, allow_held_out=a.allow_held_out)
         else:
             params = sample_params(trial)
             number = trial.user_attrs.get("resumes_trial", trial.number)  # a queued retry: the killed trial's folder
             save = Path(a.save_prefix or f"runs/sweeps/{study.study_name}") / f"trial_{number:03d}"
             out = train_trial(params, seed=a.train_seed, total_timesteps=a.total_timesteps, save_dir=save,
                               eval_freq=a.eval_freq, max_wall_minutes=a.max_wall_minutes, resume=a.resume,
-                              overwrite=a.overwrite)
+                              overwrite=a.overwrite, allow_held_out=a.allow_held_out)
         for k, v in out.items():
             if k != "value":
                 trial.set_user_attr(k, v)
@@ -295,6 +297,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                    "is left of --n-trials), queue again the trials a killed worker of this machine left running, "
                    "and resume each trial's training from its checkpoint (train.train --resume)")
     p.add_argument("--overwrite", action="store_true", help="let trials replace existing model folders (train.train --overwrite)")
+    p.add_argument("--allow-held-out", action="store_true",
+                   help="let trials train on a held-out scenario's env (train.train --allow-held-out)")
     a = p.parse_args(argv)
     if a.study not in OBJECTIVES:
         raise ValueError(f"`--study` must be one of {OBJECTIVES}, got {a.study!r}")

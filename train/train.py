@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from chained_env.scenarios import check_split
 from train import cli, durable
 from train.cli import versions
 
@@ -124,6 +125,8 @@ class Args:
     """Replace an existing --save-dir (only when the new folder is complete); without it an existing folder is refused and left as it was."""
     resume: bool = False
     """Continue the stopped run of this --save-dir (or of these algo/mode/seed, without --save-dir) from its last checkpoint under --run-dir; none: start from scratch."""
+    allow_held_out: bool = False
+    """Train on an env that is a held-out scenario of the suite (chained_env.scenarios.HELD_OUT: e.g. --dt 0.02 is dt_2e-2); without it such an env is refused."""
 
 
 # -- command line from the dataclass (field docstrings are the help: train.cli) ---------------------
@@ -164,6 +167,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"`eval_freq` must be >= 0 (0: evaluate only at the end), got {args.eval_freq}")
     if args.total_timesteps < 0 or args.n_envs < 0:
         raise ValueError(f"`total_timesteps` and `n_envs` must be >= 0, got {args.total_timesteps} and {args.n_envs}")
+    check_split(env_id=args.env_id, env_kwargs=env_kwargs(args), allow_held_out=args.allow_held_out,
+                command="python -m train.train")
 
 
 # -- hyperparameters (rl-zoo3 YAML) ------------------------------------------------------------------
