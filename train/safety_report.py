@@ -151,8 +151,8 @@ def report(rows, names, models, bases, n_seeds) -> str:
     for m in models:
         cols += [f"{Path(m).name} +net", f"{Path(m).name} off"]
         labels += [f"{Path(m).name} +net", f"{Path(m).name} off"]
-    lines = [f"{n_seeds} held-out seeds per scenario; cells: success rate / terminations (interventions, "
-             "designed hand-over: shares of the steps)", ""]
+    lines = [(f"{n_seeds} held-out seeds per scenario; cells: success rate / terminations (interventions, "
+              "designed hand-over: shares of the steps)"), ""]
     for i, b in enumerate(bases):
         lines.append(f"base{i} = the residuals' own base expert, implicit with {b}")
     lines += ["", "| scenario | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
