@@ -34,6 +34,7 @@ except ImportError as err:  # pragma: no cover - exercised only without the extr
         'chained_env.sb3 needs Stable-Baselines3: pip install "chained-env[train]"'
     ) from err
 
+from .model import REASONS
 from .vector_env import ChainedTrackingVectorEnv
 from .wrappers import autoresets_in_same_step
 
@@ -45,7 +46,8 @@ class GymnasiumVecEnvToSB3(VecEnv):
 
     :param venv: the vector env; its ``metadata["autoreset_mode"]`` must be ``SameStep`` (the only
         mode whose step returns what SB3 expects: the reset observation of an env that ended).
-    :param info_keys: keys of the vector env's batched ``info`` copied into each env's info dict
+    :param info_keys: keys of the vector env's batched ``info`` copied into each env's info dict, each
+        value as the scalar env gives it (``termination_reason`` a name)
         (e.g. ``("termination_reason", "e")``). Default none: building thousands of small dicts per
         step is what costs, and SB3 itself reads only the two keys the adapter always sets.
 
@@ -91,7 +93,7 @@ class GymnasiumVecEnvToSB3(VecEnv):
         infos = [{"TimeLimit.truncated": v} for v in (truncated & ~terminated).tolist()]
         for key in self.info_keys:
             for i, v in enumerate(info[key]):
-                infos[i][key] = v
+                infos[i][key] = _one_env(key, v)
         if dones.any():
             final_obs = info["final_obs"]
             for i in np.flatnonzero(dones):
@@ -141,8 +143,14 @@ class GymnasiumVecEnvToSB3(VecEnv):
         for key in self.info_keys:
             if key in info:
                 for i in np.flatnonzero(present):
-                    out[i][key] = info[key][i]
+                    out[i][key] = _one_env(key, info[key][i])
         return out
+
+
+def _one_env(key: str, value: Any) -> Any:
+    """One env's info value, as the scalar env gives it (``termination_reason``: the name, not the
+    vector env's code into :data:`chained_env.model.REASONS`)."""
+    return REASONS[int(value)] if key == "termination_reason" else value
 
 
 def make_sb3_vec_env(num_envs: int = 8, seed: int | None = None, info_keys: Iterable[str] = (), **kwargs: Any):

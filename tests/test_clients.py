@@ -115,3 +115,16 @@ def test_skrl_wrap_env_scalar_and_vector():
     assert venv.num_envs == 4 and obs.shape == (4, 9) and r.shape == (4, 1) and ends >= 4 * 3
     assert torch.isfinite(obs).all()
 
+
+
+def test_sb3_adapter_gives_each_env_the_reason_by_name():
+    pytest.importorskip("stable_baselines3")
+    from chained_env.sb3 import make_sb3_vec_env
+
+    venv = make_sb3_vec_env(3, seed=0, info_keys=("termination_reason",), horizon=0.3, e_max=0.3, e0_norm=(0.2, 0.25))
+    venv.reset()
+    names = set()
+    for _ in range(40):
+        _, _, _, infos = venv.step(np.ones((3, 2), dtype=np.float32))
+        names |= {i["termination_reason"] for i in infos}
+    assert names <= set(REASONS) and "error_bound" in names

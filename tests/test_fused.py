@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from chained_env import ChainedTrackingEnv, ChainedTrackingVectorEnv, _rng, jit, model
+from chained_env import REASONS, ChainedTrackingEnv, ChainedTrackingVectorEnv, _rng, jit, model
 
 pytestmark = pytest.mark.skipif(not jit.AVAILABLE, reason="numba is not installed (pip install 'chained-env[fast]')")
 
@@ -287,7 +287,7 @@ def test_huge_errors_end_with_clipped_observations(u_max, reason):
     _assert_same(out[0], out[1], "first step")
     assert np.isfinite(out[0][0]).all()
     assert list(out[0][2]) == [True, True, False, True]
-    assert set(out[0][4]["termination_reason"][[0, 1, 3]]) == {reason}
+    assert {REASONS[c] for c in out[0][4]["termination_reason"][[0, 1, 3]]} == {reason}
     np.testing.assert_array_equal(np.abs(out[0][0][[0, 1, 3], 1]), np.float32(1e30))  # e2 at the bound
 
 
