@@ -66,8 +66,9 @@ def test_end_to_end_writes_every_output(full_run, capsys):
     assert {p["name"]: p["role"] for p in res["policies"]} == {
         "fixed_time": "expert", "zero": "classical", "random": "classical", "tiny_ppo": "learned direct"}
     # fixed_time is the only expert here, so it is the reference of the verdict
-    assert res["verdict"]["reference"] == "fixed_time" and {v["policy"] for v in res["verdict"]["pairs"]} == {"tiny_ppo"}
-    assert (out / "verdict.md").read_text().count("| tiny_ppo |") == 2
+    assert res["verdict"]["reference"] == "fixed_time" and {v["policy"] for v in res["verdict"]["pairs"]} == {
+        "tiny_ppo", "zero", "random"}  # every policy but the reference is judged
+    assert (out / "verdict.md").read_text().count("| tiny_ppo |") == 3  # the leaderboard, then 2 scenarios
 
 
 def test_terminal_opens_with_the_verdict_and_stays_short(tmp_path, tiny_zip, capsys):

@@ -26,8 +26,10 @@ the training seeds, with their spread (:func:`train.evaluate.aggregate_seed_grou
 resamples training seeds and evaluation seeds together, the expert paired on the evaluation seeds
 (:func:`train.verdict.paired_bootstrap_groups`).
 
-The terminal opens with the Verdict (:mod:`train.verdict`): per scenario, the implicit expert
-against each learned policy on success, IAE, RMS after T, chattering after T and peak |u|, labelled
+The terminal opens with the leaderboard (:mod:`train.score`: one normalised score per policy and
+split of the suite, 0 = the zero action, 100 = the implicit expert, IQM with a stratified-bootstrap
+CI; ``leaderboard.json``), then the Verdict (:mod:`train.verdict`): per scenario, the implicit expert
+against every other policy (learned, classical, MPC, the other experts, each with its role) on success, IAE, RMS after T, chattering after T and peak |u|, labelled
 from a paired bootstrap over the seeds, and a paragraph of plain words; then the success rate of
 every policy (with its role, :func:`train.report.policy_role`) per scenario; ``--full`` adds the
 full table. All policies of a scenario run in lockstep on one vector env
@@ -123,6 +125,7 @@ from .policies import (
 )
 from .registry import CONTROLLERS, EXPERTS, RandomPolicy, ZeroPolicy, controller_class, zip_algo
 from .report import compute_verdicts, policy_role, styles, terminal_report
+from .score import leaderboard, leaderboard_lines, leaderboard_markdown
 from .verdict import verdict_markdown
 
 # The names of this module before the split (tests, docs and other modules import them from here).
@@ -376,7 +379,8 @@ def _run(args: Args, argv: list[str] | None, the_plan: Plan, pool, out: Path) ->
     print()
     print(f"Written to {out}/:")
     print(f"  table.md (the full table: every policy and headline metric with its 95% CI{'' if args.full else '; or --full'}),")
-    print(f"  verdict.md (the verdict with its intervals), episodes.csv, summary.csv, results.json, {len(figures)} figures")
+    print("  verdict.md (the leaderboard, then the verdict with its intervals), leaderboard.json,")
+    print(f"  episodes.csv, summary.csv, results.json, {len(figures)} figures")
     print(f"Took {total:.1f} s wall ({timings['evaluation']:.1f} s evaluating the policies)")
     return out
 
@@ -398,10 +402,14 @@ def _write_tables(args, out, scenarios, episodes, summary, n_seeds, T, pnames, s
     if "learned direct" in roles.values():
         title += ". " + tolerance_note()
     ref, pairs = compute_verdicts(episodes, pnames, roles, snames, args.bootstrap, groups=groups)
-    for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc):
+    board = leaderboard(episodes, pnames, roles, snames, groups, reps=args.bootstrap, T=T)  # (rolls missing anchors)
+    (out / "leaderboard.json").write_text(json.dumps(_jsonable([r.to_dict() for r in board]), indent=1) + "\n")
+    for line in terminal_report(title, ref, pairs, summary, pnames, roles, snames, seeds_desc,
+                                board=leaderboard_lines(board)):
         print(line)
     table_md = markdown_table(summary, pnames, snames, roles)
     verdict_md = verdict_markdown(pairs, ref) if ref is not None else "No expert among the policies: no verdict."
+    verdict_md = f"**Leaderboard**\n\n{leaderboard_markdown(board)}\n\n**Per scenario**\n\n{verdict_md}"
     solve_rows = solve_time_rows(episodes)
     solve_md = f"\n\n## Solve time per control step\n\n{solve_time_markdown(solve_rows)}\n" if solve_rows else ""
     if solve_rows:

@@ -4,8 +4,9 @@ report, progress that suits a log file, and the line styles of the figures.
 - :func:`policy_role`: every policy's role (``expert``, ``classical``, ``learned direct``,
   ``learned residual``), shown in every table and figure.
 - :func:`verdict_values`: the per-episode values the verdict (:mod:`train.verdict`) bootstraps.
-- :func:`terminal_report`: the default terminal output (Verdict first, then the success rate of
-  every policy per scenario, then where the full table is): about 90 lines and <= 120 columns for
+- :func:`terminal_report`: the default terminal output (the leaderboard of :mod:`train.score`
+  first, then the Verdict, then the success rate of every policy per scenario, then where the full
+  table is): about 90 lines and <= 120 columns for
   the quick run with the shipped models; ``--full`` adds the full table.
 - :class:`Progress`: a tqdm bar on a terminal; on a pipe or a file, one plain line every ~10% of
   the work (a log gets a dozen short lines, not one 14,000-character line of carriage returns).
@@ -71,13 +72,14 @@ def reference_expert(names: list[str], roles: dict[str, str]) -> str | None:
 
 def compute_verdicts(episodes, names: list[str], roles: dict[str, str], scenarios: list[str],
                      n_boot: int, groups: dict[str, list[str]] | None = None) -> tuple[str | None, list[PairVerdict]]:
-    """The reference expert and the verdict of every learned policy in ``names`` against it
-    (``groups``: the seed groups among ``names``, ``{name: [members]}``; see :func:`train.verdict.verdicts`)."""
+    """The reference expert and the verdict of every other policy in ``names`` against it, each
+    with its role (learned, classical and MPC controllers, the other experts; ``groups``: the seed
+    groups among ``names``, ``{name: [members]}``; see :func:`train.verdict.verdicts`)."""
     ref = reference_expert(names, roles)
     if ref is None:
         return None, []
-    learned = [(n, roles[n]) for n in names if roles[n].startswith("learned")]
-    return ref, verdicts(verdict_values(episodes), ref, learned, scenarios, n_boot, groups=groups)
+    others = [(n, roles[n]) for n in names if n != ref]
+    return ref, verdicts(verdict_values(episodes), ref, others, scenarios, n_boot, groups=groups)
 
 
 _SHORT = {"expert": "expert", "classical": "classical", "learned direct": "direct", "learned residual": "residual"}
@@ -106,12 +108,16 @@ def success_matrix(summary, names: list[str], roles: dict[str, str], scenarios: 
 
 
 def terminal_report(title: str, ref: str | None, pairs: list[PairVerdict], summary, names: list[str],
-                    roles: dict[str, str], scenarios: list[str], seeds_note: str, width: int = 120) -> list[str]:
-    """The default terminal output: the title, the Verdict, the success matrix (see the module docstring)."""
+                    roles: dict[str, str], scenarios: list[str], seeds_note: str, width: int = 120,
+                    board: list[str] | None = None) -> list[str]:
+    """The default terminal output: the title, the leaderboard (``board``: :func:`train.score.leaderboard_lines`),
+    the Verdict, the success matrix (see the module docstring)."""
     import textwrap
 
     lines = textwrap.wrap(title, width=width)
     lines.append("")
+    if board:
+        lines += [*board, ""]
     if ref is None:
         lines += ["Verdict: no expert among the policies, so no verdict (add `implicit` to --policies)."]
     else:

@@ -1,6 +1,9 @@
-"""The verdict of a comparison: each learned policy against the reference expert, per scenario.
+"""The verdict of a comparison: each policy against the reference expert, per scenario.
 
-:func:`verdicts` pairs every learned policy's episodes with the reference expert's on the *same*
+Every policy but the reference is judged, with its role: learned policies, classical and MPC
+controllers, the floors (``zero``, ``random``) and the other experts (``train.report.compute_verdicts``).
+
+:func:`verdicts` pairs every judged policy's episodes with the reference expert's on the *same*
 seeds of the same scenario and bootstraps over those seed pairs (one resample of seed indices
 serves both policies: a paired bootstrap). For each deciding metric it gives the learned/expert
 ratio of the means (for ``success``, the difference of the rates in percentage points) with a 95%
@@ -69,11 +72,11 @@ DECIDING: tuple[tuple[str, str, str], ...] = (
     ("peak_u", "peak|u|", "ratio"),
 )
 DEFINITIONS = {
-    "success": "success rate, learned minus expert, in percentage points",
-    "iae": "IAE = int |e| dt, learned / expert (lower is better)",
-    "rms_after_T": "RMS of |e| for t >= T, learned / expert",
-    "chatter": "chattering after T: mean |du_j| per step, summed over j in units of u_max_j, learned / expert",
-    "peak_u": "peak |u|: max_j max_t |u_j| / u_max_j, learned / expert",
+    "success": "success rate, policy minus expert, in percentage points",
+    "iae": "IAE = int |e| dt, policy / expert (lower is better)",
+    "rms_after_T": "RMS of |e| for t >= T, policy / expert",
+    "chatter": "chattering after T: mean |du_j| per step, summed over j in units of u_max_j, policy / expert",
+    "peak_u": "peak |u|: max_j max_t |u_j| / u_max_j, policy / expert",
 }
 
 
@@ -322,13 +325,13 @@ def format_verdict(pairs: list[PairVerdict], reference: str, seeds_note: str, wi
     """The terminal's Verdict section (plain text, at most ``width`` columns)."""
     ref_name = display_name(reference, "expert")
     lines = [
-        f"Verdict: each learned policy against the {ref_name} (the reference), per scenario; {seeds_note}",
-        "  expert rows: its means (chatter>T and peak|u| in units of u_max); learned rows: learned/expert ratio of the",
+        f"Verdict: each policy against the {ref_name} (the reference), per scenario; {seeds_note}",
+        "  expert rows: its means (chatter>T and peak|u| in units of u_max); other rows: policy/expert ratio of the",
         "  means (success: difference in percentage points). + better, - worse, blank: no clear difference (paired",
         f"  bootstrap over the same seeds, 95%, {MARGIN:.0%} margin). mixed: better on some metrics, worse on others.",
     ]
     if not pairs:
-        return lines + ["  (no learned policy, or no reference expert, in this run: nothing to judge)"]
+        return lines + ["  (no policy besides the reference expert in this run: nothing to judge)"]
     heads = [h for _, h, _ in DECIDING]
     pw = max(len(ref_name), max(len(_label_of(p)) for p in pairs))
     sw = max(8, max(len(p.scenario) for p in pairs))
@@ -362,12 +365,12 @@ def _join(items: list[str]) -> str:
 
 
 def in_words(pairs: list[PairVerdict], reference: str) -> str:
-    """Plain words, one sentence per learned role: how often it beats the reference, on which metrics
-    it wins and loses, and in which scenarios it is worse."""
+    """Plain words, one sentence per role (learned residual, learned direct, classical, other experts):
+    how often it beats the reference, on which metrics it wins and loses, and in which scenarios it is worse."""
     ref_name = display_name(reference, "expert")
     heads = {k: h for k, h, _ in DECIDING}
     parts = []
-    for role in ("learned residual", "learned direct"):
+    for role in ("learned residual", "learned direct", "classical", "expert"):
         mine = [p for p in pairs if p.role == role]
         if not mine:
             continue
@@ -375,7 +378,8 @@ def in_words(pairs: list[PairVerdict], reference: str) -> str:
         n_pol, one = len(names), len(names) == 1
         count = {lab: sum(p.label == lab for p in mine) for lab in LABELS}
         which = f"{n_pol} {'policy' if one else 'policies'}" + (f": {_join(names)}" if n_pol <= 3 else "")
-        s = (f"the {role.split()[1]} {'policy' if one else 'policies'} ({which}) {'is' if one else 'are'} better than "
+        kind = {"expert": "other expert"}.get(role, role.split()[-1])
+        s = (f"the {kind} {'policy' if one else 'policies'} ({which}) {'is' if one else 'are'} better than "
              f"the {ref_name} in {count['better']} of "
              f"{len(mine)} (policy, scenario) runs, worse in {count['worse']}, mixed in {count['mixed']}")
         wins, losses = [], []
