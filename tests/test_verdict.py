@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from train import report, verdict
+from train import registry, report, verdict
 from train.verdict import PairVerdict, paired_bootstrap, verdicts
 
 
@@ -81,6 +81,9 @@ def test_roles(tmp_path):
     assert report.policy_role("implicit", "builtin", "implicit", experts) == "expert"
     assert report.policy_role("pd", "builtin", "pd", experts) == "classical"
     assert report.policy_role("zero", "builtin", "zero", experts) == "classical"
+    for name in ("nmpc", "nmpc_nominal", "nmpc_long", "nmpc_ipopt"):  # NMPC is judged as optimal control
+        assert report.policy_role(name, "builtin", name, experts) == "optimal control"
+    assert set(registry.OPTIMAL_CONTROL) == {n for n in registry.CONTROLLERS if n.startswith("nmpc")}
     (tmp_path / "config.json").write_text('{"mode": "residual"}')
     assert report.policy_role("m", str(tmp_path), str(tmp_path), experts) == "learned residual"
     assert report.policy_role("z", str(tmp_path / "x.zip"), "", experts) == "learned residual"  # config beside it
@@ -91,6 +94,23 @@ def test_roles(tmp_path):
     assert st["implicit"]["color"] == "black" and st["implicit"]["ls"] == "-"
     assert st["fixed_time"]["color"] == report.OTHER_EXPERT_COLOR != "black" and st["fixed_time"]["ls"] == "--"
     assert len({st[f"m{k}"]["color"] for k in range(10)}) == 10  # ten distinct learned colours
+    st = report.styles(["implicit", "nmpc", "nmpc_long", "pd"],
+                       {"implicit": "expert", "nmpc": "optimal control", "nmpc_long": "optimal control", "pd": "classical"})
+    assert st["nmpc"]["color"] == report.OPTIMAL_CONTROL_COLORS[0] != st["nmpc_long"]["color"]
+    assert st["nmpc"]["ls"] == "--" and st["nmpc"]["label"] == "nmpc (optimal control)"
+    assert st["nmpc"]["color"] not in report.LEARNED_PALETTE
+
+
+def test_optimal_control_is_judged_with_its_role():
+    values = {("implicit", "s"): {k: _vals(1, 2.0) for k in range(3)},
+              ("nmpc", "s"): {k: _vals(1, 0.5) for k in range(3)}}
+    pairs = verdicts(values, "implicit", [("nmpc", "optimal control")], ["s"])
+    assert [(p.policy, p.role) for p in pairs] == [("nmpc", "optimal control")]
+    lines = verdict.format_verdict(pairs, "implicit", "seeds 0-2")
+    assert any(line.split()[:2] == ["nmpc", "optimal"] for line in lines)  # (the row under its scenario)
+    words = verdict.in_words(pairs, "implicit")
+    assert words.startswith("The optimal-control policy (1 policy: nmpc) is better than the implicit expert")
+    assert "| s | nmpc | optimal control | 3 |" in verdict.verdict_markdown(pairs, "implicit")
 
 
 def test_progress_prints_lines_when_not_a_terminal(capsys):

@@ -196,8 +196,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
 
 # -- main --------------------------------------------------------------------------------------------
 def roles_of(policies: list[PolicySpec]) -> dict[str, str]:
-    """Every policy's role (``train.report.policy_role``): expert, classical, learned direct or residual
-    (a seed group and each of its members: the members' role)."""
+    """Every policy's role (``train.report.policy_role``): expert, optimal control (NMPC), classical,
+    learned direct or residual (a seed group and each of its members: the members' role)."""
     return {p.name: policy_role(p.name, p.source, p.key, EXPERTS) for p in [*policies, *flat_policies(policies)]}
 
 

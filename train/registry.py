@@ -35,6 +35,7 @@ __all__ = [
     "BASE_POLICIES",
     "CONTROLLERS",
     "EXPERTS",
+    "OPTIMAL_CONTROL",
     "RandomPolicy",
     "ZeroPolicy",
     "algo_class",
@@ -79,8 +80,10 @@ CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
     "nmpc_long": ("baselines.nmpc", "NonlinearMPC", {"horizon": 40, "max_iter": 200}, "nonlinear MPC, horizon 40 periods"),
     "nmpc_ipopt": ("baselines.nmpc", "NonlinearMPC", {"solver": "ipopt"}, "nonlinear MPC solved by IPOPT"),
 }
-#: The fixed-time experts (role ``expert`` in every table; the others are ``classical``).
+#: The fixed-time experts (role ``expert`` in every table; NMPC is ``optimal control``, the others ``classical``).
 EXPERTS = ("fixed_time", "implicit")
+#: The optimal-control peers (role ``optimal control``): every controller of :mod:`baselines.nmpc`.
+OPTIMAL_CONTROL = tuple(name for name, (module, *_) in CONTROLLERS.items() if module == "baselines.nmpc")
 #: The controllers without an env: ``name -> description``.
 TRIVIAL = {"zero": "u = 0 (the open-loop floor)", "random": "uniform actions in [-1, 1]^2 (seeded)"}
 

@@ -1,8 +1,8 @@
 """What :mod:`train.compare` prints and how it draws: roles, the verdict's inputs, the short terminal
 report, progress that suits a log file, and the line styles of the figures.
 
-- :func:`policy_role`: every policy's role (``expert``, ``classical``, ``learned direct``,
-  ``learned residual``), shown in every table and figure.
+- :func:`policy_role`: every policy's role (``expert``, ``optimal control``, ``classical``,
+  ``learned direct``, ``learned residual``), shown in every table and figure.
 - :func:`verdict_values`: the per-episode values the verdict (:mod:`train.verdict`) bootstraps.
 - :func:`terminal_report`: the default terminal output (the leaderboard of :mod:`train.score`
   first, then the Verdict, then the success rate of every policy per scenario, then where the full
@@ -10,8 +10,8 @@ report, progress that suits a log file, and the line styles of the figures.
   the quick run with the shipped models; ``--full`` adds the full table.
 - :class:`Progress`: a tqdm bar on a terminal; on a pipe or a file, one plain line every ~10% of
   the work (a log gets a dozen short lines, not one 14,000-character line of carriage returns).
-- :func:`styles`: experts solid/dashed black on top, classical controllers grey, learned policies
-  in a 10-colour palette (solid: residual, dash-dot: direct).
+- :func:`styles`: experts solid/dashed black on top, optimal control (NMPC) dark green dashed,
+  classical controllers grey, learned policies in a 10-colour palette (solid: residual, dash-dot: direct).
 """
 
 from __future__ import annotations
@@ -25,8 +25,8 @@ from typing import Any
 
 from .verdict import PairVerdict, display_name, format_verdict, verdicts
 
-__all__ = ["LEARNED_PALETTE", "Progress", "policy_role", "styles", "success_matrix", "terminal_report",
-           "verdict_values"]
+__all__ = ["LEARNED_PALETTE", "OPTIMAL_CONTROL_COLORS", "Progress", "policy_role", "styles", "success_matrix",
+           "terminal_report", "verdict_values"]
 
 #: Ten colours that stay distinct from each other and from the experts' black and the classical grey
 #: (tab10 without its grey, plus navy).
@@ -34,14 +34,21 @@ __all__ = ["LEARNED_PALETTE", "Progress", "policy_role", "styles", "success_matr
 OTHER_EXPERT_COLOR = "#8b0000"
 LEARNED_PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#bcbd22",
                    "#17becf", "#000080")
+#: The optimal-control peers (NMPC): dark greens, dashed, neither the experts' nor the palette's colours.
+OPTIMAL_CONTROL_COLORS = ("#006400", "#3cb371", "#2f4f4f", "#808000")
 
 
 def policy_role(name: str, source: str, key: str, experts: tuple[str, ...]) -> str:
-    """The role of a policy: ``expert`` (a fixed-time law in ``experts``), ``classical`` (another
-    built-in controller, or the ``zero``/``random`` floors), ``learned residual`` or ``learned
-    direct`` (an SB3 model: its ``config.json``'s ``mode``; a bare zip is direct)."""
+    """The role of a policy: ``expert`` (a fixed-time law in ``experts``), ``optimal control`` (the
+    NMPC controllers, :data:`train.registry.OPTIMAL_CONTROL`), ``classical`` (another built-in
+    controller, or the ``zero``/``random`` floors), ``learned residual`` or ``learned direct`` (an
+    SB3 model: its ``config.json``'s ``mode``; a bare zip is direct)."""
     if source == "builtin":
-        return "expert" if (key or name) in experts else "classical"
+        from .registry import OPTIMAL_CONTROL
+
+        if (key or name) in experts:
+            return "expert"
+        return "optimal control" if (key or name) in OPTIMAL_CONTROL else "classical"
     path = Path(source)
     cfg = (path if path.is_dir() else path.parent) / "config.json"
     mode = "direct"
@@ -82,7 +89,8 @@ def compute_verdicts(episodes, names: list[str], roles: dict[str, str], scenario
     return ref, verdicts(verdict_values(episodes), ref, others, scenarios, n_boot, groups=groups)
 
 
-_SHORT = {"expert": "expert", "classical": "classical", "learned direct": "direct", "learned residual": "residual"}
+_SHORT = {"expert": "expert", "optimal control": "optimal", "classical": "classical", "learned direct": "direct",
+          "learned residual": "residual"}
 
 
 def success_matrix(summary, names: list[str], roles: dict[str, str], scenarios: list[str], width: int = 120) -> list[str]:
@@ -169,12 +177,12 @@ class Progress:
 def styles(names: list[str], roles: dict[str, str]) -> dict[str, dict[str, Any]]:
     """Matplotlib keyword arguments per policy: ``color``, ``ls``, ``lw``, ``zorder``, ``label`` (name and role).
 
-    Experts: the reference (``implicit``) solid black and on top, other experts dashed dark red. Classical:
-    greys, dotted. Learned: :data:`LEARNED_PALETTE` in order (wrapping after 10), solid for residual,
-    dash-dot for direct.
+    Experts: the reference (``implicit``) solid black and on top, other experts dashed dark red. Optimal
+    control (NMPC): :data:`OPTIMAL_CONTROL_COLORS` in order, dashed. Classical: greys, dotted. Learned:
+    :data:`LEARNED_PALETTE` in order (wrapping after 10), solid for residual, dash-dot for direct.
     """
     out: dict[str, dict[str, Any]] = {}
-    k_learned = k_classical = k_expert = 0
+    k_learned = k_classical = k_expert = k_optimal = 0
     greys = ("0.45", "0.6", "0.3", "0.7")
     for n in names:
         role = roles.get(n, "classical")
@@ -184,6 +192,10 @@ def styles(names: list[str], roles: dict[str, str]) -> dict[str, dict[str, Any]]
             out[n] = {"color": "black" if ls == "-" else OTHER_EXPERT_COLOR, "ls": ls, "lw": 1.8 if ls == "-" else 1.2,
                       "zorder": 5 if ls == "-" else 4, "label": label}
             k_expert += 1
+        elif role == "optimal control":
+            out[n] = {"color": OPTIMAL_CONTROL_COLORS[k_optimal % len(OPTIMAL_CONTROL_COLORS)], "ls": "--", "lw": 1.2,
+                      "zorder": 4, "label": label}
+            k_optimal += 1
         elif role == "classical":
             out[n] = {"color": greys[k_classical % len(greys)], "ls": ":", "lw": 1.1, "zorder": 2, "label": label}
             k_classical += 1

@@ -185,7 +185,8 @@ def _int(x: float) -> str:
     return "0" if t == "-0" else t
 
 
-_SHORT = {"expert": "expert", "classical": "classical", "learned direct": "direct", "learned residual": "residual"}
+_SHORT = {"expert": "expert", "optimal control": "optimal", "classical": "classical", "learned direct": "direct",
+          "learned residual": "residual"}
 CAPTION = ("score: 0 = the zero action, 100 = the implicit expert, on the mean episode cost (-return) per scenario; "
            "IQM over scenarios x training seeds, [95% stratified-bootstrap CI]: over training seeds for a seed group "
            "(runs > 1), over evaluation seeds otherwise; success: over every episode of the split")

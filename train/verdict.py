@@ -27,8 +27,9 @@ The overall label of a (policy, scenario) pair: the success label when success d
 ``better`` if some metric is better and none worse, ``worse`` in the mirror case, ``mixed`` if some
 are better and some worse (a trade-off: the cells say which), ``same`` if none differs.
 
-Roles (every table and figure carries one): ``expert`` (the fixed-time laws), ``classical``
-(the other built-in controllers and the trivial ``zero``/``random`` floors), ``learned direct``
+Roles (every table and figure carries one): ``expert`` (the fixed-time laws), ``optimal control``
+(the NMPC controllers, ``nmpc*``), ``classical`` (the other built-in controllers and the trivial
+``zero``/``random`` floors), ``learned direct``
 and ``learned residual`` (SB3 models, from their ``config.json``'s ``mode``; a bare zip is direct).
 """
 
@@ -57,7 +58,7 @@ __all__ = [
     "verdicts",
 ]
 
-ROLES = ("expert", "classical", "learned direct", "learned residual")
+ROLES = ("expert", "optimal control", "classical", "learned direct", "learned residual")
 LABELS = {"better": "better", "worse": "worse", "mixed": "mixed", "same": "no clear difference"}
 MARGIN = 0.05
 """Practical margin of the ratio metrics: a ratio inside [1 - MARGIN, 1 + MARGIN] is never a difference."""
@@ -318,7 +319,8 @@ def _label_of(p: PairVerdict) -> str:
     return p.policy if p.n_train == 1 else f"{p.policy} [{p.n_train} seeds]"
 
 
-_SHORT_ROLE = {"learned direct": "direct", "learned residual": "residual", "expert": "expert", "classical": "classical"}
+_SHORT_ROLE = {"learned direct": "direct", "learned residual": "residual", "expert": "expert", "classical": "classical",
+               "optimal control": "optimal"}
 
 
 def format_verdict(pairs: list[PairVerdict], reference: str, seeds_note: str, width: int = 120) -> list[str]:
@@ -365,12 +367,12 @@ def _join(items: list[str]) -> str:
 
 
 def in_words(pairs: list[PairVerdict], reference: str) -> str:
-    """Plain words, one sentence per role (learned residual, learned direct, classical, other experts):
+    """Plain words, one sentence per role (learned residual, learned direct, optimal control, classical, other experts):
     how often it beats the reference, on which metrics it wins and loses, and in which scenarios it is worse."""
     ref_name = display_name(reference, "expert")
     heads = {k: h for k, h, _ in DECIDING}
     parts = []
-    for role in ("learned residual", "learned direct", "classical", "expert"):
+    for role in ("learned residual", "learned direct", "optimal control", "classical", "expert"):
         mine = [p for p in pairs if p.role == role]
         if not mine:
             continue
@@ -378,7 +380,7 @@ def in_words(pairs: list[PairVerdict], reference: str) -> str:
         n_pol, one = len(names), len(names) == 1
         count = {lab: sum(p.label == lab for p in mine) for lab in LABELS}
         which = f"{n_pol} {'policy' if one else 'policies'}" + (f": {_join(names)}" if n_pol <= 3 else "")
-        kind = {"expert": "other expert"}.get(role, role.split()[-1])
+        kind = {"expert": "other expert", "optimal control": "optimal-control"}.get(role, role.split()[-1])
         s = (f"the {kind} {'policy' if one else 'policies'} ({which}) {'is' if one else 'are'} better than "
              f"the {ref_name} in {count['better']} of "
              f"{len(mine)} (policy, scenario) runs, worse in {count['worse']}, mixed in {count['mixed']}")
