@@ -27,8 +27,10 @@ def test_unknown_keywords_raise_as_python_does():
 @pytest.mark.parametrize("env_id", ["ChainedTracking-v0", "ChainedTrackingPaper-v0"])
 def test_torchrl_gymenv_by_id(env_id):
     env = torchrl_envs.GymEnv(env_id)
+    env.set_seed(0)
+    torch.manual_seed(0)  # (TorchRL's random actions: an error bound may end an episode early)
     torchrl_utils.check_env_specs(env)
-    td = env.rollout(20)
+    td = env.rollout(20, break_when_any_done=False)
     assert td["next", "observation"].shape == (20, 9) and td["action"].shape == (20, 2)
     assert torch.isfinite(td["next", "reward"]).all()
 
