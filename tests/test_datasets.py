@@ -117,3 +117,16 @@ def test_cli_help():
     res = subprocess.run([sys.executable, "-m", "train.datasets", "--help"], cwd=ROOT, capture_output=True, text=True,
                          check=False)
     assert res.returncode == 0 and "--dataset-id" in res.stdout and "--scenario" in res.stdout
+
+
+def test_imitation_cli_takes_its_first_labels_from_a_dataset(datasets_path, tmp_path):
+    """``python -m train.imitation --dataset ID``: iteration 0's labels are the dataset's (its size is
+    the dataset's number of transitions), not the teacher's rollouts."""
+    from train import imitation
+
+    write_dataset("implicit", 2, "test/teacher-v0", seed=3, env_kwargs={"horizon": H})
+    out = imitation.main(["--dataset", "test/teacher-v0", "--iterations", "0", "--grad-steps", "5", "--final-grad-steps",
+                          "5", "--batch", "16", "--net-arch", "8", "--eval-seeds", "100", "--save-dir",
+                          str(tmp_path / "bc"), "--run-dir", str(tmp_path / "runs")])
+    first = out["curve"][0]
+    assert first["iteration"] == 0 and first["dataset"] == 2 * round(H / 0.01)

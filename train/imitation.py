@@ -861,6 +861,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--max-samples", type=int, default=d.max_samples)
     p.add_argument("--eval-seeds", type=int, nargs="+", default=list(d.eval_seeds))
     p.add_argument("--save-dir", default="")
+    p.add_argument("--dataset", default=d.dataset,
+                   help="a Minari dataset (id or folder, python -m train.datasets) whose episodes give iteration 0's "
+                        "labels instead of the teacher's rollouts")
     p.add_argument("--max-wall-minutes", type=float, default=d.max_wall_minutes)
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --save-dir (only when the new folder is complete); without it an existing folder is refused")
@@ -881,7 +884,7 @@ def main(argv: list[str] | None = None) -> dict:
                       zeta_features=not a.no_zeta_features, phase_feature=not a.no_phase_feature,
                       e0_norm_wide=a.e0_norm_wide, teacher_kwargs=json.loads(a.teacher_kwargs), max_samples=a.max_samples, eval_seeds=tuple(a.eval_seeds),
                       save_dir=a.save_dir, max_wall_minutes=a.max_wall_minutes, overwrite=a.overwrite, resume=a.resume,
-                      run_dir=a.run_dir)
+                      run_dir=a.run_dir, dataset=a.dataset)
     rec = train(cfg)
     return {"best": rec["best"], "curve": rec["curve"]}
 

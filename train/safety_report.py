@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from baselines.progress import progress
 from chained_env.scenarios import SUITE, Scenario
 
 from .evaluate import rollout
@@ -108,8 +109,6 @@ def main(argv: list[str] | None = None) -> int:
         kw = base_kwargs_of(cfg["residual"])
         bases.setdefault(json.dumps(kw, sort_keys=True), (cfg["residual"]["base_policy"], kw))
     rows = []
-    from tqdm.auto import tqdm
-
     jobs = []
     for sc in names:
         jobs.append((sc, "implicit", lambda env: make_base_policy("implicit", env)))
@@ -123,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = json.loads(Path(args.out).read_text())["rows"]
         done = {(r["scenario"], r["policy"]) for r in rows}
         jobs = [j for j in jobs if (j[0], j[1]) not in done]
-    for sc, label, make in tqdm(jobs, desc="safety", file=sys.stderr):
+    for sc, label, make in progress(jobs, "safety", "run", label=lambda job: f"{job[0]} {job[1]}"):  # (a pipe: plain lines)
         rows.append({"scenario": sc, "policy": label, **evaluate(make, every[sc], seeds)})
         if args.out:  # checkpoint after every run
             Path(args.out).write_text(json.dumps({"seeds": seeds, "rows": rows}, indent=1) + "\n")
