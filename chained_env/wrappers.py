@@ -325,7 +325,10 @@ class VectorResidualAction(gym.vector.VectorWrapper):
     :param env: a ``VectorEnv`` over the chained-form tracking env with ``autoreset_mode="SameStep"``
         (e.g. ``ChainedTrackingVectorEnv(n, autoreset_mode="SameStep")``), raw observations.
     :param base_policy: a batched policy with ``control()`` or ``predict()`` (see :func:`base_control`).
-    :param scale, append_base_action, t_off, t_fade: as :class:`ResidualAction`.
+    :param scale: as :class:`ResidualAction`.
+    :param append_base_action: as :class:`ResidualAction`.
+    :param t_off: as :class:`ResidualAction`.
+    :param t_fade: as :class:`ResidualAction`.
     """
 
     def __init__(
