@@ -79,11 +79,19 @@ CONTROLLERS: dict[str, tuple[str, str, dict[str, Any], str]] = {
     "nmpc_nominal": ("baselines.nmpc", "NonlinearMPC", {"disturbance": "nominal"}, "nonlinear MPC, nominal prediction (d = 0)"),
     "nmpc_long": ("baselines.nmpc", "NonlinearMPC", {"horizon": 40, "max_iter": 200}, "nonlinear MPC, horizon 40 periods"),
     "nmpc_ipopt": ("baselines.nmpc", "NonlinearMPC", {"solver": "ipopt"}, "nonlinear MPC solved by IPOPT"),
+    # The same problem solved by condensed Gauss-Newton SQP in numba (baselines.nmpc_rti): the same
+    # solution to the tolerance (nmpc_condensed), about 1/15 of the solve time; and its real-time
+    # iteration (one SQP step per period: a different controller on fast transients).
+    "nmpc_condensed": ("baselines.nmpc_rti", "CondensedNMPC", {},
+                       "nonlinear MPC (the nmpc problem), condensed Gauss-Newton SQP in numba to convergence"),
+    "nmpc_rti": ("baselines.nmpc_rti", "CondensedNMPC", {"max_iter": 1, "real_time_iteration": True},
+                 "nonlinear MPC, real-time iteration: one condensed Gauss-Newton SQP step per period"),
 }
 #: The fixed-time experts (role ``expert`` in every table; NMPC is ``optimal control``, the others ``classical``).
 EXPERTS = ("fixed_time", "implicit")
-#: The optimal-control peers (role ``optimal control``): every controller of :mod:`baselines.nmpc`.
-OPTIMAL_CONTROL = tuple(name for name, (module, *_) in CONTROLLERS.items() if module == "baselines.nmpc")
+#: The optimal-control peers (role ``optimal control``): the controllers of :mod:`baselines.nmpc` and
+#: :mod:`baselines.nmpc_rti`.
+OPTIMAL_CONTROL = tuple(name for name, (module, *_) in CONTROLLERS.items() if module.startswith("baselines.nmpc"))
 #: The controllers without an env: ``name -> description``.
 TRIVIAL = {"zero": "u = 0 (the open-loop floor)", "random": "uniform actions in [-1, 1]^2 (seeded)"}
 
