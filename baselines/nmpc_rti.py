@@ -141,10 +141,16 @@ def _box_qp(H, g, lo, hi, x, max_steps):
     return -1
 
 
-def _condensed_solve_py(x0, xr, ur, d, u_prev, U, wq, wr, wrr, q_terminal, bound, u_scale, dt, max_iter, tol, X):
+def _condensed_solve_py(x0, xr, ur, d, u_prev, U, X, weights, settings):
     """Gauss-Newton SQP on the condensed problem, in place on ``U (N, 2)`` (the guess on entry) and
     ``X (N+1, 4)`` (its trajectory on exit); returns ``(iterations, ok, converged)``: ``ok`` is false when a QP
-    failed or a result is not finite; ``converged`` whether the last step was below ``tol``)."""
+    failed or a result is not finite; ``converged`` whether the last step was below ``tol``).
+
+    :param weights: ``(wq, wr, wrr, q_terminal)``: the state, input and input-rate weights, the terminal factor.
+    :param settings: ``(bound, u_scale, dt, max_iter, tol)``: the input bounds and scales, the period, the
+        iteration cap and the step tolerance."""
+    wq, wr, wrr, q_terminal = weights
+    bound, u_scale, dt, max_iter, tol = settings
     N = U.shape[0]
     n = 2 * N
     h2, h3 = dt * dt / 2.0, dt**3 / 3.0
@@ -292,8 +298,9 @@ class CondensedNMPC(NonlinearMPC):
         U = np.clip(U, -self._bound, self._bound)
         X = np.empty((N + 1, 4))
         try:
-            it, ok, converged = condensed_solve(x0.copy(), xr, ur, d, u_prev, U, self._wq, self._wr, self._wrr,
-                                     self.q_terminal, self._bound, self.u_scale, self.dt, self.max_iter, self.tol, X)
+            it, ok, converged = condensed_solve(
+                x0.copy(), xr, ur, d, u_prev, U, X, (self._wq, self._wr, self._wrr, float(self.q_terminal)),
+                (self._bound, self.u_scale, float(self.dt), int(self.max_iter), float(self.tol)))
         except Exception:  # noqa: BLE001 - never end an episode: fall back
             return None, None, None, False
         self.iterations.append(int(it))
