@@ -254,6 +254,14 @@ def scenarios_markdown() -> str:
     return "\n".join(lines)
 
 
+def _in_repo(source: str, repo: Path) -> str:
+    """``source`` relative to ``repo`` where it is inside it (``models/NAME``), else as it is."""
+    try:
+        return Path(source).resolve().relative_to(repo.resolve()).as_posix() if source and Path(source).is_absolute() else source
+    except ValueError:
+        return source
+
+
 def update_docs(title: str, table_md: str, command: str, seeds_note: str, seconds: float, figures: list[Path],
                 verdict_md: str = "", results: dict | None = None, *, repo: Path = REPO,
                 doc_figures: tuple[str, ...] = DOCS_FIGURES) -> None:
@@ -277,6 +285,8 @@ def update_docs(title: str, table_md: str, command: str, seeds_note: str, second
         keep = {k: results[k] for k in ("command", "suite", "policies", "metrics", "episodes", "summary", "verdict")
                 if k in results}
         keep["machine"] = machine()  # (tests/test_reproducible.py: bitwise on this one, the contract elsewhere)
+        if "policies" in keep:  # (model folders named from the checkout, not by this machine's path to it)
+            keep["policies"] = [{**p, "source": _in_repo(p.get("source", ""), repo)} for p in keep["policies"]]
         (repo / "docs/results/compare_quick.json").write_text(json.dumps(jsonable(keep), indent=0, sort_keys=True) + "\n")
     for f in figures:
         if f.stem in doc_figures:
