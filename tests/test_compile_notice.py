@@ -46,10 +46,24 @@ def test_no_notice_on_the_numpy_backend(tmp_path):
     assert COMPILE_NOTICE not in _run(code, tmp_path, CHAINED_ENV_BACKEND="numpy")
 
 
-def test_the_comparison_says_it_before_its_workers_compile(tmp_path):
-    code = ("import sys; from train import compare; "
-            "sys.exit(compare.main(['--scenarios', 'nominal', '--policies', 'zero', '--seeds', '1', '--workers', '1', "
-            f"'--no-figures', '--out', {str(tmp_path / 'run')!r}]))")
-    err = _run(code, tmp_path / "cache")
-    assert err.count(COMPILE_NOTICE) == 1
-    assert COMPILE_NOTICE not in _run(code, tmp_path / "cache")
+def test_the_comparison_says_it_before_its_workers_start_and_marks_it_done(tmp_path, monkeypatch):
+    """``train.compare`` calls the notice before its worker pool starts (the workers compile, and a
+    worker never prints it) and marks the kernels compiled once its run is done."""
+    from train import compare
+
+    calls = []
+    real_pool = compare.worker_pool
+    monkeypatch.setattr(compare, "compile_notice", lambda: calls.append("notice"))
+    monkeypatch.setattr(compare, "mark_compiled", lambda: calls.append("marked"))
+
+    def pool(*args, **kwargs):
+        calls.append("pool")
+        return real_pool(*args, **kwargs)
+
+    monkeypatch.setattr(compare, "worker_pool", pool)
+    monkeypatch.setenv("CHAINED_ENV_BACKEND", "numpy")
+    assert compare.main(["--scenarios", "nominal", "--policies", "zero", "--seeds", "1", "--workers", "1",
+                         "--no-figures", "--out", str(tmp_path / "run")]) == 0
+    assert calls[:2] == ["notice", "pool"] and calls[-1] == "marked" and calls.count("notice") == 1
+    calls.clear()
+    assert compare.main(["--list"]) == 0 and calls == []  # (no notice for a listing)
