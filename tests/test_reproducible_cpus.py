@@ -41,8 +41,10 @@ def children(tmp_path_factory):
         env = env_for(variant, str(tmp_path_factory.mktemp(f"numba_{name}")))
         env["CHAINED_ENV_SIMULATED_CPU"] = name
         env.setdefault("OMP_NUM_THREADS", "1")
-        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", "-k", "contract or bitwise",
-               "tests/test_reproducible.py"]
+        # (the comparison's subset and the nudge; the models' table is measured on these CPUs by
+        # python -m train.reproducibility measure, docs/results/reproducibility.md)
+        cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rs", "-k",
+               "(contract or bitwise) and not models_table", "tests/test_reproducible.py"]
         procs[name] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     return {name: (p, p.communicate(timeout=900)[0]) for name, p in procs.items()}
 
