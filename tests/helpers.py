@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 
 from chained_env.metrics import in_band, settling_time
@@ -20,6 +21,27 @@ def batched_rollout(policy, n: int, seed: int = 0, options: dict | None = None, 
     t = np.arange(env.n_steps + 1) * env.dt
     return {"t": t, "e": run.e, "u": run.u, "rewards": run.rewards, "terminated": run.terminated,
             "reason": run.termination_reason, "env": env}
+
+
+def assert_batched_equals_row_by_row(cls, steps: int, check_states: bool = False, **kwargs):
+    """A batched policy ``cls.for_env(env, **kwargs)`` on 3 envs gives, for ``steps`` steps, each row's
+    action (and, with ``check_states``, its memory) as the same policy predicting that row alone.
+    Returns ``(policy, env, obs, state)`` after the last step, the env still open."""
+    env = gym.make_vec("ChainedTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode="Disabled")
+    pol = cls.for_env(env, **kwargs)
+    obs, _ = env.reset(seed=5)
+    state, start = None, np.ones(3, dtype=bool)
+    rows = [None] * 3
+    for _ in range(steps):
+        a, state = pol.predict(obs, state, start)
+        for i in range(3):
+            ai, rows[i] = pol.predict(obs[i : i + 1], rows[i], start[i : i + 1])
+            assert np.array_equal(ai[0], a[i])
+            if check_states:
+                assert np.array_equal(rows[i][0], state[i])
+        start = np.zeros(3, dtype=bool)
+        obs, *_ = env.step(a)
+    return pol, env, obs, state
 
 
 def settle_time(t: np.ndarray, e: np.ndarray, eps) -> np.ndarray:

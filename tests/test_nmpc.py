@@ -17,7 +17,7 @@ from chained_env.disturbances import ZeroDisturbance
 from chained_env.dynamics import zoh_step
 from chained_env.metrics import default_band
 from chained_env.scenarios import Scenario
-from tests.helpers import batched_rollout
+from tests.helpers import assert_batched_equals_row_by_row, batched_rollout
 
 T = 5.06  # the benchmark's fixed-time bound (2 Ts with the paper's gains)
 
@@ -97,19 +97,7 @@ def test_non_finite_observation_gives_the_clipped_feedforward():
 
 
 def test_batched_equals_row_by_row():
-    env = gym.make_vec("ChainedTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode="Disabled")
-    pol = NonlinearMPC.for_env(env, horizon=6)
-    obs, _ = env.reset(seed=5)
-    state, start = None, np.ones(3, dtype=bool)
-    row_states = [None] * 3
-    for _ in range(25):
-        a, state = pol.predict(obs, state, start)
-        for i in range(3):
-            ai, row_states[i] = pol.predict(obs[i : i + 1], row_states[i], start[i : i + 1])
-            assert np.array_equal(ai[0], a[i])
-            assert np.array_equal(row_states[i][0], state[i])
-        start = np.zeros(3, dtype=bool)
-        obs, *_ = env.step(a)
+    pol, env, obs, state = assert_batched_equals_row_by_row(NonlinearMPC, 25, check_states=True, horizon=6)
     # episode_start resets the memory: the first action again equals a fresh policy's.
     a0, _ = pol.predict(obs, state, np.ones(3, dtype=bool))
     np.testing.assert_array_equal(a0, pol.predict(obs)[0])

@@ -18,7 +18,7 @@ from baselines import CondensedNMPC
 from baselines.nmpc_rti import _box_qp
 from chained_env import OBS_INDEX
 from chained_env.metrics import default_band
-from tests.helpers import batched_rollout
+from tests.helpers import assert_batched_equals_row_by_row, batched_rollout
 
 T = 5.06
 
@@ -88,18 +88,7 @@ def test_an_unconverged_solve_falls_back_unless_real_time_iteration():
 
 
 def test_batched_equals_row_by_row():
-    env = gym.make_vec("ChainedTracking-v0", num_envs=3, vectorization_mode="vector_entry_point", autoreset_mode="Disabled")
-    pol = CondensedNMPC.for_env(env, horizon=6)
-    obs, _ = env.reset(seed=5)
-    state, start = None, np.ones(3, dtype=bool)
-    rows = [None] * 3
-    for _ in range(20):
-        a, state = pol.predict(obs, state, start)
-        for i in range(3):
-            ai, rows[i] = pol.predict(obs[i : i + 1], rows[i], start[i : i + 1])
-            assert np.array_equal(ai[0], a[i])
-        start = np.zeros(3, dtype=bool)
-        obs, *_ = env.step(a)
+    _, env, _, _ = assert_batched_equals_row_by_row(CondensedNMPC, 20, horizon=6)
     env.close()
 
 
