@@ -227,11 +227,16 @@ def check(got: dict, want: dict, *, policies: set[str] | None = None) -> list[st
     return out
 
 
+def _umath():
+    """numpy's ufunc module, which holds its CPU dispatch tables (``numpy._core`` from numpy 2, ``numpy.core`` before)."""
+    core = getattr(np, "_core", None) or np.core
+    return core._multiarray_umath
+
+
 def machine() -> dict[str, object]:
     """What the contract's first level calls one machine and software stack: the CPU numba compiles
     for, the SIMD kernels numpy dispatches, and the versions that enter the numbers."""
-    core = getattr(np, "_core", None) or np.core
-    umath = core._multiarray_umath
+    umath = _umath()
     out: dict[str, object] = {"machine": platform.machine(),
                               "numpy_simd": sorted(f for f in umath.__cpu_dispatch__ if umath.__cpu_features__.get(f))}
     try:
@@ -264,8 +269,7 @@ def simulated_cpus() -> dict[str, dict[str, str]]:
 def dispatched_cpu_features() -> list[str]:
     """numpy's dispatch targets that ``NPY_DISABLE_CPU_FEATURES`` may turn off in this build (its
     dispatch list minus its baseline; turning off a baseline feature is an import error)."""
-    core = getattr(np, "_core", None) or np.core
-    umath = core._multiarray_umath
+    umath = _umath()
     baseline = set(umath.__cpu_baseline__)
     return [f for f in umath.__cpu_dispatch__ if f not in baseline]
 
